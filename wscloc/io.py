@@ -1,0 +1,161 @@
+"""File I/O shared by every stage: atomic writes and image reading with clear errors.
+
+Every output is written to a temporary name beside its destination and renamed into place,
+so an interrupted command never leaves a half-written file (or directory) behind.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from .errors import WsclocError
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
+    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=False) + "\n")
+
+
+def atomic_save_npz(path: str | os.PathLike, **arrays: np.ndarray) -> None:
+    import io as _io
+
+    buf = _io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def read_json(path: str | os.PathLike) -> Any:
+    path = Path(path)
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise WsclocError(f"{path}: file not found") from None
+    except json.JSONDecodeError as e:
+        raise WsclocError(f"{path}:{e.lineno}: invalid JSON ({e.msg})") from None
+
+
+@contextlib.contextmanager
+def atomic_directory(path: str | os.PathLike, overwrite: bool = False) -> Iterator[Path]:
+    """Yield a temporary directory that replaces ``path`` only if the block succeeds.
+
+    With ``overwrite=False`` an existing non-empty ``path`` is an error.  On failure the
+    temporary directory is removed and ``path`` is left exactly as it was.
+    """
+    path = Path(path)
+    if path.exists() and not overwrite and (not path.is_dir() or any(path.iterdir())):
+        raise WsclocError(f"{path}: already exists and is not empty (choose another output or remove it)")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    try:
+        yield tmp
+        if path.exists():
+            old = path.with_name(f".{path.name}.old-{os.getpid()}")
+            os.replace(path, old)
+            os.replace(tmp, path)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def read_image(path: str | os.PathLike) -> np.ndarray:
+    """Read an image as uint8 RGB, shape (H, W, 3).  Grey images are expanded to 3 channels,
+    alpha is dropped.  A missing or unreadable file is a WsclocError naming it."""
+    from PIL import Image, UnidentifiedImageError
+
+    path = Path(path)
+    try:
+        with Image.open(path) as im:
+            im = im.convert("RGB")
+            return np.asarray(im, dtype=np.uint8).copy()
+    except FileNotFoundError:
+        raise WsclocError(f"{path}: image not found") from None
+    except (UnidentifiedImageError, OSError, SyntaxError) as e:
+        raise WsclocError(f"{path}: cannot read image ({e})") from None
+
+
+def image_size(path: str | os.PathLike) -> tuple[int, int]:
+    """(width, height) of an image, read from its header only."""
+    from PIL import Image, UnidentifiedImageError
+
+    path = Path(path)
+    try:
+        with Image.open(path) as im:
+            return int(im.size[0]), int(im.size[1])
+    except FileNotFoundError:
+        raise WsclocError(f"{path}: image not found") from None
+    except (UnidentifiedImageError, OSError, SyntaxError) as e:
+        raise WsclocError(f"{path}: cannot read image ({e})") from None
+
+
+def write_image(path: str | os.PathLike, rgb: np.ndarray) -> None:
+    """Write a uint8 (H, W, 3) or (H, W) image atomically; the format follows the suffix."""
+    import io as _io
+
+    from PIL import Image
+
+    path = Path(path)
+    arr = np.asarray(rgb)
+    if arr.dtype != np.uint8 and arr.dtype != np.uint16:
+        raise ValueError(f"write_image expects uint8 or uint16, got {arr.dtype}")
+    buf = _io.BytesIO()
+    fmt = {".png": "PNG", ".jpg": "JPEG", ".jpeg": "JPEG"}.get(path.suffix.lower())
+    if fmt is None:
+        raise WsclocError(f"{path}: unsupported image suffix (expected .png, .jpg or .jpeg)")
+    kwargs = {"quality": 95} if fmt == "JPEG" else {}
+    Image.fromarray(arr).save(buf, format=fmt, **kwargs)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def read_depth_png(path: str | os.PathLike, scale: float = 1000.0) -> np.ndarray:
+    """Read a 16-bit depth PNG (millimetres by default) as float64 metres; 0 and 65535 are
+    invalid (7-Scenes convention) and become NaN."""
+    from PIL import Image
+
+    path = Path(path)
+    try:
+        with Image.open(path) as im:
+            raw = np.asarray(im).astype(np.int64)
+    except FileNotFoundError:
+        raise WsclocError(f"{path}: depth image not found") from None
+    except OSError as e:
+        raise WsclocError(f"{path}: cannot read depth image ({e})") from None
+    depth = raw.astype(np.float64) / scale
+    depth[(raw == 0) | (raw == 65535)] = np.nan
+    return depth
+
+
+def write_depth_png(path: str | os.PathLike, depth_m: np.ndarray, scale: float = 1000.0) -> None:
+    """Write metres as a 16-bit PNG in millimetres; non-finite or out-of-range depth is 0."""
+    d = np.asarray(depth_m, dtype=np.float64) * scale
+    valid = np.isfinite(d) & (d > 0) & (d < 65535)
+    out = np.zeros(d.shape, dtype=np.uint16)
+    out[valid] = np.round(d[valid]).astype(np.uint16)
+    write_image(path, out)

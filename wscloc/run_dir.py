@@ -1,0 +1,144 @@
+"""The run directory: everything one run produced, with the configuration it ran with.
+
+Layout (each stage owns its folder and writes it atomically)::
+
+    RUN/run.json                     format version, wscloc version, the dataset it came from
+    RUN/prepare/config.json          the configuration `prepare` ran with
+    RUN/prepare/frames.json          kept training frames + full test split (see RunFrame)
+    RUN/prepare/images/NAME.png      images at the working resolution
+    RUN/prepare/features.npz         SIFT keypoints per kept training frame
+    RUN/prepare/matches.npz          verified matches between adjacent kept frames
+    RUN/labels/initial/              COLMAP text model of the weak labels + quality.json
+    RUN/labels/refined/              COLMAP text model written by `nerf`
+    RUN/nerf/, RUN/pose/, RUN/eval/  later stages
+
+A run made by a different format version is refused with a clear message rather than
+misread.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .errors import WsclocError
+from .geometry.camera import Intrinsics
+from .io import atomic_write_json, read_json
+
+RUN_FORMAT_VERSION = 1
+
+
+@dataclass
+class RunFrame:
+    """One frame as the later stages see it (images already at the working resolution)."""
+
+    name: str  # the dataset's frame name
+    image: str  # path relative to RUN/prepare/images
+    sequence: str
+    time_index: int
+    split: str
+    intrinsics: Intrinsics
+    histogram: list[int]  # 10-bin luminance histogram, integer percentages
+    gt_c2w: np.ndarray | None = None
+    input_c2w: np.ndarray | None = None
+
+    def to_dict(self) -> dict:
+        return {
+            "name": self.name,
+            "image": self.image,
+            "sequence": self.sequence,
+            "time_index": int(self.time_index),
+            "split": self.split,
+            "intrinsics": self.intrinsics.to_dict(),
+            "histogram": [int(x) for x in self.histogram],
+            "gt_c2w": None if self.gt_c2w is None else np.asarray(self.gt_c2w).tolist(),
+            "input_c2w": None if self.input_c2w is None else np.asarray(self.input_c2w).tolist(),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "RunFrame":
+        def mat(v):
+            return None if v is None else np.asarray(v, dtype=np.float64).reshape(4, 4)
+
+        return cls(
+            name=d["name"], image=d["image"], sequence=d["sequence"], time_index=int(d["time_index"]),
+            split=d["split"], intrinsics=Intrinsics.from_dict(d["intrinsics"]),
+            histogram=[int(x) for x in d["histogram"]], gt_c2w=mat(d.get("gt_c2w")),
+            input_c2w=mat(d.get("input_c2w")),
+        )
+
+
+class RunDir:
+    """Paths and metadata of one run directory."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+
+    # -- layout -------------------------------------------------------------------------
+    @property
+    def run_json(self) -> Path:
+        return self.path / "run.json"
+
+    @property
+    def prepare_dir(self) -> Path:
+        return self.path / "prepare"
+
+    @property
+    def images_dir(self) -> Path:
+        return self.prepare_dir / "images"
+
+    @property
+    def frames_json(self) -> Path:
+        return self.prepare_dir / "frames.json"
+
+    @property
+    def features_npz(self) -> Path:
+        return self.prepare_dir / "features.npz"
+
+    @property
+    def matches_npz(self) -> Path:
+        return self.prepare_dir / "matches.npz"
+
+    def labels_dir(self, kind: str) -> Path:
+        if kind not in ("initial", "refined"):
+            raise ValueError(f"label kind must be 'initial' or 'refined', got {kind!r}")
+        return self.path / "labels" / kind
+
+    def stage_dir(self, stage: str) -> Path:
+        return self.path / stage
+
+    # -- metadata ------------------------------------------------------------------------
+    @staticmethod
+    def write_run_json(directory: Path, data: str) -> None:
+        atomic_write_json(
+            Path(directory) / "run.json",
+            {"format_version": RUN_FORMAT_VERSION, "wscloc_version": __version__, "data": str(data)},
+        )
+
+    def check(self) -> dict:
+        """Validate that this is a run directory of our format version; return run.json."""
+        if not self.path.is_dir():
+            raise WsclocError(f"{self.path}: run directory not found (create it with `wscloc prepare DATA RUN`)")
+        if not self.run_json.is_file():
+            raise WsclocError(f"{self.path}: not a wscloc run directory (no run.json; create it with `wscloc prepare`)")
+        meta = read_json(self.run_json)
+        version = meta.get("format_version") if isinstance(meta, dict) else None
+        if version != RUN_FORMAT_VERSION:
+            raise WsclocError(
+                f"{self.run_json}: run format version {version!r}, this wscloc ({__version__}) reads version "
+                f"{RUN_FORMAT_VERSION}; rerun `wscloc prepare` into a new run directory"
+            )
+        return meta
+
+    def frames(self, split: str | None = None) -> list[RunFrame]:
+        self.check()
+        if not self.frames_json.is_file():
+            raise WsclocError(f"{self.path}: stage 'prepare' has not finished (no {self.frames_json.name}); run `wscloc prepare`")
+        frames = [RunFrame.from_dict(d) for d in read_json(self.frames_json)["frames"]]
+        return [f for f in frames if split is None or f.split == split]
+
+    def image_path(self, frame: RunFrame) -> Path:
+        return self.images_dir / frame.image
