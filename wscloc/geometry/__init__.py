@@ -1,0 +1,28 @@
+"""Pose geometry: rotations, Lie groups SO(3)/SE(3)/Sim(3), alignment, pose metrics, cameras.
+
+All functions accept numpy arrays or torch tensors, batched over leading dimensions.
+Poses are camera-to-world 4x4 float64 matrices; Sim(3) elements are [[s R, t], [0, 1]].
+"""
+
+from .camera import Intrinsics, pixel_grid, pixel_to_ray, project
+from .rotations import (
+    axis_angle_to_matrix,
+    axis_angle_to_quat_wxyz,
+    canonical_quat_wxyz,
+    check_rotation,
+    hat,
+    matrix_to_axis_angle,
+    matrix_to_quat_wxyz,
+    matrix_to_quat_xyzw,
+    orthonormality_error,
+    project_to_so3,
+    quat_wxyz_to_axis_angle,
+    quat_wxyz_to_matrix,
+    quat_wxyz_to_xyzw,
+    quat_xyzw_to_matrix,
+    quat_xyzw_to_wxyz,
+    rotation_angle,
+    rotation_distance,
+    so3_coefficients,
+    vee,
+)
