@@ -1,5 +1,405 @@
-"""Command registration; filled in by the module's owner."""
+"""Stage 1, ``wscloc prepare DATA RUN``: the sparse subset, time codes, histograms and matches.
+
+From a dataset (any format `wscloc.formats.load_scene` reads) it writes, atomically, a new run
+directory (layout in `wscloc.run_dir`):
+
+* the kept training frames (every K-th frame of each training sequence, the first included,
+  `wscloc.scene.subsample`) and the whole test split, resized with ``cv2.INTER_AREA`` to the
+  working resolution, as PNG in RUN/prepare/images/, with their intrinsics scaled to match;
+* RUN/prepare/frames.json: one `RunFrame` per frame -- training frames first, then test
+  frames, each split by sequence (in the dataset's order) and time -- keeping each frame's
+  original time index within its sequence (so time codes are comparable across K) and its
+  10-bin luminance histogram (`wscloc.features.luminance_histogram` on the working image);
+* RUN/prepare/features.npz and matches.npz: SIFT on every kept training frame, matched between
+  adjacent kept frames of the same sequence and verified epipolarly (`wscloc.features`);
+* RUN/prepare/config.json (the `PrepareConfig` it ran with), summary.json (counts, timings,
+  warnings) and RUN/run.json.
+
+Working resolution (one rule for every frame, from its own dataset size): ``--width`` and/or
+``--height`` (one alone keeps the aspect ratio), or ``--downscale F`` (size / F, rounded), or by
+default the dataset size if it is at most ``--max-width`` (320) pixels wide, else scaled to
+that width (7-Scenes 640x480 -> 320x240; the paper used 160x120 for its NeRF: the NeRF stage
+may downscale further).  320 px keeps enough SIFT keypoints for SfM on 7-Scenes-like images
+while staying CPU-friendly.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import sys
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import WsclocError
+from ..features import MatchConfig, SiftConfig
+from ..run_dir import RunDir, RunFrame
+from ..scene import Frame, Scene
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".ppm", ".pgm", ".webp")
 
 
-def register(sub) -> None:  # replaced as the module is implemented
-    pass
+@dataclass
+class PrepareConfig:
+    """Everything `prepare` needs besides the paths; saved to RUN/prepare/config.json."""
+
+    every: int = 1  # keep every K-th training frame per sequence (1, 5, 10: the paper's 100/20/10 %)
+    width: int | None = None  # working width in pixels (with or without height)
+    height: int | None = None  # working height in pixels
+    downscale: float | None = None  # working size = dataset size / downscale
+    max_width: int = 320  # default rule: downscale only images wider than this
+    format: str | None = None  # dataset format for load_scene; None detects it
+    threads: int = 0  # OpenCV threads; 0 = every CPU core of this process
+    sift: SiftConfig = field(default_factory=SiftConfig)
+    match: MatchConfig = field(default_factory=MatchConfig)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.sift, dict):
+            self.sift = SiftConfig(**self.sift)
+        if isinstance(self.match, dict):
+            self.match = MatchConfig(**self.match)
+        if isinstance(self.every, bool) or not isinstance(self.every, (int, np.integer)) or self.every < 1:
+            raise WsclocError(f"--every must be a positive integer, got {self.every!r}")
+        for name in ("width", "height"):
+            v = getattr(self, name)
+            if v is not None and (not isinstance(v, (int, np.integer)) or v < 1):
+                raise WsclocError(f"--{name} must be a positive integer number of pixels, got {v!r}")
+        if self.downscale is not None:
+            if not self.downscale > 0 or not np.isfinite(self.downscale):
+                raise WsclocError(f"--downscale must be a positive factor, got {self.downscale!r}")
+            if self.width is not None or self.height is not None:
+                raise WsclocError("give either --downscale or --width/--height, not both")
+        if not isinstance(self.max_width, (int, np.integer)) or self.max_width < 1:
+            raise WsclocError(f"--max-width must be a positive integer, got {self.max_width!r}")
+        if self.threads < 0:
+            raise WsclocError(f"--threads must be >= 0 (0 = all cores), got {self.threads}")
+
+    def working_size(self, width: int, height: int) -> tuple[int, int]:
+        """Working (width, height) for a dataset image of ``width`` x ``height``."""
+        if self.width is not None and self.height is not None:
+            return int(self.width), int(self.height)
+        if self.width is not None:
+            return int(self.width), max(1, round(height * self.width / width))
+        if self.height is not None:
+            return max(1, round(width * self.height / height)), int(self.height)
+        if self.downscale is not None:
+            return max(1, round(width / self.downscale)), max(1, round(height / self.downscale))
+        if width <= self.max_width:
+            return int(width), int(height)
+        return int(self.max_width), max(1, round(height * self.max_width / width))
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PrepareConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise WsclocError(f"prepare config: unknown keys {sorted(unknown)}")
+        return cls(**d)
+
+
+def safe_image_names(names: list[str]) -> list[str]:
+    """File names (without suffix) for frame names, safe on every file system and unique even
+    where the file system ignores case: path separators become "_", any character outside
+    [A-Za-z0-9._-] becomes "_", an image suffix is dropped, clashes get "-2", "-3", ..."""
+    out: list[str] = []
+    taken: set[str] = set()
+    for name in names:
+        base = name
+        if base.lower().endswith(IMAGE_SUFFIXES):
+            base = base[: base.rfind(".")]
+        base = re.sub(r"[^A-Za-z0-9._-]", "_", base.replace("\\", "/").strip("/").replace("/", "_"))
+        base = base.lstrip(".") or "frame"
+        if len(base) > 150:  # keep well below common 255-byte limits
+            import hashlib
+
+            base = base[:140] + "-" + hashlib.sha1(name.encode()).hexdigest()[:8]
+        cand, k = base, 1
+        while cand.lower() in taken:
+            k += 1
+            cand = f"{base}-{k}"
+        taken.add(cand.lower())
+        out.append(cand)
+    return out
+
+
+def _ordered(scene: Scene) -> tuple[list[Frame], list[Frame]]:
+    """Training and test frames, each grouped by sequence and sorted by time."""
+    train = [f for seq in scene.sequences("train").values() for f in seq]
+    test = [f for seq in scene.sequences("test").values() for f in seq]
+    return train, test
+
+
+def _check_sizes(frames: list[Frame]) -> dict[str, tuple[int, int]]:
+    """Dataset (width, height) of every frame, from the file headers; one size per sequence
+    and the intrinsics must describe that size."""
+    from ..io import image_size
+
+    sizes: dict[str, tuple[int, int]] = {}
+    first_of_seq: dict[str, Frame] = {}
+    for f in frames:
+        size = image_size(f.image_path)
+        sizes[f.name] = size
+        ref = first_of_seq.setdefault(f.sequence, f)
+        if size != sizes[ref.name]:
+            w0, h0 = sizes[ref.name]
+            raise WsclocError(
+                f"sequence {f.sequence!r} mixes image sizes: {ref.image_path} is {w0}x{h0} but "
+                f"{f.image_path} is {size[0]}x{size[1]}; every frame of a sequence must have one size"
+            )
+        intr = f.intrinsics
+        if (intr.width, intr.height) != size:
+            raise WsclocError(
+                f"{f.image_path}: image is {size[0]}x{size[1]} but its intrinsics describe a "
+                f"{intr.width}x{intr.height} camera"
+            )
+    return sizes
+
+
+def _check_run_path(run_path: Path, data_path: Path | None, overwrite: bool) -> None:
+    if run_path.exists() and (not run_path.is_dir() or any(run_path.iterdir())):
+        if not overwrite:
+            raise WsclocError(f"{run_path}: already exists and is not empty; choose another RUN or pass --overwrite")
+        if not run_path.is_dir() or not (run_path / "run.json").is_file():
+            raise WsclocError(
+                f"{run_path}: exists and is not a wscloc run directory (no run.json); refusing to overwrite it"
+            )
+    if data_path is not None:
+        d, r = data_path.resolve(), run_path.resolve()
+        if d == r or r in d.parents:
+            raise WsclocError(f"{run_path}: the run directory must not contain the dataset {data_path}")
+
+
+def prepare(
+    data_path: str | Path, run_path: str | Path, config: PrepareConfig | None = None, *,
+    overwrite: bool = False, progress: bool = True, verbose: bool = True,
+) -> RunDir:
+    """Load the dataset at ``data_path`` and write a new run directory at ``run_path``.
+
+    An existing non-empty ``run_path`` is an error unless ``overwrite`` (then it must be a run
+    directory; it is replaced only when the new one is complete).  Returns its `RunDir`.
+    """
+    from ..formats import load_scene
+
+    config = config or PrepareConfig()
+    data_path, run_path = Path(data_path), Path(run_path)
+    _check_run_path(run_path, data_path, overwrite)  # before loading: fail fast
+    scene = load_scene(data_path, config.format)
+    return prepare_scene(scene, run_path, config, data=str(data_path), overwrite=overwrite,
+                         progress=progress, verbose=verbose)
+
+
+def prepare_scene(
+    scene: Scene, run_path: str | Path, config: PrepareConfig | None = None, *, data: str = "",
+    overwrite: bool = False, progress: bool = True, verbose: bool = True,
+) -> RunDir:
+    """`prepare` for an already loaded scene; ``data`` is recorded in run.json."""
+    import cv2
+
+    config = config or PrepareConfig()
+    run_path = Path(run_path)
+    _check_run_path(run_path, Path(data) if data else None, overwrite)
+
+    from ..scene import subsample
+
+    kept_scene = subsample(scene, config.every)
+    train, test = _ordered(kept_scene)
+    warnings: list[str] = []
+    all_train = scene.sequences("train")
+    kept_per_seq = {s: len(fr) for s, fr in kept_scene.sequences("train").items()}
+    for seq, n in kept_per_seq.items():
+        if n < 2:
+            warnings.append(
+                f"training sequence {seq!r} keeps {n} frame at --every {config.every} "
+                f"({len(all_train[seq])} frames): it has no adjacent pair to match"
+            )
+    frames = train + test
+    sizes = _check_sizes(frames)
+    stems = safe_image_names([f.name for f in frames])
+    use_e = config.match.geometry == "essential" or (
+        config.match.geometry == "auto" and scene.extra.get("intrinsics_known", True)
+    )
+
+    old_threads = cv2.getNumThreads()
+    cv2.setNumThreads(config.threads or (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1))
+    try:
+        from ..io import atomic_directory
+
+        with atomic_directory(run_path, overwrite=overwrite) as tmp:
+            summary = _build(tmp, frames, train, sizes, stems, config, use_e, progress)
+            summary.update(
+                data=data, source_format=scene.source_format, warnings=warnings,
+                kept_per_sequence=kept_per_seq, test_frames=len(test),
+                test_per_sequence={s: len(fr) for s, fr in kept_scene.sequences("test").items()},
+            )
+            from ..io import atomic_write_json
+
+            atomic_write_json(tmp / "prepare" / "config.json", config.to_dict())
+            atomic_write_json(tmp / "prepare" / "summary.json", summary)
+            RunDir.write_run_json(tmp, data)
+    finally:
+        cv2.setNumThreads(old_threads)
+    if verbose:
+        for w in warnings:
+            print(f"wscloc prepare: warning: {w}", file=sys.stderr)
+        print(format_summary(summary))
+    return RunDir(run_path)
+
+
+def _build(tmp: Path, frames, train, sizes, stems, config: PrepareConfig, use_e: bool, progress: bool) -> dict:
+    import cv2
+    from tqdm import tqdm
+
+    from ..features import create_sift, extract_sift, luminance_histogram, match_pair, save_features, save_matches
+    from ..io import atomic_write_json, read_image, write_image
+
+    rd = RunDir(tmp)
+    rd.images_dir.mkdir(parents=True)
+    detector = create_sift(config.sift)
+    train_names = {f.name for f in train}
+    run_frames: list[RunFrame] = []
+    keypoints = []
+    t_io = t_sift = 0.0
+    for f, stem in tqdm(list(zip(frames, stems)), desc="prepare: frames", unit="frame", disable=not progress):
+        t0 = time.perf_counter()
+        rgb = read_image(f.image_path)
+        w0, h0 = sizes[f.name]
+        if rgb.shape[:2] != (h0, w0):
+            raise WsclocError(f"{f.image_path}: decoded size {rgb.shape[1]}x{rgb.shape[0]} differs from its header {w0}x{h0}")
+        w, h = config.working_size(w0, h0)
+        if (w, h) != (w0, h0):
+            rgb = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
+        write_image(rd.images_dir / f"{stem}.png", rgb)
+        run_frames.append(RunFrame(
+            name=f.name, image=f"{stem}.png", sequence=f.sequence, time_index=int(f.time_index), split=f.split,
+            intrinsics=f.intrinsics.scaled(w, h), histogram=luminance_histogram(rgb).tolist(),
+            gt_c2w=f.gt_c2w, input_c2w=f.input_c2w,
+        ))
+        t1 = time.perf_counter()
+        t_io += t1 - t0
+        if f.name in train_names:
+            keypoints.append(extract_sift(rgb, detector=detector))
+            t_sift += time.perf_counter() - t1
+
+    # Adjacent kept frames of one sequence; `train` is grouped by sequence and time-sorted.
+    pairs = [(i, i + 1) for i in range(len(train) - 1) if train[i].sequence == train[i + 1].sequence]
+    matches, putative = [], []
+    t0 = time.perf_counter()
+    for i, j in tqdm(pairs, desc="prepare: pairs", unit="pair", disable=not progress):
+        a, b = run_frames[i].intrinsics, run_frames[j].intrinsics
+        kw = dict(K1=a.K, K2=b.K, dist1=a.dist, dist2=b.dist) if use_e else {}
+        res = match_pair(keypoints[i], keypoints[j], config.match, **kw)
+        matches.append(res.matches)
+        putative.append(len(res.putative))
+    t_match = time.perf_counter() - t0
+
+    save_features(rd.features_npz, [f.name for f in train], keypoints)
+    save_matches(rd.matches_npz, np.array(pairs, np.int32).reshape(-1, 2), matches, np.array(putative, np.int32))
+    atomic_write_json(rd.frames_json, {"frames": [fr.to_dict() for fr in run_frames]})
+
+    n_kp = [len(k) for k in keypoints]
+    n_m = [len(m) for m in matches]
+    sizes_out = sorted({(fr.intrinsics.width, fr.intrinsics.height) for fr in run_frames})
+    return {
+        "train_frames": len(train),
+        "working_sizes": [list(s) for s in sizes_out],
+        "geometry": "essential" if use_e else "fundamental",
+        "keypoints_per_frame": _stats(n_kp),
+        "pairs": len(pairs),
+        "putative_per_pair": _stats(putative),
+        "matches_per_pair": _stats(n_m),
+        "unmatched_pairs": int(sum(1 for m in n_m if m == 0)),
+        "seconds": {"images": round(t_io, 3), "sift": round(t_sift, 3), "matching": round(t_match, 3)},
+    }
+
+
+def _stats(values) -> dict:
+    v = np.asarray(values, dtype=np.float64)
+    if v.size == 0:
+        return {"n": 0}
+    return {"n": int(v.size), "min": int(v.min()), "median": float(np.median(v)), "max": int(v.max())}
+
+
+def format_summary(s: dict) -> str:
+    """A few human-readable lines from the summary dict `prepare` writes."""
+    seqs = ", ".join(f"{k}: {v}" for k, v in s["kept_per_sequence"].items())
+    kp, mp = s["keypoints_per_frame"], s["matches_per_pair"]
+    sizes = ", ".join(f"{w}x{h}" for w, h in s["working_sizes"])
+    lines = [
+        f"kept {s['train_frames']} training frames ({seqs}); {s['test_frames']} test frames; working size {sizes}",
+    ]
+    if kp.get("n"):
+        lines.append(f"SIFT keypoints per frame: median {kp['median']:.0f}, min {kp['min']}, max {kp['max']}")
+    if mp.get("n"):
+        lines.append(
+            f"{s['pairs']} adjacent pairs, verified matches per pair ({s['geometry']} RANSAC): median "
+            f"{mp['median']:.0f}, min {mp['min']}, max {mp['max']}; {s['unmatched_pairs']} unmatched"
+        )
+    else:
+        lines.append("no adjacent pairs to match")
+    sec = s["seconds"]
+    lines.append(f"time: images {sec['images']:.1f} s, SIFT {sec['sift']:.1f} s, matching {sec['matching']:.1f} s")
+    return "\n".join(lines)
+
+
+# -- command line ---------------------------------------------------------------------------
+
+
+def register(sub) -> None:
+    sd, md = SiftConfig(), MatchConfig()
+    p = sub.add_parser(
+        "prepare",
+        help="stage 1: sparse subset, time codes, histograms, matches",
+        description=(
+            "Keep every K-th training frame of each sequence and the whole test split, resize them to the "
+            "working resolution, compute luminance histograms, SIFT features and verified matches between "
+            "adjacent kept frames, and write them to a new run directory RUN."
+        ),
+    )
+    p.add_argument("data", metavar="DATA", help="dataset: 7-Scenes, Cambridge, COLMAP model, transforms.json, image folder")
+    p.add_argument("run", metavar="RUN", help="run directory to create")
+    p.add_argument("--every", type=int, default=PrepareConfig.every, metavar="K",
+                   help="keep every K-th training frame of each sequence (default %(default)s; 5 / 10 = 20 / 10 %%)")
+    p.add_argument("--format", default=None, help="dataset format (default: detect)")
+    p.add_argument("--width", type=int, default=None, help="working width in pixels (alone: keep the aspect ratio)")
+    p.add_argument("--height", type=int, default=None, help="working height in pixels (alone: keep the aspect ratio)")
+    p.add_argument("--downscale", type=float, default=None, metavar="F", help="working size = dataset size / F")
+    p.add_argument("--max-width", type=int, default=PrepareConfig.max_width,
+                   help="without --width/--height/--downscale: downscale images wider than this (default %(default)s)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing run directory (when done)")
+    p.add_argument("--threads", type=int, default=0, help="OpenCV threads (default: all cores)")
+    p.add_argument("--max-keypoints", type=int, default=sd.max_keypoints,
+                   help="SIFT keypoints kept per frame, strongest first; 0 = all (default %(default)s)")
+    p.add_argument("--contrast-threshold", type=float, default=sd.contrast_threshold,
+                   help="SIFT contrast threshold (OpenCV units, default %(default)s)")
+    p.add_argument("--ratio", type=float, default=md.ratio, help="Lowe ratio test threshold (default %(default)s)")
+    p.add_argument("--no-mutual", action="store_true", help="skip the mutual nearest-neighbour check")
+    p.add_argument("--ransac-threshold", type=float, default=md.ransac_threshold_px,
+                   help="epipolar RANSAC threshold in working-resolution pixels (default %(default)s)")
+    p.add_argument("--min-inliers", type=int, default=md.min_inliers,
+                   help="pairs with fewer verified matches count as unmatched (default %(default)s)")
+    p.add_argument("--geometry", choices=("auto", "essential", "fundamental"), default=md.geometry,
+                   help="verification model (default: essential matrix when intrinsics are known)")
+    p.add_argument("--robust-method", choices=("ransac", "usac_default", "usac_accurate", "usac_magsac"),
+                   default=md.robust_method, help="OpenCV robust estimator (default %(default)s)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=_main)
+
+
+def _main(args) -> int:
+    config = PrepareConfig(
+        every=args.every, width=args.width, height=args.height, downscale=args.downscale,
+        max_width=args.max_width, format=args.format, threads=args.threads,
+        sift=SiftConfig(max_keypoints=args.max_keypoints, contrast_threshold=args.contrast_threshold),
+        match=MatchConfig(ratio=args.ratio, mutual=not args.no_mutual, ransac_threshold_px=args.ransac_threshold,
+                          min_inliers=args.min_inliers, geometry=args.geometry,
+                          robust_method=args.robust_method),
+    )
+    run = prepare(args.data, args.run, config, overwrite=args.overwrite, progress=not args.quiet)
+    print(f"wrote {run.path}")
+    return 0

@@ -1,0 +1,412 @@
+"""Stage 1 (`wscloc prepare`) and the feature toolkit it uses (wscloc.features)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from wscloc.errors import WsclocError
+from wscloc.features import (
+    MatchConfig,
+    epipolar_distances,
+    extract_sift,
+    fundamental_from_poses,
+    load_features,
+    load_matches,
+    luminance_histogram,
+    match_descriptors,
+    match_pair,
+    sampson_distances,
+)
+from wscloc.geometry.camera import Intrinsics, pixel_to_ray
+from wscloc.io import write_image
+from wscloc.scene import Frame, Scene
+from wscloc.stages.prepare import PrepareConfig, prepare, prepare_scene, safe_image_names
+
+SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+STAIRS = SHARED_DATA / "7scenes_stairs_mini"
+
+
+# -- a constructed scene: three textured planes (floor, back and left wall), ray-cast -------
+
+def _texture(seed: int, size: int = 512) -> np.ndarray:
+    """Multi-scale smooth noise, (size, size, 3) float in [0, 1]: rich in SIFT blobs."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    tex = np.zeros((size, size, 3))
+    for cells, weight in ((8, 1.0), (32, 0.6), (96, 0.4)):
+        small = rng.uniform(0, 1, (cells, cells, 3))
+        tex += weight * cv2.resize(small, (size, size), interpolation=cv2.INTER_CUBIC)
+    tex -= tex.min()
+    return tex / tex.max()
+
+
+PLANES = [  # (normal, offset d with n.X = d, in-plane axes u, v, texture seed)
+    (np.array([0.0, 0.0, 1.0]), 4.0, np.array([1.0, 0, 0]), np.array([0, 1.0, 0]), 1),  # back wall z = 4
+    (np.array([0.0, 1.0, 0.0]), 1.0, np.array([1.0, 0, 0]), np.array([0, 0, 1.0]), 2),  # floor y = 1 (y down)
+    (np.array([1.0, 0.0, 0.0]), -1.5, np.array([0, 0, 1.0]), np.array([0, 1.0, 0]), 3),  # left wall x = -1.5
+]
+TEXTURES = {}
+
+
+def render_planes(K: np.ndarray, c2w: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Ray-cast the three planes: (H, W, 3) uint8.  Texture period 3 m, 512 px."""
+    import cv2
+
+    uv = np.stack(np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64)), -1)
+    o, d = pixel_to_ray(uv, K, c2w)
+    best_t = np.full((height, width), np.inf)
+    out = np.zeros((height, width, 3))
+    for n, off, au, av, seed in PLANES:
+        tex = TEXTURES.setdefault(seed, _texture(seed).astype(np.float32))
+        denom = d @ n
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (off - o @ n) / denom
+        hit = (t > 0) & (t < best_t)
+        X = o + t[..., None] * d
+        s = ((X @ au) / 3.0 % 1.0) * 512
+        r = ((X @ av) / 3.0 % 1.0) * 512
+        col = cv2.remap(tex, s.astype(np.float32), r.astype(np.float32), cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+        out[hit] = col[hit]
+        best_t[hit] = t[hit]
+    return np.round(out * 255).astype(np.uint8)
+
+
+def _pose(tx=0.0, ty=0.0, tz=0.0, yaw_deg=0.0) -> np.ndarray:
+    a = np.radians(yaw_deg)
+    c2w = np.eye(4)
+    c2w[:3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
+    c2w[:3, 3] = [tx, ty, tz]
+    return c2w
+
+
+INTR = Intrinsics(320, 240, 260.0, 260.0, 159.5, 119.5)
+
+
+# -- histogram -----------------------------------------------------------------------------
+
+def test_histogram_matches_hand_computed_percentages():
+    img = np.zeros((10, 10, 3), np.uint8)  # 100 px: 30 black (Y = 0, bin 0) ...
+    flat = img.reshape(100, 3)
+    flat[30:50] = 255  # 20 white: Y = 1 -> last bin (closed)
+    flat[50:60] = (255, 0, 0)  # 10 red: Y = 0.299 -> bin 2
+    flat[60:75] = (0, 255, 0)  # 15 green: Y = 0.587 -> bin 5
+    flat[75:80] = (0, 0, 255)  # 5 blue: Y = 0.114 -> bin 1
+    flat[80:100] = (140, 140, 140)  # 20 grey: Y = 0.549 -> bin 5
+    expected = [30, 5, 10, 0, 0, 35, 0, 0, 0, 20]
+    np.testing.assert_array_equal(luminance_histogram(img), expected)
+    # The same image as float in [0, 1] gives the same histogram; a batch gives one per image.
+    np.testing.assert_array_equal(luminance_histogram(img.astype(np.float32) / 255), expected)
+    batch = np.stack([img, np.full_like(img, 255)])
+    np.testing.assert_array_equal(luminance_histogram(batch), [expected, [0] * 9 + [100]])
+
+
+def test_histogram_rounds_each_bin():
+    # Three equal thirds: 33.33 % each, rounded per bin (so the sum is 99, as DFNet's).
+    img = np.zeros((1, 3, 3), np.uint8)
+    img[0, 0], img[0, 1], img[0, 2] = 10, 128, 250  # bins 0, 5, 9
+    assert luminance_histogram(img).tolist() == [33, 0, 0, 0, 0, 33, 0, 0, 0, 33]
+    # Bin edges: Y just below 0.1 is bin 0, at 0.1 bin 1 (as numpy.histogram on [0, 1]).
+    y = np.array([0.0999, 0.1, 0.5, 0.9999, 1.0])
+    img = np.repeat(y[None, :, None], 3, axis=2)
+    np.testing.assert_array_equal(
+        luminance_histogram(img), np.round(np.histogram(y, bins=10, range=(0, 1))[0] * 100 / 5)
+    )
+    # uint8 grey 51 is exactly Y = 0.2: the upper bin; 50 is below it.
+    grey = np.array([[[51, 51, 51], [50, 50, 50]]], np.uint8)
+    assert luminance_histogram(grey).tolist() == [0, 50, 50, 0, 0, 0, 0, 0, 0, 0]
+
+
+# -- matching and verification ---------------------------------------------------------------
+
+def _moving_patch_pair():
+    """Two renders of the planes, the second camera 0.25 m to the right and turned 3 deg, plus a
+    textured 'moving object' pasted 30 px lower in the second image than in the first: its
+    SIFT matches are genuine look-alikes but break the epipolar geometry of the static scene."""
+    c1, c2 = _pose(), _pose(tx=0.25, yaw_deg=3.0)
+    im1, im2 = render_planes(INTR.K, c1, 320, 240), render_planes(INTR.K, c2, 320, 240)
+    patch = np.round(_texture(7, 48) * 255).astype(np.uint8)
+    im1[40:88, 200:248] = patch
+    im2[70:118, 200:248] = patch
+    return im1, im2, c1, c2
+
+
+def test_verification_keeps_true_matches_and_removes_outliers():
+    im1, im2, c1, c2 = _moving_patch_pair()
+    k1, k2 = extract_sift(im1), extract_sift(im2)
+    assert len(k1) > 200 and len(k2) > 200
+    F = fundamental_from_poses(INTR.K, c1, INTR.K, c2)
+    res = match_pair(k1, k2, MatchConfig(), K1=INTR.K, K2=INTR.K)
+    assert res.kind == "essential"
+    raw_err = epipolar_distances(F, k1.xy[res.putative[:, 0]], k2.xy[res.putative[:, 1]])
+    n_bad_raw = int((raw_err > 5).sum())
+    assert n_bad_raw >= 5, "the constructed moving object should give wrong putative matches"
+    ver_err = epipolar_distances(F, k1.xy[res.matches[:, 0]], k2.xy[res.matches[:, 1]])
+    assert len(res.matches) >= 100
+    assert np.median(ver_err) < 0.5
+    assert (ver_err > 5).sum() <= 0.1 * n_bad_raw  # verification removes (almost) all of them
+    samp = sampson_distances(F, k1.xy[res.matches[:, 0]], k2.xy[res.matches[:, 1]])
+    assert np.median(samp) < 0.5
+    # The verified set is a subset of the putative set.
+    put = {tuple(m) for m in res.putative.tolist()}
+    assert all(tuple(m) in put for m in res.matches.tolist())
+    # The fundamental-matrix route (no intrinsics) removes them too.
+    f_res = match_pair(k1, k2, MatchConfig(geometry="fundamental"))
+    f_err = epipolar_distances(F, k1.xy[f_res.matches[:, 0]], k2.xy[f_res.matches[:, 1]])
+    assert f_res.kind == "fundamental" and len(f_res.matches) >= 100
+    assert np.median(f_err) < 0.5 and (f_err > 5).sum() <= 0.1 * n_bad_raw
+
+
+def test_ratio_and_mutual_tests_on_constructed_descriptors():
+    rng = np.random.default_rng(0)
+    d2 = rng.uniform(0, 100, (50, 128)).astype(np.float32)
+    d1 = d2[[3, 7, 11]] + rng.normal(0, 1, (3, 128)).astype(np.float32)  # clear matches 0->3, 1->7, 2->11
+    ambiguous = 0.5 * (d2[20] + d2[21])  # equidistant from two: fails the ratio test
+    d1 = np.vstack([d1, ambiguous[None]])
+    m = match_descriptors(d1, d2, ratio=0.8, mutual=True)
+    assert m.tolist() == [[0, 3], [1, 7], [2, 11]]
+    # Two query descriptors both nearest to d2[3]: the mutual check keeps only the closer one.
+    d1b = np.vstack([d2[3] + 0.5, d2[3] + 2.0]).astype(np.float32)
+    assert match_descriptors(d1b, d2, ratio=0.8, mutual=False).tolist() == [[0, 3], [1, 3]]
+    assert match_descriptors(d1b, d2, ratio=0.8, mutual=True).tolist() == [[0, 3]]
+
+
+def test_fundamental_from_poses_satisfies_projections():
+    rng = np.random.default_rng(3)
+    c1, c2 = _pose(0.1, -0.2, 0.0, 5.0), _pose(0.6, 0.1, 0.3, -8.0)
+    X = rng.uniform([-1, -1, 3], [1, 1, 5], (30, 3))
+    from wscloc.geometry.camera import project
+
+    x1, _ = project(X, INTR.K, c1)
+    x2, _ = project(X, INTR.K, c2)
+    F = fundamental_from_poses(INTR.K, c1, INTR.K, c2)
+    assert np.max(epipolar_distances(F, x1, x2)) < 1e-8
+    assert np.max(sampson_distances(F, x1, x2)) < 1e-8
+    assert np.min(epipolar_distances(F, x1, x2 + [0.0, 3.0])) > 0.5  # an offset point is off its line
+
+
+# -- prepare on constructed scenes -----------------------------------------------------------
+
+def _plane_scene(root: Path, lengths=(7, 5), n_test=3, size=(320, 240), step=0.04) -> Scene:
+    """Training sequences of the given lengths (camera sliding right) and one test sequence."""
+    frames = []
+    intr = INTR.scaled(*size) if size != (320, 240) else INTR
+    seqs = [(f"seq-{i + 1:02d}", n, "train") for i, n in enumerate(lengths)] + [("seq-test", n_test, "test")]
+    for s, (seq, n, split) in enumerate(seqs):
+        for t in range(n):
+            c2w = _pose(tx=step * t, ty=-0.1 * s, yaw_deg=0.5 * t)
+            path = root / seq / f"frame-{t:06d}.color.png"
+            write_image(path, render_planes(intr.K, c2w, *size))
+            frames.append(Frame(f"{seq}/frame-{t:06d}.color.png", path, seq, t, intr, split, gt_c2w=c2w))
+    return Scene(frames, root, "test")
+
+
+@pytest.fixture(scope="module")
+def small_scene(tmp_path_factory) -> Scene:
+    return _plane_scene(tmp_path_factory.mktemp("planes"), size=(160, 120))
+
+
+def _frames_json(run: Path) -> list[dict]:
+    return json.loads((run / "prepare" / "frames.json").read_text())["frames"]
+
+
+@pytest.mark.parametrize(
+    "every, kept",
+    [(1, {"seq-01": list(range(7)), "seq-02": list(range(5))}),
+     (2, {"seq-01": [0, 2, 4, 6], "seq-02": [0, 2, 4]}),
+     (5, {"seq-01": [0, 5], "seq-02": [0]})],
+)
+def test_prepare_keeps_every_kth_frame_and_all_test_frames(small_scene, tmp_path, every, kept):
+    run = tmp_path / "run"
+    prepare_scene(small_scene, run, PrepareConfig(every=every), progress=False, verbose=False)
+    frames = _frames_json(run)
+    train = [f for f in frames if f["split"] == "train"]
+    test = [f for f in frames if f["split"] == "test"]
+    got = {}
+    for f in train:
+        got.setdefault(f["sequence"], []).append(f["time_index"])
+        assert f["name"].endswith(f"frame-{f['time_index']:06d}.color.png")  # original index kept
+    assert got == kept
+    assert [f["time_index"] for f in test] == [0, 1, 2]  # never subsampled
+    feats = load_features(run)
+    assert feats["names"] == [f["name"] for f in train]
+    matches = load_matches(run, feats)
+    # Pairs: consecutive kept frames of the same sequence, nothing across sequences.
+    expected_pairs = []
+    offset = 0
+    for seq in ("seq-01", "seq-02"):
+        n = len(kept[seq])
+        expected_pairs += [[offset + i, offset + i + 1] for i in range(n - 1)]
+        offset += n
+    assert matches["pairs"].tolist() == expected_pairs
+    summary = json.loads((run / "prepare" / "summary.json").read_text())
+    assert any("seq-02" in w for w in summary["warnings"]) == (every == 5)  # one kept frame: warned
+    cfg = json.loads((run / "prepare" / "config.json").read_text())
+    assert PrepareConfig.from_dict(cfg) == PrepareConfig(every=every)
+
+
+def test_prepare_outputs_are_consistent(tmp_path):
+    scene = _plane_scene(tmp_path / "data", lengths=(4,), n_test=1, size=(320, 240))
+    run = tmp_path / "run"
+    rd = prepare_scene(scene, run, PrepareConfig(width=240), data="planes", progress=False, verbose=False)
+    assert json.loads(rd.run_json.read_text())["data"] == "planes"
+    frames = rd.frames()
+    assert len(frames) == 5
+    for f in frames:
+        src = scene.frame(f.name)
+        assert (f.intrinsics.width, f.intrinsics.height) == (240, 180)
+        assert f.intrinsics == src.intrinsics.scaled(240, 180)
+        np.testing.assert_array_equal(f.gt_c2w, src.gt_c2w)
+        assert f.input_c2w is None
+        from wscloc.io import read_image
+
+        img = read_image(rd.image_path(f))
+        assert img.shape == (180, 240, 3)
+        assert f.histogram == luminance_histogram(img).tolist()
+    feats = load_features(rd)
+    matches = load_matches(rd, feats)
+    with np.load(rd.features_npz, allow_pickle=False) as z:
+        assert z["kp_0"].dtype == np.float32 and z["desc_0"].shape[1] == 128
+    with np.load(rd.matches_npz, allow_pickle=False) as z:
+        assert z["pairs"].dtype == np.int32 and z["match_0"].dtype == np.int32
+    # Verified matches agree with the ground-truth epipolar geometry at the working resolution.
+    by_name = {f.name: f for f in frames}
+    for p, (i, j) in enumerate(matches["pairs"]):
+        a, b = by_name[feats["names"][i]], by_name[feats["names"][j]]
+        m = matches["matches"][p]
+        assert len(m) >= 50
+        F = fundamental_from_poses(a.intrinsics.K, a.gt_c2w, b.intrinsics.K, b.gt_c2w)
+        err = epipolar_distances(F, feats["keypoints"][i][m[:, 0]], feats["keypoints"][j][m[:, 1]])
+        assert np.median(err) < 0.5, (p, np.median(err))
+        assert matches["putative"][p] >= len(m)
+
+
+def test_default_working_size_rule():
+    c = PrepareConfig()
+    assert c.working_size(640, 480) == (320, 240)
+    assert c.working_size(320, 240) == (320, 240)
+    assert c.working_size(160, 120) == (160, 120)
+    assert c.working_size(1920, 1080) == (320, 180)
+    assert PrepareConfig(downscale=4).working_size(640, 480) == (160, 120)
+    assert PrepareConfig(height=120).working_size(640, 480) == (160, 120)
+    assert PrepareConfig(width=100, height=50).working_size(640, 480) == (100, 50)
+    with pytest.raises(WsclocError, match="not both"):
+        PrepareConfig(downscale=2, width=100)
+    with pytest.raises(WsclocError, match="--every"):
+        PrepareConfig(every=0)
+
+
+def test_safe_image_names_are_unique_and_plain():
+    names = ["seq-01/frame-000000.color.png", "seq 01/frame:1.jpg", "A.png", "a.png", "../x/../y.png", ".hidden"]
+    out = safe_image_names(names)
+    assert out[0] == "seq-01_frame-000000.color"
+    assert all(n and not n.startswith(".") and "/" not in n for n in out)
+    assert len({n.lower() for n in out}) == len(out)
+    assert all(set(n) <= set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789._-") for n in out)
+
+
+# -- bad input -----------------------------------------------------------------------------
+
+def _snapshot(path: Path) -> dict:
+    return {str(p.relative_to(path)): p.read_bytes() for p in sorted(path.rglob("*")) if p.is_file()}
+
+
+def test_no_training_frames(tmp_path, small_scene):
+    only_test = Scene([f for f in small_scene.frames if f.split == "test"], small_scene.root)
+    with pytest.raises(WsclocError, match="no training frames"):
+        prepare_scene(only_test, tmp_path / "run", progress=False, verbose=False)
+    assert not (tmp_path / "run").exists()
+
+
+def test_every_larger_than_every_sequence(tmp_path, small_scene):
+    with pytest.raises(WsclocError, match="longest training sequence"):
+        prepare_scene(small_scene, tmp_path / "run", PrepareConfig(every=8), progress=False, verbose=False)
+    assert not (tmp_path / "run").exists()
+
+
+def test_mixed_image_sizes_in_a_sequence(tmp_path):
+    scene = _plane_scene(tmp_path / "data", lengths=(3,), n_test=1, size=(160, 120))
+    odd = scene.frames[1]
+    write_image(odd.image_path, np.zeros((100, 150, 3), np.uint8))
+    scene.frames[1] = Frame(odd.name, odd.image_path, odd.sequence, odd.time_index,
+                            odd.intrinsics.scaled(150, 100), odd.split, odd.gt_c2w)
+    with pytest.raises(WsclocError) as e:
+        prepare_scene(scene, tmp_path / "run", progress=False, verbose=False)
+    msg = str(e.value)
+    assert "frame-000000.color.png is 160x120" in msg and "frame-000001.color.png is 150x100" in msg
+    assert not (tmp_path / "run").exists()
+
+
+def test_intrinsics_that_do_not_fit_the_image(tmp_path):
+    scene = _plane_scene(tmp_path / "data", lengths=(2,), n_test=1, size=(160, 120))
+    f = scene.frames[0]
+    scene.frames[0] = Frame(f.name, f.image_path, f.sequence, f.time_index, INTR, f.split)
+    with pytest.raises(WsclocError, match=r"image is 160x120 but its intrinsics describe a 320x240 camera"):
+        prepare_scene(scene, tmp_path / "run", progress=False, verbose=False)
+
+
+def test_unreadable_image_leaves_the_run_as_it_was(tmp_path, small_scene):
+    run = tmp_path / "run"
+    prepare_scene(small_scene, run, PrepareConfig(every=5), progress=False, verbose=False)
+    before = _snapshot(run)
+    scene = _plane_scene(tmp_path / "data", lengths=(3,), n_test=1, size=(160, 120))
+    # A valid PNG header (so the size check passes) with a corrupt body: fails while decoding.
+    bad = scene.frames[-1].image_path
+    bad.write_bytes(bad.read_bytes()[:60])
+    with pytest.raises(WsclocError, match=r"seq-test/frame-000000.color.png: cannot read image"):
+        prepare_scene(scene, run, overwrite=True, progress=False, verbose=False)
+    assert _snapshot(run) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["data", "run"]  # no temporary left
+
+
+def test_existing_run_needs_overwrite(tmp_path, small_scene):
+    run = tmp_path / "run"
+    prepare_scene(small_scene, run, PrepareConfig(every=5), progress=False, verbose=False)
+    before = _snapshot(run)
+    with pytest.raises(WsclocError, match="--overwrite"):
+        prepare_scene(small_scene, run, PrepareConfig(every=2), progress=False, verbose=False)
+    assert _snapshot(run) == before
+    prepare_scene(small_scene, run, PrepareConfig(every=2), overwrite=True, progress=False, verbose=False)
+    assert json.loads((run / "prepare" / "config.json").read_text())["every"] == 2
+    # --overwrite never deletes a directory that is not a run.
+    other = tmp_path / "notes"
+    other.mkdir()
+    (other / "keep.txt").write_text("mine")
+    with pytest.raises(WsclocError, match="not a wscloc run directory"):
+        prepare_scene(small_scene, other, overwrite=True, progress=False, verbose=False)
+    assert (other / "keep.txt").read_text() == "mine"
+
+
+def test_load_features_rejects_missing_and_bad_files(tmp_path):
+    with pytest.raises(WsclocError, match="run `wscloc prepare` first"):
+        load_features(tmp_path)
+    (tmp_path / "prepare").mkdir()
+    (tmp_path / "prepare" / "matches.npz").write_bytes(b"garbage")
+    with pytest.raises(WsclocError, match="matches.npz: cannot read"):
+        load_matches(tmp_path)
+
+
+# -- real and synthetic datasets through load_scene ----------------------------------------
+
+@pytest.mark.skipif(not STAIRS.is_dir(), reason=f"7-Scenes sample not found at {STAIRS}")
+def test_prepare_on_7scenes_sample(tmp_path):
+    import wscloc.formats
+
+    if not hasattr(wscloc.formats, "load_scene"):  # TEMPORARY until the formats module lands
+        pytest.skip("wscloc.formats.load_scene not written yet")
+    run = tmp_path / "run"
+    rd = prepare(STAIRS, run, PrepareConfig(every=1), progress=False, verbose=False)
+    frames = rd.frames()
+    train, test = [f for f in frames if f.split == "train"], [f for f in frames if f.split == "test"]
+    assert len(train) == 6 and len(test) == 6  # TrainSplit: sequences 2, 3; TestSplit: 1, 4
+    assert all((f.intrinsics.width, f.intrinsics.height) == (320, 240) for f in frames)
+    assert abs(train[0].intrinsics.fx - 292.5) < 1e-9
+    feats = load_features(rd)
+    matches = load_matches(rd, feats)
+    assert len(matches["pairs"]) == 4
+    assert min(len(m) for m in matches["matches"]) >= 30
+    assert all(len(k) >= 200 for k in feats["keypoints"])
