@@ -30,6 +30,13 @@ SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 STAIRS = SHARED_DATA / "7scenes_stairs_mini"
 
 
+def _need_formats():  # TEMPORARY until the formats module is committed
+    try:
+        from wscloc.formats import load_scene  # noqa: F401
+    except (ImportError, AttributeError):
+        pytest.skip("wscloc.formats.load_scene not written yet")
+
+
 # -- a constructed scene: three textured planes (floor, back and left wall), ray-cast -------
 
 def _texture(seed: int, size: int = 512) -> np.ndarray:
@@ -394,10 +401,7 @@ def test_load_features_rejects_missing_and_bad_files(tmp_path):
 
 @pytest.mark.skipif(not STAIRS.is_dir(), reason=f"7-Scenes sample not found at {STAIRS}")
 def test_prepare_on_7scenes_sample(tmp_path):
-    import wscloc.formats
-
-    if not hasattr(wscloc.formats, "load_scene"):  # TEMPORARY until the formats module lands
-        pytest.skip("wscloc.formats.load_scene not written yet")
+    _need_formats()
     run = tmp_path / "run"
     rd = prepare(STAIRS, run, PrepareConfig(every=1), progress=False, verbose=False)
     frames = rd.frames()
@@ -410,3 +414,50 @@ def test_prepare_on_7scenes_sample(tmp_path):
     assert len(matches["pairs"]) == 4
     assert min(len(m) for m in matches["matches"]) >= 30
     assert all(len(k) >= 200 for k in feats["keypoints"])
+
+
+def test_usac_failure_falls_back_to_ransac(monkeypatch):
+    """OpenCV's USAC asserts on some near-degenerate real pairs (seen on the Middlebury dino);
+    verification then retries with plain RANSAC instead of failing the whole run."""
+    import cv2
+
+    im1, im2, c1, c2 = _moving_patch_pair()
+    k1, k2 = extract_sift(im1), extract_sift(im2)
+    real = cv2.findFundamentalMat
+    used = []
+
+    def flaky(p1, p2, method, *args):
+        used.append(method)
+        if method != cv2.RANSAC:
+            raise cv2.error("simulated USAC assertion")
+        return real(p1, p2, method, *args)
+
+    monkeypatch.setattr(cv2, "findFundamentalMat", flaky)
+    res = match_pair(k1, k2, MatchConfig(geometry="fundamental"))
+    assert used == [cv2.USAC_ACCURATE, cv2.RANSAC]
+    F = fundamental_from_poses(INTR.K, c1, INTR.K, c2)
+    err = epipolar_distances(F, k1.xy[res.matches[:, 0]], k2.xy[res.matches[:, 1]])
+    assert len(res.matches) >= 100 and np.median(err) < 0.5
+
+
+def test_cli_on_an_image_folder_uses_the_fundamental_matrix(tmp_path, capsys):
+    from wscloc.cli import main
+
+    _need_formats()
+
+    scene = _plane_scene(tmp_path / "frames", lengths=(4,), n_test=0, size=(160, 120))
+    data = scene.root / "seq-01"  # a plain folder of images: intrinsics are guessed
+    run = tmp_path / "run"
+    assert main(["prepare", str(data), str(run), "--every", "2", "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "kept 2 training frames" in out and "fundamental matrix" in out
+    summary = json.loads((run / "prepare" / "summary.json").read_text())
+    assert summary["geometry"] == "fundamental" and summary["matches_per_pair"]["min"] >= 30
+    assert [f["time_index"] for f in _frames_json(run)] == [0, 2]
+    # Bad input through the CLI: exit status 2 with the message, run left as it was.
+    before = _snapshot(run)
+    assert main(["prepare", str(data), str(run), "--quiet"]) == 2
+    assert "--overwrite" in capsys.readouterr().err
+    assert main(["prepare", str(data), str(tmp_path / "run2"), "--every", "9", "--quiet"]) == 2
+    assert "longest training sequence" in capsys.readouterr().err
+    assert _snapshot(run) == before and not (tmp_path / "run2").exists()

@@ -277,20 +277,32 @@ def verify_matches(
     p1 = np.asarray(xy1, dtype=np.float64)[m[:, 0]]
     p2 = np.asarray(xy2, dtype=np.float64)[m[:, 1]]
     cv2.setRNGSeed(int(c.seed))
-    method = getattr(cv2, ROBUST_METHODS[c.robust_method])
+    kind = "essential" if use_e else "fundamental"
     if use_e:
         n1, n2 = _normalise(p1, K1, dist1), _normalise(p2, K2, dist2)
         focal = float(np.mean([K1[0, 0], K1[1, 1], K2[0, 0], K2[1, 1]]))
-        model, mask = cv2.findEssentialMat(
-            n1, n2, np.eye(3), method=method, prob=c.ransac_confidence,
-            threshold=c.ransac_threshold_px / focal, maxIters=c.ransac_max_iters,
-        )
-        kind = "essential"
-    else:
-        model, mask = cv2.findFundamentalMat(
-            p1, p2, method, c.ransac_threshold_px, c.ransac_confidence, c.ransac_max_iters,
-        )
-        kind = "fundamental"
+
+    def estimate(method):
+        if use_e:
+            return cv2.findEssentialMat(
+                n1, n2, np.eye(3), method=method, prob=c.ransac_confidence,
+                threshold=c.ransac_threshold_px / focal, maxIters=c.ransac_max_iters,
+            )
+        return cv2.findFundamentalMat(p1, p2, method, c.ransac_threshold_px, c.ransac_confidence, c.ransac_max_iters)
+
+    method = getattr(cv2, ROBUST_METHODS[c.robust_method])
+    try:
+        model, mask = estimate(method)
+    except cv2.error:
+        # USAC raises an assertion on some near-degenerate sets (e.g. a nearly planar object
+        # for F) where plain RANSAC still returns a consistent inlier set: fall back to it.
+        if method == cv2.RANSAC:
+            return none
+        cv2.setRNGSeed(int(c.seed))
+        try:
+            model, mask = estimate(cv2.RANSAC)
+        except cv2.error:
+            return none
     if model is None or mask is None or model.shape[0] < 3:
         return none
     inl = mask.ravel().astype(bool)

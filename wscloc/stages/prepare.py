@@ -128,6 +128,13 @@ def safe_image_names(names: list[str]) -> list[str]:
     return out
 
 
+def intrinsics_known(scene: Scene) -> bool:
+    """False when the reader guessed the intrinsics (the folder format without a calibration
+    marks ``scene.extra["intrinsics"] = "guessed ..."``): then matches are verified with a
+    fundamental matrix, which does not depend on them."""
+    return not str((scene.extra or {}).get("intrinsics", "")).startswith("guessed")
+
+
 def _ordered(scene: Scene) -> tuple[list[Frame], list[Frame]]:
     """Training and test frames, each grouped by sequence and sorted by time."""
     train = [f for seq in scene.sequences("train").values() for f in seq]
@@ -221,9 +228,7 @@ def prepare_scene(
     frames = train + test
     sizes = _check_sizes(frames)
     stems = safe_image_names([f.name for f in frames])
-    use_e = config.match.geometry == "essential" or (
-        config.match.geometry == "auto" and scene.extra.get("intrinsics_known", True)
-    )
+    use_e = config.match.geometry == "essential" or (config.match.geometry == "auto" and intrinsics_known(scene))
 
     old_threads = cv2.getNumThreads()
     cv2.setNumThreads(config.threads or (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1))
@@ -309,6 +314,7 @@ def _build(tmp: Path, frames, train, sizes, stems, config: PrepareConfig, use_e:
         "train_frames": len(train),
         "working_sizes": [list(s) for s in sizes_out],
         "geometry": "essential" if use_e else "fundamental",
+        "robust_method": config.match.robust_method,
         "keypoints_per_frame": _stats(n_kp),
         "pairs": len(pairs),
         "putative_per_pair": _stats(putative),
@@ -337,7 +343,7 @@ def format_summary(s: dict) -> str:
         lines.append(f"SIFT keypoints per frame: median {kp['median']:.0f}, min {kp['min']}, max {kp['max']}")
     if mp.get("n"):
         lines.append(
-            f"{s['pairs']} adjacent pairs, verified matches per pair ({s['geometry']} RANSAC): median "
+            f"{s['pairs']} adjacent pairs, verified matches per pair ({s['geometry']} matrix, {s['robust_method']}): median "
             f"{mp['median']:.0f}, min {mp['min']}, max {mp['max']}; {s['unmatched_pairs']} unmatched"
         )
     else:
