@@ -1,5 +1,466 @@
-"""Command registration; filled in by the module's owner."""
+"""Stage 2, ``wscloc label RUN --init sfm|input|gt|noisy``: the weak pose labels.
+
+Writes RUN/labels/initial/ atomically (the folder is replaced only when the command
+succeeds):
+
+* cameras.txt, images.txt, points3D.txt: a COLMAP text model of the labelled kept training
+  frames (images named by frame name; SfM points when there are any, which the NeRF stage
+  uses to normalise the scene), plus wscloc.json with per-image flags ("interpolated");
+* labels.json: per frame its status (``registered``: an SfM pose; ``interpolated``: no SfM
+  pose, interpolated in time from registered neighbours of its sequence; ``given``: from the
+  dataset or ground truth), the reason a frame was not registered, frames dropped, and the
+  SfM steps with their timings;
+* config.json: the `LabelConfig` it ran with;
+* quality.json when every kept frame has ground truth: see `label_quality`.
+
+Label sources:
+
+* ``sfm``: COLMAP through pycolmap on the kept frames (`wscloc.sfm`);
+* ``input``: the poses that came with the dataset (``input_c2w``);
+* ``gt``: ground truth (the fully supervised upper bound);
+* ``noisy``: ground truth with controlled, seeded noise (`noisy_poses`).
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import WsclocError
+from ..run_dir import RunDir, RunFrame
+
+INITS = ("sfm", "input", "gt", "noisy")
+STATUSES = ("registered", "interpolated", "given")
 
 
-def register(sub) -> None:  # replaced as the module is implemented
-    pass
+@dataclass
+class LabelConfig:
+    """Everything `label` needs besides the run directory; saved to labels/initial/config.json."""
+
+    init: str = "sfm"
+    # noisy
+    noise_t: float = 0.1  # camera-centre error per frame, ground-truth units
+    noise_r: float = 5.0  # rotation error per frame, degrees
+    scale_drift: float = 0.0  # relative scale change from the start to the end of each sequence
+    seed: int = 0
+    # sfm
+    sfm_preset: str = "sparse"
+    sfm_features: str = "colmap"
+    refine_intrinsics: bool = False
+    require_all: bool = False  # a frame without an SfM pose is an error
+    drop_unregistered: bool = False  # drop frames without an SfM pose instead of interpolating
+    min_registered: float = 0.5  # fewer registered kept frames than this fraction is an error
+    keep_sfm: bool = False  # keep COLMAP's database and models in labels/initial/sfm/
+
+    def __post_init__(self) -> None:
+        if self.init not in INITS:
+            raise WsclocError(f"--init must be one of {', '.join(INITS)}, got {self.init!r}")
+        for name in ("noise_t", "noise_r"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise WsclocError(f"--{name.replace('_', '-')} must be a finite number >= 0, got {v!r}")
+        if not (np.isfinite(self.scale_drift) and self.scale_drift > -1):
+            raise WsclocError(f"--scale-drift must be > -1 (a relative scale change), got {self.scale_drift!r}")
+        if not 0 <= self.min_registered <= 1:
+            raise WsclocError(f"--min-registered must be a fraction in [0, 1], got {self.min_registered!r}")
+        if self.require_all and self.drop_unregistered:
+            raise WsclocError("--require-all and --drop-unregistered exclude each other")
+        self.sfm_options()  # validates preset / feature source
+
+    def sfm_options(self):
+        from ..sfm import SfmOptions
+
+        return SfmOptions(preset=self.sfm_preset, features=self.sfm_features,
+                          refine_intrinsics=self.refine_intrinsics, seed=self.seed)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "LabelConfig":
+        unknown = set(d) - {f.name for f in fields(cls)}
+        if unknown:
+            raise WsclocError(f"label config: unknown keys {sorted(unknown)}")
+        return cls(**d)
+
+
+# -- label quality ---------------------------------------------------------------------------
+
+def label_quality(
+    label_c2w: dict[str, np.ndarray],
+    gt_c2w: dict[str, np.ndarray],
+    flags: dict[str, str] | None = None,
+    total: int | None = None,
+    fit_on: tuple[str, ...] = ("registered", "given"),
+) -> dict:
+    """Errors of pose labels against ground truth after ONE Sim(3) alignment.
+
+    label_c2w: frame name -> (4, 4) label c2w in any frame and scale; gt_c2w: frame name ->
+    (4, 4) ground truth for (at least) every labelled frame; flags: frame name -> status
+    ("registered", "interpolated", "given"; default "given"); total: number of frames that
+    should have a label (default: len(gt_c2w)).
+
+    The similarity is Umeyama on the camera centres (labels -> ground truth) of the labelled
+    frames whose status is in ``fit_on`` (all labelled frames if fewer than 3 are), so that
+    interpolated guesses do not pull the alignment; it is applied to every label.
+    Translation errors are in ground-truth units, rotation errors in degrees.
+    Returns a JSON-ready dict: counts, ``alignment`` (scale, rotation, translation), errors
+    over all labelled frames (median / mean), the same over registered frames only when both
+    kinds exist, and per-frame errors.
+    """
+    from ..geometry import aligned_pose_errors
+
+    names = [n for n in label_c2w]
+    missing = [n for n in names if n not in gt_c2w]
+    if missing:
+        raise WsclocError(f"label quality: no ground truth for {len(missing)} labelled frame(s): {', '.join(missing[:5])}")
+    flags = {n: (flags or {}).get(n, "given") for n in names}
+    counts = {s: sum(1 for n in names if flags[n] == s) for s in STATUSES}
+    out: dict = {
+        "frames": int(total if total is not None else len(gt_c2w)),
+        "labelled": len(names),
+        **counts,
+    }
+    if len(names) < 3:
+        out["note"] = "fewer than 3 labelled frames: no Sim(3) alignment"
+        return out
+    est = np.stack([np.asarray(label_c2w[n], dtype=np.float64) for n in names])
+    gt = np.stack([np.asarray(gt_c2w[n], dtype=np.float64) for n in names])
+    fit = np.array([flags[n] in fit_on for n in names])
+    if fit.sum() < 3:
+        fit[:] = True
+    aligned = aligned_pose_errors(est, gt, fit_mask=fit)
+    t_err = np.asarray(aligned["trans_err"], dtype=np.float64)
+    r_err = np.asarray(aligned["rot_err_deg"], dtype=np.float64)
+    s, R, t = aligned["sim3"]
+
+    def summary(mask: np.ndarray) -> dict:
+        return {
+            "count": int(mask.sum()),
+            "translation_median": float(np.median(t_err[mask])),
+            "translation_mean": float(np.mean(t_err[mask])),
+            "rotation_median_deg": float(np.median(r_err[mask])),
+            "rotation_mean_deg": float(np.mean(r_err[mask])),
+        }
+
+    everything = np.ones(len(names), bool)
+    out["alignment"] = {"fit_frames": int(fit.sum()), "scale": float(s), "rotation": np.asarray(R).tolist(), "translation": np.asarray(t).tolist()}
+    out["errors"] = summary(everything)
+    registered = np.array([flags[n] == "registered" for n in names])
+    if registered.any() and not registered.all():
+        out["errors_registered"] = summary(registered)
+    out["per_frame"] = [
+        {"name": n, "status": flags[n], "translation": float(te), "rotation_deg": float(re)}
+        for n, te, re in zip(names, t_err, r_err)
+    ]
+    return out
+
+
+def format_quality(q: dict, units: str = "m") -> str:
+    """One or two lines for the terminal."""
+    head = (f"labels: {q['labelled']}/{q['frames']} kept frames labelled "
+            f"({q['registered']} registered, {q['interpolated']} interpolated, {q['given']} given)")
+    if "errors" not in q:
+        return head + (f"; {q['note']}" if "note" in q else "")
+    e = q["errors"]
+    line = (f"{head}\nlabel error after Sim(3) alignment to ground truth: median {e['translation_median']:.4f} {units} / "
+            f"{e['rotation_median_deg']:.3f} deg, mean {e['translation_mean']:.4f} {units} / {e['rotation_mean_deg']:.3f} deg, "
+            f"scale {q['alignment']['scale']:.4g}")
+    if "errors_registered" in q:
+        r = q["errors_registered"]
+        line += (f"\n  registered only: median {r['translation_median']:.4f} {units} / {r['rotation_median_deg']:.3f} deg")
+    return line
+
+
+# -- interpolation in time -------------------------------------------------------------------
+
+def interpolate_pose(c2w_a: np.ndarray, c2w_b: np.ndarray, u: float) -> np.ndarray:
+    """Pose at fraction u in [0, 1] from a to b: centre linear, rotation slerp (geodesic)."""
+    from ..geometry import so3_exp, so3_log
+
+    Ra, Rb = c2w_a[:3, :3], c2w_b[:3, :3]
+    out = np.eye(4)
+    out[:3, :3] = Ra @ np.asarray(so3_exp(u * np.asarray(so3_log(Ra.T @ Rb))))
+    out[:3, 3] = (1 - u) * c2w_a[:3, 3] + u * c2w_b[:3, 3]
+    return out
+
+
+def interpolate_missing(frames: list[RunFrame], poses: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Poses for the frames without one, from the posed frames of the same sequence.
+
+    Between two posed frames: `interpolate_pose` at the time-index fraction.  Before the first
+    or after the last posed frame of a sequence: the nearest posed frame's pose (constant
+    extrapolation; extrapolating motion over a gap of sparse frames overshoots).  A sequence
+    with no posed frame gives nothing (those frames stay without a pose)."""
+    out: dict[str, np.ndarray] = {}
+    by_seq: dict[str, list[RunFrame]] = {}
+    for f in frames:
+        by_seq.setdefault(f.sequence, []).append(f)
+    for seq in by_seq.values():
+        seq.sort(key=lambda f: f.time_index)
+        posed = [f for f in seq if f.name in poses]
+        if not posed:
+            continue
+        times = np.array([f.time_index for f in posed])
+        for f in seq:
+            if f.name in poses:
+                continue
+            k = int(np.searchsorted(times, f.time_index))
+            if k == 0:
+                out[f.name] = np.array(poses[posed[0].name], dtype=np.float64)
+            elif k == len(posed):
+                out[f.name] = np.array(poses[posed[-1].name], dtype=np.float64)
+            else:
+                a, b = posed[k - 1], posed[k]
+                u = (f.time_index - a.time_index) / (b.time_index - a.time_index)
+                out[f.name] = interpolate_pose(poses[a.name], poses[b.name], u)
+    return out
+
+
+# -- controlled noise ------------------------------------------------------------------------
+
+def _random_unit_vectors(rng: np.random.Generator, n: int) -> np.ndarray:
+    v = rng.normal(size=(n, 3))
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def noisy_poses(frames: list[RunFrame], noise_t: float, noise_r_deg: float, scale_drift: float = 0.0,
+                seed: int = 0) -> dict[str, np.ndarray]:
+    """Ground truth with controlled noise, for experiments.
+
+    Per frame: the camera centre moves by exactly ``noise_t`` (ground-truth units) in a random
+    direction, the rotation turns by exactly ``noise_r_deg`` about a random axis (in the
+    camera frame), so the per-frame errors before alignment are those magnitudes (after a
+    Sim(3) alignment the medians stay close to them).  ``scale_drift`` F: within each sequence
+    the step between consecutive frames is scaled by 1 + F * u (u from 0 at the start to 1 at
+    the end), the scale drift of monocular SfM / odometry.  Seeded: the same seed gives the
+    same labels."""
+    from ..geometry import axis_angle_to_matrix
+
+    rng = np.random.default_rng(seed)
+    out: dict[str, np.ndarray] = {}
+    by_seq: dict[str, list[RunFrame]] = {}
+    for f in frames:
+        if f.gt_c2w is None:
+            raise WsclocError(f"--init noisy needs ground truth; frame {f.name!r} has none")
+        by_seq.setdefault(f.sequence, []).append(f)
+    for seq in by_seq.values():
+        seq.sort(key=lambda f: f.time_index)
+        gt = np.stack([f.gt_c2w for f in seq])
+        centres = gt[:, :3, 3].copy()
+        if scale_drift and len(seq) > 1:
+            u = np.linspace(0.0, 1.0, len(seq))
+            steps = np.diff(gt[:, :3, 3], axis=0) * (1.0 + scale_drift * u[1:, None])
+            centres[1:] = centres[0] + np.cumsum(steps, axis=0)
+        dirs = _random_unit_vectors(rng, len(seq))
+        axes = _random_unit_vectors(rng, len(seq))
+        dR = np.asarray(axis_angle_to_matrix(axes * math.radians(noise_r_deg)))
+        for i, f in enumerate(seq):
+            c2w = np.eye(4)
+            c2w[:3, :3] = gt[i, :3, :3] @ dR[i]
+            c2w[:3, 3] = centres[i] + noise_t * dirs[i]
+            out[f.name] = c2w
+    return out
+
+
+# -- the stage -------------------------------------------------------------------------------
+
+def _sfm_labels(run: RunDir, frames: list[RunFrame], cfg: LabelConfig, work: Path, log) -> dict:
+    from ..sfm import SfmImage, run_sfm
+
+    images = [SfmImage(f.name, f.image, f.sequence, f.time_index, f.intrinsics) for f in frames]
+    features = matches = None
+    if cfg.sfm_features == "prepare":
+        from ..features import load_features, load_matches
+
+        feats = load_features(run)
+        features = {n: (feats["keypoints"][i], feats["descriptors"][i]) for i, n in enumerate(feats["names"])}
+        m = load_matches(run, feats)
+        matches = {(feats["names"][i], feats["names"][j]): mm for (i, j), mm in zip(m["pairs"], m["matches"])}
+    res = run_sfm(images, run.images_dir, work, cfg.sfm_options(), features=features, matches=matches, log=log)
+    n = len(frames)
+    need = max(3, math.ceil(cfg.min_registered * n))
+    if len(res.poses) < need:
+        reasons = "; ".join(f"{k}: {v}" for k, v in list(res.unregistered.items())[:5])
+        raise WsclocError(
+            f"COLMAP registered only {len(res.poses)} of {n} kept frames (need at least {need}: "
+            f"--min-registered {cfg.min_registered}). Try a smaller --every in `wscloc prepare` (more, closer "
+            f"frames), a scene with more texture and less blur, or relaxed thresholds (--min-registered). "
+            f"Unregistered: {reasons}"
+        )
+    if cfg.require_all and res.unregistered:
+        listed = "; ".join(f"{k}: {v}" for k, v in res.unregistered.items())
+        raise WsclocError(f"--require-all: {len(res.unregistered)} kept frame(s) got no SfM pose: {listed}")
+    return {"result": res}
+
+
+def run_label(run_path: str | Path, cfg: LabelConfig, log=None) -> dict:
+    """Run stage 2 on a prepared run directory; returns the labels.json content (plus quality
+    under "quality" when ground truth is known)."""
+    log = log or (lambda s: print(s, file=sys.stderr))
+    run = RunDir(run_path)
+    run.check()
+    frames = run.frames("train")
+    if not frames:
+        raise WsclocError(f"{run.frames_json}: no kept training frames; rerun `wscloc prepare`")
+    out_dir = run.labels_dir("initial")
+    t_start = time.perf_counter()
+    labels_root_existed = out_dir.parent.exists()
+    try:
+        labels, quality, ordered, status = _write_labels(run, frames, cfg, out_dir, log, t_start)
+    except BaseException:
+        # Leave RUN as it was: no empty labels/ folder from a failed first run.
+        if not labels_root_existed and out_dir.parent.is_dir() and not any(out_dir.parent.iterdir()):
+            out_dir.parent.rmdir()
+        raise
+    if quality is not None:
+        log(format_quality(quality, units="GT units"))
+    else:
+        n_reg = sum(1 for s in status.values() if s == "registered")
+        n_int = sum(1 for s in status.values() if s == "interpolated")
+        log(f"labels: {len(ordered)}/{len(frames)} kept frames labelled ({n_reg} registered, {n_int} interpolated); "
+            f"no ground truth, no quality report")
+    log(f"label: wrote {out_dir}")
+    labels["quality"] = quality
+    return labels
+
+
+def _write_labels(run: RunDir, frames: list[RunFrame], cfg: LabelConfig, out_dir: Path, log, t_start: float):
+    from ..formats.colmap import write_colmap_text
+    from ..io import atomic_directory, atomic_write_json
+
+    status: dict[str, str] = {}
+    poses: dict[str, np.ndarray] = {}
+    intrinsics = {f.name: f.intrinsics for f in frames}
+    points = colors = None
+    reasons: dict[str, str] = {}
+    dropped: list[dict] = []
+    sfm_info: dict | None = None
+    with atomic_directory(out_dir, overwrite=True) as tmp:
+        if cfg.init == "sfm":
+            work = tmp / "sfm" if cfg.keep_sfm else Path(tempfile.mkdtemp(prefix="wscloc-sfm-"))
+            try:
+                res = _sfm_labels(run, frames, cfg, work, log)["result"]
+            finally:
+                if not cfg.keep_sfm:
+                    shutil.rmtree(work, ignore_errors=True)
+            poses.update(res.poses)
+            status.update({n: "registered" for n in res.poses})
+            intrinsics.update(res.intrinsics)
+            reasons = dict(res.unregistered)
+            if reasons and not cfg.drop_unregistered:
+                filled = interpolate_missing(frames, res.poses)
+                poses.update(filled)
+                status.update({n: "interpolated" for n in filled})
+            for n, why in reasons.items():
+                if n not in poses:
+                    dropped.append({"name": n, "reason": why if cfg.drop_unregistered else
+                                    f"{why}; no registered frame in its sequence to interpolate from"})
+            points, colors = res.points_xyz, res.points_rgb
+            sfm_info = {
+                "options": cfg.sfm_options().to_dict(),
+                "model_sizes": res.model_sizes,
+                "merged": res.merged,
+                "steps": [asdict(s) for s in res.steps],
+                "seconds": res.seconds,
+            }
+            for n, why in reasons.items():
+                log(f"label: {n}: not registered: {why}" + (" -> interpolated" if status.get(n) == "interpolated" else " -> dropped"))
+        elif cfg.init == "input":
+            lacking = [f.name for f in frames if f.input_c2w is None]
+            if lacking:
+                raise WsclocError(
+                    f"--init input: the dataset has no input poses for {len(lacking)} of {len(frames)} kept frames "
+                    f"(e.g. {lacking[0]!r}); use --init sfm, or a dataset that brings its poses (a COLMAP model, "
+                    f"a transforms.json)"
+                )
+            poses = {f.name: f.input_c2w for f in frames}
+            status = {f.name: "given" for f in frames}
+        elif cfg.init == "gt":
+            lacking = [f.name for f in frames if f.gt_c2w is None]
+            if lacking:
+                raise WsclocError(f"--init gt: no ground truth for {len(lacking)} kept frames (e.g. {lacking[0]!r})")
+            poses = {f.name: f.gt_c2w for f in frames}
+            status = {f.name: "given" for f in frames}
+        else:  # noisy
+            poses = noisy_poses(frames, cfg.noise_t, cfg.noise_r, cfg.scale_drift, cfg.seed)
+            status = {f.name: "given" for f in frames}
+
+        ordered = [f for f in frames if f.name in poses]
+        entries = [(f.name, intrinsics[f.name], poses[f.name]) for f in ordered]
+        flags = {n: ("interpolated",) for n, s in status.items() if s == "interpolated"}
+        write_colmap_text(tmp, entries, points, colors=colors, flags=flags or None,
+                          sidecar={"init": cfg.init})
+        labels = {
+            "init": cfg.init,
+            "config": cfg.to_dict(),
+            "frames": [
+                {"name": f.name, "sequence": f.sequence, "time_index": f.time_index, "status": status[f.name],
+                 **({"reason": reasons[f.name]} if f.name in reasons else {})}
+                for f in ordered
+            ],
+            "dropped": dropped,
+            "seconds": time.perf_counter() - t_start,
+        }
+        if sfm_info is not None:
+            labels["sfm"] = sfm_info
+        atomic_write_json(tmp / "labels.json", labels)
+        atomic_write_json(tmp / "config.json", cfg.to_dict())
+        quality = None
+        if all(f.gt_c2w is not None for f in frames):
+            quality = label_quality({f.name: poses[f.name] for f in ordered}, {f.name: f.gt_c2w for f in frames},
+                                    status, total=len(frames))
+            quality["init"] = cfg.init
+            atomic_write_json(tmp / "quality.json", quality)
+    return labels, quality, ordered, status
+
+
+def _command(args) -> int:
+    cfg = LabelConfig(
+        init=args.init, noise_t=args.noise_t, noise_r=args.noise_r, scale_drift=args.scale_drift, seed=args.seed,
+        sfm_preset=args.sfm_preset, sfm_features=args.sfm_features, refine_intrinsics=args.refine_intrinsics,
+        require_all=args.require_all, drop_unregistered=args.drop_unregistered,
+        min_registered=args.min_registered, keep_sfm=args.keep_sfm,
+    )
+    run_label(args.run, cfg)
+    return 0
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "label", help="stage 2: weak pose labels of the kept frames -> RUN/labels/initial/ (COLMAP text)",
+        description="Write the initial weak pose labels of a prepared run's kept training frames as a COLMAP "
+                    "text model in RUN/labels/initial/, with labels.json (per-frame status) and, when ground "
+                    "truth is known, quality.json (errors after one Sim(3) alignment).",
+    )
+    p.add_argument("run", metavar="RUN", help="run directory made by `wscloc prepare`")
+    p.add_argument("--init", choices=INITS, default="sfm",
+                   help="sfm: COLMAP on the kept frames (default); input: the dataset's own poses; gt: ground "
+                        "truth; noisy: ground truth plus controlled noise")
+    g = p.add_argument_group("--init noisy")
+    g.add_argument("--noise-t", type=float, default=0.1, metavar="M", help="camera-centre error per frame (default 0.1)")
+    g.add_argument("--noise-r", type=float, default=5.0, metavar="DEG", help="rotation error per frame (default 5)")
+    g.add_argument("--scale-drift", type=float, default=0.0, metavar="F",
+                   help="relative scale change from start to end of each sequence (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (noise, COLMAP's RANSAC)")
+    s = p.add_argument_group("--init sfm")
+    s.add_argument("--sfm-preset", choices=("sparse", "colmap-defaults"), default="sparse",
+                   help="sparse: our settings for sparse degraded views (default); colmap-defaults: COLMAP's own "
+                        "defaults (the baseline)")
+    s.add_argument("--sfm-features", choices=("colmap", "prepare"), default="colmap",
+                   help="colmap: COLMAP's SIFT (default); prepare: import prepare's SIFT features and matches")
+    s.add_argument("--refine-intrinsics", action="store_true", help="let bundle adjustment refine the intrinsics")
+    s.add_argument("--require-all", action="store_true", help="fail if any kept frame gets no SfM pose")
+    s.add_argument("--drop-unregistered", action="store_true",
+                   help="drop kept frames without an SfM pose instead of interpolating their pose in time")
+    s.add_argument("--min-registered", type=float, default=0.5, metavar="FRACTION",
+                   help="fail if fewer than this fraction of kept frames register (default 0.5)")
+    s.add_argument("--keep-sfm", action="store_true", help="keep COLMAP's database and models in labels/initial/sfm/")
+    p.set_defaults(func=_command)

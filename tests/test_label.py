@@ -1,0 +1,235 @@
+"""Stage 2 (`wscloc label`): label sources, the quality report, interpolation, bad input."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from wscloc.cli import main
+from wscloc.errors import WsclocError
+from wscloc.geometry.camera import Intrinsics
+from wscloc.io import atomic_write_json, write_image
+from wscloc.run_dir import RunDir, RunFrame
+from wscloc.stages.label import (
+    LabelConfig,
+    interpolate_missing,
+    interpolate_pose,
+    label_quality,
+    noisy_poses,
+    run_label,
+)
+
+K_SMALL = Intrinsics(64, 48, 60.0, 60.0, 31.5, 23.5)
+
+
+def _rot(axis, deg):
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_rotvec(np.asarray(axis, float) / np.linalg.norm(axis) * math.radians(deg)).as_matrix()
+
+
+def _trajectory(n: int, seed: int = 0) -> list[np.ndarray]:
+    """A smooth walk: centres on an arc, yaw turning, some pitch."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        c2w = np.eye(4)
+        c2w[:3, :3] = _rot([0, 1, 0], 4.0 * i) @ _rot([1, 0, 0], 5 * math.sin(i / 3))
+        c2w[:3, 3] = [math.cos(i / 8), 0.1 * math.sin(i / 2), math.sin(i / 8)] + 0.01 * rng.normal(size=3)
+        out.append(c2w)
+    return out
+
+
+def make_run(tmp: Path, n: int = 12, sequences: int = 1, with_gt: bool = True, input_c2w: bool = False,
+             textureless: bool = False) -> Path:
+    """A run directory as `prepare` leaves it (run.json, frames.json, images), hand-made."""
+    run = tmp / "run"
+    (run / "prepare" / "images").mkdir(parents=True)
+    RunDir.write_run_json(run, "hand-made")
+    frames = []
+    rng = np.random.default_rng(1)
+    for s in range(sequences):
+        for i, c2w in enumerate(_trajectory(n, seed=s)):
+            name = f"seq-{s:02d}/frame-{i:06d}.png"
+            image = f"seq-{s:02d}_frame-{i:06d}.png"
+            pixels = np.full((48, 64, 3), 128, np.uint8) if textureless else rng.integers(0, 255, (48, 64, 3), np.uint8)
+            write_image(run / "prepare" / "images" / image, pixels)
+            noisy = c2w.copy()
+            noisy[:3, 3] += 0.05
+            frames.append(RunFrame(name=name, image=image, sequence=f"seq-{s:02d}", time_index=i, split="train",
+                                   intrinsics=K_SMALL, histogram=[10] * 10, gt_c2w=c2w if with_gt else None,
+                                   input_c2w=noisy if input_c2w else None).to_dict())
+    atomic_write_json(run / "prepare" / "frames.json", {"frames": frames})
+    return run
+
+
+def _read_labels(run: Path):
+    from wscloc.formats.colmap import read_colmap_flags, read_colmap_poses
+
+    d = run / "labels" / "initial"
+    return read_colmap_poses(d), read_colmap_flags(d), json.loads((d / "labels.json").read_text())
+
+
+# -- quality ---------------------------------------------------------------------------------
+
+def test_quality_is_zero_for_a_similarity_of_ground_truth():
+    gt = {f"f{i}": p for i, p in enumerate(_trajectory(10))}
+    s, R, t = 2.5, _rot([1, 2, 3], 40), np.array([1.0, -2.0, 3.0])
+    # labels = ground truth seen in another frame: x_label = (x_gt - t) R / s
+    labels = {}
+    for n, p in gt.items():
+        q = np.eye(4)
+        q[:3, :3] = R.T @ p[:3, :3]
+        q[:3, 3] = R.T @ (p[:3, 3] - t) / s
+        labels[n] = q
+    q = label_quality(labels, gt, {n: "registered" for n in gt})
+    assert q["errors"]["translation_median"] < 1e-9
+    assert q["errors"]["rotation_median_deg"] < 1e-6
+    assert q["alignment"]["scale"] == pytest.approx(s, rel=1e-9)
+    assert q["registered"] == 10 and q["interpolated"] == 0 and q["frames"] == 10
+
+
+def test_quality_reports_known_perturbation_and_fits_on_registered_only():
+    gt = {f"f{i}": p for i, p in enumerate(_trajectory(12))}
+    labels = {n: p.copy() for n, p in gt.items()}
+    labels["f5"][:3, 3] += [0.0, 0.0, 3.0]  # one interpolated frame, far off
+    labels["f5"][:3, :3] = labels["f5"][:3, :3] @ _rot([0, 0, 1], 30)
+    flags = {n: "registered" for n in gt}
+    flags["f5"] = "interpolated"
+    q = label_quality(labels, gt, flags, total=13)
+    per = {e["name"]: e for e in q["per_frame"]}
+    # The alignment ignores the interpolated frame, so it is exact and f5's error is the offset.
+    assert per["f5"]["translation"] == pytest.approx(3.0, abs=1e-9)
+    assert per["f5"]["rotation_deg"] == pytest.approx(30.0, abs=1e-6)
+    assert per["f0"]["translation"] < 1e-9
+    assert q["errors_registered"]["translation_median"] < 1e-9
+    assert q["errors"]["translation_mean"] == pytest.approx(3.0 / 12, abs=1e-9)
+    assert q["frames"] == 13 and q["labelled"] == 12 and q["interpolated"] == 1
+
+
+# -- interpolation ---------------------------------------------------------------------------
+
+def test_interpolate_pose_is_linear_and_geodesic():
+    a, b = np.eye(4), np.eye(4)
+    b[:3, :3] = _rot([0, 0, 1], 60)
+    b[:3, 3] = [2.0, 0.0, -4.0]
+    m = interpolate_pose(a, b, 0.25)
+    np.testing.assert_allclose(m[:3, 3], [0.5, 0.0, -1.0], atol=1e-12)
+    np.testing.assert_allclose(m[:3, :3], _rot([0, 0, 1], 15), atol=1e-12)
+
+
+def test_interpolate_missing_frames_in_time_and_at_the_ends():
+    frames = [RunFrame(f"f{i}", f"f{i}.png", "s", 10 * i, "train", K_SMALL, [0] * 10) for i in range(6)]
+    traj = _trajectory(6)
+    known = {f"f{i}": traj[i] for i in (1, 2, 4)}
+    filled = interpolate_missing(frames, known)
+    assert sorted(filled) == ["f0", "f3", "f5"]
+    np.testing.assert_allclose(filled["f0"], traj[1])  # before the first: nearest
+    np.testing.assert_allclose(filled["f5"], traj[4])  # after the last: nearest
+    np.testing.assert_allclose(filled["f3"][:3, 3], (traj[2][:3, 3] + traj[4][:3, 3]) / 2, atol=1e-12)
+
+
+# -- noisy / gt / input through the command --------------------------------------------------
+
+def test_gt_labels_have_zero_error_and_roundtrip_through_colmap(tmp_path):
+    run = make_run(tmp_path)
+    assert main(["label", str(run), "--init", "gt"]) == 0
+    poses, flags, labels = _read_labels(run)
+    frames = RunDir(run).frames("train")
+    assert [f["status"] for f in labels["frames"]] == ["given"] * len(frames)
+    for f in frames:
+        np.testing.assert_allclose(poses[f.name][1], f.gt_c2w, atol=1e-9)
+        assert poses[f.name][0] == f.intrinsics
+    q = json.loads((run / "labels" / "initial" / "quality.json").read_text())
+    assert q["errors"]["translation_median"] < 1e-9 and q["errors"]["rotation_median_deg"] < 1e-6
+    assert q["alignment"]["scale"] == pytest.approx(1.0)
+    assert json.loads((run / "labels" / "initial" / "config.json").read_text())["init"] == "gt"
+
+
+def test_noisy_labels_have_the_requested_error_size(tmp_path):
+    run = make_run(tmp_path, n=40, sequences=2)
+    assert main(["label", str(run), "--init", "noisy", "--noise-t", "0.1", "--noise-r", "5", "--seed", "3"]) == 0
+    q = json.loads((run / "labels" / "initial" / "quality.json").read_text())
+    assert q["errors"]["translation_median"] == pytest.approx(0.1, rel=0.15)
+    assert q["errors"]["rotation_median_deg"] == pytest.approx(5.0, rel=0.1)
+    # Independent check on the written model: per-frame errors before alignment are exact.
+    poses, _, _ = _read_labels(run)
+    from wscloc.geometry import pose_errors
+
+    for f in RunDir(run).frames("train"):
+        t, r = pose_errors(poses[f.name][1], f.gt_c2w)
+        assert t == pytest.approx(0.1, abs=1e-9) and r == pytest.approx(5.0, abs=1e-6)
+
+
+def test_noisy_is_seeded_and_scale_drift_stretches_the_sequence():
+    frames = [RunFrame(f"f{i}", f"f{i}.png", "s", i, "train", K_SMALL, [0] * 10, gt_c2w=p)
+              for i, p in enumerate(_trajectory(20))]
+    a = noisy_poses(frames, 0.1, 5.0, seed=7)
+    b = noisy_poses(frames, 0.1, 5.0, seed=7)
+    c = noisy_poses(frames, 0.1, 5.0, seed=8)
+    assert all(np.array_equal(a[n], b[n]) for n in a)
+    assert not all(np.allclose(a[n], c[n]) for n in a)
+    drift = noisy_poses(frames, 0.0, 0.0, scale_drift=0.5, seed=0)
+    gt_steps = np.linalg.norm(np.diff([f.gt_c2w[:3, 3] for f in frames], axis=0), axis=1)
+    steps = np.linalg.norm(np.diff([drift[f.name][:3, 3] for f in frames], axis=0), axis=1)
+    np.testing.assert_allclose(steps / gt_steps, 1 + 0.5 * np.linspace(0, 1, 20)[1:], rtol=1e-9)
+
+
+def test_input_labels_and_missing_input_is_an_error(tmp_path, capsys):
+    run = make_run(tmp_path, input_c2w=True)
+    assert main(["label", str(run), "--init", "input"]) == 0
+    poses, _, _ = _read_labels(run)
+    for f in RunDir(run).frames("train"):
+        np.testing.assert_allclose(poses[f.name][1], f.input_c2w, atol=1e-9)
+    run2 = make_run(tmp_path / "b")
+    assert main(["label", str(run2), "--init", "input"]) == 2
+    assert "no input poses" in capsys.readouterr().err
+    assert not (run2 / "labels").exists()
+
+
+def test_rerun_replaces_labels_only_on_success(tmp_path):
+    run = make_run(tmp_path)
+    assert main(["label", str(run), "--init", "gt"]) == 0
+    before = {p.name: p.read_bytes() for p in (run / "labels" / "initial").iterdir()}
+    assert main(["label", str(run), "--init", "input"]) == 2  # no input poses: fails
+    after = {p.name: p.read_bytes() for p in (run / "labels" / "initial").iterdir()}
+    assert before == after
+
+
+# -- bad run directories ---------------------------------------------------------------------
+
+def test_missing_run_directory(tmp_path, capsys):
+    assert main(["label", str(tmp_path / "nope"), "--init", "gt"]) == 2
+    assert "run directory not found" in capsys.readouterr().err
+
+
+def test_wrong_version_run_directory(tmp_path, capsys):
+    run = make_run(tmp_path)
+    meta = json.loads((run / "run.json").read_text())
+    meta["format_version"] = 999
+    (run / "run.json").write_text(json.dumps(meta))
+    assert main(["label", str(run), "--init", "gt"]) == 2
+    assert "format version" in capsys.readouterr().err
+    assert not (run / "labels").exists()
+
+
+def test_prepare_not_done(tmp_path, capsys):
+    run = tmp_path / "run"
+    run.mkdir()
+    RunDir.write_run_json(run, "x")
+    assert main(["label", str(run), "--init", "gt"]) == 2
+    assert "wscloc prepare" in capsys.readouterr().err
+    assert sorted(p.name for p in run.iterdir()) == ["run.json"]
+
+
+def test_bad_options():
+    with pytest.raises(WsclocError, match="--noise-t"):
+        LabelConfig(init="noisy", noise_t=-1)
+    with pytest.raises(WsclocError, match="exclude"):
+        LabelConfig(require_all=True, drop_unregistered=True)
+    with pytest.raises(WsclocError, match="preset"):
+        LabelConfig(sfm_preset="fast")

@@ -1,0 +1,705 @@
+"""Structure-from-motion on sparse views, through pycolmap (COLMAP 4.x).
+
+`run_sfm` reconstructs the kept training frames of a run and returns their camera-to-world
+poses, the sparse points and, for each frame it could not register, the reason as far as
+COLMAP's database and model expose it.
+
+Two presets:
+
+* ``colmap-defaults``: what a user gets from COLMAP out of the box (SIFT extraction,
+  exhaustive matching, incremental mapping with default thresholds, largest model), given
+  our known intrinsics as the camera prior.  Kept as the baseline we measure against.
+* ``sparse`` (default): the same tools set up for few, wide-baseline, degraded views:
+
+  1. pairs from the capture order (each kept frame with its next ``sequential_overlap``
+     kept frames of the same sequence) plus all pairs when the set is small;
+  2. optional import of ``prepare``'s own SIFT features and its verified adjacent-frame
+     matches (``features="prepare"``), so the matches ``prepare`` found are not lost;
+  3. relaxed two-view, initial-pair and registration thresholds, two-view tracks kept
+     (with sparse views most points are seen by two frames only), intrinsics fixed;
+  4. a second mapping pass that continues from the largest model with even more relaxed
+     registration thresholds, so frames that the first pass put in other models or left
+     out are registered against it;
+  5. merging: a smaller model is aligned to the largest with one Sim(3) fitted (LO-RANSAC)
+     to 3D-3D correspondences, from frames in both models and from verified matches between
+     a frame of each, and its other frames' poses are transferred.
+
+COLMAP conventions handled here: its pixel centres are at +0.5 (ours at integers, OpenCV),
+poses are ``cam_from_world`` (world-to-camera), images are looked up by name, never by id.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .errors import WsclocError
+from .geometry.camera import Intrinsics
+
+PRESETS = ("sparse", "colmap-defaults")
+FEATURE_SOURCES = ("colmap", "prepare")
+
+# COLMAP places pixel centres at half-integers; we (OpenCV) at integers.
+COLMAP_PIXEL_OFFSET = 0.5
+
+
+@dataclass
+class SfmImage:
+    """One image given to SfM: ``image`` is its path relative to the image folder (and its
+    name inside COLMAP); ``name`` is the frame name poses are returned under."""
+
+    name: str
+    image: str
+    sequence: str
+    time_index: int
+    intrinsics: Intrinsics
+
+
+@dataclass
+class SfmOptions:
+    preset: str = "sparse"
+    features: str = "colmap"  # "colmap": COLMAP's SIFT; "prepare": import prepare's SIFT + matches
+    max_num_features: int = 8192
+    exhaustive_max_images: int = 80  # also match all pairs when there are at most this many images
+    sequential_overlap: int = 5  # kept frames ahead in the same sequence to match with
+    guided_matching: bool = True
+    two_view_min_inliers: int = 12
+    init_min_num_inliers: int = 40
+    init_min_tri_angle: float = 4.0
+    abs_pose_min_num_inliers: int = 15
+    abs_pose_min_inlier_ratio: float = 0.15
+    min_model_size: int = 3
+    register_leftovers: bool = True
+    leftover_abs_pose_min_num_inliers: int = 10
+    leftover_abs_pose_min_inlier_ratio: float = 0.1
+    merge_models: bool = True
+    merge_min_inliers: int = 20  # 3D-3D correspondences consistent with one Sim(3)
+    merge_max_error: float = 0.05  # inlier distance, relative to the main model's point spread
+    refine_intrinsics: bool = False
+    num_threads: int = -1
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.preset not in PRESETS:
+            raise WsclocError(f"SfM preset must be one of {PRESETS}, got {self.preset!r}")
+        if self.features not in FEATURE_SOURCES:
+            raise WsclocError(f"SfM features must be one of {FEATURE_SOURCES}, got {self.features!r}")
+        if self.preset == "colmap-defaults" and self.features != "colmap":
+            raise WsclocError("the colmap-defaults preset extracts its own features (use features='colmap')")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class SfmStep:
+    """What one step did: how many images the best model held afterwards and its time."""
+
+    name: str
+    registered: int
+    seconds: float
+    detail: str = ""
+
+
+@dataclass
+class SfmResult:
+    poses: dict[str, np.ndarray]  # frame name -> (4, 4) c2w float64, in the SfM frame
+    intrinsics: dict[str, Intrinsics]  # frame name -> intrinsics used (refined if asked)
+    points_xyz: np.ndarray  # (P, 3) float64
+    points_rgb: np.ndarray  # (P, 3) uint8
+    points_error: np.ndarray  # (P,) mean reprojection error in pixels
+    unregistered: dict[str, str]  # frame name -> reason
+    merged: list[str] = field(default_factory=list)  # names whose pose came from a merged model
+    steps: list[SfmStep] = field(default_factory=list)
+    model_sizes: list[int] = field(default_factory=list)  # images per model of the first pass
+
+    @property
+    def seconds(self) -> float:
+        return float(sum(s.seconds for s in self.steps))
+
+
+# -- small conversions ----------------------------------------------------------------------
+
+def colmap_camera_params(K: Intrinsics) -> tuple[str, list[float]]:
+    """COLMAP camera model name and parameters for our intrinsics (pixel offset applied)."""
+    fx, fy = K.fx, K.fy
+    cx, cy = K.cx + COLMAP_PIXEL_OFFSET, K.cy + COLMAP_PIXEL_OFFSET
+    dist = list(K.dist)
+    if not dist or not any(abs(d) > 0 for d in dist):
+        return "PINHOLE", [fx, fy, cx, cy]
+    if len(dist) == 4:
+        return "OPENCV", [fx, fy, cx, cy, *dist]
+    if len(dist) == 5:
+        return "FULL_OPENCV", [fx, fy, cx, cy, *dist[:4], dist[4], 0.0, 0.0, 0.0]
+    raise WsclocError(f"distortion with {len(dist)} coefficients is not supported (expected 4 or 5)")
+
+
+def intrinsics_from_colmap(camera, template: Intrinsics) -> Intrinsics:
+    """Our intrinsics from a COLMAP camera that was made from ``template``."""
+    p = np.asarray(camera.params, dtype=np.float64)
+    fx, fy, cx, cy = p[0], p[1], p[2] - COLMAP_PIXEL_OFFSET, p[3] - COLMAP_PIXEL_OFFSET
+    dist = template.dist
+    if len(p) > 4:
+        dist = tuple(float(x) for x in p[4:4 + len(template.dist)])
+    return Intrinsics(int(camera.width), int(camera.height), float(fx), float(fy), float(cx), float(cy), dist)
+
+
+def c2w_from_cam_from_world(cam_from_world) -> np.ndarray:
+    """(4, 4) camera-to-world from a pycolmap Rigid3d (world-to-camera)."""
+    m = np.asarray(cam_from_world.matrix(), dtype=np.float64)  # (3, 4)
+    R, t = m[:, :3], m[:, 3]
+    c2w = np.eye(4)
+    c2w[:3, :3] = R.T
+    c2w[:3, 3] = -R.T @ t
+    return c2w
+
+
+def sift_descriptors_to_colmap(desc: np.ndarray) -> np.ndarray:
+    """OpenCV SIFT float descriptors (N, 128) -> COLMAP's uint8 L1-root normalised form."""
+    d = np.abs(np.asarray(desc, dtype=np.float64))
+    d = d / np.maximum(d.sum(axis=1, keepdims=True), 1e-12)
+    d = np.sqrt(d)  # L1-root: rows now have unit L2 norm
+    return np.clip(np.round(512.0 * d), 0, 255).astype(np.uint8)
+
+
+# -- options -------------------------------------------------------------------------------
+
+def _quiet_colmap() -> None:
+    import pycolmap
+
+    # COLMAP logs every step at INFO through glog; keep warnings and errors only.
+    pycolmap.logging.minloglevel = 1
+
+
+def _matching_options(opt: SfmOptions):
+    import pycolmap
+
+    mo = pycolmap.FeatureMatchingOptions()
+    mo.num_threads = opt.num_threads
+    mo.use_gpu = False
+    if opt.preset == "sparse":
+        mo.guided_matching = opt.guided_matching
+    return mo
+
+
+def _verification_options(opt: SfmOptions):
+    import pycolmap
+
+    vo = pycolmap.TwoViewGeometryOptions()
+    vo.ransac.random_seed = opt.seed
+    if opt.preset == "sparse":
+        vo.min_num_inliers = opt.two_view_min_inliers
+    return vo
+
+
+def _pipeline_options(opt: SfmOptions, leftovers: bool = False):
+    import pycolmap
+
+    po = pycolmap.IncrementalPipelineOptions()
+    po.num_threads = opt.num_threads
+    po.random_seed = opt.seed
+    po.mapper.random_seed = opt.seed
+    po.triangulation.random_seed = opt.seed
+    po.extract_colors = True
+    refine = opt.refine_intrinsics if opt.preset == "sparse" else True
+    po.ba_refine_focal_length = refine
+    po.ba_refine_principal_point = False
+    po.ba_refine_extra_params = refine
+    po.mapper.abs_pose_refine_focal_length = refine
+    po.mapper.abs_pose_refine_extra_params = refine
+    if opt.preset == "colmap-defaults":
+        return po
+    po.min_num_matches = min(po.min_num_matches, opt.two_view_min_inliers)
+    po.min_model_size = opt.min_model_size
+    po.mapper.init_min_num_inliers = opt.init_min_num_inliers
+    po.mapper.init_min_tri_angle = opt.init_min_tri_angle
+    po.mapper.init_max_forward_motion = 0.99  # walking sequences move mostly forward
+    po.mapper.init_max_reg_trials = 4
+    po.mapper.abs_pose_min_num_inliers = opt.abs_pose_min_num_inliers
+    po.mapper.abs_pose_min_inlier_ratio = opt.abs_pose_min_inlier_ratio
+    po.mapper.max_reg_trials = 5
+    po.triangulation.ignore_two_view_tracks = False  # sparse views: most tracks have length 2
+    if leftovers:
+        po.multiple_models = False
+        po.mapper.abs_pose_min_num_inliers = opt.leftover_abs_pose_min_num_inliers
+        po.mapper.abs_pose_min_inlier_ratio = opt.leftover_abs_pose_min_inlier_ratio
+        po.mapper.max_reg_trials = 10
+    return po
+
+
+# -- database ------------------------------------------------------------------------------
+
+def _group_by_camera(images: list[SfmImage]) -> list[tuple[Intrinsics, list[SfmImage]]]:
+    groups: dict[Intrinsics, list[SfmImage]] = {}
+    for im in images:
+        groups.setdefault(im.intrinsics, []).append(im)
+    return list(groups.items())
+
+
+def _check_images(images: list[SfmImage], image_dir: Path) -> None:
+    from .io import image_size
+
+    seen: set[str] = set()
+    for im in images:
+        if im.name in seen:
+            raise WsclocError(f"two SfM images named {im.name!r}")
+        seen.add(im.name)
+        w, h = image_size(image_dir / im.image)
+        if (w, h) != (im.intrinsics.width, im.intrinsics.height):
+            raise WsclocError(
+                f"{image_dir / im.image}: image is {w} x {h} but its intrinsics say "
+                f"{im.intrinsics.width} x {im.intrinsics.height}"
+            )
+
+
+def _create_database(db_path: Path, images: list[SfmImage], image_dir: Path, opt: SfmOptions,
+                     features: dict | None) -> None:
+    """Cameras (one per distinct intrinsics), images, and their features."""
+    import pycolmap
+
+    pycolmap.Database.open(str(db_path)).close()
+    for K, group in _group_by_camera(images):
+        model, params = colmap_camera_params(K)
+        reader = pycolmap.ImageReaderOptions()
+        reader.camera_model = model
+        reader.camera_params = ",".join(f"{p:.12g}" for p in params)
+        names = [im.image for im in group]
+        if opt.features == "colmap":
+            eo = pycolmap.FeatureExtractionOptions()
+            eo.num_threads = opt.num_threads
+            eo.use_gpu = False
+            eo.sift.max_num_features = opt.max_num_features
+            pycolmap.extract_features(
+                str(db_path), str(image_dir), image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
+                reader_options=reader, extraction_options=eo, device=pycolmap.Device.cpu,
+            )
+        else:
+            pycolmap.import_images(str(db_path), str(image_dir), camera_mode=pycolmap.CameraMode.SINGLE,
+                                   image_names=names, options=reader)
+    if opt.features == "prepare":
+        _import_features(db_path, images, features)
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        missing = [im.image for im in images if db.read_image_with_name(im.image) is None]
+    finally:
+        db.close()
+    if missing:
+        raise WsclocError(f"COLMAP could not read {len(missing)} image(s): {', '.join(missing[:5])}")
+
+
+def _import_features(db_path: Path, images: list[SfmImage], features: dict | None) -> None:
+    """Write prepare's keypoints (N, 2) and SIFT descriptors (N, 128) into the database."""
+    import pycolmap
+
+    if features is None:
+        raise WsclocError("features='prepare' needs prepare's features (RUN/prepare/features.npz)")
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        for im in images:
+            if im.name not in features:
+                raise WsclocError(f"prepare's features have no entry for frame {im.name!r}; rerun `wscloc prepare`")
+            kp, desc = features[im.name]
+            kp = np.asarray(kp, dtype=np.float32).reshape(-1, 2) + COLMAP_PIXEL_OFFSET
+            # COLMAP keypoints (x, y, a11, a12, a21, a22): an isotropic unit-scale frame.
+            kp6 = np.zeros((len(kp), 6), dtype=np.float32)
+            kp6[:, :2] = kp
+            kp6[:, 2] = 1.0
+            kp6[:, 5] = 1.0
+            image_id = db.read_image_with_name(im.image).image_id
+            db.write_keypoints(image_id, kp6)
+            db.write_descriptors(
+                image_id,
+                pycolmap.FeatureDescriptors(pycolmap.FeatureExtractorType.SIFT, sift_descriptors_to_colmap(desc)),
+            )
+    finally:
+        db.close()
+
+
+def _pairs(images: list[SfmImage], opt: SfmOptions) -> list[tuple[str, str]]:
+    """Image pairs to match (COLMAP names): capture order, plus all pairs if few images."""
+    by_seq: dict[str, list[SfmImage]] = {}
+    for im in images:
+        by_seq.setdefault(im.sequence, []).append(im)
+    pairs: set[tuple[str, str]] = set()
+    if opt.preset == "colmap-defaults" or len(images) <= opt.exhaustive_max_images:
+        names = [im.image for im in images]
+        pairs.update((a, b) for i, a in enumerate(names) for b in names[i + 1:])
+    if opt.preset == "sparse":
+        for seq in by_seq.values():
+            seq = sorted(seq, key=lambda im: im.time_index)
+            for i, a in enumerate(seq):
+                for b in seq[i + 1:i + 1 + opt.sequential_overlap]:
+                    if (b.image, a.image) not in pairs:
+                        pairs.add((a.image, b.image))
+    return sorted(pairs)
+
+
+def _match(db_path: Path, work: Path, pairs: list[tuple[str, str]], opt: SfmOptions) -> None:
+    import pycolmap
+
+    pairs_txt = work / "pairs.txt"
+    pairs_txt.write_text("".join(f"{a} {b}\n" for a, b in pairs))
+    po = pycolmap.ImportedPairingOptions()
+    po.match_list_path = str(pairs_txt)
+    pycolmap.match_image_pairs(
+        str(db_path), matching_options=_matching_options(opt), pairing_options=po,
+        verification_options=_verification_options(opt), device=pycolmap.Device.cpu,
+    )
+
+
+def _import_prepare_matches(db_path: Path, images: list[SfmImage], matches: dict | None,
+                            opt: SfmOptions) -> int:
+    """Add prepare's verified adjacent-frame matches to the pairs COLMAP found too weak or
+    missed: a pair whose COLMAP verification has fewer inliers than prepare's gets
+    prepare's matches as its inliers (re-verified by COLMAP's two-view estimator).
+    Returns how many pairs were replaced."""
+    import pycolmap
+
+    if not matches:
+        return 0
+    by_name = {im.name: im for im in images}
+    db = pycolmap.Database.open(str(db_path))
+    replaced = 0
+    try:
+        ids = {im.name: db.read_image_with_name(im.image).image_id for im in images}
+        cams = {c.camera_id: c for c in db.read_all_cameras()}
+        for (na, nb), m in matches.items():
+            if na not in by_name or nb not in by_name or len(m) < opt.two_view_min_inliers:
+                continue
+            ia, ib = ids[na], ids[nb]
+            existing = db.read_two_view_geometry(ia, ib) if db.exists_two_view_geometry(ia, ib) else None
+            n_existing = 0 if existing is None else len(existing.inlier_matches)
+            if n_existing >= len(m):
+                continue
+            kpa = db.read_keypoints(ia)[:, :2].astype(np.float64)
+            kpb = db.read_keypoints(ib)[:, :2].astype(np.float64)
+            m = np.asarray(m, dtype=np.int64)
+            cam_a = cams[db.read_image_with_name(by_name[na].image).camera_id]
+            cam_b = cams[db.read_image_with_name(by_name[nb].image).camera_id]
+            vo = _verification_options(opt)
+            geom = pycolmap.estimate_calibrated_two_view_geometry(
+                cam_a, kpa, cam_b, kpb, matches=m.astype(np.uint32), options=vo
+            )
+            if len(geom.inlier_matches) <= n_existing:
+                continue
+            if db.exists_matches(ia, ib):
+                db.delete_matches(ia, ib)
+            if existing is not None:
+                db.delete_two_view_geometry(ia, ib)
+            db.write_matches(ia, ib, m.astype(np.uint32))
+            db.write_two_view_geometry(ia, ib, geom)
+            replaced += 1
+    finally:
+        db.close()
+    return replaced
+
+
+# -- mapping -------------------------------------------------------------------------------
+
+def _map(db_path: Path, image_dir: Path, out: Path, po, input_path: Path | None = None) -> list:
+    """Run incremental mapping; models sorted by registered images, largest first."""
+    import pycolmap
+
+    out.mkdir(parents=True, exist_ok=True)
+    recs = pycolmap.incremental_mapping(
+        str(db_path), str(image_dir), str(out), options=po,
+        input_path=str(input_path) if input_path is not None else "",
+    )
+    return sorted(recs.values(), key=lambda r: r.num_reg_images(), reverse=True)
+
+
+def _registered_names(rec) -> set[str]:
+    return {img.name for img in rec.images.values() if img.has_pose}
+
+
+def _c2w_by_image_name(rec) -> dict[str, np.ndarray]:
+    return {img.name: c2w_from_cam_from_world(img.cam_from_world()) for img in rec.images.values() if img.has_pose}
+
+
+def _point_lookup(rec) -> dict[str, dict[int, tuple[int, np.ndarray]]]:
+    """image name -> {keypoint index: (point3D id, xyz)} for the registered images of rec."""
+    pts = rec.points3D
+    out: dict[str, dict[int, tuple[int, np.ndarray]]] = {}
+    for img in rec.images.values():
+        if not img.has_pose:
+            continue
+        table = {}
+        for k, p2 in enumerate(img.points2D):
+            if p2.has_point3D():
+                table[k] = (int(p2.point3D_id), np.asarray(pts[p2.point3D_id].xyz, dtype=np.float64))
+        out[img.name] = table
+    return out
+
+
+def _verified_matches(db_path: Path) -> dict[tuple[str, str], np.ndarray]:
+    """(image name a, image name b) -> (M, 2) inlier keypoint pairs, both orders present."""
+    import pycolmap
+
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        names = {img.image_id: img.name for img in db.read_all_images()}
+        pair_ids, geoms = db.read_two_view_geometries()
+    finally:
+        db.close()
+    out: dict[tuple[str, str], np.ndarray] = {}
+    for pid, g in zip(pair_ids, geoms):
+        a, b = pycolmap.pair_id_to_image_pair(pid)
+        inl = np.asarray(g.inlier_matches, dtype=np.int64).reshape(-1, 2)
+        if len(inl):
+            out[(names[a], names[b])] = inl
+            out[(names[b], names[a])] = inl[:, ::-1]
+    return out
+
+
+def _merge(main_rec, others: list, verified: dict[tuple[str, str], np.ndarray], opt: SfmOptions
+           ) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Bring smaller models into the main model's frame and take their extra poses.
+
+    3D-3D correspondences between a smaller model and the main one come from frames both
+    registered (same keypoint, a 3D point in each) and from verified matches between a frame
+    of one and a frame of the other; one Sim(3) is fitted to them with LO-RANSAC and accepted
+    only with enough inliers.  Returns (image name -> c2w in the main frame, points (Q, 3))."""
+    import pycolmap
+
+    target = _point_lookup(main_rec)
+    main_xyz = np.array([p.xyz for p in main_rec.points3D.values()], dtype=np.float64).reshape(-1, 3)
+    if len(main_xyz) < 4:
+        return {}, np.zeros((0, 3))
+    # Inlier threshold relative to the scene's size in the main model's units.
+    spread = float(np.median(np.linalg.norm(main_xyz - np.median(main_xyz, 0), axis=1)))
+    max_error = opt.merge_max_error * spread
+    known = set(target)
+    added: dict[str, np.ndarray] = {}
+    merged_pts: list[np.ndarray] = []
+    for rec in others:
+        source = _point_lookup(rec)
+        new = sorted(set(source) - known)
+        if not new:
+            continue
+        pairs: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+        for name_src, table_src in source.items():
+            for name_tgt, table_tgt in target.items():
+                if name_src == name_tgt:
+                    kk = [(k, k) for k in table_src if k in table_tgt]
+                else:
+                    m = verified.get((name_src, name_tgt))
+                    if m is None:
+                        continue
+                    kk = [(int(a), int(b)) for a, b in m if int(a) in table_src and int(b) in table_tgt]
+                for ks, kt in kk:
+                    ps, pt = table_src[ks], table_tgt[kt]
+                    pairs[(ps[0], pt[0])] = (ps[1], pt[1])
+        if len(pairs) < opt.merge_min_inliers:
+            continue
+        src = np.array([v[0] for v in pairs.values()])
+        tgt = np.array([v[1] for v in pairs.values()])
+        ro = pycolmap.RANSACOptions()
+        ro.max_error = max_error
+        ro.random_seed = opt.seed
+        found = pycolmap.estimate_sim3d_robust(src, tgt, ro)
+        if found is None:
+            continue
+        M = np.asarray(found["tgt_from_src"].matrix(), dtype=np.float64)  # (3, 4) = [sR | t]
+        resid = np.linalg.norm(src @ M[:, :3].T + M[:, 3] - tgt, axis=1)
+        inliers = int((resid < max_error).sum())
+        if inliers < opt.merge_min_inliers or inliers < 0.3 * len(src):
+            continue
+        scale = float(np.cbrt(np.linalg.det(M[:, :3])))
+        R = M[:, :3] / scale
+        poses = _c2w_by_image_name(rec)
+        for n in new:
+            c2w = np.eye(4)
+            c2w[:3, :3] = R @ poses[n][:3, :3]
+            c2w[:3, 3] = M[:, :3] @ poses[n][:3, 3] + M[:, 3]
+            added[n] = c2w
+        known |= set(new)
+        xyz = np.array([p.xyz for p in rec.points3D.values()], dtype=np.float64).reshape(-1, 3)
+        merged_pts.append(xyz @ M[:, :3].T + M[:, 3])
+    return added, (np.concatenate(merged_pts) if merged_pts else np.zeros((0, 3)))
+
+
+# -- why a frame did not register -----------------------------------------------------------
+
+def explain_unregistered(db_path: Path, rec, names: list[str], opt: SfmOptions) -> dict[str, str]:
+    """For COLMAP image names not in ``rec``: the reason, from the database and the model."""
+    import pycolmap
+
+    po = _pipeline_options(opt)
+    min_two_view = _verification_options(opt).min_num_inliers
+    abs_min = po.mapper.abs_pose_min_num_inliers
+    registered = {img.image_id: img for img in rec.images.values() if img.has_pose}
+    reasons: dict[str, str] = {}
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        id_of = {n: db.read_image_with_name(n).image_id for n in names}
+        pair_ids, geoms = db.read_two_view_geometries()
+        raw_ids, raw = db.read_all_matches()
+        raw_count = dict(zip(raw_ids, (len(m) for m in raw)))
+        for n in names:
+            iid = id_of[n]
+            n_kp = db.num_keypoints_for_image(iid)
+            best_raw = max((c for pid, c in raw_count.items() if iid in pycolmap.pair_id_to_image_pair(pid)), default=0)
+            verified = 0
+            best_inliers = 0
+            to_model = 0  # verified matches with registered frames
+            corr_3d = set()  # own keypoints whose match in a registered frame has a 3D point
+            for pid, g in zip(pair_ids, geoms):
+                a, b = pycolmap.pair_id_to_image_pair(pid)
+                if iid not in (a, b):
+                    continue
+                inl = np.asarray(g.inlier_matches).reshape(-1, 2)
+                if len(inl) == 0:
+                    continue
+                verified += 1
+                best_inliers = max(best_inliers, len(inl))
+                other = b if a == iid else a
+                mine, theirs = (inl[:, 0], inl[:, 1]) if a == iid else (inl[:, 1], inl[:, 0])
+                if other in registered:
+                    to_model += len(inl)
+                    img = registered[other]
+                    for k_mine, k_theirs in zip(mine, theirs):
+                        if img.points2D[int(k_theirs)].has_point3D():
+                            corr_3d.add(int(k_mine))
+            if n_kp < min_two_view:
+                reasons[n] = f"too few features ({n_kp} keypoints): textureless, dark or blurred image"
+            elif verified == 0:
+                reasons[n] = (f"no geometrically verified match with any other kept frame (best pair: {best_raw} "
+                              f"raw matches, fewer than {min_two_view} inliers); frames too far apart or too degraded")
+            elif to_model == 0:
+                reasons[n] = (f"verified matches ({verified} pairs, best {best_inliers} inliers) only with frames "
+                              f"outside the reconstructed model")
+            elif len(corr_3d) < abs_min:
+                reasons[n] = (f"only {len(corr_3d)} 2D-3D correspondences with the model (registration needs "
+                              f"{abs_min} inliers)")
+            else:
+                reasons[n] = (f"absolute pose rejected: {len(corr_3d)} 2D-3D correspondences but too few "
+                              f"consistent inliers (min {abs_min}, min ratio {po.mapper.abs_pose_min_inlier_ratio})")
+    finally:
+        db.close()
+    return reasons
+
+
+# -- main entry ----------------------------------------------------------------------------
+
+def run_sfm(
+    images: list[SfmImage],
+    image_dir: str | os.PathLike,
+    work_dir: str | os.PathLike,
+    options: SfmOptions | None = None,
+    features: dict[str, tuple[np.ndarray, np.ndarray]] | None = None,
+    matches: dict[tuple[str, str], np.ndarray] | None = None,
+    log: Callable[[str], None] | None = None,
+) -> SfmResult:
+    """Reconstruct ``images`` (found under ``image_dir``) with COLMAP.
+
+    features: frame name -> (keypoints (N, 2) xy, descriptors (N, 128)), needed for
+    ``features="prepare"``; matches: (name_a, name_b) -> (M, 2) keypoint index pairs into
+    those features (prepare's verified adjacent-frame matches).  ``work_dir`` receives the
+    database and the intermediate models (delete it afterwards if not needed).
+    Raises WsclocError when COLMAP builds no model at all.
+    """
+    import pycolmap
+
+    opt = options or SfmOptions()
+    log = log or (lambda s: None)
+    image_dir, work = Path(image_dir), Path(work_dir)
+    if not images:
+        raise WsclocError("no images to reconstruct")
+    _check_images(images, image_dir)
+    work.mkdir(parents=True, exist_ok=True)
+    _quiet_colmap()
+    pycolmap.set_random_seed(opt.seed)
+    db_path = work / "database.db"
+    if db_path.exists():
+        db_path.unlink()
+    steps: list[SfmStep] = []
+    name_of = {im.image: im.name for im in images}
+    template = {im.name: im.intrinsics for im in images}
+
+    t0 = time.perf_counter()
+    _create_database(db_path, images, image_dir, opt, features)
+    steps.append(SfmStep("features", 0, time.perf_counter() - t0, opt.features))
+    log(f"sfm: features ({opt.features}) for {len(images)} images in {steps[-1].seconds:.1f} s")
+
+    t0 = time.perf_counter()
+    pairs = _pairs(images, opt)
+    _match(db_path, work, pairs, opt)
+    detail = f"{len(pairs)} pairs"
+    if opt.preset == "sparse" and opt.features == "prepare":
+        detail += f", {_import_prepare_matches(db_path, images, matches, opt)} pairs from prepare's matches"
+    steps.append(SfmStep("matching", 0, time.perf_counter() - t0, detail))
+    log(f"sfm: matching {detail} in {steps[-1].seconds:.1f} s")
+
+    t0 = time.perf_counter()
+    models = _map(db_path, image_dir, work / "models", _pipeline_options(opt))
+    if not models or models[0].num_reg_images() == 0:
+        raise WsclocError(
+            f"COLMAP reconstructed no model from {len(images)} frames (no initial pair with enough "
+            f"verified matches); try a smaller --every, images with more texture, or relaxed thresholds"
+        )
+    model_sizes = [m.num_reg_images() for m in models]
+    main = models[0]
+    steps.append(SfmStep("mapping", main.num_reg_images(), time.perf_counter() - t0,
+                         f"models of {model_sizes} images"))
+    log(f"sfm: mapping: models of {model_sizes} images in {steps[-1].seconds:.1f} s")
+
+    if opt.preset == "sparse" and opt.register_leftovers and main.num_reg_images() < len(images):
+        t0 = time.perf_counter()
+        start = work / "start"
+        if start.exists():
+            shutil.rmtree(start)
+        start.mkdir()
+        main.write(str(start))
+        cont = _map(db_path, image_dir, work / "leftovers", _pipeline_options(opt, leftovers=True), input_path=start)
+        if cont and cont[0].num_reg_images() >= main.num_reg_images():
+            main = cont[0]
+        steps.append(SfmStep("leftovers", main.num_reg_images(), time.perf_counter() - t0))
+        log(f"sfm: registering leftovers: {main.num_reg_images()} registered in {steps[-1].seconds:.1f} s")
+
+    poses_by_image = _c2w_by_image_name(main)
+    merged_names: list[str] = []
+    merged_points = np.zeros((0, 3))
+    if opt.preset == "sparse" and opt.merge_models and len(models) > 1 and len(poses_by_image) < len(images):
+        t0 = time.perf_counter()
+        added, merged_points = _merge(main, models[1:], _verified_matches(db_path), opt)
+        merged_names = sorted(added)
+        poses_by_image.update(added)
+        steps.append(SfmStep("merge", len(poses_by_image), time.perf_counter() - t0,
+                             f"{len(added)} poses from smaller models"))
+        log(f"sfm: merging models: {len(added)} more poses")
+
+    cams = {cid: cam for cid, cam in main.cameras.items()}
+    intrinsics: dict[str, Intrinsics] = {}
+    for img in main.images.values():
+        if img.has_pose and img.name in name_of:
+            n = name_of[img.name]
+            intrinsics[n] = intrinsics_from_colmap(cams[img.camera_id], template[n])
+    for n_img in merged_names:
+        n = name_of[n_img]
+        intrinsics[n] = template[n]
+
+    missing = [im.image for im in images if im.image not in poses_by_image]
+    reasons = explain_unregistered(db_path, main, missing, opt) if missing else {}
+    pts = list(main.points3D.values())
+    xyz = np.array([p.xyz for p in pts], dtype=np.float64).reshape(-1, 3)
+    rgb = np.array([p.color for p in pts], dtype=np.uint8).reshape(-1, 3)
+    err = np.array([p.error for p in pts], dtype=np.float64).reshape(-1)
+    if len(merged_points):
+        xyz = np.concatenate([xyz, merged_points])
+        rgb = np.concatenate([rgb, np.full((len(merged_points), 3), 128, np.uint8)])
+        err = np.concatenate([err, np.full(len(merged_points), np.nan)])
+    return SfmResult(
+        poses={name_of[k]: v for k, v in poses_by_image.items() if k in name_of},
+        intrinsics=intrinsics,
+        points_xyz=xyz, points_rgb=rgb, points_error=err,
+        unregistered={name_of[k]: v for k, v in reasons.items()},
+        merged=[name_of[k] for k in merged_names],
+        steps=steps, model_sizes=model_sizes,
+    )
