@@ -1,10 +1,12 @@
 """Pose geometry against scipy, closed forms, matrix exponentials and finite differences."""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from scipy.linalg import expm
 from scipy.spatial.transform import Rotation as SciRot
 
 import wscloc.geometry as G
@@ -136,3 +138,336 @@ def test_rotations_torch_matches_numpy_and_gradients_at_zero():
         assert torch.autograd.gradcheck(G.axis_angle_to_matrix, (x0,))
         assert torch.autograd.gradcheck(G.axis_angle_to_quat_wxyz, (x0,))
         assert torch.autograd.gradcheck(lambda x: G.matrix_to_axis_angle(G.axis_angle_to_matrix(x)), (x0,))
+
+
+def test_real_7scenes_rotations_pass_check_and_project():
+    data = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "7scenes_stairs_mini"
+    files = sorted(data.glob("seq-*/*.pose.txt"))
+    if not files:
+        pytest.skip(f"7-Scenes sample not found under {data}")
+    for f in files:
+        T = np.loadtxt(f)
+        R = G.check_rotation(T[:3, :3], where=str(f))
+        assert G.orthonormality_error(R) < 1e-14
+        # the raw matrices are close to, but not exactly, rotations (~1e-4)
+        assert G.rotation_distance(R, T[:3, :3], degrees=True) < 0.05
+        q = G.matrix_to_quat_wxyz(T[:3, :3])
+        np.testing.assert_allclose(G.quat_wxyz_to_matrix(q), R, atol=1e-3)
+
+
+# ------------------------------------------------------------------------------ Lie groups
+
+SIGMAS = [0.0, 1e-12, 1e-9, -1e-9, 1e-5, 0.05, -0.2, 0.29, 0.31, 0.7, -1.5]
+
+
+def _edge_sim3():
+    """sim3 vectors covering all (angle, log-scale) regimes of the V coefficients."""
+    rho = np.array([0.4, -1.1, 0.7])
+    rows = [np.concatenate([rho, v, [s]]) for v in _edge_rotvecs() for s in SIGMAS]
+    return np.array(rows)
+
+
+def _random_sim3(n, rng=RNG):
+    xi = np.concatenate([rng.normal(size=(n, 3)), _random_rotvecs(n, rng), rng.normal(scale=0.5, size=(n, 1))], -1)
+    return xi
+
+
+def _expm_all(H):
+    return np.stack([expm(h) for h in H])
+
+
+def _assert_close_scaled(a, b, rtol):
+    """|a - b| <= rtol * max(1, |b|) entrywise."""
+    err = np.abs(a - b) / np.maximum(1.0, np.abs(b))
+    assert err.max() < rtol, err.max()
+
+
+def test_sim3_exp_matches_matrix_exponential():
+    xi = np.concatenate([_edge_sim3(), _random_sim3(100)])
+    T = G.sim3_exp(xi)
+    # scipy's expm is itself accurate to ~1e-13 here; ours agrees with mpmath to ~1e-15
+    _assert_close_scaled(T, _expm_all(G.sim3_hat(xi)), 1e-12)
+    s, R, t = G.sim3_to_srt(T)
+    np.testing.assert_allclose(s, np.exp(xi[:, 6]), rtol=1e-14)
+    np.testing.assert_allclose(R, SciRot.from_rotvec(xi[:, 3:6]).as_matrix(), atol=1e-14)
+    np.testing.assert_allclose(T[:, 3], np.broadcast_to([0, 0, 0, 1.0], (len(xi), 4)), atol=0)
+
+
+def test_se3_so3_exp_match_matrix_exponential():
+    xi = np.concatenate([_edge_sim3()[:, :6], _random_sim3(50)[:, :6]])
+    _assert_close_scaled(G.se3_exp(xi), _expm_all(G.se3_hat(xi)), 1e-12)
+    np.testing.assert_allclose(G.so3_exp(xi[:, 3:]), _expm_all(G.hat(xi[:, 3:])), atol=1e-13)
+    # Sim(3) with sigma = 0 is SE(3)
+    xi7 = np.concatenate([xi, np.zeros((len(xi), 1))], -1)
+    np.testing.assert_allclose(G.sim3_exp(xi7), G.se3_exp(xi), atol=1e-15)
+
+
+def test_v_coefficients_closed_forms():
+    # sigma = 0: SE(3) coefficients; theta = 0: 1D closed forms in sigma
+    th = np.array([1e-6, 0.2, 1.0, 3.0])
+    A, Bc, C = G.sim3_v_coefficients(np.zeros(4), th**2)
+    np.testing.assert_allclose(A, 1.0, atol=0)
+    np.testing.assert_allclose(Bc, 2 * np.sin(th / 2) ** 2 / th**2, rtol=1e-14)
+    np.testing.assert_allclose(C[1:], (th - np.sin(th))[1:] / th[1:] ** 3, rtol=1e-12)
+    s = np.array([0.5, -0.8, 2.0])
+    A, Bc, C = G.sim3_v_coefficients(s, np.zeros(3))
+    np.testing.assert_allclose(A, np.expm1(s) / s, rtol=1e-15)
+    np.testing.assert_allclose(Bc, (np.exp(s) * (s - 1) + 1) / s**2, rtol=1e-13)
+    np.testing.assert_allclose(C, (np.exp(s) * (s * s / 2 - s + 1) - 1) / s**3, rtol=1e-13)
+    # continuity across the switch between series and closed form (r^2 = 0.09)
+    r = 0.3
+    for ang in np.linspace(0, np.pi / 2, 7):
+        inside = G.sim3_v_coefficients(np.array((r - 1e-9) * np.sin(ang)), np.array(((r - 1e-9) * np.cos(ang)) ** 2))
+        outside = G.sim3_v_coefficients(np.array((r + 1e-9) * np.sin(ang)), np.array(((r + 1e-9) * np.cos(ang)) ** 2))
+        np.testing.assert_allclose(np.array(inside), np.array(outside), rtol=1e-8)
+
+
+@pytest.mark.parametrize("group", ["se3", "sim3"])
+def test_exp_log_round_trips(group):
+    exp, log, n = (G.se3_exp, G.se3_log, 6) if group == "se3" else (G.sim3_exp, G.sim3_log, 7)
+    xi = np.concatenate([_edge_sim3(), _random_sim3(100)])[:, :n]
+    T = exp(xi)
+    back = log(T)
+    _assert_close_scaled(exp(back), T, 1e-13)
+    angle = np.linalg.norm(xi[:, 3:6], axis=-1)
+    inner = angle < math.pi - 1e-6  # at pi the axis sign (and with it rho) is ambiguous
+    np.testing.assert_allclose(back[inner], xi[inner], rtol=1e-11, atol=1e-14)
+    # tiny components keep their relative precision
+    tiny = np.array([[1e-10, -2e-10, 3e-10, 1e-9, -1e-9, 2e-9, 1e-9][:n]])
+    np.testing.assert_allclose(log(exp(tiny)), tiny, rtol=1e-6)
+
+
+def test_group_operations():
+    xi = _random_sim3(20)
+    T = G.sim3_exp(xi)
+    I4 = np.broadcast_to(np.eye(4), T.shape)
+    np.testing.assert_allclose(G.pose_compose(T, G.sim3_inverse(T)), I4, atol=1e-12)
+    np.testing.assert_allclose(G.sim3_inverse(T), G.sim3_exp(-xi), rtol=1e-12, atol=1e-12)
+    P = G.se3_exp(xi[:, :6])
+    np.testing.assert_allclose(G.pose_inverse(P), np.linalg.inv(P), atol=1e-12)
+    np.testing.assert_allclose(G.pose_compose(P, G.pose_inverse(P), T), T, atol=1e-12)
+    s, R, t = G.sim3_to_srt(T)
+    np.testing.assert_allclose(G.sim3_from_srt(s, R, t), T, atol=1e-14)
+    np.testing.assert_allclose(G.pose_from_rt(R, t)[:, :3, :3], R, atol=0)
+    pts = RNG.normal(size=(7, 3))
+    out = G.transform_points(T[0], pts)
+    np.testing.assert_allclose(out, pts @ (s[0] * R[0]).T + t[0], atol=1e-13)
+    # per-pose clouds broadcast through an explicit axis
+    out_b = G.transform_points(T[:, None], pts)
+    assert out_b.shape == (20, 7, 3)
+    np.testing.assert_allclose(out_b[3], G.transform_points(T[3], pts), atol=0)
+    h = np.concatenate([pts, np.ones((7, 1))], -1)
+    np.testing.assert_allclose(out, (h @ T[0].T)[:, :3], atol=1e-13)
+
+
+def test_lie_torch_matches_numpy():
+    xi = np.concatenate([_edge_sim3(), _random_sim3(30)])
+    xt = torch.tensor(xi)
+    for f, g, n in ((G.sim3_exp, G.sim3_log, 7), (G.se3_exp, G.se3_log, 6)):
+        T = f(xi[:, :n])
+        Tt = f(xt[:, :n])
+        assert isinstance(Tt, torch.Tensor) and Tt.dtype == torch.float64
+        np.testing.assert_allclose(Tt.numpy(), T, rtol=1e-14, atol=1e-14)
+        np.testing.assert_allclose(g(Tt).numpy(), g(T), rtol=1e-12, atol=1e-13)
+    np.testing.assert_allclose(G.sim3_inverse(torch.tensor(G.sim3_exp(xi))).numpy(), G.sim3_inverse(G.sim3_exp(xi)), atol=1e-13)
+    # float32 tensors stay float32
+    assert G.sim3_exp(xt.float()).dtype == torch.float32
+
+
+def test_sim3_exp_jacobian_at_zero_is_the_generators():
+    z = torch.zeros(7, dtype=torch.float64)
+    J = torch.autograd.functional.jacobian(G.sim3_exp, z)  # (4, 4, 7)
+    gens = G.sim3_hat(np.eye(7))  # (7, 4, 4)
+    np.testing.assert_allclose(J.permute(2, 0, 1).numpy(), gens, atol=1e-15)
+    J6 = torch.autograd.functional.jacobian(G.se3_exp, z[:6])
+    np.testing.assert_allclose(J6.permute(2, 0, 1).numpy(), G.se3_hat(np.eye(6)), atol=1e-15)
+    # and log is the inverse: d log(exp(x)) / dx = I at 0
+    Jl = torch.autograd.functional.jacobian(lambda x: G.sim3_log(G.sim3_exp(x)), z)
+    np.testing.assert_allclose(Jl.numpy(), np.eye(7), atol=1e-14)
+
+
+def test_lie_gradcheck_zero_edges_and_random():
+    pts = [
+        np.zeros((1, 7)),
+        np.array([[0.3, -0.2, 0.1, 0, 0, 0, 0]]),  # zero angle and zero sigma, rho only
+        np.array([[0.3, -0.2, 0.1, 0, 0, 0, 0.4]]),  # zero angle
+        np.array([[0.3, -0.2, 0.1, 0.2, -0.3, 0.1, 0]]),  # zero sigma
+        np.array([[0.3, -0.2, 0.1, 1e-9, 0, 0, 1e-9]]),
+        np.array([[0.3, -0.2, 0.1, 0.3 * 0.6, 0.0, 0.0, 0.3 * 0.8]]),  # on the series switch
+        _random_sim3(3, np.random.default_rng(7)),
+    ]
+    for x in pts:
+        xt = torch.tensor(x, requires_grad=True)
+        assert torch.autograd.gradcheck(G.sim3_exp, (xt,), eps=1e-6, atol=1e-8, rtol=1e-6)
+        assert torch.autograd.gradcheck(lambda v: G.se3_exp(v[..., :6]), (xt,), eps=1e-6, atol=1e-8, rtol=1e-6)
+        Tt = G.sim3_exp(xt).detach().requires_grad_(True)
+        assert torch.autograd.gradcheck(G.sim3_log, (Tt,), eps=1e-7, atol=1e-7, rtol=1e-5)
+        assert torch.autograd.gradcheck(lambda M: G.transform_points(G.sim3_inverse(M)[..., None, :, :], torch.ones(2, 3, dtype=M.dtype)), (Tt,))
+
+
+def test_sim3_optimisation_from_zero_recovers_target():
+    """What pose refinement does: optimise a sim(3) vector from 0 by autograd."""
+    target = torch.tensor([0.2, -0.1, 0.3, 0.05, -0.02, 0.04, 0.1], dtype=torch.float64)
+    pts = torch.tensor(RNG.normal(size=(10, 3)))
+    goal = G.transform_points(G.sim3_exp(target), pts)
+    xi = torch.zeros(7, dtype=torch.float64, requires_grad=True)
+    opt = torch.optim.LBFGS([xi], max_iter=100, tolerance_grad=1e-14, tolerance_change=1e-16, line_search_fn="strong_wolfe")
+
+    def closure():
+        opt.zero_grad()
+        loss = ((G.transform_points(G.sim3_exp(xi), pts) - goal) ** 2).sum()
+        loss.backward()
+        return loss
+
+    opt.step(closure)
+    np.testing.assert_allclose(xi.detach().numpy(), target.numpy(), atol=1e-7)
+
+
+# ------------------------------------------------------------------------------- alignment
+
+
+def _random_similarity(rng=RNG):
+    return float(rng.uniform(0.2, 5.0)), SciRot.random(random_state=rng).as_matrix(), rng.normal(size=3) * 3
+
+
+def test_umeyama_recovers_known_similarity_exactly():
+    for n in (3, 4, 50):
+        src = RNG.normal(size=(n, 3)) * 2
+        s, R, t = _random_similarity()
+        dst = s * src @ R.T + t
+        s2, R2, t2 = G.umeyama(src, dst)
+        assert isinstance(s2, float)
+        assert abs(s2 - s) < 1e-9 * s
+        np.testing.assert_allclose(R2, R, atol=1e-9)
+        np.testing.assert_allclose(t2, t, atol=1e-9)
+        s3, R3, t3 = G.umeyama(src, src @ R.T + t, with_scale=False)
+        assert s3 == 1.0
+        np.testing.assert_allclose(R3, R, atol=1e-9)
+        np.testing.assert_allclose(t3, t, atol=1e-9)
+    # a mirrored target still gives a proper rotation (det +1)
+    src = RNG.normal(size=(10, 3))
+    _, Rm, _ = G.umeyama(src, src * np.array([1.0, 1.0, -1.0]))
+    np.testing.assert_allclose(np.linalg.det(Rm), 1.0, atol=1e-12)
+
+
+def test_umeyama_is_least_squares_with_noise_and_batches_and_torch():
+    src = RNG.normal(size=(40, 3))
+    s, R, t = _random_similarity()
+    dst = s * src @ R.T + t + 0.01 * RNG.normal(size=src.shape)
+    s2, R2, t2 = G.umeyama(src, dst)
+
+    def cost(s_, R_, t_):
+        return np.sum((dst - s_ * src @ R_.T - t_) ** 2)
+
+    c0 = cost(s2, R2, t2)
+    for _ in range(20):
+        dR = SciRot.from_rotvec(1e-4 * RNG.normal(size=3)).as_matrix()
+        assert cost(s2 * (1 + 1e-4 * RNG.normal()), dR @ R2, t2 + 1e-4 * RNG.normal(size=3)) > c0
+    # batched and torch agree with the single numpy call
+    batch_src, batch_dst = np.stack([src, src[::-1]]), np.stack([dst, dst[::-1]])
+    sb, Rb, tb = G.umeyama(batch_src, batch_dst)
+    np.testing.assert_allclose(sb, [s2, s2], rtol=1e-12)
+    st, Rt, tt = G.umeyama(torch.tensor(src), torch.tensor(dst))
+    np.testing.assert_allclose(Rt.numpy(), R2, atol=1e-12)
+    np.testing.assert_allclose(tt.numpy(), t2, atol=1e-12)
+    assert abs(float(st) - s2) < 1e-12
+
+
+def test_umeyama_rejects_bad_point_sets():
+    good = RNG.normal(size=(5, 3))
+    with pytest.raises(WsclocError, match="at least 3"):
+        G.umeyama(good[:2], good[:2])
+    line = np.outer(np.arange(6.0), [1.0, 2.0, 3.0])
+    with pytest.raises(WsclocError, match="source points are collinear"):
+        G.umeyama(line, good.repeat(2, 0)[:6])
+    with pytest.raises(WsclocError, match="target points coincide"):
+        G.umeyama(good, np.ones((5, 3)))
+    bad = good.copy()
+    bad[2, 1] = np.nan
+    with pytest.raises(WsclocError, match="NaN"):
+        G.umeyama(bad, good)
+    with pytest.raises(WsclocError, match="same shape"):
+        G.umeyama(good, good[:4])
+    with pytest.raises(WsclocError, match="label alignment: need at least 3"):
+        G.umeyama(good[:1], good[:1], what="label alignment")
+
+
+def test_align_poses_sim3_closed_form():
+    c2w = G.se3_exp(_random_sim3(8)[:, :6])
+    s, R, t = _random_similarity()
+    out = G.align_poses_sim3(c2w, s, R, t)
+    np.testing.assert_allclose(out[:, :3, :3], R @ c2w[:, :3, :3], atol=1e-14)
+    np.testing.assert_allclose(out[:, :3, 3], s * c2w[:, :3, 3] @ R.T + t, atol=1e-13)
+    # same as the similarity applied as a matrix, with the scale taken out of the rotation
+    M = G.sim3_from_srt(s, R, t) @ c2w
+    np.testing.assert_allclose(out[:, :3, 3], M[:, :3, 3], atol=1e-13)
+    np.testing.assert_allclose(out[:, :3, :3], M[:, :3, :3] / s, atol=1e-14)
+    np.testing.assert_allclose(G.orthonormality_error(out[:, :3, :3]), 0, atol=1e-14)
+    outt = G.align_poses_sim3(torch.tensor(c2w), s, torch.tensor(R), torch.tensor(t))
+    np.testing.assert_allclose(outt.numpy(), out, atol=1e-14)
+
+
+# --------------------------------------------------------------------------------- metrics
+
+
+def test_pose_errors_closed_forms():
+    gt = G.se3_exp(_random_sim3(6)[:, :6])
+    angles = np.array([0.0, 1e-9, 1e-3, 0.5, math.pi - 1e-6, math.pi])
+    axes = RNG.normal(size=(6, 3))
+    axes /= np.linalg.norm(axes, axis=-1, keepdims=True)
+    offsets = RNG.normal(size=(6, 3)) * np.array([[0], [1e-9], [1], [2], [3], [0.5]])
+    est = gt.copy()
+    est[:, :3, :3] = gt[:, :3, :3] @ G.axis_angle_to_matrix(axes * angles[:, None])
+    est[:, :3, 3] += offsets
+    te, re = G.pose_errors(est, gt)
+    np.testing.assert_allclose(te, np.linalg.norm(offsets, axis=-1), rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(re, np.degrees(angles), rtol=1e-6, atol=1e-12)
+    assert abs(re[1] - np.degrees(1e-9)) < 1e-15  # tiny errors keep their digits
+    # METHOD.md's definitions: arccos((trace(R_gt^T R_est) - 1) / 2) = 2 acos(|<q_gt, q_est>|)
+    i = 3
+    rel = gt[i, :3, :3].T @ est[i, :3, :3]
+    assert abs(re[i] - np.degrees(np.arccos((np.trace(rel) - 1) / 2))) < 1e-9
+    qd = abs(G.matrix_to_quat_wxyz(gt[i, :3, :3]) @ G.matrix_to_quat_wxyz(est[i, :3, :3]))
+    assert abs(re[i] - np.degrees(2 * np.arccos(qd))) < 1e-9
+    tt, rt = G.pose_errors(torch.tensor(est), torch.tensor(gt))
+    np.testing.assert_allclose(tt.numpy(), te, atol=1e-14)
+    np.testing.assert_allclose(rt.numpy(), re, atol=1e-10)
+
+
+def test_summarize_errors():
+    s = G.summarize_errors(np.array([0.1, 0.4, 0.2, 10.0]), np.array([1.0, 3.0, 2.0, 90.0]))
+    assert s == {"count": 4, "trans_median": pytest.approx(0.3), "trans_mean": pytest.approx(2.675),
+                 "rot_median_deg": pytest.approx(2.5), "rot_mean_deg": pytest.approx(24.0)}
+    e = G.summarize_errors(np.zeros(0), np.zeros(0))
+    assert e["count"] == 0 and math.isnan(e["trans_median"])
+    with pytest.raises(ValueError):
+        G.summarize_errors(np.zeros(3), np.zeros(2))
+
+
+def test_aligned_pose_errors_recovers_alignment_and_reports_errors():
+    n = 12
+    est = G.se3_exp(_random_sim3(n)[:, :6])
+    s, R, t = _random_similarity()
+    gt = G.align_poses_sim3(est, s, R, t)
+    # perturb three frames of the ground truth; fit on the others only
+    bad = np.array([0, 5, 9])
+    d_t = np.array([[0.1, 0, 0], [0, -0.2, 0], [0, 0, 0.3]])
+    d_ang = np.radians([2.0, 4.0, 8.0])
+    gt[bad, :3, 3] += d_t
+    gt[bad, :3, :3] = gt[bad, :3, :3] @ G.axis_angle_to_matrix(np.array([[0, 0, 1.0]]) * d_ang[:, None])
+    fit = np.ones(n, bool)
+    fit[bad] = False
+    out = G.aligned_pose_errors(est, gt, fit_mask=fit)
+    s2, R2, t2 = out["sim3"]
+    assert abs(s2 - s) < 1e-9 * s
+    np.testing.assert_allclose(R2, R, atol=1e-9)
+    np.testing.assert_allclose(out["trans_err"][bad], [0.1, 0.2, 0.3], atol=1e-9)
+    np.testing.assert_allclose(out["rot_err_deg"][bad], [2.0, 4.0, 8.0], atol=1e-9)
+    np.testing.assert_allclose(out["trans_err"][fit], 0, atol=1e-9)
+    assert out["summary"]["count"] == n
+    assert out["summary"]["trans_mean"] == pytest.approx(0.6 / n, abs=1e-9)
+    ev = G.aligned_pose_errors(est, gt, fit_mask=fit, eval_mask=~fit)["summary"]
+    assert ev["count"] == 3 and ev["rot_median_deg"] == pytest.approx(4.0, abs=1e-9)
+    np.testing.assert_allclose(out["aligned_c2w"][fit], gt[fit], atol=1e-9)
+    with pytest.raises(WsclocError, match="aligning 2 estimated camera centres"):
+        G.aligned_pose_errors(est, gt, fit_mask=np.arange(n) < 2)

@@ -26,3 +26,25 @@ from .rotations import (
     so3_coefficients,
     vee,
 )
+from .lie import (
+    pose_compose,
+    pose_from_rt,
+    pose_inverse,
+    se3_exp,
+    se3_hat,
+    se3_log,
+    se3_v_matrix,
+    sim3_exp,
+    sim3_from_srt,
+    sim3_hat,
+    sim3_inverse,
+    sim3_log,
+    sim3_to_srt,
+    sim3_v_coefficients,
+    sim3_v_matrix,
+    so3_exp,
+    so3_log,
+    transform_points,
+)
+from .align import align_poses_sim3, umeyama
+from .metrics import aligned_pose_errors, pose_errors, summarize_errors
