@@ -23,19 +23,20 @@ from . import common
 DEFAULT_FOV_DEG = 60.0
 
 
-def _images(root: Path) -> list[Path]:
-    found = []
+def _iter_images(root: Path):
     for p in root.rglob("*"):
-        rel = p.relative_to(root)
-        if any(part.startswith(".") for part in rel.parts):
+        if any(part.startswith(".") for part in p.relative_to(root).parts):
             continue
-        if p.is_file() and common.is_image(p):
-            found.append(p)
-    return sorted(found, key=lambda p: natural_key(p.relative_to(root).as_posix()))
+        if common.is_image(p) and p.is_file():
+            yield p
+
+
+def _images(root: Path) -> list[Path]:
+    return sorted(_iter_images(root), key=lambda p: natural_key(p.relative_to(root).as_posix()))
 
 
 def looks_like(path: Path) -> bool:
-    return path.is_dir() and bool(_images(path))
+    return path.is_dir() and next(_iter_images(path), None) is not None
 
 
 def guess_intrinsics(width: int, height: int, fov_deg: float = DEFAULT_FOV_DEG) -> Intrinsics:
