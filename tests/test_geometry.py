@@ -471,3 +471,19 @@ def test_aligned_pose_errors_recovers_alignment_and_reports_errors():
     np.testing.assert_allclose(out["aligned_c2w"][fit], gt[fit], atol=1e-9)
     with pytest.raises(WsclocError, match="aligning 2 estimated camera centres"):
         G.aligned_pose_errors(est, gt, fit_mask=np.arange(n) < 2)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device on this machine")
+def test_geometry_runs_on_cuda():
+    xi = torch.tensor(np.concatenate([_edge_sim3(), _random_sim3(10)]), device="cuda", requires_grad=True)
+    T = G.sim3_exp(xi)
+    assert T.device.type == "cuda"
+    np.testing.assert_allclose(T.detach().cpu().numpy(), G.sim3_exp(xi.detach().cpu().numpy()), rtol=1e-13, atol=1e-13)
+    T.sum().backward()
+    assert torch.isfinite(xi.grad).all()
+    back = G.sim3_log(T.detach())
+    np.testing.assert_allclose(G.sim3_exp(back).cpu().numpy(), T.detach().cpu().numpy(), rtol=1e-12, atol=1e-12)
+    te, re = G.pose_errors(G.se3_exp(xi[:, :6].detach()), G.se3_exp(xi[:, :6].detach()))
+    assert float(te.max()) < 1e-12 and float(re.max()) < 1e-6
+    s, R, t = G.umeyama(xi[:5, :3].detach() * 0 + torch.randn(5, 3, device="cuda", dtype=torch.float64), torch.randn(5, 3, device="cuda", dtype=torch.float64))
+    assert R.device.type == "cuda"

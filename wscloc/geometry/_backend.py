@@ -51,6 +51,21 @@ def match(x, like):
     return np.asarray(x, dtype=like.dtype)
 
 
+_CONSTANTS: dict = {}
+
+
+def constant(arr: np.ndarray, like):
+    """A module-level numpy constant as an array like ``like``; tensors are cached per
+    dtype / device so hot paths don't copy it to the GPU on every call."""
+    if not is_torch(like):
+        return arr.astype(like.dtype, copy=False)
+    key = (id(arr), like.dtype, like.device)
+    out = _CONSTANTS.get(key)
+    if out is None:
+        out = _CONSTANTS[key] = _torch.as_tensor(arr, dtype=like.dtype, device=like.device)
+    return out
+
+
 def eye(n: int, like):
     if is_torch(like):
         return _torch.eye(n, dtype=like.dtype, device=like.device)

@@ -64,7 +64,7 @@ def _series2(x, y, table: np.ndarray):
     """sum_{k, j} table[k, j] x^k y^j, vectorised (few autograd nodes)."""
     xp = B.xp_of(x)
     X, Y = _powers(x, table.shape[0]), _powers(y, table.shape[1])
-    return xp.einsum("...k,kj,...j->...", X, B.match(table, x), Y)
+    return xp.einsum("...k,kj,...j->...", X, B.constant(table, x), Y)
 
 
 def _scale_coefficient(sigma):
@@ -99,18 +99,21 @@ def sim3_v_coefficients(sigma, theta2):
     return A, xp.where(near, B_near, B_far), xp.where(near, C_near, C_far)
 
 
-def _split(xi, n):
+def _check_vectors(xi, n):
     xi = B.as_float(xi)
     if xi.shape[-1] != n:
         raise ValueError(f"expected (..., {n}) vectors, got shape {tuple(xi.shape)}")
     return xi
 
 
+_LAST_ROW = np.array([[0.0, 0.0, 0.0, 1.0]])
+
+
 def _assemble(M, t):
     """[[M, t], [0, 0, 0, 1]] from (..., 3, 3) and (..., 3)."""
     xp = B.xp_of(M)
     top = xp.concatenate([M, t[..., None]], -1)
-    bottom = B.match(np.array([[0.0, 0.0, 0.0, 1.0]]), M) + B.zeros(M.shape[:-2] + (1, 4), M)
+    bottom = B.constant(_LAST_ROW, M) + B.zeros(M.shape[:-2] + (1, 4), M)
     return xp.concatenate([top, bottom], -2)
 
 
@@ -160,7 +163,7 @@ def so3_log(R):
 
 def se3_hat(xi):
     """se3 vectors (..., 6) = (rho, phi) -> 4x4 Lie-algebra matrices [[hat(phi), rho], [0, 0]]."""
-    xi = _split(xi, 6)
+    xi = _check_vectors(xi, 6)
     xp = B.xp_of(xi)
     top = xp.concatenate([hat(xi[..., 3:]), xi[..., :3, None]], -1)
     return xp.concatenate([top, B.zeros(xi.shape[:-1] + (1, 4), xi)], -2)
@@ -176,7 +179,7 @@ def se3_v_matrix(phi):
 
 def se3_exp(xi):
     """se3 vectors (..., 6) = (rho, phi) -> SE(3) matrices (..., 4, 4)."""
-    xi = _split(xi, 6)
+    xi = _check_vectors(xi, 6)
     rho, phi = xi[..., :3], xi[..., 3:]
     t = (se3_v_matrix(phi) @ rho[..., None])[..., 0]
     return _assemble(axis_angle_to_matrix(phi), t)
@@ -196,7 +199,7 @@ def se3_log(T):
 
 def sim3_hat(xi):
     """sim3 vectors (..., 7) = (rho, phi, sigma) -> [[hat(phi) + sigma I, rho], [0, 0]]."""
-    xi = _split(xi, 7)
+    xi = _check_vectors(xi, 7)
     xp = B.xp_of(xi)
     M = hat(xi[..., 3:6]) + xi[..., 6, None, None] * B.eye(3, xi)
     top = xp.concatenate([M, xi[..., :3, None]], -1)
@@ -213,7 +216,7 @@ def sim3_v_matrix(phi, sigma):
 
 def sim3_exp(xi):
     """sim3 vectors (..., 7) = (rho, phi, sigma) -> Sim(3) matrices (..., 4, 4) [[e^sigma R, t], [0, 1]]."""
-    xi = _split(xi, 7)
+    xi = _check_vectors(xi, 7)
     xp = B.xp_of(xi)
     rho, phi, sigma = xi[..., :3], xi[..., 3:6], xi[..., 6]
     t = (sim3_v_matrix(phi, sigma) @ rho[..., None])[..., 0]
