@@ -30,13 +30,6 @@ SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 STAIRS = SHARED_DATA / "7scenes_stairs_mini"
 
 
-def _need_formats():  # TEMPORARY until the formats module is committed
-    try:
-        from wscloc.formats import load_scene  # noqa: F401
-    except (ImportError, AttributeError):
-        pytest.skip("wscloc.formats.load_scene not written yet")
-
-
 # -- a constructed scene: three textured planes (floor, back and left wall), ray-cast -------
 
 def _texture(seed: int, size: int = 512) -> np.ndarray:
@@ -401,7 +394,6 @@ def test_load_features_rejects_missing_and_bad_files(tmp_path):
 
 @pytest.mark.skipif(not STAIRS.is_dir(), reason=f"7-Scenes sample not found at {STAIRS}")
 def test_prepare_on_7scenes_sample(tmp_path):
-    _need_formats()
     run = tmp_path / "run"
     rd = prepare(STAIRS, run, PrepareConfig(every=1), progress=False, verbose=False)
     frames = rd.frames()
@@ -443,8 +435,6 @@ def test_usac_failure_falls_back_to_ransac(monkeypatch):
 def test_cli_on_an_image_folder_uses_the_fundamental_matrix(tmp_path, capsys):
     from wscloc.cli import main
 
-    _need_formats()
-
     scene = _plane_scene(tmp_path / "frames", lengths=(4,), n_test=0, size=(160, 120))
     data = scene.root / "seq-01"  # a plain folder of images: intrinsics are guessed
     run = tmp_path / "run"
@@ -461,3 +451,43 @@ def test_cli_on_an_image_folder_uses_the_fundamental_matrix(tmp_path, capsys):
     assert main(["prepare", str(data), str(tmp_path / "run2"), "--every", "9", "--quiet"]) == 2
     assert "longest training sequence" in capsys.readouterr().err
     assert _snapshot(run) == before and not (tmp_path / "run2").exists()
+
+
+# -- the built-in synthetic scene -----------------------------------------------------------
+
+def _look(pos, yaw_deg) -> np.ndarray:
+    """c2w of a level camera at ``pos`` looking along compass ``yaw_deg`` in the synthetic
+    scene's world (z up): OpenCV axes x right, y down, z forward."""
+    a = np.radians(yaw_deg)
+    fwd = np.array([np.cos(a), np.sin(a), 0.0])
+    right = np.cross(fwd, [0.0, 0.0, 1.0])
+    c2w = np.eye(4)
+    c2w[:3, 0], c2w[:3, 1], c2w[:3, 2], c2w[:3, 3] = right, np.cross(fwd, right), fwd, pos
+    return c2w
+
+
+def test_verified_matches_follow_the_synthetic_scene_geometry():
+    try:
+        from wscloc.synth.renderer import render
+        from wscloc.synth.scene import make_scene
+    except ImportError:  # TEMPORARY until the synth module is committed
+        pytest.skip("wscloc.synth renderer not written yet")
+    scene = make_scene("tiny", seed=0)
+    c1, c2 = _look([-1.2, -0.3, 1.3], 10.0), _look([-1.1, -0.15, 1.32], 14.0)
+    rgb1, _ = render(scene, INTR, c1)
+    rgb2, _ = render(scene, INTR, c2)
+    k1, k2 = extract_sift(rgb1), extract_sift(rgb2)
+    F = fundamental_from_poses(INTR.K, c1, INTR.K, c2)
+    # Raw nearest neighbours (no ratio or mutual test) contain many wrong matches...
+    raw = match_pair(k1, k2, MatchConfig(ratio=1.0, mutual=False), K1=INTR.K, K2=INTR.K)
+    raw_err = epipolar_distances(F, k1.xy[raw.putative[:, 0]], k2.xy[raw.putative[:, 1]])
+    assert (raw_err > 3).sum() >= 20
+    # ...the ratio + mutual tests remove most, verification the rest.
+    res = match_pair(k1, k2, MatchConfig(), K1=INTR.K, K2=INTR.K)
+    put_err = epipolar_distances(F, k1.xy[res.putative[:, 0]], k2.xy[res.putative[:, 1]])
+    err = epipolar_distances(F, k1.xy[res.matches[:, 0]], k2.xy[res.matches[:, 1]])
+    assert (put_err > 3).sum() >= 1
+    assert len(res.matches) >= 50 and np.median(err) < 0.5 and (err > 3).sum() == 0
+    # Verification removes the wrong raw matches as well.
+    raw_err_v = epipolar_distances(F, k1.xy[raw.matches[:, 0]], k2.xy[raw.matches[:, 1]])
+    assert np.median(raw_err_v) < 0.5 and (raw_err_v > 3).sum() <= 0.05 * (raw_err > 3).sum()
