@@ -1,0 +1,104 @@
+"""Configuration of WFT-Pose (plain dataclasses, no torch import: the command line builds its
+options from these defaults)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields
+
+from ..errors import WsclocError
+
+LABEL_KINDS = ("initial", "refined")
+
+
+@dataclass
+class RVSConfig:
+    translation_m: float = 0.2  # per-axis uniform range of the camera-centre shift, metres
+    rotation_deg: float = 10.0  # per-axis uniform range of the rotation, degrees
+    views_per_frame: int | None = None  # None: the run's --every (x5 at 20 %, x10 at 10 %)
+    refresh_epochs: int = 20  # redraw the views every this many epochs (DFNet: 20)
+    units_per_metre: float | None = None  # label units per metre; None: Sim(3) to GT or heuristic
+    assumed_spread_m: float = 2.0  # heuristic: RMS spread of the training cameras, metres
+    render_batch: int = 4  # views rendered per renderer call
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.translation_m < 0 or self.rotation_deg < 0:
+            raise WsclocError(f"view synthesis ranges must be >= 0, got {self.translation_m} m / {self.rotation_deg} deg")
+        if self.views_per_frame is not None and self.views_per_frame < 0:
+            raise WsclocError(f"views per frame must be >= 0, got {self.views_per_frame}")
+        if self.refresh_epochs < 1:
+            raise WsclocError(f"refresh period must be >= 1 epoch, got {self.refresh_epochs}")
+
+
+
+# Configuration keys that do not change what is trained (a resume may change them).
+NON_SEMANTIC = {"device", "val_every", "checkpoint_every", "log_every"}
+
+
+@dataclass
+class PoseTrainConfig:
+    """Configuration of `wscloc pose` (saved to RUN/pose/config.json)."""
+
+    model: str = "posenet"
+    backbone: str | None = None  # None: the model's default (posenet resnet34, dfnet vgg16)
+    pretrained: str | None = None  # local ImageNet weights file for the backbone
+    norm: str | None = None  # backbone normalisation: batch | group; None: group from scratch, batch if pretrained
+    input_width: int | None = None  # None: the working resolution, at most 160 pixels wide
+    input_height: int | None = None  # None: from input_width and the frames' aspect ratio
+    labels: str = "refined"  # initial (weak SfM labels) or refined (WFT-NeRF)
+    rvs: bool = True  # TE-based random view synthesis
+    interframe: bool = True  # inter-frame geometric loss
+    steps: int = 3000
+    batch_size: int = 16
+    lr: float = 3e-4
+    lr_final: float = 0.05  # cosine decay to lr * lr_final
+    weight_decay: float = 1e-5
+    rotation_weight: float = 1.0  # posenet beta (normalised translations)
+    hidden_dim: int = 1024
+    dropout: float = 0.3
+    if_pairs: int = 2  # frame pairs per step
+    if_matches: int = 256  # matches sampled per pair per step
+    if_min_matches: int = 8  # pairs with fewer verified matches are not used
+    if_point_weight: float = 1.0
+    if_kl_weight: float = 0.1
+    if_start: float = 0.2  # fraction of the steps before the inter-frame loss starts
+    val_fraction: float = 0.1  # of the kept, labelled training frames (0: no validation)
+    val_every: int = 250
+    checkpoint_every: int = 250
+    log_every: int = 10
+    seed: int = 0
+    device: str | None = None  # None: cuda when available, else cpu
+    rvs_config: RVSConfig = field(default_factory=RVSConfig)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.rvs_config, dict):
+            self.rvs_config = RVSConfig(**self.rvs_config)
+        if self.labels not in LABEL_KINDS:
+            raise WsclocError(f"--labels must be one of {', '.join(LABEL_KINDS)}, got {self.labels!r}")
+        for name in ("steps", "batch_size", "if_pairs", "if_matches", "val_every", "checkpoint_every", "log_every"):
+            if getattr(self, name) < 1:
+                raise WsclocError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 0 <= self.val_fraction < 1:
+            raise WsclocError(f"validation fraction must be in [0, 1), got {self.val_fraction}")
+        if not 0 <= self.if_start <= 1:
+            raise WsclocError(f"if_start must be in [0, 1], got {self.if_start}")
+        if not self.lr > 0:
+            raise WsclocError(f"learning rate must be > 0, got {self.lr}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PoseTrainConfig":
+        known = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in known})
+
+    def model_config(self, width: int, height: int):
+        from .models import ModelConfig
+
+        return ModelConfig(
+            name=self.model, backbone=self.backbone, pretrained=self.pretrained, input_width=width,
+            input_height=height, norm=self.norm, hidden_dim=self.hidden_dim, dropout=self.dropout, rotation_weight=self.rotation_weight,
+        )
+
+

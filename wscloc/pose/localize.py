@@ -1,0 +1,198 @@
+"""Localization: poses of new images from a trained regressor, in the hloc format.
+
+Output, one line per image (the hloc / visuallocalization.net format)::
+
+    name qw qx qy qz tx ty tz
+
+with (q, t) the world-to-camera pose (cam_from_world; q unit, w >= 0) in the *label frame*
+(the frame of the labels the regressor was trained on).  Beside it, FILE.json says which
+frame that is and, when the kept training frames had ground truth, the Sim(3) from the label
+frame to ground truth (x_gt = s R x + t, Umeyama on the training frames' camera centres),
+so users can map the poses to metres.  Names are the image paths as given.
+
+Query images (see `data.read_query_image`): RGB or RGBA; another size with the training
+aspect ratio is resized with a warning; grey images, other channel layouts and other aspect
+ratios are refused.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from ..errors import WsclocError
+from ..geometry import matrix_to_quat_wxyz, quat_wxyz_to_matrix
+from ..io import atomic_write_json, atomic_write_text
+from ..run_dir import RunDir
+from ..scene import natural_key
+from . import data
+from .models import PoseRegressor, load_model
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+
+
+def expand_images(inputs: Sequence[str | Path]) -> list[Path]:
+    """Image files from paths and directories (a directory gives its images in natural order)."""
+    out: list[Path] = []
+    for item in inputs:
+        p = Path(item)
+        if p.is_dir():
+            found = sorted((q for q in p.iterdir() if q.is_file() and q.suffix.lower() in IMAGE_SUFFIXES),
+                           key=lambda q: natural_key(q.name))
+            if not found:
+                raise WsclocError(f"{p}: directory holds no images ({', '.join(IMAGE_SUFFIXES)})")
+            out += found
+        else:
+            out.append(p)
+    if not out:
+        raise WsclocError("no images to localize (give image files or directories)")
+    return out
+
+
+@dataclass
+class Localization:
+    names: list[str]
+    c2w: np.ndarray  # (N, 4, 4) float64, label frame
+    meta: dict  # model.json of the regressor
+
+
+class Localizer:
+    """A trained regressor ready for batched inference."""
+
+    def __init__(self, model: PoseRegressor, meta: dict, device: torch.device):
+        self.model = model.eval()
+        self.meta = meta
+        self.device = device
+        self.width, self.height = model.config.input_width, model.config.input_height
+        self.train_size = tuple(meta.get("source_size") or ()) or None
+
+    @classmethod
+    def from_run(cls, run: str | Path | RunDir, device: str | None = None) -> "Localizer":
+        from .train import pick_device
+
+        run = run if isinstance(run, RunDir) else RunDir(run)
+        run.check()
+        dev = pick_device(device)
+        model, meta = load_model(run.stage_dir("pose"), device=dev)
+        frames = run.frames("train")
+        meta = dict(meta)
+        if frames and not meta.get("source_size"):
+            meta["source_size"] = [frames[0].intrinsics.width, frames[0].intrinsics.height]
+        return cls(model, meta, dev)
+
+    @torch.inference_mode()
+    def localize(self, images: Sequence[str | Path], batch_size: int = 32) -> Localization:
+        paths = expand_images(images)
+        names = [str(p) for p in paths]
+        for n in names:
+            if any(c.isspace() for c in n):
+                raise WsclocError(f"{n}: image names with white space cannot be written in the hloc format; rename it")
+        out, resized = [], []
+        for k in range(0, len(paths), batch_size):
+            batch = []
+            for p in paths[k:k + batch_size]:
+                im, was_resized = data.read_query_image(p, self.width, self.height, self.train_size)
+                batch.append(im)
+                if was_resized:
+                    resized.append(str(p))
+            x = data.to_float(data.to_tensor(np.stack(batch)), self.device)
+            out.append(self.model.predict(x).cpu().numpy())
+        if resized:
+            w, h = self.train_size or (self.width, self.height)
+            warnings.warn(
+                f"{len(resized)} of {len(paths)} images are not {w}x{h} like the training images and were resized "
+                f"(same aspect ratio), e.g. {resized[0]}", stacklevel=2,
+            )
+        return Localization(names, np.concatenate(out), self.meta)
+
+
+def format_hloc_line(name: str, c2w: np.ndarray) -> str:
+    """``name qw qx qy qz tx ty tz`` (world-to-camera) for a camera-to-world (4, 4) pose."""
+    R = np.asarray(c2w[:3, :3], dtype=np.float64)
+    R_w2c = R.T
+    t_w2c = -R_w2c @ np.asarray(c2w[:3, 3], dtype=np.float64)
+    q = matrix_to_quat_wxyz(R_w2c)
+    return " ".join([name] + [repr(float(x)) for x in (*q, *t_w2c)])
+
+
+def write_hloc(path: str | Path, names: Sequence[str], c2w: np.ndarray, note: dict | None = None) -> None:
+    """Write the hloc file (atomically) and, with ``note``, FILE.json beside it."""
+    if len(names) != len(c2w):
+        raise ValueError(f"{len(names)} names but {len(c2w)} poses")
+    path = Path(path)
+    text = "".join(format_hloc_line(n, p) + "\n" for n, p in zip(names, c2w))
+    atomic_write_text(path, text)
+    if note is not None:
+        atomic_write_json(note_path(path), note)
+
+
+def note_path(path: str | Path) -> Path:
+    path = Path(path)
+    return path.with_name(path.name + ".json")
+
+
+def read_hloc(path: str | Path) -> tuple[list[str], np.ndarray]:
+    """Read an hloc pose file -> (names, camera-to-world (N, 4, 4) float64).  Blank lines and
+    lines starting with '#' are skipped; anything else malformed is a WsclocError naming the
+    line."""
+    path = Path(path)
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except FileNotFoundError:
+        raise WsclocError(f"{path}: file not found") from None
+    names, poses = [], []
+    for lineno, line in enumerate(lines, 1):
+        s = line.strip()
+        if not s or s.startswith("#"):
+            continue
+        parts = s.split()
+        if len(parts) != 8:
+            raise WsclocError(f"{path}:{lineno}: expected 'name qw qx qy qz tx ty tz' (8 fields), got {len(parts)}")
+        try:
+            vals = np.array([float(x) for x in parts[1:]])
+        except ValueError:
+            raise WsclocError(f"{path}:{lineno}: pose values must be numbers, got {' '.join(parts[1:])!r}") from None
+        q, t = vals[:4], vals[4:]
+        nq = np.linalg.norm(q)
+        if not np.all(np.isfinite(vals)) or abs(nq - 1) > 1e-3:
+            raise WsclocError(f"{path}:{lineno}: quaternion must be finite and of unit norm, got norm {nq:.6g}")
+        R_w2c = quat_wxyz_to_matrix(q)
+        c2w = np.eye(4)
+        c2w[:3, :3] = R_w2c.T
+        c2w[:3, 3] = -R_w2c.T @ t
+        names.append(parts[0])
+        poses.append(c2w)
+    return names, np.array(poses).reshape(-1, 4, 4)
+
+
+def localization_note(meta: dict, run: RunDir | None = None) -> dict:
+    note = {
+        "format": "name qw qx qy qz tx ty tz: world-to-camera (cam_from_world), quaternion wxyz",
+        "frame": f"the frame of the {meta.get('labels', '?')} labels the regressor was trained on",
+        "model": meta.get("model", {}).get("name"),
+    }
+    if run is not None:
+        note["run"] = str(run.path)
+    sim3 = meta.get("label_to_gt")
+    if sim3:
+        note["label_to_ground_truth_sim3"] = sim3
+        note["how"] = "x_gt = scale * rotation @ x + translation maps camera centres; rotations R_gt = rotation @ R"
+    else:
+        note["label_to_ground_truth_sim3"] = None
+    return note
+
+
+def localize_run(run: str | Path | RunDir, images: Sequence[str | Path], out: str | Path, batch_size: int = 32,
+                 device: str | None = None) -> Localization:
+    """Localize ``images`` with RUN's trained regressor and write ``out`` (+ out.json)."""
+    run = run if isinstance(run, RunDir) else RunDir(run)
+    if not images:
+        raise WsclocError("no images to localize (give image files or directories)")
+    loc = Localizer.from_run(run, device=device).localize(images, batch_size=batch_size)
+    write_hloc(out, loc.names, loc.c2w, localization_note(loc.meta, run))
+    return loc

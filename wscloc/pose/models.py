@@ -1,0 +1,426 @@
+"""Pose regressors behind one small interface, and a registry of them.
+
+Interface (:class:`PoseRegressor`): images (B, 3, H, W) float in [0, 1] go in,
+camera-to-world poses (B, 4, 4) in the label frame come out.  Every regressor
+
+* owns its backbone and head and maps images to a raw head output ``raw`` (B, D)
+  (:meth:`PoseRegressor.forward`);
+* decodes ``raw`` into a rotation and a translation, differentiably, so that losses on the
+  pose itself (the inter-frame loss) train the network (:meth:`PoseRegressor.decode`);
+* defines its own supervised pose loss on ``raw`` (:meth:`PoseRegressor.pose_loss`).
+
+Translations are regressed in normalised label units, ``(t - centre) / scale``, with centre and
+scale of the training labels stored in the model (buffers, saved with the weights), so loss
+weights do not depend on the arbitrary scale of an SfM frame (DFNet users had to hand-tune
+per-scene normalisation constants; here it is computed from the labels).  Images are
+normalised with the ImageNet mean and standard deviation inside the model.
+
+Adding a model is one subclass plus ``@register_model``::
+
+    @register_model
+    class MyNet(PoseRegressor):
+        name = "mynet"
+        default_backbone = "resnet18"
+        raw_dim = 9
+        def decode(self, raw): ...        # -> R (B, 3, 3), t_norm (B, 3)
+        def pose_loss(self, raw, R_gt, t_gt_norm): ...
+
+Backbones are torchvision models built with ``weights=None`` (from scratch).  Pretrained
+ImageNet weights are loaded only from a local file the user names (a torchvision
+classification-model state dict, ``.pth`` read with ``weights_only=True`` or ``.safetensors``);
+nothing is ever downloaded.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import ClassVar
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..errors import WsclocError
+from ..geometry import matrix_to_quat_wxyz, project_to_so3, quat_wxyz_to_matrix
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+# -- backbones ------------------------------------------------------------------------------
+
+# name -> (torchvision constructor name, feature channels, smallest input side that works)
+BACKBONES: dict[str, tuple[str, int, int]] = {
+    "resnet18": ("resnet18", 512, 16),
+    "resnet34": ("resnet34", 512, 16),
+    "resnet50": ("resnet50", 2048, 16),
+    "vgg16": ("vgg16", 512, 32),
+    "mobilenet_v2": ("mobilenet_v2", 1280, 16),
+    "mobilenet_v3_small": ("mobilenet_v3_small", 576, 16),
+}
+
+
+def load_state_dict_file(path: str | Path) -> dict[str, torch.Tensor]:
+    """Read a state dict from ``.safetensors`` or a torch file (``weights_only=True``)."""
+    path = Path(path)
+    if not path.is_file():
+        raise WsclocError(f"{path}: pretrained weights file not found (give a local file; nothing is downloaded)")
+    try:
+        if path.suffix == ".safetensors":
+            from safetensors.torch import load_file
+
+            sd = load_file(str(path))
+        else:
+            sd = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # pickle errors, truncated files, non-weights content
+        raise WsclocError(f"{path}: cannot read weights ({type(e).__name__}: {e})") from None
+    if isinstance(sd, dict) and "state_dict" in sd and isinstance(sd["state_dict"], dict):
+        sd = sd["state_dict"]
+    if not isinstance(sd, dict) or not all(isinstance(v, torch.Tensor) for v in sd.values()):
+        raise WsclocError(f"{path}: expected a state dict (name -> tensor)")
+    return sd
+
+
+NORMS = ("batch", "group")
+
+
+def batchnorm_to_groupnorm(module: nn.Module, groups: int = 8) -> nn.Module:
+    """Replace every BatchNorm2d in ``module`` (in place) by GroupNorm with ``groups`` groups
+    (one group for channel counts not divisible by it), keeping the affine parameters."""
+    for name, child in module.named_children():
+        if isinstance(child, nn.BatchNorm2d):
+            C = child.num_features
+            gn = nn.GroupNorm(groups if C % groups == 0 else 1, C, eps=child.eps)
+            with torch.no_grad():
+                gn.weight.copy_(child.weight)
+                gn.bias.copy_(child.bias)
+            setattr(module, name, gn)
+        else:
+            batchnorm_to_groupnorm(child, groups)
+    return module
+
+
+def build_backbone(name: str, pretrained: str | Path | None = None, norm: str = "batch") -> tuple[nn.Module, int]:
+    """A torchvision feature extractor: module mapping (B, 3, H, W) -> (B, C, h, w), and C.
+
+    ``pretrained``: a local file holding the state dict of the full torchvision classification
+    model of that name (e.g. the ImageNet ``resnet34-*.pth``); the classifier part is dropped.
+    ``norm``: "batch" keeps torchvision's BatchNorm; "group" swaps it for GroupNorm (8 groups).
+    Why: trained from scratch on a few dozen small images, BatchNorm's running statistics do not
+    match the batch statistics the network learned with, and eval-mode predictions collapse
+    (tiny synthetic scene, MobileNetV3 at 32x24: training-mode error 0.03 units, eval-mode 0.83,
+    i.e. the mean pose); GroupNorm behaves the same in training and at test time.
+    """
+    if norm not in NORMS:
+        raise WsclocError(f"unknown normalisation {norm!r}; expected one of {', '.join(NORMS)}")
+    import torchvision
+
+    if name not in BACKBONES:
+        raise WsclocError(f"unknown backbone {name!r}; known: {', '.join(sorted(BACKBONES))}")
+    ctor, channels, _ = BACKBONES[name]
+    full = getattr(torchvision.models, ctor)(weights=None)
+    if pretrained is not None:
+        sd = load_state_dict_file(pretrained)
+        missing, unexpected = full.load_state_dict(sd, strict=False)
+        if missing or unexpected:
+            raise WsclocError(
+                f"{pretrained}: not a torchvision {ctor} state dict "
+                f"(missing {len(missing)} keys, e.g. {missing[:3]}; unexpected {len(unexpected)}, e.g. {unexpected[:3]})"
+            )
+    if name.startswith("resnet"):
+        body = nn.Sequential(full.conv1, full.bn1, full.relu, full.maxpool, full.layer1, full.layer2, full.layer3, full.layer4)
+    else:  # vgg / mobilenet: their `features` trunk
+        body = full.features
+    if norm == "group":
+        batchnorm_to_groupnorm(body)
+    return body, channels
+
+
+# -- a differentiable nearest rotation ------------------------------------------------------
+
+
+class _SpecialProcrustes(torch.autograd.Function):
+    """R = U diag(1, 1, d) V^T for M = U S V^T, d = sign det(U V^T), with the closed-form
+    backward.  Autograd through torch.linalg.svd divides by s_i^2 - s_j^2, which blows up for
+    the nearly orthonormal matrices a trained network outputs; the derivative of R itself only
+    divides by c_ij = s_j + d_i d_j s_i (nonzero unless M is rank deficient, or d = -1 with
+    s_2 = s_3, where the nearest rotation itself jumps).  With P = U^T dM V: dR = U Q V^T,
+    Q_ij = (d_j P_ij - d_i P_ji) / c_ij, Q_ii = 0."""
+
+    @staticmethod
+    def forward(ctx, M):
+        U, S, Vh = torch.linalg.svd(M)
+        d = torch.sign(torch.linalg.det(U @ Vh))
+        d = torch.where(d == 0, torch.ones_like(d), d)
+        D = torch.stack([torch.ones_like(d), torch.ones_like(d), d], -1)
+        ctx.save_for_backward(U, S, Vh, D)
+        return (U * D[..., None, :]) @ Vh
+
+    @staticmethod
+    def backward(ctx, G):
+        U, S, Vh, D = ctx.saved_tensors
+        V = Vh.transpose(-1, -2)
+        Mx = U.transpose(-1, -2) @ G @ V  # the gradient expressed in the SVD bases
+        dd = D[..., :, None] * D[..., None, :]  # d_i d_j
+        denom = S[..., None, :] + dd * S[..., :, None]  # s_j + d_i d_j s_i
+        denom = torch.where(denom.abs() < 1e-12, torch.full_like(denom, 1e-12), denom)
+        # dL/dP_ab = d_b (M_ab / c_ab - M_ba / c_ba); c is symmetric only where d_a = d_b
+        ratio = Mx / denom
+        gP = D[..., None, :] * (ratio - ratio.transpose(-1, -2))
+        eye = torch.eye(3, dtype=gP.dtype, device=gP.device)
+        gP = gP * (1 - eye)
+        return U @ gP @ Vh
+
+
+def special_procrustes(M: torch.Tensor) -> torch.Tensor:
+    """Nearest rotation to each (..., 3, 3) matrix (as geometry.project_to_so3), with a
+    gradient that stays finite near orthonormal inputs."""
+    shape = M.shape
+    return _SpecialProcrustes.apply(M.reshape(-1, 3, 3)).reshape(shape)
+
+
+# -- the interface --------------------------------------------------------------------------
+
+
+@dataclass
+class ModelConfig:
+    """Everything needed to rebuild a regressor (stored in model.json beside the weights)."""
+
+    name: str = "posenet"
+    backbone: str | None = None  # None: the model's default (posenet: resnet34, dfnet: vgg16)
+    pretrained: str | None = None  # local file of ImageNet weights for the backbone
+    input_width: int = 160
+    input_height: int = 120
+    hidden_dim: int = 1024  # posenet: width of the fully connected layer before the two heads
+    dropout: float = 0.3  # posenet: dropout on that layer during training
+    rotation_weight: float = 1.0  # posenet: beta in ||t - t_hat|| + beta ||q - q_hat|| (normalised t)
+    norm: str | None = None  # backbone normalisation, batch | group; None: group from scratch, batch when pretrained
+
+    def resolved_norm(self) -> str:
+        return self.norm or ("batch" if self.pretrained else "group")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        known = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in known})
+
+
+class PoseRegressor(nn.Module):
+    """Base class: images (B, 3, H, W) in [0, 1] -> camera-to-world poses (B, 4, 4).
+
+    Subclasses set ``name``, ``default_backbone``, ``raw_dim`` and implement :meth:`decode`
+    and :meth:`pose_loss`; they may override :meth:`head` or :meth:`features`.
+    """
+
+    name: ClassVar[str] = ""
+    default_backbone: ClassVar[str] = "resnet34"
+    raw_dim: ClassVar[int] = 0
+
+    def __init__(self, config: ModelConfig):
+        super().__init__()
+        self.config = config
+        backbone = config.backbone or self.default_backbone
+        min_side = BACKBONES.get(backbone, ("", 0, 16))[2]
+        if min(config.input_width, config.input_height) < min_side:
+            raise WsclocError(
+                f"input size {config.input_width}x{config.input_height} is too small for backbone {backbone!r} "
+                f"(needs at least {min_side} pixels per side)"
+            )
+        self.backbone, self.feature_dim = build_backbone(backbone, config.pretrained, config.resolved_norm())
+        self.pool = nn.AdaptiveAvgPool2d(1)
+        self.head = self.build_head(self.feature_dim)
+        self.register_buffer("pixel_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1))
+        self.register_buffer("pixel_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1))
+        # label-frame normalisation of translations (set from the training labels)
+        self.register_buffer("t_centre", torch.zeros(3, dtype=torch.float64))
+        self.register_buffer("t_scale", torch.ones((), dtype=torch.float64))
+
+    # -- to implement ----------------------------------------------------------------------
+    def build_head(self, feature_dim: int) -> nn.Module:
+        return nn.Linear(feature_dim, self.raw_dim)
+
+    def decode(self, raw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """raw (B, D) -> (R (B, 3, 3), t_norm (B, 3)), differentiable."""
+        raise NotImplementedError
+
+    def pose_loss(self, raw: torch.Tensor, R_gt: torch.Tensor, t_gt_norm: torch.Tensor) -> torch.Tensor:
+        """Supervised loss of raw (B, D) against rotations (B, 3, 3) and normalised translations (B, 3)."""
+        raise NotImplementedError
+
+    def decode_for_inference(self, raw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.decode(raw)
+
+    # -- shared ----------------------------------------------------------------------------
+    def features(self, images: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) in [0, 1] -> (B, C)."""
+        x = (images - self.pixel_mean) / self.pixel_std
+        return self.pool(self.backbone(x)).flatten(1)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) in [0, 1] -> raw head output (B, raw_dim)."""
+        if images.ndim != 4 or images.shape[1] != 3:
+            raise ValueError(f"images must be (B, 3, H, W), got {tuple(images.shape)}")
+        return self.head(self.features(images))
+
+    def set_normalisation(self, centre, scale: float) -> None:
+        self.t_centre.copy_(torch.as_tensor(np.asarray(centre, dtype=np.float64)))
+        self.t_scale.fill_(float(scale))
+
+    def normalise_translation(self, t: torch.Tensor) -> torch.Tensor:
+        return (t - self.t_centre.to(t)) / self.t_scale.to(t)
+
+    def _compose(self, R: torch.Tensor, t_norm: torch.Tensor) -> torch.Tensor:
+        t = t_norm.to(self.t_centre.dtype) * self.t_scale + self.t_centre
+        c2w = torch.zeros(R.shape[0], 4, 4, dtype=self.t_centre.dtype, device=R.device)
+        c2w[:, :3, :3] = R.to(c2w.dtype)
+        c2w[:, :3, 3] = t
+        c2w[:, 3, 3] = 1
+        return c2w
+
+    def raw_to_c2w(self, raw: torch.Tensor) -> torch.Tensor:
+        """raw (B, D) -> camera-to-world (B, 4, 4) float64 in the label frame, differentiable."""
+        R, t_norm = self.decode(raw)
+        return self._compose(R, t_norm)
+
+    def loss(self, raw: torch.Tensor, target_c2w: torch.Tensor) -> torch.Tensor:
+        """The model's pose loss against camera-to-world labels (B, 4, 4) in the label frame."""
+        target_c2w = target_c2w.to(raw.device)
+        R_gt = target_c2w[:, :3, :3].to(raw.dtype)
+        t_gt = self.normalise_translation(target_c2w[:, :3, 3].to(self.t_centre.dtype)).to(raw.dtype)
+        return self.pose_loss(raw, R_gt, t_gt)
+
+    @torch.inference_mode()
+    def predict(self, images: torch.Tensor) -> torch.Tensor:
+        """Inference: (B, 3, H, W) -> c2w (B, 4, 4) float64, rotations exactly orthonormal."""
+        raw = self(images)
+        R, t_norm = self.decode_for_inference(raw)
+        R = project_to_so3(R.to(torch.float64))  # exact in float64 (no gradient needed here)
+        return self._compose(R, t_norm)
+
+
+# -- registry -------------------------------------------------------------------------------
+
+MODELS: dict[str, type[PoseRegressor]] = {}
+
+
+def register_model(cls: type[PoseRegressor]) -> type[PoseRegressor]:
+    """Class decorator: make a regressor available by its ``name`` (``--model NAME``)."""
+    if not cls.name:
+        raise ValueError(f"{cls.__name__} has no name")
+    if cls.name in MODELS and MODELS[cls.name] is not cls:
+        raise ValueError(f"a pose model named {cls.name!r} is already registered")
+    MODELS[cls.name] = cls
+    return cls
+
+
+def model_class(name: str) -> type[PoseRegressor]:
+    if name not in MODELS:
+        raise WsclocError(f"unknown pose model {name!r}; known models: {', '.join(sorted(MODELS))}")
+    return MODELS[name]
+
+
+def build_model(config: ModelConfig) -> PoseRegressor:
+    return model_class(config.name)(config)
+
+
+# -- the two models of the paper ------------------------------------------------------------
+
+
+@register_model
+class PoseNet(PoseRegressor):
+    """PoseNet (Kendall et al. 2015) on a ResNet: pooled features -> FC + ReLU + dropout ->
+    translation (3) and quaternion wxyz (4).  Loss ||t - t_hat|| + beta ||q - q_hat / |q_hat| ||,
+    with the sign of q chosen per sample to the nearer of +-q (q and -q are the same rotation)."""
+
+    name = "posenet"
+    default_backbone = "resnet34"
+    raw_dim = 7
+
+    def build_head(self, feature_dim: int) -> nn.Module:
+        c = self.config
+        return nn.Sequential(
+            nn.Linear(feature_dim, c.hidden_dim), nn.ReLU(inplace=True), nn.Dropout(c.dropout),
+            nn.Linear(c.hidden_dim, 7),
+        )
+
+    def decode(self, raw):
+        q = raw[:, 3:7]
+        # a quaternion of norm ~0 has no rotation; keep the gradient finite
+        q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+        return quat_wxyz_to_matrix(q), raw[:, :3]
+
+    def pose_loss(self, raw, R_gt, t_gt_norm):
+        from .losses import posenet_loss
+
+        return posenet_loss(raw[:, :3], raw[:, 3:7], t_gt_norm, matrix_to_quat_wxyz(R_gt), self.config.rotation_weight)
+
+
+@register_model
+class DFNet(PoseRegressor):
+    """DFNet's pose regressor (Chen et al. 2022): VGG-16 features -> global average pool ->
+    Linear(512, 12) = [R | t] row-major.  Loss: MSE over the 12 values.  Inference projects R
+    to the nearest rotation by SVD.  In training, :meth:`decode` uses the same projection with
+    a stable backward, so the inter-frame loss sees rigid poses."""
+
+    name = "dfnet"
+    default_backbone = "vgg16"
+    raw_dim = 12
+
+    def decode(self, raw):
+        M = raw.view(-1, 3, 4)
+        return special_procrustes(M[:, :, :3]), M[:, :, 3]
+
+    def decode_for_inference(self, raw):
+        M = raw.view(-1, 3, 4)
+        return M[:, :, :3], M[:, :, 3]
+
+    def pose_loss(self, raw, R_gt, t_gt_norm):
+        from .losses import dfnet_loss
+
+        return dfnet_loss(raw, R_gt, t_gt_norm)
+
+
+# -- saving and loading ---------------------------------------------------------------------
+
+
+def save_model(directory: str | Path, model: PoseRegressor, extra: dict | None = None, stem: str = "model") -> None:
+    """Write ``stem.safetensors`` (weights and buffers) and ``stem.json`` (config + extra),
+    each atomically.  The JSON is written last: its presence marks a complete model."""
+    from safetensors.torch import save
+
+    from ..io import atomic_write_bytes, atomic_write_json
+
+    directory = Path(directory)
+    sd = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    atomic_write_bytes(directory / f"{stem}.safetensors", save(sd))
+    meta = {"model": model.config.to_dict(), **(extra or {})}
+    atomic_write_json(directory / f"{stem}.json", meta)
+
+
+def load_model(directory: str | Path, device: str | torch.device = "cpu", stem: str = "model") -> tuple[PoseRegressor, dict]:
+    """Rebuild a regressor saved by :func:`save_model`; returns (model in eval mode, metadata)."""
+    from safetensors.torch import load_file
+
+    from ..io import read_json
+
+    directory = Path(directory)
+    meta_path, weights_path = directory / f"{stem}.json", directory / f"{stem}.safetensors"
+    if not meta_path.is_file() or not weights_path.is_file():
+        raise WsclocError(f"{directory}: no trained pose model ({meta_path.name} / {weights_path.name}); run `wscloc pose RUN`")
+    meta = read_json(meta_path)
+    if not isinstance(meta, dict) or "model" not in meta:
+        raise WsclocError(f"{meta_path}: not a wscloc pose model description (no 'model' entry)")
+    config = ModelConfig.from_dict(meta["model"])
+    config.norm = config.resolved_norm()  # fixed before dropping the initialisation source
+    config.pretrained = None  # the saved weights replace any initialisation
+    model = build_model(config)
+    try:
+        sd = load_file(str(weights_path))
+        model.load_state_dict(sd, strict=True)
+    except Exception as e:
+        raise WsclocError(f"{weights_path}: cannot load weights into {config.name} ({e})") from None
+    return model.to(device).eval(), meta
+

@@ -1,0 +1,447 @@
+"""WFT-Pose training: any registered regressor on the run's labels, with TE-based random view
+synthesis and the inter-frame geometric loss (paper section III-B).
+
+One step: a batch of training pairs drawn from the pool (kept real frames + the current
+round of synthetic views) gets the model's pose loss; when the inter-frame loss is on, the
+batch also holds ``if_pairs`` pairs of consecutive kept frames with their verified SIFT
+matches: the regressor's predicted poses of both frames render depth at the matched pixels
+through the frozen radiance field and enter ``losses.interframe_loss`` (the real frames of
+the pairs get the pose loss too).  The inter-frame loss starts after ``if_start`` of the
+steps: before the regressor is roughly right, depth rendered at its poses is meaningless.
+
+Validation: a few kept training frames, evenly spread along the trajectory, are held out
+from training (never the test split); their error against their labels is logged.
+
+Outputs in RUN/pose/: config.json, model.safetensors + model.json (written last: a finished
+model), checkpoint.* (for resume), rvs/ (cached synthetic views), tensorboard/.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from ..errors import WsclocError
+from ..geometry import pose_errors, umeyama
+from ..io import atomic_write_bytes, atomic_write_json, read_image, read_json
+from ..run_dir import RunDir, RunFrame
+from . import data
+from .losses import interframe_loss
+from .config import NON_SEMANTIC, PoseTrainConfig
+from .models import PoseRegressor, build_model, load_model, model_class, save_model
+from .renderer import Renderer, load_renderer
+from .rvs import ViewSynthesizer, default_views_per_frame, label_units_per_metre
+
+def pick_device(name: str | None) -> torch.device:
+    if name:
+        dev = torch.device(name)
+        if dev.type == "cuda" and not torch.cuda.is_available():
+            raise WsclocError(f"--device {name}: CUDA is not available on this machine")
+        return dev
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def input_size(config: PoseTrainConfig, frames: list[RunFrame]) -> tuple[int, int]:
+    w0, h0 = frames[0].intrinsics.width, frames[0].intrinsics.height
+    if config.input_width and config.input_height:
+        return int(config.input_width), int(config.input_height)
+    if config.input_width:
+        return int(config.input_width), max(1, round(config.input_width * h0 / w0))
+    if config.input_height:
+        return max(1, round(config.input_height * w0 / h0)), int(config.input_height)
+    w = min(w0, 160)
+    return w, max(1, round(w * h0 / w0))
+
+
+def validation_indices(n: int, fraction: float) -> np.ndarray:
+    """Indices of held-out frames among n kept frames in trajectory order: evenly spread,
+    none at the ends; none when fewer than 2 frames would remain for training."""
+    k = int(round(fraction * n))
+    if k == 0 or n - k < 2:
+        return np.zeros(0, dtype=np.int64)
+    return np.unique(((np.arange(k) + 0.5) * n / k).astype(np.int64).clip(0, n - 1))
+
+
+def run_every(run: RunDir, frames: list[RunFrame]) -> int:
+    """The run's frame subsampling factor: RUN/prepare/config.json, else the median gap of
+    time indices between consecutive kept frames of a sequence."""
+    path = run.prepare_dir / "config.json"
+    if path.is_file():
+        every = read_json(path).get("every")
+        if isinstance(every, int) and every >= 1:
+            return every
+    gaps = []
+    by_seq: dict[str, list[int]] = {}
+    for f in frames:
+        by_seq.setdefault(f.sequence, []).append(f.time_index)
+    for ts in by_seq.values():
+        ts = sorted(ts)
+        gaps += [b - a for a, b in zip(ts, ts[1:])]
+    return int(np.median(gaps)) if gaps else 1
+
+
+@dataclass
+class InterFramePair:
+    i: int  # index into the training frames
+    j: int
+    uv_i: np.ndarray  # (M, 2) float64 pixels at the working resolution
+    uv_j: np.ndarray
+
+
+def load_pairs(run: RunDir, names: list[str], min_matches: int) -> list[InterFramePair]:
+    """Verified matches between consecutive kept frames, for pairs whose two frames are both in
+    ``names`` (the frames being trained on)."""
+    from ..features import load_features, load_matches
+
+    feats = load_features(run)
+    matches = load_matches(run, feats)
+    where = {n: k for k, n in enumerate(names)}
+    out = []
+    for (a, b), m in zip(matches["pairs"], matches["matches"]):
+        na, nb = feats["names"][a], feats["names"][b]
+        if na not in where or nb not in where or len(m) < min_matches:
+            continue
+        out.append(InterFramePair(
+            where[na], where[nb], feats["keypoints"][a][m[:, 0]].astype(np.float64),
+            feats["keypoints"][b][m[:, 1]].astype(np.float64),
+        ))
+    return out
+
+
+def _save_state(path: Path, optimizer: torch.optim.Optimizer, step: int) -> None:
+    buf = io.BytesIO()
+    state = {"optimizer": optimizer.state_dict(), "step": int(step), "torch_rng": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        state["cuda_rng"] = torch.cuda.get_rng_state_all()
+    torch.save(state, buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+class PoseTrainer:
+    """Train a regressor on a run (see the module docstring).  ``renderer``: the frozen
+    radiance field; None loads the run's (only when view synthesis or the inter-frame loss is
+    on)."""
+
+    def __init__(self, run: str | Path | RunDir, config: PoseTrainConfig, renderer: Renderer | None = None,
+                 log: Callable[[str], None] = print, progress: bool = True, overwrite: bool = False):
+        model_class(config.model)  # an unknown model name fails before any work
+        self.run = run if isinstance(run, RunDir) else RunDir(run)
+        self.config = config
+        self.log = log
+        self.progress = progress
+        self.overwrite = overwrite
+        self.run.check()
+        self.out = self.run.stage_dir("pose")
+        self.device = pick_device(config.device)
+        self._renderer = renderer
+
+    # -- set-up ----------------------------------------------------------------------------
+    def _prepare_output(self) -> int:
+        """Check RUN/pose against this configuration; returns the step to resume from (0 for a
+        fresh start, -1 when the same model is already trained)."""
+        cfg_path = self.out / "config.json"
+        if self.overwrite and self.out.exists():
+            shutil.rmtree(self.out)
+        has_state = (self.out / "model.json").is_file() or (self.out / "checkpoint.json").is_file()
+        if cfg_path.is_file() and has_state:
+            old = read_json(cfg_path)
+            new = self.config.to_dict()
+            diff = sorted(k for k in set(old) | set(new) if k not in NON_SEMANTIC and old.get(k) != new.get(k))
+            if diff:
+                raise WsclocError(
+                    f"{self.out}: holds a pose model trained with another configuration (differs in: "
+                    f"{', '.join(diff)}); pass --overwrite to start over"
+                )
+            if (self.out / "model.json").is_file():
+                return -1
+            if (self.out / "checkpoint.json").is_file() and (self.out / "checkpoint_state.pt").is_file():
+                return int(read_json(self.out / "checkpoint.json").get("step", 0))
+        self.out.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(cfg_path, self.config.to_dict())
+        return 0
+
+    def _frames_and_labels(self) -> tuple[list[RunFrame], np.ndarray]:
+        frames = self.run.frames("train")
+        labels = data.load_labels(self.run, self.config.labels)
+        kept, poses, missing = [], [], []
+        for f in frames:
+            c2w = data.frame_label(labels, f)
+            if c2w is None:
+                missing.append(f.name)
+            else:
+                kept.append(f)
+                poses.append(c2w)
+        if missing:
+            self.log(f"pose: {len(missing)} of {len(frames)} kept frames have no {self.config.labels} label "
+                     f"(not registered), left out: {', '.join(missing[:5])}{' ...' if len(missing) > 5 else ''}")
+        if len(kept) < 2:
+            raise WsclocError(
+                f"{self.run.labels_dir(self.config.labels)}: only {len(kept)} of the {len(frames)} kept training frames "
+                f"have a label; need at least 2 to train a pose regressor"
+            )
+        return kept, np.stack(poses)
+
+    def _renderer_or_load(self) -> Renderer:
+        if self._renderer is None:
+            self._renderer = load_renderer(self.run, self.device)
+        return self._renderer
+
+    # -- training --------------------------------------------------------------------------
+    def train(self) -> dict:
+        cfg = self.config
+        start = self._prepare_output()
+        if start < 0:
+            self.log(f"pose: {self.out / 'model.json'} is already trained with this configuration "
+                     f"(pass --overwrite to train again)")
+            return read_json(self.out / "model.json")
+        t_start = time.time()
+        torch.manual_seed(cfg.seed)
+
+        frames, labels = self._frames_and_labels()
+        width, height = input_size(cfg, frames)
+        val_idx = validation_indices(len(frames), cfg.val_fraction)
+        is_val = np.zeros(len(frames), bool)
+        is_val[val_idx] = True
+        train_frames = [f for f, v in zip(frames, is_val) if not v]
+        train_c2w = labels[~is_val]
+        val_frames = [f for f, v in zip(frames, is_val) if v]
+        val_c2w = labels[is_val]
+        self.log(f"pose: {cfg.model} on {len(train_frames)} frames with {cfg.labels} labels "
+                 f"({len(val_frames)} held out for validation), input {width}x{height}, device {self.device}")
+
+        def load(fs):
+            return data.to_tensor(np.stack([data.resize_rgb(read_image(self.run.image_path(f)), width, height) for f in fs]))
+
+        real_images = load(train_frames)
+        val_images = load(val_frames) if val_frames else None
+
+        centres = train_c2w[:, :3, 3]
+        centre = centres.mean(0)
+        scale = float(np.sqrt(np.mean(np.sum((centres - centre) ** 2, -1)))) if len(centres) > 1 else 1.0
+        scale = scale if scale > 1e-9 else 1.0
+
+        gt = np.stack([f.gt_c2w for f in frames]) if all(f.gt_c2w is not None for f in frames) else None
+        units_per_metre, units_source = label_units_per_metre(labels, gt, cfg.rvs_config)
+        label_to_gt = None
+        if gt is not None and len(frames) >= 3:
+            try:
+                s, R, t = umeyama(labels[:, :3, 3], gt[:, :3, 3], with_scale=True)
+                label_to_gt = {"scale": float(s), "rotation": np.asarray(R).tolist(), "translation": np.asarray(t).tolist(),
+                               "frames": len(frames), "from": "Umeyama on the kept training frames' camera centres"}
+            except WsclocError as e:  # collinear centres: leave the note out
+                self.log(f"pose: no Sim(3) from labels to ground truth ({e})")
+
+        model = build_model(cfg.model_config(width, height))
+        model.set_normalisation(centre, scale)
+        model.to(self.device).train()
+        params = [p for p in model.parameters() if p.requires_grad]
+        optimizer = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+
+        # view synthesis
+        synth = None
+        if cfg.rvs:
+            every = run_every(self.run, self.run.frames("train"))
+            vpf = cfg.rvs_config.views_per_frame if cfg.rvs_config.views_per_frame is not None else default_views_per_frame(every)
+            if vpf > 0:
+                renderer = self._renderer_or_load()
+                synth = ViewSynthesizer(
+                    renderer, [f.name for f in train_frames], train_c2w,
+                    [f.intrinsics.scaled(width, height) for f in train_frames], cfg.rvs_config, vpf,
+                    units_per_metre, self.out / "rvs", identity=str(getattr(renderer, "identity", "")),
+                )
+                self.log(f"pose: view synthesis x{vpf} per frame ({vpf * len(train_frames)} views), "
+                         f"+-{cfg.rvs_config.translation_m:g} m = +-{synth.translation:.4g} label units "
+                         f"({units_source}), +-{cfg.rvs_config.rotation_deg:g} deg, redrawn every "
+                         f"{cfg.rvs_config.refresh_epochs} epochs")
+        n_synth = synth.views_per_frame * len(train_frames) if synth is not None else 0
+
+        # inter-frame pairs
+        pairs: list[InterFramePair] = []
+        if cfg.interframe:
+            pairs = load_pairs(self.run, [f.name for f in train_frames], cfg.if_min_matches)
+            if not pairs:
+                self.log("pose: no pair of consecutive training frames has enough verified matches; "
+                         "inter-frame loss off")
+            else:
+                self._renderer_or_load()
+                self.log(f"pose: inter-frame loss on {len(pairs)} frame pairs "
+                         f"(median {int(np.median([len(p.uv_i) for p in pairs]))} matches), from step "
+                         f"{int(cfg.if_start * cfg.steps)}")
+        K_work = [torch.as_tensor(f.intrinsics.K) for f in train_frames]
+
+        if start > 0:
+            self._resume(model, optimizer)
+            self.log(f"pose: resuming from step {start}")
+
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(self.out / "tensorboard"))
+        pool = len(train_frames) + n_synth
+        steps_per_epoch = max(1, math.ceil(pool / cfg.batch_size))
+        views, views_round = None, None
+        bar = None
+        if self.progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=cfg.steps, initial=start, desc=f"pose ({cfg.model})", unit="step", dynamic_ncols=True)
+        last_val: dict = {}
+        history = []
+        for step in range(start, cfg.steps):
+            epoch = step // steps_per_epoch
+            if synth is not None:
+                r = synth.round_of_epoch(epoch)
+                if r != views_round:
+                    views, views_round = synth.views(r, progress=self.progress), r
+                    views_tensor = data.to_tensor(views.images)
+            # the pool batch: real frames first, then synthetic views
+            perm = np.random.default_rng([cfg.seed, epoch]).permutation(pool)
+            pos = (step % steps_per_epoch) * cfg.batch_size
+            idx = perm[pos:pos + cfg.batch_size]
+            if len(idx) == 0:
+                idx = perm[: cfg.batch_size]
+            real = idx[idx < len(train_frames)]
+            syn = idx[idx >= len(train_frames)] - len(train_frames)
+            parts = [real_images[real]]
+            targets = [torch.as_tensor(train_c2w[real])]
+            if len(syn):
+                parts.append(views_tensor[syn])
+                targets.append(torch.as_tensor(views.c2w[syn]))
+            use_if = bool(pairs) and step >= int(cfg.if_start * cfg.steps)
+            chosen = []
+            if use_if:
+                prng = np.random.default_rng([cfg.seed, step, 1])
+                chosen = [pairs[k] for k in prng.choice(len(pairs), size=cfg.if_pairs, replace=len(pairs) < cfg.if_pairs)]
+                a = [p.i for p in chosen]
+                b = [p.j for p in chosen]
+                parts += [real_images[a], real_images[b]]
+                targets += [torch.as_tensor(train_c2w[a]), torch.as_tensor(train_c2w[b])]
+            images = data.to_float(torch.cat(parts), self.device)
+            target = torch.cat(targets).to(self.device)
+
+            lr = cfg.lr * (cfg.lr_final + (1 - cfg.lr_final) * 0.5 * (1 + math.cos(math.pi * step / cfg.steps)))
+            for g in optimizer.param_groups:
+                g["lr"] = lr
+            raw = model(images)
+            pose_loss = model.loss(raw, target)
+            loss = pose_loss
+            terms = None
+            if use_if:
+                n = len(chosen)
+                c2w_pred = model.raw_to_c2w(raw[-2 * n:])
+                terms = self._interframe(c2w_pred[:n], c2w_pred[n:], chosen, train_frames, K_work, scale, prng)
+                loss = loss + terms.total.to(loss.dtype)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+
+            if not math.isfinite(float(loss.detach())):
+                raise RuntimeError(f"pose: loss became {float(loss)} at step {step}; lower the learning rate")
+            if step % cfg.log_every == 0 or step == cfg.steps - 1:
+                writer.add_scalar("loss/total", float(loss.detach()), step)
+                writer.add_scalar("loss/pose", float(pose_loss.detach()), step)
+                writer.add_scalar("lr", lr, step)
+                if terms is not None:
+                    writer.add_scalar("loss/interframe_point", float(terms.point.detach()), step)
+                    writer.add_scalar("loss/interframe_kl", float(terms.kl.detach()), step)
+            done = step + 1
+            if val_images is not None and (done % cfg.val_every == 0 or done == cfg.steps):
+                last_val = self._evaluate(model, val_images, val_c2w, units_per_metre)
+                for k, v in last_val.items():
+                    writer.add_scalar(f"val/{k}", v, step)
+                history.append({"step": done, **last_val})
+                model.train()
+            if done % cfg.checkpoint_every == 0 and done < cfg.steps:
+                save_model(self.out, model, {"step": done}, stem="checkpoint")
+                _save_state(self.out / "checkpoint_state.pt", optimizer, done)
+            if bar is not None:
+                post = {"loss": f"{float(loss.detach()):.4f}"}
+                if terms is not None:
+                    post["if"] = f"{float(terms.total.detach()):.4f}"
+                if last_val:
+                    post["val_t"] = f"{last_val['median_translation']:.3g}"
+                    post["val_r"] = f"{last_val['median_rotation_deg']:.3g}"
+                bar.set_postfix(post)
+                bar.update(1)
+        if bar is not None:
+            bar.close()
+
+        fit = self._evaluate(model, real_images, train_c2w, units_per_metre)
+        result = {
+            "labels": cfg.labels, "input_size": [width, height], "steps": cfg.steps,
+            "source_size": [frames[0].intrinsics.width, frames[0].intrinsics.height],
+            "train_frames": [f.name for f in train_frames], "val_frames": [f.name for f in val_frames],
+            "label_scale": scale, "units_per_metre": units_per_metre, "units_per_metre_from": units_source,
+            "label_to_gt": label_to_gt, "train_fit": fit, "val": last_val, "val_history": history,
+            "synthetic_views": n_synth, "interframe_pairs": len(pairs),
+            "train_seconds": round(time.time() - t_start, 1) if start == 0 else None,
+        }
+        writer.close()
+        save_model(self.out, model, result)  # model.json last: marks the finished model
+        for stale in ("checkpoint.json", "checkpoint.safetensors", "checkpoint_state.pt"):
+            (self.out / stale).unlink(missing_ok=True)
+        self.log(f"pose: training fit median {fit['median_translation']:.4g} units / {fit['median_rotation_deg']:.3g} deg"
+                 + (f"; validation {last_val['median_translation']:.4g} units / {last_val['median_rotation_deg']:.3g} deg"
+                    if last_val else "") + f"; model in {self.out}")
+        return read_json(self.out / "model.json")
+
+    def _interframe(self, c2w_i, c2w_j, chosen, frames, K_work, scale, prng):
+        cfg = self.config
+        M = cfg.if_matches
+        uv_i = np.zeros((len(chosen), M, 2))
+        uv_j = np.zeros((len(chosen), M, 2))
+        mask = np.zeros((len(chosen), M))
+        for b, p in enumerate(chosen):
+            sel = prng.choice(len(p.uv_i), size=min(M, len(p.uv_i)), replace=False)
+            uv_i[b, : len(sel)] = p.uv_i[sel]
+            uv_j[b, : len(sel)] = p.uv_j[sel]
+            uv_i[b, len(sel):] = p.uv_i[sel[0]]  # padding: a real pixel, masked out
+            uv_j[b, len(sel):] = p.uv_j[sel[0]]
+            mask[b, : len(sel)] = 1
+        dev = self.device
+        uv_i_t, uv_j_t = torch.as_tensor(uv_i, device=dev), torch.as_tensor(uv_j, device=dev)
+        renderer = self._renderer_or_load()
+        d_i = renderer.render_depth_at(c2w_i, uv_i_t, [frames[p.i].intrinsics for p in chosen], [frames[p.i].name for p in chosen])
+        d_j = renderer.render_depth_at(c2w_j, uv_j_t, [frames[p.j].intrinsics for p in chosen], [frames[p.j].name for p in chosen])
+        K_i = torch.stack([K_work[p.i] for p in chosen]).to(dev)
+        K_j = torch.stack([K_work[p.j] for p in chosen]).to(dev)
+        return interframe_loss(
+            c2w_i, c2w_j, uv_i_t, uv_j_t, d_i, d_j, K_i, K_j, mask=torch.as_tensor(mask, device=dev), scale=scale,
+            point_weight=cfg.if_point_weight, kl_weight=cfg.if_kl_weight,
+        )
+
+    @torch.no_grad()
+    def _evaluate(self, model: PoseRegressor, images: torch.Tensor, c2w: np.ndarray, units_per_metre: float) -> dict:
+        model.eval()
+        preds = []
+        for k in range(0, len(images), 64):
+            preds.append(model.predict(data.to_float(images[k:k + 64], self.device)).cpu().numpy())
+        model.train()
+        t, r = pose_errors(np.concatenate(preds), c2w)
+        return {
+            "median_translation": float(np.median(t)), "median_rotation_deg": float(np.median(r)),
+            "mean_translation": float(np.mean(t)), "mean_rotation_deg": float(np.mean(r)),
+            "median_translation_m": float(np.median(t) / units_per_metre),
+        }
+
+    def _resume(self, model: PoseRegressor, optimizer: torch.optim.Optimizer) -> None:
+        saved, _ = load_model(self.out, device=self.device, stem="checkpoint")
+        model.load_state_dict(saved.state_dict())
+        state = torch.load(self.out / "checkpoint_state.pt", map_location=self.device, weights_only=True)
+        optimizer.load_state_dict(state["optimizer"])
+        # the dropout masks of an interrupted run continue exactly where they stopped
+        torch.set_rng_state(state["torch_rng"].cpu())
+        if "cuda_rng" in state and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all([t.cpu() for t in state["cuda_rng"]])
+
+
+def train_pose(run, config: PoseTrainConfig, renderer: Renderer | None = None, **kwargs) -> dict:
+    """Train and return the finished model's metadata (RUN/pose/model.json)."""
+    return PoseTrainer(run, config, renderer=renderer, **kwargs).train()
