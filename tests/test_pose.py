@@ -525,3 +525,24 @@ def test_localize_bad_inputs(trained, scene, tmp_path):
     with pytest.raises(WsclocError, match="no trained pose model"):
         localize_run(empty_run, [src], tmp_path / "o.txt")
     assert not (tmp_path / "o.txt").exists()
+
+
+def test_command_line_trains_the_baseline_and_reports_bad_input(scene, tmp_path, capsys):
+    from wscloc.cli import main
+
+    run, _ = make_run(tmp_path / "run", scene, n=6)
+    base = ["pose", str(run.path), "--labels", "initial", "--no-rvs", "--no-if", "--backbone", "mobilenet_v3_small",
+            "--width", "24", "--steps", "3", "--quiet", "--val-fraction", "0"]
+    assert main(base) == 0
+    assert (run.stage_dir("pose") / "model.json").is_file()
+    out = tmp_path / "q.txt"
+    assert main(["localize", str(run.path), str(run.images_dir), "--out", str(out)]) == 0
+    assert len(read_hloc(out)[0]) == 9
+    capsys.readouterr()
+    assert main(["localize", str(run.path), "--out", str(out)]) == 2
+    assert "no images to localize" in capsys.readouterr().err
+    assert main(["pose", str(run.path), "--model", "nope"]) == 2
+    assert "unknown pose model 'nope'; known models: dfnet, posenet" in capsys.readouterr().err
+    assert main(base + ["--steps", "4"]) == 2
+    assert "(differs in: steps); pass --overwrite" in capsys.readouterr().err
+    assert main(base + ["--steps", "4", "--overwrite"]) == 0
