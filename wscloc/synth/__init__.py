@@ -1,0 +1,22 @@
+"""The built-in synthetic scene: a textured room seen along handheld-like camera paths, with
+exact poses and depth and switchable capture degradations (``wscloc synth``).
+
+Public API::
+
+    scene = make_scene("room", seed)                    # geometry + textures (SynthScene)
+    rgb, depth = render(scene, intrinsics, c2w)         # ground-truth renderer
+    cfg = preset_config("tiny", seed)                   # SynthConfig (with_overrides(...))
+    synthesize(out_dir, cfg)                            # the 7-Scenes-layout dataset
+"""
+
+from .degrade import Degradations, FrameCapture, capture_frame, capture_schedule
+from .generate import PRESETS, SynthConfig, format_pose, make_paths, preset_config, synthesize
+from .renderer import render, trace
+from .scene import SynthScene, make_scene
+from .trajectories import PathStyle, Trajectory, make_trajectory, path_stats
+
+__all__ = [
+    "Degradations", "FrameCapture", "capture_frame", "capture_schedule", "PRESETS", "SynthConfig",
+    "format_pose", "make_paths", "preset_config", "synthesize", "render", "trace", "SynthScene",
+    "make_scene", "PathStyle", "Trajectory", "make_trajectory", "path_stats",
+]

@@ -1,0 +1,316 @@
+"""The synthetic scene generator: exact geometry, photo-consistency, determinism, degradations,
+the 7-Scenes layout and the ``wscloc synth`` command."""
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from wscloc.cli import main
+from wscloc.errors import WsclocError
+from wscloc.geometry.camera import Intrinsics, pixel_grid, pixel_to_ray, project
+from wscloc.io import read_depth_png, read_image
+from wscloc.synth import (
+    Degradations, capture_frame, capture_schedule, make_paths, make_scene, path_stats, preset_config,
+    render, synthesize, trace,
+)
+from wscloc.synth.degrade import SWITCHES
+
+
+@pytest.fixture(scope="module")
+def tiny_scene():
+    return make_scene("tiny", 0)
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("synth") / "tiny"
+    cfg = preset_config("tiny", 0).with_overrides({"width": 96, "height": 72})
+    synthesize(out, cfg, progress=False)
+    return out, cfg
+
+
+def _look_at(centre, target):
+    f = np.asarray(target, float) - centre
+    f /= np.linalg.norm(f)
+    x = np.cross(f, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    c2w = np.eye(4)
+    c2w[:3, :3] = np.stack([x, np.cross(f, x), f], 1)
+    c2w[:3, 3] = centre
+    return c2w
+
+
+def _brute_force_hits(scene, o, d):
+    """Nearest hit over every face rectangle by plain ray-plane intersection."""
+    best_t = np.full(len(d), np.inf)
+    best_f = np.full(len(d), -1)
+    for f in range(len(scene.face_origin)):
+        n = scene.face_normal[f]
+        denom = d @ n
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = ((scene.face_origin[f] - o) @ n) / denom
+        p = o + t[:, None] * d
+        s = (p - scene.face_origin[f]) @ scene.face_u[f]
+        v = (p - scene.face_origin[f]) @ scene.face_v[f]
+        a, b = scene.face_size[f]
+        ok = (t > 1e-9) & (s >= -1e-9) & (s <= a + 1e-9) & (v >= -1e-9) & (v <= b + 1e-9)
+        closer = ok & (t < best_t)
+        best_t[closer] = t[closer]
+        best_f[closer] = f
+    return best_t, best_f
+
+
+def test_trace_matches_brute_force_face_intersection(tiny_scene):
+    rng = np.random.default_rng(1)
+    centres = []
+    while len(centres) < 20:  # camera centres in free space
+        p = rng.uniform(-1, 1, 3) * tiny_scene.room.half + tiny_scene.room.centre
+        if tiny_scene.is_free(p[None], 0.1)[0]:
+            centres.append(p)
+    o = np.repeat(np.array(centres), 200, axis=0)
+    d = rng.normal(size=o.shape)
+    t, face = trace(tiny_scene, o, d)
+    t_ref, face_ref = _brute_force_hits(tiny_scene, o, d)
+    assert np.all(np.isfinite(t)) and np.all(face >= 0)  # a closed room: every ray hits
+    np.testing.assert_allclose(t, t_ref, rtol=1e-9, atol=1e-9)
+    assert np.mean(face == face_ref) > 0.999  # only exact edge ties may differ
+
+
+def test_depth_is_z_depth_against_a_wall(tiny_scene):
+    room_only = replace(tiny_scene, boxes=[tiny_scene.room])
+    K = Intrinsics(40, 30, 30.0, 30.0, 19.5, 14.5)
+    centre = np.array([0.3, -0.2, 1.2])
+    c2w = _look_at(centre, centre + [1.0, 0.0, 0.0])  # facing the +x wall squarely
+    rgb, depth = render(room_only, K, c2w)
+    expected = tiny_scene.room.half[0] - centre[0]
+    np.testing.assert_allclose(depth, expected, rtol=0, atol=1e-9)  # z-depth, not ray length
+    assert rgb.shape == (30, 40, 3) and rgb.dtype == np.float32
+    assert 0.0 <= rgb.min() and rgb.max() <= 1.0 and rgb.std() > 0.02  # textured, not flat
+
+
+def _read_frame(root, seq, i):
+    stem = root / f"seq-{seq:02d}" / f"frame-{i:06d}"
+    return (
+        read_image(f"{stem}.color.png").astype(np.float64) / 255.0,
+        read_depth_png(f"{stem}.depth.png"),
+        np.loadtxt(f"{stem}.pose.txt"),
+    )
+
+
+def _bilinear(img, uv):
+    h, w = img.shape[:2]
+    x = np.clip(uv[:, 0], 0, w - 1.001)
+    y = np.clip(uv[:, 1], 0, h - 1.001)
+    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    return (img[y0, x0] * (1 - fx) * (1 - fy) + img[y0, x0 + 1] * fx * (1 - fy)
+            + img[y0 + 1, x0] * (1 - fx) * fy + img[y0 + 1, x0 + 1] * fx * fy)
+
+
+def _reprojection_check(scene, K, rgb_a, depth_a, pose_a, rgb_b, depth_b, pose_b):
+    """Back-project frame a's depth, project the points into frame b and compare them with b.
+
+    Returns a dict: ``inside`` (points landing in b's image), ``depth_ok`` (fraction whose z in
+    b matches b's depth image at the projected location, where that depth is smooth),
+    ``visible`` (fraction whose ray from b, traced exactly, ends on the point: not occluded),
+    ``behind`` (fraction whose traced ray goes past the point: impossible) and ``colour_err``
+    (median colour difference of the visible points)."""
+    uv = pixel_grid(K.width, K.height).reshape(-1, 2)
+    o, d = pixel_to_ray(uv, K.K, pose_a)
+    pts = o + depth_a.reshape(-1, 1) * d
+    uv_b, z_b = project(pts, K.K, pose_b)
+    inside = (z_b > 0.05) & (uv_b[:, 0] > 0) & (uv_b[:, 0] < K.width - 1) & (uv_b[:, 1] > 0) & (uv_b[:, 1] < K.height - 1)
+    uv_b, z_b, colour_a = uv_b[inside], z_b[inside], rgb_a.reshape(-1, 3)[inside]
+    # b's depth image at the projected location, where its 2x2 neighbourhood is smooth.
+    x0, y0 = np.floor(uv_b[:, 0]).astype(int), np.floor(uv_b[:, 1]).astype(int)
+    quad = np.stack([depth_b[y0, x0], depth_b[y0, x0 + 1], depth_b[y0 + 1, x0], depth_b[y0 + 1, x0 + 1]], 1)
+    smooth = quad.max(1) - quad.min(1) < 0.03 * quad.min(1)
+    z_img = _bilinear(depth_b[..., None], uv_b)[:, 0]
+    depth_ok = np.abs(z_img - z_b)[smooth] < 0.004 + 0.003 * z_b[smooth]
+    ob, db = pixel_to_ray(uv_b, K.K, pose_b)
+    t_b, _ = trace(scene, ob, db)
+    visible = np.abs(t_b - z_b) < 3e-3
+    colour_err = np.abs(_bilinear(rgb_b, uv_b[visible]) - colour_a[visible]).mean(1)
+    return {
+        "inside": int(inside.sum()), "depth_ok": float(depth_ok.mean()), "visible": float(visible.mean()),
+        "behind": float(np.mean(t_b > z_b + 3e-3)), "colour_err": float(np.median(colour_err)),
+    }
+
+
+def test_consecutive_frames_agree_in_depth_and_colour(tiny_dataset):
+    root, cfg = tiny_dataset
+    scene = make_scene(cfg.preset, cfg.seed)
+    K = cfg.intrinsics
+    for seq, i in ((1, 0), (2, 4), (3, 7)):
+        rgb_a, depth_a, pose_a = _read_frame(root, seq, i)
+        rgb_b, depth_b, pose_b = _read_frame(root, seq, i + 1)
+        assert np.all(np.isfinite(depth_a))  # inside a closed room every pixel has depth
+        r = _reprojection_check(scene, K, rgb_a, depth_a, pose_a, rgb_b, depth_b, pose_b)
+        assert r["inside"] > 0.5 * K.width * K.height, r  # the frames overlap substantially
+        assert r["depth_ok"] > 0.97, r
+        assert r["visible"] > 0.85, r
+        assert r["behind"] < 0.005, r  # a surface point is never behind what b sees
+        assert r["colour_err"] < 0.01, r  # same colour: view-independent shading
+        # Negative controls: the stored poses, not any poses, make the frames agree.
+        c, s = np.cos(np.radians(2)), np.sin(np.radians(2))
+        turned = pose_b.copy()
+        turned[:3, :3] = pose_b[:3, :3] @ np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+        shifted = pose_b.copy()
+        shifted[:3, 3] += [0.03, 0.0, 0.0]
+        for wrong in (turned, shifted):
+            w = _reprojection_check(scene, K, rgb_a, depth_a, pose_a, rgb_b, depth_b, wrong)
+            assert w["depth_ok"] < 0.7 and w["colour_err"] > 1.3 * r["colour_err"], (r, w)
+
+
+def test_layout_poses_and_splits(tiny_dataset):
+    root, cfg = tiny_dataset
+    intr = json.loads((root / "intrinsics.json").read_text())
+    assert set(intr) == {"width", "height", "fx", "fy", "cx", "cy"}
+    assert Intrinsics.from_dict(intr) == cfg.intrinsics
+    meta = json.loads((root / "synth.json").read_text())
+    assert meta["preset"] == "tiny" and meta["seed"] == 0
+    assert set(meta["config"]["degradations"]) >= set(SWITCHES)
+    splits = {}
+    for name in ("TrainSplit.txt", "TestSplit.txt"):
+        lines = (root / name).read_text().split()
+        assert all(line.startswith("sequence") for line in lines)
+        splits[name] = [int(line[len("sequence"):]) for line in lines]
+        for n in splits[name]:
+            assert (root / f"seq-{n:02d}").is_dir()
+    assert splits["TrainSplit.txt"] == [1, 2] and splits["TestSplit.txt"] == [3]
+    for seq in (1, 2, 3):
+        files = sorted(p.name for p in (root / f"seq-{seq:02d}").iterdir())
+        assert len(files) == 3 * cfg.frames
+        for i in range(cfg.frames):
+            pose = np.loadtxt(root / f"seq-{seq:02d}" / f"frame-{i:06d}.pose.txt")
+            R = pose[:3, :3]
+            np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-10)
+            assert np.linalg.det(R) == pytest.approx(1.0, abs=1e-10)
+            np.testing.assert_array_equal(pose[3], [0, 0, 0, 1])
+            depth = read_depth_png(root / f"seq-{seq:02d}" / f"frame-{i:06d}.depth.png")
+            assert depth.shape == (cfg.height, cfg.width)
+            assert np.nanmin(depth) > 0.2 and np.nanmax(depth) < 6.0  # inside a room of a few metres
+
+
+def test_paths_are_handheld_like_and_test_runs_near_train():
+    cfg = preset_config("room", 3)
+    scene = make_scene("room", 3)
+    paths = make_paths(scene, cfg)
+    poses = [p.frame_poses() for p in paths]
+    for p, P in zip(paths, poses):
+        fine = p.centre_at(np.linspace(0, cfg.frames - 1, 4 * cfg.frames))
+        assert np.all(scene.is_free(fine, margin=0.2))  # never inside or grazing a box or wall
+        st = path_stats(P)
+        assert 0.025 < st["step_m_median"] < 0.07, st
+        assert 0.5 < st["turn_deg_median"] < 6.0, st
+        # Looking roughly level: the optical axis stays within 50 degrees of horizontal.
+        assert np.all(np.abs(P[:, 2, 2]) < np.sin(np.radians(50.001)))
+    train = np.concatenate([poses[i - 1][:, :3, 3] for i in cfg.train_sequences])
+    for i in cfg.test_sequences:
+        gaps = np.linalg.norm(poses[i - 1][:, None, :3, 3] - train[None], axis=-1).min(1)
+        assert np.median(gaps) < 0.6  # near the training paths ...
+        assert np.median(gaps) > 0.01  # ... but not on them
+
+
+def test_synthesis_is_deterministic_and_seed_dependent(tmp_path):
+    cfg = preset_config("tiny", 5).with_overrides({"frames": 3, "sequences": 2, "test_sequences": [2]})
+    for name in ("a", "b"):
+        synthesize(tmp_path / name, cfg, progress=False)
+    synthesize(tmp_path / "c", replace(cfg, seed=6), progress=False)
+    files = sorted(p.relative_to(tmp_path / "a") for p in (tmp_path / "a").rglob("*") if p.is_file())
+    assert len(files) == 2 * 3 * 3 + 4
+    for f in files:
+        assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes(), f
+    for f in ("seq-01/frame-000000.color.png", "seq-01/frame-000000.pose.txt", "seq-02/frame-000002.depth.png"):
+        assert (tmp_path / "a" / f).read_bytes() != (tmp_path / "c" / f).read_bytes(), f
+
+
+def test_each_degradation_changes_only_the_image(tiny_scene):
+    cfg = preset_config("tiny", 0).with_overrides({"width": 80, "height": 60, "frames": 6})
+    K = cfg.intrinsics
+    path = make_paths(tiny_scene, cfg)[0]
+    off = Degradations()
+
+    def shot(deg, i=3):
+        cap = capture_schedule(np.random.default_rng(7), cfg.frames, deg)[i]
+        return capture_frame(tiny_scene, K, path, i, cap, deg)
+
+    clean, depth0, pose0 = shot(off)
+    again, _, _ = shot(off)
+    np.testing.assert_array_equal(clean, again)
+    grad = lambda im: np.abs(np.diff(im.astype(float), axis=1)).mean()  # noqa: E731
+    for name in SWITCHES:
+        img, depth, pose = shot(replace(off, **{name: True}))
+        assert np.abs(img.astype(int) - clean).max() > 10, name  # visibly different
+        np.testing.assert_array_equal(depth, depth0)  # depth and pose: the nominal instant
+        np.testing.assert_array_equal(pose, pose0)
+        diff = np.abs(img.astype(float) - clean).mean(2)
+        if name == "motion_blur":
+            assert grad(img) < grad(clean)  # blur removes detail
+        elif name == "noise":
+            assert abs((img.astype(float) - clean).mean()) < 1.0  # zero-mean
+            assert diff.mean() > 1.0
+        elif name == "rolling_shutter":
+            H = K.height
+            mid = diff[H // 2 - 2:H // 2 + 2].mean()
+            edge = np.concatenate([diff[:4], diff[-4:]]).mean()
+            assert edge > 3 * mid  # rows far from the middle were exposed at other instants
+    # Exposure drifts within a sequence: gains differ between frames.
+    log_gains = np.array([[np.log(c.gain) for c in capture_schedule(np.random.default_rng(s), 80, replace(off, exposure=True))]
+                          for s in range(5)])
+    assert log_gains.std() > 0.1  # brightness really changes ...
+    assert np.abs(np.diff(log_gains, axis=1)).max() < 0.15  # ... but drifts smoothly, like auto-exposure
+
+
+def test_degradation_config_validation():
+    cfg = preset_config("room", 0)
+    assert cfg.degradations.any() and not preset_config("tiny", 0).degradations.any()
+    c2 = cfg.with_overrides({"degradations": {"noise": False, "readout": 0.5}})
+    assert not c2.degradations.noise and c2.degradations.readout == 0.5 and c2.degradations.motion_blur
+    with pytest.raises(WsclocError, match="unknown key"):
+        cfg.with_overrides({"degradations": {"blurr": True}})
+    with pytest.raises(WsclocError, match="motion_blur: expected true or false"):
+        cfg.with_overrides({"degradations": {"motion_blur": "yes"}})
+    with pytest.raises(WsclocError, match="test_sequences"):
+        cfg.with_overrides({"test_sequences": [9]})
+    with pytest.raises(WsclocError, match="width"):
+        cfg.with_overrides({"width": 0})
+
+
+def test_cli_writes_layout_and_refuses_non_empty_out(tmp_path, capsys):
+    out = tmp_path / "synth"
+    rc = main(["synth", str(out), "--preset", "tiny", "--frames", "2", "--quiet"])
+    assert rc == 0
+    assert (out / "TrainSplit.txt").exists() and (out / "seq-03" / "frame-000001.color.png").exists()
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    rc = main(["synth", str(out), "--preset", "tiny", "--seed", "1", "--quiet"])
+    assert rc == 2
+    assert "already exists" in capsys.readouterr().err
+    after = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    assert after == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["synth"]  # no temporary left behind
+
+
+def test_cli_switches_and_config_file(tmp_path, capsys):
+    from wscloc.cli import build_parser
+    from wscloc.synth.command import config_from_args
+
+    parse = build_parser().parse_args
+    cfg = config_from_args(parse(["synth", "x", "--preset", "room", "--no-rolling-shutter"]))
+    assert cfg.degradations.motion_blur and not cfg.degradations.rolling_shutter
+    cfg = config_from_args(parse(["synth", "x", "--preset", "room", "--no-degrade", "--noise"]))
+    assert cfg.degradations.noise and not cfg.degradations.motion_blur and not cfg.degradations.exposure
+    cfg = config_from_args(parse(["synth", "x", "--preset", "tiny", "--degrade", "--width", "128"]))
+    assert cfg.degradations.any() and (cfg.width, cfg.height) == (128, 96)
+    assert cfg.intrinsics.fx == pytest.approx(585.0 * 128 / 640)
+    conf = tmp_path / "c.json"
+    conf.write_text(json.dumps({"frames": 4, "degradations": {"exposure": True}}))
+    cfg = config_from_args(parse(["synth", "x", "--preset", "tiny", "--config", str(conf)]))
+    assert cfg.frames == 4 and cfg.degradations.exposure and not cfg.degradations.noise
+    conf.write_text(json.dumps({"frame": 4}))
+    rc = main(["synth", str(tmp_path / "o"), "--preset", "tiny", "--config", str(conf)])
+    assert rc == 2 and "unknown key" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()

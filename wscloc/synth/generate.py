@@ -1,0 +1,243 @@
+"""Write a synthetic dataset in the 7-Scenes layout.
+
+::
+
+    OUT/intrinsics.json               {"width", "height", "fx", "fy", "cx", "cy"}
+    OUT/synth.json                    preset, seed, full configuration, per-frame capture log
+    OUT/TrainSplit.txt, TestSplit.txt "sequenceN" lines
+    OUT/seq-01/frame-000000.color.png RGB uint8
+    OUT/seq-01/frame-000000.depth.png uint16 millimetres, 0 = invalid (nominal pose, no blur)
+    OUT/seq-01/frame-000000.pose.txt  4x4 camera-to-world (OpenCV axes), 7-Scenes style text
+
+The output directory is written atomically (a temporary directory renamed into place) and
+the bytes depend only on the configuration: the same seed gives the same files.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+
+import numpy as np
+
+from .. import __version__
+from ..errors import WsclocError
+from ..geometry.camera import Intrinsics
+from ..io import atomic_directory, atomic_write_json, atomic_write_text, write_depth_png, write_image
+from .degrade import Degradations, capture_frame, capture_schedule
+from .scene import SCENE_PRESETS, SynthScene, make_scene
+from .trajectories import PathStyle, Trajectory, make_trajectory, path_stats
+
+SYNTH_FORMAT_VERSION = 1
+# 7-Scenes' Kinect colour camera: fx = fy = 585 at 640 x 480 (57.5 deg horizontal field of view).
+SEVEN_SCENES_FOCAL_PER_WIDTH = 585.0 / 640.0
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """Everything that determines a synthetic dataset."""
+
+    preset: str = "room"
+    seed: int = 0
+    width: int = 320
+    height: int = 240
+    focal: float | None = None  # pixels; None: 7-Scenes' field of view at this width
+    sequences: int = 6
+    frames: int = 80  # per sequence
+    test_sequences: tuple[int, ...] = (3, 5)  # 1-based sequence numbers
+    step_m: float = 0.045  # mean camera motion per frame
+    degradations: Degradations = field(default_factory=Degradations.all_on)
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        f = self.focal if self.focal is not None else SEVEN_SCENES_FOCAL_PER_WIDTH * self.width
+        return Intrinsics(self.width, self.height, f, f, (self.width - 1) / 2, (self.height - 1) / 2)
+
+    @property
+    def train_sequences(self) -> tuple[int, ...]:
+        return tuple(i for i in range(1, self.sequences + 1) if i not in self.test_sequences)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["test_sequences"] = list(self.test_sequences)
+        d["degradations"] = self.degradations.to_dict()
+        return d
+
+    def with_overrides(self, overrides: dict, where: str = "configuration") -> "SynthConfig":
+        """A copy with the keys of ``overrides`` (as in ``to_dict``) replaced, validated."""
+        if not isinstance(overrides, dict):
+            raise WsclocError(f"{where}: expected a JSON object, got {type(overrides).__name__}")
+        known = {f.name for f in fields(self)}
+        unknown = sorted(set(overrides) - known)
+        if unknown:
+            raise WsclocError(f"{where}: unknown key(s) {unknown} (expected some of {sorted(known)})")
+        cfg = self
+        for k, v in overrides.items():
+            if k == "degradations":
+                if not isinstance(v, dict):
+                    raise WsclocError(f"{where}.degradations: expected an object, got {v!r}")
+                v = Degradations.from_dict({**cfg.degradations.to_dict(), **v}, f"{where}.degradations")
+            elif k == "test_sequences":
+                if not isinstance(v, (list, tuple)) or not all(isinstance(x, int) and not isinstance(x, bool) for x in v):
+                    raise WsclocError(f"{where}.test_sequences: expected a list of sequence numbers, got {v!r}")
+                v = tuple(int(x) for x in v)
+            elif k == "preset":
+                if v not in SCENE_PRESETS:
+                    raise WsclocError(f"{where}.preset: expected one of {sorted(SCENE_PRESETS)}, got {v!r}")
+            elif k == "focal":
+                if v is not None and (not isinstance(v, (int, float)) or isinstance(v, bool) or v <= 0):
+                    raise WsclocError(f"{where}.focal: expected a positive number of pixels or null, got {v!r}")
+                v = None if v is None else float(v)
+            elif k == "step_m":
+                if not isinstance(v, (int, float)) or isinstance(v, bool) or not 0 < v <= 0.5:
+                    raise WsclocError(f"{where}.step_m: expected metres per frame in (0, 0.5], got {v!r}")
+                v = float(v)
+            else:  # seed, width, height, sequences, frames
+                lowest = 0 if k == "seed" else (8 if k in ("width", "height") else (2 if k == "frames" else 1))
+                if not isinstance(v, int) or isinstance(v, bool) or v < lowest:
+                    raise WsclocError(f"{where}.{k}: expected an integer >= {lowest}, got {v!r}")
+            cfg = replace(cfg, **{k: v})
+        cfg.validate(where)
+        return cfg
+
+    def validate(self, where: str = "configuration") -> None:
+        bad = [i for i in self.test_sequences if not 1 <= i <= self.sequences]
+        if bad:
+            raise WsclocError(f"{where}.test_sequences: {bad} not in 1..{self.sequences}")
+        if len(set(self.test_sequences)) != len(self.test_sequences):
+            raise WsclocError(f"{where}.test_sequences: {list(self.test_sequences)} lists a sequence twice")
+        if not self.train_sequences:
+            raise WsclocError(f"{where}: every sequence is a test sequence; leave at least one for training")
+        if self.sequences > 99:
+            raise WsclocError(f"{where}.sequences: at most 99 (seq-01 .. seq-99), got {self.sequences}")
+
+
+PRESETS = {
+    # Seconds to render: the fixture of the tests.  Clean images.
+    "tiny": SynthConfig(
+        preset="tiny", width=64, height=48, sequences=3, frames=10, test_sequences=(3,), step_m=0.06,
+        degradations=Degradations(),
+    ),
+    # About 7-Scenes scale: a 5 m room, 4 training + 2 test sequences of 80 frames at 320 x 240,
+    # with every capture degradation on, as in real handheld captures.
+    "room": SynthConfig(preset="room"),
+}
+
+
+def preset_config(preset: str, seed: int = 0) -> SynthConfig:
+    if preset not in PRESETS:
+        raise WsclocError(f"unknown synthetic preset {preset!r} (expected one of {sorted(PRESETS)})")
+    return replace(PRESETS[preset], seed=int(seed))
+
+
+def make_paths(scene: SynthScene, cfg: SynthConfig) -> list[Trajectory]:
+    """One camera path per sequence.  Training paths start at evenly spaced angles round the
+    room so together they cover it; test paths start anywhere, so they run near training
+    paths without repeating them."""
+    rng = np.random.default_rng([cfg.seed, 0x7A7E])
+    style = PathStyle(step_m=cfg.step_m)
+    train = cfg.train_sequences
+    offset = rng.uniform(-np.pi, np.pi)
+    paths = []
+    for i in range(1, cfg.sequences + 1):
+        start = offset + 2 * np.pi * train.index(i) / len(train) if i in train else None
+        paths.append(make_trajectory(scene, rng, cfg.frames, style, start_angle=start))
+    return paths
+
+
+def format_pose(c2w: np.ndarray) -> str:
+    """A 4x4 pose as 7-Scenes text: 4 lines of 4 tab-separated numbers."""
+    return "".join("\t".join(f"{v: .12e}" for v in row) + "\n" for row in np.asarray(c2w, dtype=np.float64))
+
+
+_WORKER_STATE: dict = {}
+
+
+def _init_worker(scene, cfg, paths, schedules) -> None:
+    _WORKER_STATE.update(scene=scene, cfg=cfg, paths=paths, schedules=schedules)
+
+
+def _capture(task: tuple[int, int]):
+    s, i = task
+    st = _WORKER_STATE
+    return capture_frame(st["scene"], st["cfg"].intrinsics, st["paths"][s], i, st["schedules"][s][i],
+                         st["cfg"].degradations)
+
+
+def synthesize(out: str | os.PathLike, cfg: SynthConfig, *, overwrite: bool = False,
+               progress: bool = True, workers: int = 1) -> dict:
+    """Render the dataset of ``cfg`` into ``out`` (7-Scenes layout, see the module doc).
+
+    ``workers`` > 1 renders frames in that many processes (the output is identical).
+    Returns the content of synth.json.
+    """
+    from tqdm import tqdm
+
+    cfg.validate()
+    out = Path(out)
+    if out.exists() and not overwrite and (not out.is_dir() or any(out.iterdir())):
+        raise WsclocError(f"{out}: already exists and is not empty (choose another output or pass --overwrite)")
+    scene = make_scene(cfg.preset, cfg.seed)
+    paths = make_paths(scene, cfg)
+    schedules = [
+        capture_schedule(np.random.default_rng([cfg.seed, 0xCA9, s]), cfg.frames, cfg.degradations)
+        for s in range(cfg.sequences)
+    ]
+    K = cfg.intrinsics
+    tasks = [(s, i) for s in range(cfg.sequences) for i in range(cfg.frames)]
+    meta = {
+        "format": "wscloc-synth", "format_version": SYNTH_FORMAT_VERSION, "generator": f"wscloc {__version__}",
+        "preset": cfg.preset, "seed": cfg.seed, "config": cfg.to_dict(),
+        "intrinsics": {k: getattr(K, k) for k in ("width", "height", "fx", "fy", "cx", "cy")},
+        "axes": "OpenCV camera (x right, y down, z forward); world z up, metres; poses camera-to-world",
+        "scene": scene.to_dict(),
+        "sequences": {},
+    }
+    with atomic_directory(out, overwrite=overwrite) as tmp:
+        atomic_write_json(tmp / "intrinsics.json", meta["intrinsics"])
+        train = cfg.train_sequences
+        atomic_write_text(tmp / "TrainSplit.txt", "".join(f"sequence{i}\n" for i in train))
+        atomic_write_text(tmp / "TestSplit.txt", "".join(f"sequence{i}\n" for i in cfg.test_sequences))
+        for s in range(cfg.sequences):
+            (tmp / f"seq-{s + 1:02d}").mkdir()
+
+        bar = tqdm(total=len(tasks), desc=f"wscloc synth {cfg.preset}", unit="frame",
+                   disable=None if progress else True, dynamic_ncols=True)
+        poses = [[None] * cfg.frames for _ in range(cfg.sequences)]
+
+        def store(task, result) -> None:
+            s, i = task
+            rgb, depth, c2w = result
+            stem = tmp / f"seq-{s + 1:02d}" / f"frame-{i:06d}"
+            write_image(f"{stem}.color.png", rgb)
+            write_depth_png(f"{stem}.depth.png", depth)
+            atomic_write_text(f"{stem}.pose.txt", format_pose(c2w))
+            poses[s][i] = c2w
+            bar.update(1)
+
+        try:
+            if workers > 1:
+                import multiprocessing as mp
+
+                ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+                with ctx.Pool(workers, _init_worker, (scene, cfg, paths, schedules)) as pool:
+                    for task, result in zip(tasks, pool.imap(_capture, tasks, chunksize=4)):
+                        store(task, result)
+            else:
+                _init_worker(scene, cfg, paths, schedules)
+                for task in tasks:
+                    store(task, _capture(task))
+        finally:
+            bar.close()
+            _WORKER_STATE.clear()
+
+        for s in range(cfg.sequences):
+            meta["sequences"][f"seq-{s + 1:02d}"] = {
+                "split": "test" if (s + 1) in cfg.test_sequences else "train",
+                "frames": cfg.frames,
+                "motion": path_stats(np.stack(poses[s])),
+                "captures": [c.to_dict() for c in schedules[s]],
+            }
+        atomic_write_json(tmp / "synth.json", meta)
+    return meta
