@@ -1,0 +1,369 @@
+"""The fast WFT-NeRF field: multi-resolution feature grids with tiny MLPs (issue 7).
+
+Same interface as the paper-faithful :class:`wscloc.nerf.field.MLPField` (see the contract in
+``wscloc.nerf.field``): the same inputs (normalised positions, view directions, appearance
+code, transient code, time code, training progress) and the same outputs (static density and
+colour, transient density / colour / uncertainty), so every stage, switch and ablation works
+with either backend.  Registered as backend ``"grid"``.
+
+Encoding (all in pure PyTorch, ``F.grid_sample``; runs on CPU and CUDA)
+------------------------------------------------------------------------
+Two kinds of levels, ordered from coarse to fine:
+
+* **dense levels** -- a 3-D grid of ``C`` features at resolution ``R`` per axis over the cube
+  [-1, 1]^3, trilinearly interpolated.  Rotation-agnostic; the coarse levels carry the
+  layout of the scene.  On CPU the 3-D grid is read as a 2-D *atlas* (its R z-slices stacked
+  along the image rows): one trilinear lookup is two bilinear lookups in adjacent slices
+  plus a linear blend in z.  PyTorch's 2-D ``grid_sample`` is vectorised on CPU and its 3-D
+  version is not, so this is about twice as fast there (``benchmarks/nerf_speed.py``); on
+  CUDA the native 3-D lookup is used.  The two give the same values (a test checks it).
+* **plane levels** -- three axis-aligned 2-D feature planes (xy, xz, yz) at a higher
+  resolution; the level's feature is the Hadamard product f_xy * f_xz * f_yz minus 1 (planes
+  start at 1, so a level starts at 0 and the product lets two planes gate which surface the
+  third one describes -- a factorised, K-planes-like encoding).  Memory grows as R^2 instead
+  of R^3, so planes give the fine detail.  (Their efficiency depends on the scene having
+  roughly axis-aligned structure in the label frame; dense levels do not.)
+
+Coarse-to-fine (BARF on grid levels).  With L levels of which the first ``base_levels`` are
+always on (the counterpart of BARF's raw input, so the field sees the scene from the first
+step), level ``base_levels + j`` is weighted by w_j = (1 - cos(pi clamp(alpha - j, 0, 1))) / 2
+with alpha = L' (progress - start) / (end - start) clamped to [0, L'], L' = L - base_levels,
+(start, end) = ``spec.c2f_range`` -- the same weights ``MLPField`` puts on its frequency
+bands (``wscloc.nerf.encodings.coarse_to_fine_weights``).  A weight multiplies the level's
+features, so its gradient (to the grid and to the sample position, hence to the poses) is
+scaled by w_j too: pose gradients come from the smooth coarse levels first.  The view
+direction's positional encoding is annealed the same way as in ``MLPField``.
+
+Networks (the paper's base / middle / top split on one shared encoding).
+* geometry MLP on [x, grid features] -> static density (truncated exp) and a
+  ``geo_features``-d feature.  The base network *is* this density (``coarse()`` returns no
+  colour, so the renderer skips the coarse colour loss): with an occupancy grid there is no
+  separate coarse pass at all (``wscloc.nerf.occupancy``).
+* colour MLP on [feature, PE(dir), appearance code, time code] -> static colour (sigmoid).
+* transient MLP on [feature, transient code] -> transient density (softplus), colour
+  (sigmoid) and raw uncertainty beta (softplus), NeRF-W.
+
+Learning rates.  Feature grids want about 10x the MLP learning rate.  The trainer uses one
+Adam learning rate for the whole field, so grids are stored as ``raw / grid_lr_scale`` and
+read as ``raw * grid_lr_scale``: Adam's step is invariant to the gradient's scale, so the
+grids move ``grid_lr_scale`` times faster than the MLP weights with no change to the trainer.
+
+The occupancy grid (``wscloc.nerf.occupancy.OccupancyGrid``) is a submodule (``occupancy``) so
+its state is saved and restored with the field's state dict.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .encodings import PositionalEncoding, coarse_to_fine_weights
+from .field import CoarseOutput, FieldOutput, FieldSpec, RadianceField, register_backend
+
+
+@dataclass
+class GridFieldConfig:
+    """Constructor options of :class:`GridField` (``field_options`` in the NeRF config)."""
+
+    dense_resolutions: tuple[int, ...] = (16, 32, 64)  # per-axis resolutions of the 3-D levels
+    dense_features: int = 4  # features per dense level
+    plane_resolutions: tuple[int, ...] = (128, 256, 512)  # resolutions of the tri-plane levels
+    plane_features: int = 4  # features per plane level
+    base_levels: int = 1  # coarsest levels that coarse-to-fine never switches off
+    hidden: int = 64  # width of every MLP
+    geo_features: int = 15  # feature passed from the geometry MLP to the colour / transient MLPs
+    colour_depth: int = 2  # hidden layers of the colour MLP
+    transient_depth: int = 1  # hidden layers of the transient MLP
+    dir_freqs: int = 4  # positional-encoding frequencies of the view direction
+    grid_lr_scale: float = 10.0  # grids learn this many times faster than the MLP weights
+    dense_init_std: float = 0.01
+    plane_init_std: float = 0.01
+    density_bias: float = -1.0  # initial log-density (exp(-1) = 0.37 per normalised unit)
+    bounded: bool = True  # zero density outside [-1, 1]^3 (the contract's "bounded backend")
+    interpolation: str = "auto"  # auto | atlas | native: how dense levels are read (see module doc)
+    mlp_dtype: str = "float32"  # float32 | bfloat16 (autocast of the MLPs only; grids stay fp32)
+    occupancy_resolution: int = 64  # 0 = no occupancy grid
+    occupancy_options: dict | None = None  # OccupancyConfig fields (see wscloc.nerf.occupancy)
+
+    def __post_init__(self) -> None:
+        from ..errors import WsclocError
+
+        self.dense_resolutions = tuple(int(r) for r in self.dense_resolutions)
+        self.plane_resolutions = tuple(int(r) for r in self.plane_resolutions)
+        if not self.dense_resolutions and not self.plane_resolutions:
+            raise WsclocError("grid field: give at least one dense or plane resolution")
+        for r in self.dense_resolutions + self.plane_resolutions:
+            if r < 2:
+                raise WsclocError(f"grid field: resolutions must be >= 2, got {r}")
+        if self.interpolation not in ("auto", "atlas", "native"):
+            raise WsclocError(f"grid field: interpolation must be auto, atlas or native, got {self.interpolation!r}")
+        if self.mlp_dtype not in ("float32", "bfloat16"):
+            raise WsclocError(f"grid field: mlp_dtype must be float32 or bfloat16, got {self.mlp_dtype!r}")
+        n_levels = len(self.dense_resolutions) + len(self.plane_resolutions)
+        if not 0 <= self.base_levels <= n_levels:
+            raise WsclocError(f"grid field: base_levels must be in [0, {n_levels}], got {self.base_levels}")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["dense_resolutions"] = list(self.dense_resolutions)
+        d["plane_resolutions"] = list(self.plane_resolutions)
+        return d
+
+    @classmethod
+    def from_options(cls, options: dict) -> "GridFieldConfig":
+        from ..errors import WsclocError
+
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(options) - known)
+        if unknown:
+            raise WsclocError(f"grid field: unknown option(s) {', '.join(unknown)} (the grid backend takes "
+                              f"{', '.join(sorted(known))}); MLP options such as depth / width do not apply")
+        return cls(**options)
+
+
+def _mlp(in_dim: int, width: int, depth: int, out_dim: int) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    d = in_dim
+    for _ in range(depth):
+        layers += [nn.Linear(d, width), nn.ReLU(inplace=True)]
+        d = width
+    layers.append(nn.Linear(d, out_dim))
+    return nn.Sequential(*layers)
+
+
+def dense_lookup(grid: torch.Tensor, x: torch.Tensor, atlas: bool) -> torch.Tensor:
+    """Trilinear interpolation of a dense grid (C, R, R, R) (axes z, y, x, as ``grid_sample``)
+    at points x (N, 3) in [-1, 1]^3 (clamped to the cube; cell corners at -1 and 1, i.e.
+    ``align_corners=True``).  Returns (C, N).  Differentiable in ``grid`` and ``x``.
+
+    ``atlas``: read the grid as a 2-D image of its z-slices stacked along the rows (C, R*R, R)
+    and blend two bilinear lookups in z (same values; faster on CPU)."""
+    c, r = grid.shape[0], grid.shape[-1]
+    n = x.shape[0]
+    x = x.clamp(-1.0, 1.0)
+    if not atlas:
+        g = grid.unsqueeze(0)  # (1, C, R, R, R)
+        out = F.grid_sample(g, x.view(1, 1, 1, n, 3), mode="bilinear", padding_mode="border", align_corners=True)
+        return out.view(c, n)
+    u = (x + 1.0) * (0.5 * (r - 1))  # continuous voxel coordinates in [0, R-1]
+    z0 = u[:, 2].detach().floor().clamp(0, r - 2)
+    fz = u[:, 2] - z0  # in [0, 1]; carries the z gradient
+    rows0 = z0 * r + u[:, 1]  # row of slice z0 (the y gradient flows through u[:, 1])
+    h = r * r
+    gy = torch.stack([rows0, rows0 + r]) * (2.0 / (h - 1)) - 1.0  # (2, N)
+    gx = x[:, 0].expand(2, n)
+    coords = torch.stack([gx, gy], -1).view(1, 2, n, 2)
+    s = F.grid_sample(grid.view(1, c, h, r), coords, mode="bilinear", padding_mode="border", align_corners=True)
+    s = s.view(c, 2, n)
+    return s[:, 0] + (s[:, 1] - s[:, 0]) * fz
+
+
+_PLANE_AXES = ((0, 1), (0, 2), (1, 2))  # (W axis, H axis) of the xy, xz and yz planes
+
+
+def plane_lookup(planes: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """Bilinear lookups in three planes (3, C, R, R) -- xy, xz, yz, each indexed (H, W) =
+    (second axis, first axis) -- at x (N, 3) (clamped to the cube).  Returns the per-plane
+    features (3, C, N)."""
+    n = x.shape[0]
+    x = x.clamp(-1.0, 1.0)
+    coords = torch.stack([x[:, list(a)] for a in _PLANE_AXES], 0).view(3, 1, n, 2)
+    out = F.grid_sample(planes, coords, mode="bilinear", padding_mode="border", align_corners=True)
+    return out.view(3, planes.shape[1], n)
+
+
+class GridEncoding(nn.Module):
+    """Multi-resolution dense + tri-plane features with coarse-to-fine level weights.
+
+    x (N, 3) -> (N, out_dim).  Levels are ordered coarse to fine (dense levels first, then
+    plane levels, each by resolution)."""
+
+    def __init__(self, cfg: GridFieldConfig):
+        super().__init__()
+        self.cfg = cfg
+        s = float(cfg.grid_lr_scale)
+        self.scale = s
+        self.dense = nn.ParameterList()
+        for r in sorted(cfg.dense_resolutions):
+            g = torch.randn(cfg.dense_features, r, r, r) * (cfg.dense_init_std / s)
+            self.dense.append(nn.Parameter(g))
+        self.planes = nn.ParameterList()
+        for r in sorted(cfg.plane_resolutions):
+            p = (1.0 + torch.randn(3, cfg.plane_features, r, r) * cfg.plane_init_std) / s
+            self.planes.append(nn.Parameter(p))
+        self.level_dims = [cfg.dense_features] * len(self.dense) + [cfg.plane_features] * len(self.planes)
+        self.num_levels = len(self.level_dims)
+        self.resolutions = sorted(cfg.dense_resolutions) + sorted(cfg.plane_resolutions)
+
+    @property
+    def out_dim(self) -> int:
+        return sum(self.level_dims)
+
+    def level_weights(self, progress: float | None, c2f_range: tuple[float, float]) -> torch.Tensor:
+        """(L,) BARF weights of the levels at training progress ``progress`` (None = all 1)."""
+        base = self.cfg.base_levels
+        annealed = self.num_levels - base
+        if progress is None or annealed == 0:
+            return torch.ones(self.num_levels)
+        start, end = c2f_range
+        alpha = min(max((float(progress) - start) / max(end - start, 1e-12), 0.0), 1.0) * annealed
+        return torch.cat([torch.ones(base), coarse_to_fine_weights(alpha, annealed)])
+
+    def use_atlas(self, device: torch.device) -> bool:
+        mode = self.cfg.interpolation
+        return device.type == "cpu" if mode == "auto" else mode == "atlas"
+
+    def forward(self, x: torch.Tensor, weights: torch.Tensor | None = None) -> torch.Tensor:
+        """x (N, 3); weights (L,) level weights (None = all 1).  Levels with weight 0 are not
+        evaluated (their features are exact zeros)."""
+        n = x.shape[0]
+        atlas = self.use_atlas(x.device)
+        w = [1.0] * self.num_levels if weights is None else [float(v) for v in weights]
+        feats = []
+        for i, g in enumerate(self.dense):
+            if w[i] == 0.0:
+                feats.append(x.new_zeros(g.shape[0], n))
+                continue
+            f = dense_lookup(g, x, atlas) * self.scale
+            feats.append(f if w[i] == 1.0 else f * w[i])
+        k = len(self.dense)
+        for j, p in enumerate(self.planes):
+            if w[k + j] == 0.0:
+                feats.append(x.new_zeros(p.shape[1], n))
+                continue
+            pf = plane_lookup(p, x) * self.scale  # (3, C, N)
+            f = pf[0] * pf[1] * pf[2] - 1.0
+            feats.append(f if w[k + j] == 1.0 else f * w[k + j])
+        return torch.cat(feats, 0).t()
+
+    def tv_loss(self) -> torch.Tensor:
+        """Mean squared difference of neighbouring grid values (in read-out units), summed
+        over levels: a total-variation smoothness prior the trainer may add."""
+        total = 0.0
+        for g in self.dense:
+            v = g * self.scale
+            total = total + sum(((v.diff(dim=d)) ** 2).mean() for d in (1, 2, 3))
+        for p in self.planes:
+            v = p * self.scale
+            total = total + sum(((v.diff(dim=d)) ** 2).mean() for d in (2, 3))
+        return total
+
+
+def _trunc_exp(x: torch.Tensor) -> torch.Tensor:
+    # exp keeps surfaces sharp with small MLP outputs; the clamp bounds density (and its
+    # gradient) at e^15.
+    return torch.exp(x.clamp(max=15.0))
+
+
+class GridField(RadianceField):
+    """Multi-resolution grid WFT-NeRF field (backend ``"grid"``); see the module docstring."""
+
+    backend_name = "grid"
+
+    def __init__(self, spec: FieldSpec | None = None, cfg: GridFieldConfig | None = None):
+        super().__init__()
+        self.spec = spec or FieldSpec()
+        self.cfg = cfg or GridFieldConfig()
+        c, s = self.cfg, self.spec
+        self.encoding = GridEncoding(c)
+        self.pe_dir = PositionalEncoding(3, c.dir_freqs)
+        self.geo = _mlp(3 + self.encoding.out_dim, c.hidden, 1, 1 + c.geo_features)
+        nn.init.constant_(self.geo[-1].bias, 0.0)
+        with torch.no_grad():
+            self.geo[-1].bias[0] = c.density_bias
+        self.colour = _mlp(c.geo_features + self.pe_dir.out_dim + s.appearance_dim + s.time_dim, c.hidden,
+                           c.colour_depth, 3)
+        if s.transient:
+            self.transient_mlp = _mlp(c.geo_features + s.transient_dim, c.hidden, c.transient_depth, 5)
+            with torch.no_grad():
+                self.transient_mlp[-1].bias[0] = -2.0  # transient density starts near 0 (softplus(-2) = 0.13)
+        else:
+            self.transient_mlp = None
+        if c.occupancy_resolution > 0:
+            from .occupancy import OccupancyConfig, OccupancyGrid
+
+            self.occupancy = OccupancyGrid(OccupancyConfig(resolution=c.occupancy_resolution,
+                                                           **(c.occupancy_options or {})))
+        else:
+            self.occupancy = None
+
+    # -- helpers --
+    def _level_weights(self, progress: float | None) -> torch.Tensor:
+        return self.encoding.level_weights(self.c2f_progress(progress), self.spec.c2f_range)
+
+    def _dir_alpha(self, progress: float | None) -> float | None:
+        p = self.c2f_progress(progress)
+        if p is None:
+            return None
+        start, end = self.spec.c2f_range
+        return min(max((p - start) / max(end - start, 1e-12), 0.0), 1.0) * self.pe_dir.num_freqs
+
+    def _autocast(self, x: torch.Tensor):
+        on = self.cfg.mlp_dtype == "bfloat16"
+        return torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=on)
+
+    def _geometry(self, x: torch.Tensor, progress: float | None):
+        """(sigma (N,), feature (N, geo_features))."""
+        h = self.encoding(x, self._level_weights(progress))
+        with self._autocast(x):
+            out = self.geo(torch.cat([x, h], -1)).to(x.dtype)
+        sigma = _trunc_exp(out[:, 0])
+        if self.cfg.bounded:
+            inside = (x.detach().abs() <= 1.0).all(-1)
+            sigma = torch.where(inside, sigma, torch.zeros_like(sigma))
+        return sigma, out[:, 1:]
+
+    # -- interface --
+    def density(self, x, progress=None):
+        return self._geometry(x, progress)[0]
+
+    def coarse(self, x, dirs, appearance, time_code, progress=None):
+        # The base network shares the geometry MLP with the static density: no separate colour.
+        return CoarseOutput(sigma=self.density(x, progress), rgb=None)
+
+    def forward(self, x, dirs, appearance, transient, time_code, progress=None, with_transient=True):
+        sigma, feat = self._geometry(x, progress)
+        d = self.pe_dir(dirs, self._dir_alpha(progress))
+        with self._autocast(x):
+            rgb = torch.sigmoid(self.colour(torch.cat([feat, d, appearance, time_code], -1)).to(x.dtype))
+        out = FieldOutput(sigma=sigma, rgb=rgb)
+        if with_transient and self.transient_mlp is not None:
+            with self._autocast(x):
+                t = self.transient_mlp(torch.cat([feat, transient], -1)).to(x.dtype)
+            out.transient_sigma = F.softplus(t[:, 0])
+            out.transient_rgb = torch.sigmoid(t[:, 1:4])
+            out.transient_beta = F.softplus(t[:, 4])
+        return out
+
+    def regularization(self) -> torch.Tensor:
+        """Total-variation prior on the grids (scalar); optional for the trainer."""
+        return self.encoding.tv_loss()
+
+    def config(self) -> dict:
+        return {"backend": self.backend_name, "spec": self.spec.to_dict(), "grid": self.cfg.to_dict()}
+
+    def num_grid_parameters(self) -> int:
+        return sum(p.numel() for p in self.encoding.parameters())
+
+
+def _grid_factory(spec: FieldSpec, options: dict) -> GridField:
+    return GridField(spec, GridFieldConfig.from_options(dict(options)))
+
+
+register_backend("grid", _grid_factory)
+
+
+def describe(field: GridField) -> str:
+    """One line: levels, parameter counts."""
+    e = field.encoding
+    n_mlp = sum(p.numel() for n, p in field.named_parameters() if not n.startswith("encoding."))
+    lv = ", ".join(f"{'dense' if i < len(e.dense) else 'plane'} {r}" for i, r in enumerate(e.resolutions))
+    return f"grid field: {e.num_levels} levels ({lv}), {field.num_grid_parameters() / 1e6:.2f} M grid + " \
+           f"{n_mlp / 1e3:.1f} k MLP parameters"
+
+
+__all__ = ["GridField", "GridFieldConfig", "GridEncoding", "dense_lookup", "plane_lookup", "describe"]
+

@@ -1,0 +1,409 @@
+"""Fewer wasted samples: an occupancy grid for empty-space skipping, early ray termination and
+a renderer whose cost scales with the occupied volume, not the ray length (issue 7).
+
+Occupancy grid
+--------------
+A ``resolution``^3 grid over the cube [-1, 1]^3 (normalised scene coordinates) holding a
+running estimate of the field's density per cell.  Every ``update_every`` training renders
+the field's cheap :meth:`~wscloc.nerf.field.RadianceField.density` is evaluated at one
+jittered point per cell (the jitter comes from a generator seeded by the update count, so a
+resumed run repeats it exactly) and the estimate becomes max(decay * old, new) (old
+densities fade, so a cell whose surface moved is freed within a few updates).  A cell is
+*occupied* when its estimate exceeds min(sigma_threshold, mean estimate), where
+sigma_threshold is the density whose opacity over one candidate step is ``alpha_threshold``;
+the mean cap keeps a young, still transparent field from being pruned away.  The occupied
+set is then grown by ``dilate`` cells (one point per cell can miss a thin surface, and the
+poses move during training).  Before
+``warmup`` training renders (and until the first update) every cell counts as occupied.
+The state lives in buffers, so it is saved and restored with the field's state dict when the
+grid is a submodule of the field (``GridField.occupancy``).
+
+Rendering (:func:`render_rays_occupancy`)
+------------------------------------------
+For each ray: the segment inside both [near, far] and the cube is split into ``candidates``
+equal steps (one random offset per ray when ``perturb``); only candidates in occupied cells
+are kept.  A ray with more than ``max_samples`` kept candidates takes every k-th of them (a
+random phase per ray when ``perturb``) with k times the step, so early training (everything
+occupied) costs at most ``max_samples`` per ray and a trained field a handful at its
+surfaces.  The kept samples are evaluated in chunks of ``chunk`` samples per ray, front to
+back; after each chunk a ray whose static transmittance fell below ``termination`` is
+dropped (early ray termination: it would add less than that to the colour).  Compositing is
+NeRF-W's, exactly as ``wscloc.nerf.render.render_rays`` does it, with each sample's interval
+equal to its step (skipped space has no density, so it adds nothing).
+
+There is no separate coarse pass: the samples are placed by the occupancy grid instead of a
+coarse network, so ``rgb_coarse`` is None (the renderer's loss then has no coarse term) and
+``depth_coarse`` / ``opacity_coarse`` repeat the fine values.
+
+Wiring
+------
+:func:`render_rays_auto` has ``render_rays``' signature: it uses the occupancy path when the
+field has an ``occupancy`` grid, else calls ``wscloc.nerf.render.render_rays``.  During
+training (``field.training`` and gradients enabled) it also advances the grid's update
+schedule, so a trainer needs no other change.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+
+import torch
+from torch import nn
+
+from .render import RenderOutput, Rays
+
+
+@dataclass
+class OccupancyConfig:
+    resolution: int = 64  # cells per axis over [-1, 1]^3
+    candidates: int = 512  # candidate positions per ray (uniform over its segment in the cube)
+    max_samples: int = 64  # most samples evaluated per ray (more occupied candidates: strided)
+    update_every: int = 16  # training renders between grid updates
+    warmup: int = 64  # training renders before the first update (until then: all occupied)
+    decay: float = 0.95  # per update, of the stored density estimates
+    alpha_threshold: float = 0.01  # occupied when a candidate step's opacity exceeds this
+    termination: float = 1e-3  # early ray termination below this transmittance (0 = off)
+    chunk: int = 16  # samples per ray between termination checks
+    auto_update: bool = True  # advance the update schedule inside training renders
+    update_batch: int = 65536  # points per density query during an update
+    dilate: int = 1  # grow the occupied set by this many cells (a cell's density is sampled at one
+    # point per update, and the poses move during training: a margin keeps thin surfaces in)
+
+    def __post_init__(self) -> None:
+        from ..errors import WsclocError
+
+        if self.dilate < 0:
+            raise WsclocError(f"occupancy: dilate must be >= 0, got {self.dilate}")
+        if self.resolution < 1 or self.candidates < 1 or self.max_samples < 1 or self.chunk < 1:
+            raise WsclocError(f"occupancy: resolution, candidates, max_samples and chunk must be positive ({self})")
+        if not 0.0 < self.decay <= 1.0:
+            raise WsclocError(f"occupancy: decay must be in (0, 1], got {self.decay}")
+        if self.update_every < 1:
+            raise WsclocError(f"occupancy: update_every must be >= 1, got {self.update_every}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_options(cls, options: dict) -> "OccupancyConfig":
+        from ..errors import WsclocError
+
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(options) - known)
+        if unknown:
+            raise WsclocError(f"occupancy: unknown option(s) {', '.join(unknown)} (known: {', '.join(sorted(known))})")
+        return cls(**options)
+
+
+class OccupancyGrid(nn.Module):
+    """Occupancy of the cube [-1, 1]^3 at ``cfg.resolution``^3 cells (see the module doc).
+
+    Buffers: ``estimate`` (R, R, R) float32 density estimates, ``mask`` (R, R, R) bool,
+    ``renders`` () long training renders seen, ``updates`` () long updates done."""
+
+    def __init__(self, cfg: OccupancyConfig | None = None):
+        super().__init__()
+        self.cfg = cfg or OccupancyConfig()
+        r = self.cfg.resolution
+        self.register_buffer("estimate", torch.zeros(r, r, r))
+        self.register_buffer("mask", torch.ones(r, r, r, dtype=torch.bool))
+        self.register_buffer("renders", torch.zeros((), dtype=torch.long))
+        self.register_buffer("updates", torch.zeros((), dtype=torch.long))
+        self.last_stats: dict = {}
+
+    # -- state --
+    @property
+    def active(self) -> bool:
+        """True once the grid has been updated (before that nothing is skipped)."""
+        return int(self.updates) > 0
+
+    @property
+    def sigma_threshold(self) -> float:
+        """Density whose opacity over one candidate step (cube diagonal / candidates) is
+        ``alpha_threshold``."""
+        step = 2.0 * math.sqrt(3.0) / self.cfg.candidates
+        return -math.log(1.0 - min(self.cfg.alpha_threshold, 0.999999)) / step
+
+    def occupied_fraction(self) -> float:
+        return float(self.mask.float().mean())
+
+    def cell_centres(self, jitter: torch.Tensor | None = None) -> torch.Tensor:
+        """(R^3, 3) points, one per cell (its centre, or centre + jitter (R^3, 3) in cell units
+        in [-0.5, 0.5)), flattened in the order of ``mask`` (z, y, x) -- i.e. index
+        (k * R + j) * R + i for the cell at x index i, y index j, z index k."""
+        r = self.cfg.resolution
+        dev = self.mask.device
+        i = torch.arange(r, device=dev, dtype=torch.float32)
+        zz, yy, xx = torch.meshgrid(i, i, i, indexing="ij")
+        p = torch.stack([xx, yy, zz], -1).reshape(-1, 3) + 0.5
+        if jitter is not None:
+            p = p + jitter
+        return p * (2.0 / r) - 1.0
+
+    def cell_index(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Flat cell index (N,) long of points x (N, 3) and whether they are inside the cube."""
+        r = self.cfg.resolution
+        inside = (x.abs() <= 1.0).all(-1)
+        ijk = ((x + 1.0) * (0.5 * r)).floor().long().clamp(0, r - 1)
+        return (ijk[:, 2] * r + ijk[:, 1]) * r + ijk[:, 0], inside
+
+    def occupied(self, x: torch.Tensor) -> torch.Tensor:
+        """(N,) bool: x (N, 3) lies in an occupied cell inside the cube."""
+        idx, inside = self.cell_index(x)
+        return self.mask.reshape(-1)[idx] & inside
+
+    # -- updates --
+    @torch.no_grad()
+    def update(self, density_fn, generator: torch.Generator | None = None) -> None:
+        """One update from ``density_fn(x (N, 3)) -> (N,)`` at one jittered point per cell."""
+        r3 = self.cfg.resolution ** 3
+        if generator is None:
+            generator = torch.Generator().manual_seed(1_000_003 + int(self.updates))
+        jitter = torch.rand(r3, 3, generator=generator).to(self.mask.device) - 0.5
+        pts = self.cell_centres(jitter)
+        new = torch.cat([density_fn(pts[i:i + self.cfg.update_batch]).float()
+                         for i in range(0, r3, self.cfg.update_batch)]).reshape(self.estimate.shape)
+        new = torch.nan_to_num(new, nan=0.0, posinf=3.0e38)
+        if int(self.updates) == 0:
+            self.estimate.copy_(new)
+        else:
+            self.estimate.copy_(torch.maximum(self.estimate * self.cfg.decay, new))
+        thresh = min(self.sigma_threshold, float(self.estimate.mean()))
+        mask = self.estimate > thresh
+        if self.cfg.dilate > 0:
+            k = 2 * self.cfg.dilate + 1
+            mask = torch.nn.functional.max_pool3d(mask[None, None].float(), k, stride=1, padding=self.cfg.dilate)[0, 0] > 0
+        self.mask.copy_(mask)
+        self.updates += 1
+
+    def update_from_field(self, field, progress: float | None) -> None:
+        """One update from ``field.density`` at training progress ``progress``."""
+        self.update(lambda p: field.density(p, progress))
+
+    def step(self, field, progress: float | None) -> bool:
+        """Count one training render; update when the schedule says so.  True if updated."""
+        self.renders += 1
+        n = int(self.renders)
+        c = self.cfg
+        if n >= c.warmup and (n - c.warmup) % c.update_every == 0:
+            self.update_from_field(field, progress)
+            return True
+        return False
+
+
+# -- ray marching ------------------------------------------------------------------------------
+
+
+def ray_cube_interval(o: torch.Tensor, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Parameters t_enter, t_exit (R,) of the ray o + t d (o, d (R, 3)) in the cube [-1, 1]^3
+    (t_enter > t_exit when the ray misses it)."""
+    safe = torch.where(d.abs() < 1e-12, torch.full_like(d, 1e-12), d)
+    t1 = (-1.0 - o) / safe
+    t2 = (1.0 - o) / safe
+    tmin = torch.minimum(t1, t2).amax(-1)
+    tmax = torch.maximum(t1, t2).amin(-1)
+    return tmin, tmax
+
+
+@dataclass
+class Marched:
+    """Samples chosen along R rays.  ``ray`` (M,) ray index, ``col`` (M,) position among the
+    ray's samples (front to back), ``z`` (M,) camera depth, ``dz`` (M,) camera-depth step of
+    the sample; ``k`` the most samples of any ray; ``candidates`` how many positions were
+    tested."""
+
+    ray: torch.Tensor
+    col: torch.Tensor
+    z: torch.Tensor
+    dz: torch.Tensor
+    k: int
+    candidates: int
+
+
+@torch.no_grad()
+def march(occupancy: OccupancyGrid | None, o: torch.Tensor, d: torch.Tensor, near: torch.Tensor,
+          far: torch.Tensor, candidates: int, max_samples: int, perturb: bool,
+          generator: torch.Generator | None) -> Marched:
+    """Choose the samples of rays o + z d, z in [near, far] (all (R, 3) / (R,)), that lie in
+    occupied cells (every cell inside the cube when ``occupancy`` is None or not active).
+    See the module doc for the rule."""
+    r = o.shape[0]
+    dev, dt = o.device, o.dtype
+    t_in, t_out = ray_cube_interval(o, d)
+    z0 = torch.maximum(near, t_in)
+    z1 = torch.minimum(far, t_out)
+    length = (z1 - z0).clamp_min(0.0)
+    dz = length / candidates  # (R,)
+    if perturb:
+        u = torch.rand(r, 1, generator=generator, dtype=torch.float32).to(dev, dt)
+    else:
+        u = torch.full((r, 1), 0.5, device=dev, dtype=dt)
+    steps = torch.arange(candidates, device=dev, dtype=dt)[None, :] + u
+    z = z0[:, None] + steps * dz[:, None]  # (R, S)
+    x = o[:, None, :] + z[..., None] * d[:, None, :]
+    flat = x.reshape(-1, 3)
+    if occupancy is not None and occupancy.active:
+        keep = occupancy.occupied(flat).reshape(r, candidates)
+    else:
+        keep = (flat.abs() <= 1.0).all(-1).reshape(r, candidates)
+    keep &= (length > 0)[:, None]
+    n = keep.sum(1)
+    stride = torch.div(n + max_samples - 1, max_samples, rounding_mode="floor").clamp_min(1)  # (R,)
+    if bool((stride > 1).any()):
+        rank = keep.cumsum(1) - 1
+        if perturb:
+            phase = (torch.rand(r, generator=generator).to(dev) * stride.to(torch.float32)).long()
+            phase = torch.minimum(phase, stride - 1)
+        else:
+            phase = torch.div(stride - 1, 2, rounding_mode="floor")
+        keep &= torch.remainder(rank + stride[:, None] - phase[:, None], stride[:, None]) == 0
+    rows, cols = keep.nonzero(as_tuple=True)  # row-major: by ray, then front to back
+    col = keep.cumsum(1)[rows, cols] - 1
+    k = int(col.max()) + 1 if col.numel() else 0
+    return Marched(ray=rows, col=col, z=z[rows, cols], dz=(dz * stride.to(dt))[rows], k=k,
+                   candidates=r * candidates)
+
+
+def _composite(sigma: torch.Tensor, delta: torch.Tensor):
+    """alpha (R, K) and transmittance before each sample (R, K), as render.py's."""
+    tau = sigma * delta
+    alpha = 1.0 - torch.exp(-tau)
+    trans = torch.exp(-torch.cumsum(torch.cat([torch.zeros_like(tau[:, :1]), tau[:, :-1]], -1), -1))
+    return alpha, trans
+
+
+def _pad(values: torch.Tensor, ray: torch.Tensor, col: torch.Tensor, r: int, k: int) -> torch.Tensor:
+    """Scatter per-sample values (M, ...) into a zero (R, K, ...) tensor (differentiable)."""
+    out = values.new_zeros((r, k) + tuple(values.shape[1:]))
+    return out.index_put((ray, col), values)
+
+
+def render_rays_occupancy(
+    field, rays: Rays, occupancy: OccupancyGrid | None = None, progress: float | None = None,
+    perturb: bool = False, generator: torch.Generator | None = None, with_transient: bool = True,
+    beta_min: float = 0.1, coarse_only: bool = False, candidates: int | None = None,
+    max_samples: int | None = None, termination: float | None = None, chunk: int | None = None,
+    stats: dict | None = None,
+) -> RenderOutput:
+    """Render R rays with occupancy-grid sampling and early termination (module doc).
+
+    ``occupancy`` defaults to ``field.occupancy`` (None: every cell occupied); ``candidates``
+    / ``max_samples`` / ``termination`` / ``chunk`` default to the grid's config (or
+    :class:`OccupancyConfig`'s defaults).  ``coarse_only``: density only (depth and opacity;
+    rgb zeros).  Returns a :class:`~wscloc.nerf.render.RenderOutput`; its
+    ``transient_sigma`` holds the evaluated samples' transient densities flat (M,), so its
+    mean is over real samples.  ``stats`` (a dict), if given, receives ``samples`` (field
+    evaluations), ``marched`` (samples chosen before early termination), ``candidates``."""
+    occ = getattr(field, "occupancy", None) if occupancy is None else occupancy
+    cfg = occ.cfg if occ is not None else OccupancyConfig()
+    candidates = cfg.candidates if candidates is None else candidates
+    max_samples = cfg.max_samples if max_samples is None else max_samples
+    termination = cfg.termination if termination is None else termination
+    chunk = cfg.chunk if chunk is None else chunk
+
+    dtype = next(field.parameters()).dtype
+    o, d = rays.origins.to(dtype), rays.dirs.to(dtype)
+    scale = rays.scale.to(dtype)
+    near, far = rays.near.to(dtype), rays.far.to(dtype)
+    app, trn, tim = rays.appearance.to(dtype), rays.transient.to(dtype), rays.time_code.to(dtype)
+    r = o.shape[0]
+    dnorm = d.norm(dim=-1)
+    vdir = d / dnorm[:, None]
+
+    m = march(occ, o.detach(), d.detach(), near, far, candidates, max_samples, perturb, generator)
+    k = max(m.k, 1)
+    delta_all = m.dz * dnorm.detach()[m.ray]  # world length of each sample's interval (no grad)
+    max_tau = -math.log(termination) if termination > 0 else math.inf
+    tau_acc = torch.zeros(r, dtype=dtype, device=o.device)  # static optical depth so far (no grad)
+    parts: list[dict] = []
+    k0 = 0
+    n_eval = 0
+    while k0 < m.k:
+        k1 = k0 + chunk if math.isfinite(max_tau) else m.k
+        sel = (m.col >= k0) & (m.col < k1)
+        if math.isfinite(max_tau) and k0 > 0:
+            sel &= tau_acc[m.ray] < max_tau
+        idx = sel.nonzero(as_tuple=True)[0]
+        k0 = k1
+        if idx.numel() == 0:
+            if math.isfinite(max_tau) and not bool((tau_acc < max_tau).any()):
+                break
+            continue
+        ray = m.ray[idx]
+        z = m.z[idx]
+        x = o[ray] + z[:, None] * d[ray]  # differentiable in the poses
+        if coarse_only:
+            part = {"sigma": field.density(x, progress)}
+        else:
+            fo = field(x, vdir[ray], app[ray], trn[ray], tim[ray], progress, with_transient=with_transient)
+            part = {"sigma": fo.sigma, "rgb": fo.rgb}
+            if with_transient and fo.transient_sigma is not None:
+                part.update(ts=fo.transient_sigma, trgb=fo.transient_rgb, beta=fo.transient_beta)
+        part["idx"] = idx
+        parts.append(part)
+        n_eval += idx.numel()
+        if math.isfinite(max_tau):
+            tau_acc = tau_acc.index_add(0, ray, part["sigma"].detach() * delta_all[idx])
+
+    if parts:
+        idx = torch.cat([p["idx"] for p in parts])
+        cat = {key: torch.cat([p[key] for p in parts]) for key in parts[0] if key != "idx"}
+    else:
+        idx = torch.zeros(0, dtype=torch.long, device=o.device)
+        cat = {"sigma": torch.zeros(0, dtype=dtype, device=o.device)}
+        if not coarse_only:
+            cat["rgb"] = torch.zeros(0, 3, dtype=dtype, device=o.device)
+    ray, col = m.ray[idx], m.col[idx]
+    z_pad = _pad(m.z[idx], ray, col, r, k)
+    delta = _pad(m.dz[idx] * dnorm[ray], ray, col, r, k)  # differentiable in the ray scale
+    sigma_s = _pad(cat["sigma"], ray, col, r, k)
+    alpha_s, trans_s = _composite(sigma_s, delta)
+    w_s = alpha_s * trans_s
+    acc = w_s.sum(-1)
+    depth = (w_s * z_pad).sum(-1) / acc.clamp_min(1e-6) * scale
+    if stats is not None or occ is not None:
+        st = {"rays": r, "samples": n_eval, "marched": int(m.ray.numel()), "candidates": m.candidates}
+        if stats is not None:
+            stats.update(st)
+        if occ is not None:
+            occ.last_stats = st
+    if coarse_only:
+        zeros = torch.zeros(r, 3, dtype=dtype, device=o.device)
+        return RenderOutput(rgb=zeros, depth=depth, opacity=acc, depth_coarse=depth, opacity_coarse=acc)
+    rgb_s = _pad(cat["rgb"], ray, col, r, k)
+    rgb_static = (w_s[..., None] * rgb_s).sum(1)
+    out = RenderOutput(rgb=rgb_static, depth=depth, opacity=acc, depth_coarse=depth, opacity_coarse=acc,
+                       rgb_static=rgb_static)
+    if with_transient and "ts" in cat:
+        sigma_t = _pad(cat["ts"], ray, col, r, k)
+        alpha_t = 1.0 - torch.exp(-sigma_t * delta)
+        _, trans = _composite(sigma_s + sigma_t, delta)
+        trgb = _pad(cat["trgb"], ray, col, r, k)
+        beta = _pad(cat["beta"], ray, col, r, k)
+        out.rgb = (trans[..., None] * (alpha_s[..., None] * rgb_s + alpha_t[..., None] * trgb)).sum(1)
+        out.beta = beta_min + (trans * alpha_t * beta).sum(-1)
+        out.transient_sigma = cat["ts"]
+    return out
+
+
+def render_rays_auto(
+    field, rays: Rays, n_coarse: int, n_fine: int, progress: float | None = None, perturb: bool = False,
+    generator: torch.Generator | None = None, with_transient: bool = True, beta_min: float = 0.1,
+    coarse_only: bool = False, need_coarse_rgb: bool = True,
+) -> RenderOutput:
+    """Drop-in for ``wscloc.nerf.render.render_rays``: occupancy sampling when the field has
+    an ``occupancy`` grid (``n_coarse`` / ``n_fine`` are then unused), else the hierarchical
+    renderer.  In a training render (``field.training`` and gradients on) the grid's update
+    schedule advances first (``OccupancyGrid.step``)."""
+    occ = getattr(field, "occupancy", None)
+    if occ is None:
+        from .render import render_rays
+
+        return render_rays(field, rays, n_coarse, n_fine, progress=progress, perturb=perturb, generator=generator,
+                           with_transient=with_transient, beta_min=beta_min, coarse_only=coarse_only,
+                           need_coarse_rgb=need_coarse_rgb)
+    if occ.cfg.auto_update and field.training and torch.is_grad_enabled():
+        occ.step(field, progress)
+    return render_rays_occupancy(field, rays, occ, progress=progress, perturb=perturb, generator=generator,
+                                 with_transient=with_transient, beta_min=beta_min, coarse_only=coarse_only)
