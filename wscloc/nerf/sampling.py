@@ -1,0 +1,288 @@
+"""Scene normalisation and training ray batches.
+
+Scene normalisation
+-------------------
+The field works in *normalised scene coordinates*: x_n = (x - centre) / scale, chosen from the
+data so that the initial camera centres and the scene points lie inside [-1, 1]^3 (no
+per-scene constants).  The scene points are the SfM points of the initial labels
+(points3D.txt) when there are enough of them, else points triangulated from prepare's
+adjacent-frame SIFT matches with the initial poses, else only the cameras (then the extent is
+a guess, and near / far are conservative).  near / far are z-depths in normalised units taken
+from the depths of those points in the cameras that see them (robust percentiles); both can be
+overridden.
+
+Ray batches
+-----------
+Each step draws rays from a set of training frames: a fraction at the frame's SIFT keypoints
+that are matched to an adjacent kept frame (paper III-A: "SIFT feature extraction ... to
+identify and match feature points between adjacent frames"), the rest uniformly over the
+image.  Keypoint rays use the sub-pixel keypoint position and bilinearly interpolated colour.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..errors import WsclocError
+
+
+@dataclass
+class SceneNormalization:
+    """x_n = (x - centre) / scale; near / far: z-depths along a camera's optical axis in
+    normalised units (for a camera with unit sim(3) scale)."""
+
+    centre: np.ndarray  # (3,) world (label-frame) units
+    scale: float  # world units per normalised unit
+    near: float
+    far: float
+    source: str = ""  # what the extent was derived from
+
+    def to_dict(self) -> dict:
+        return {"centre": [float(v) for v in self.centre], "scale": float(self.scale), "near": float(self.near),
+                "far": float(self.far), "source": self.source}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "SceneNormalization":
+        return cls(np.asarray(d["centre"], dtype=np.float64), float(d["scale"]), float(d["near"]), float(d["far"]),
+                   d.get("source", ""))
+
+    def c2w_to_normalised(self, c2w: np.ndarray) -> np.ndarray:
+        """(..., 4, 4) world c2w (rotation block may carry a scale) -> normalised c2w with the
+        same rotation block and the centre mapped."""
+        out = np.array(c2w, dtype=np.float64, copy=True)
+        out[..., :3, 3] = (out[..., :3, 3] - self.centre) / self.scale
+        return out
+
+    def c2w_from_normalised(self, c2w_n):
+        """Inverse of :meth:`c2w_to_normalised` (numpy or torch, (..., 4, 4))."""
+        if isinstance(c2w_n, torch.Tensor):
+            out = c2w_n.clone()
+            centre = torch.as_tensor(self.centre, dtype=c2w_n.dtype, device=c2w_n.device)
+            out[..., :3, 3] = c2w_n[..., :3, 3] * self.scale + centre
+            return out
+        out = np.array(c2w_n, dtype=np.float64, copy=True)
+        out[..., :3, 3] = out[..., :3, 3] * self.scale + self.centre
+        return out
+
+    def points_to_normalised(self, p: np.ndarray) -> np.ndarray:
+        return (np.asarray(p, dtype=np.float64) - self.centre) / self.scale
+
+
+def triangulate_matches(
+    c2w: list[np.ndarray], K: list[np.ndarray], keypoints: list[np.ndarray], pairs: np.ndarray,
+    matches: list[np.ndarray], min_angle_deg: float = 1.0, max_reproj_px: float = 4.0,
+) -> np.ndarray:
+    """Midpoint triangulation of matched keypoints with given poses.  Returns (M, 3) points
+    that lie in front of both cameras, with a triangulation angle of at least
+    ``min_angle_deg`` and reprojection error at most ``max_reproj_px`` in both images.
+    Used only for scene bounds, so an approximate (undistorted-free) model is enough."""
+    out = []
+    for (i, j), m in zip(pairs, matches):
+        if len(m) == 0:
+            continue
+        xy1, xy2 = keypoints[i][m[:, 0]].astype(np.float64), keypoints[j][m[:, 1]].astype(np.float64)
+        d1 = _dirs_world(xy1, K[i], c2w[i])
+        d2 = _dirs_world(xy2, K[j], c2w[j])
+        o1, o2 = c2w[i][:3, 3], c2w[j][:3, 3]
+        # closest points o1 + a d1, o2 + b d2
+        w = o1 - o2
+        a11, a12, a22 = (d1 * d1).sum(1), -(d1 * d2).sum(1), (d2 * d2).sum(1)
+        b1, b2 = -(d1 * w).sum(1), (d2 * w).sum(1)
+        det = a11 * a22 - a12 * a12
+        ok = np.abs(det) > 1e-12
+        det = np.where(ok, det, 1.0)
+        a = (b1 * a22 - a12 * b2) / det
+        b = (a11 * b2 - a12 * b1) / det
+        p = 0.5 * ((o1 + a[:, None] * d1) + (o2 + b[:, None] * d2))
+        cosang = (d1 * d2).sum(1) / np.linalg.norm(d1, axis=1) / np.linalg.norm(d2, axis=1)
+        ok &= (a > 0) & (b > 0) & (cosang < math.cos(math.radians(min_angle_deg)))
+        for xy, Kk, P in ((xy1, K[i], c2w[i]), (xy2, K[j], c2w[j])):
+            uv, z = _project(p, Kk, P)
+            ok &= (z > 0) & (np.linalg.norm(uv - xy, axis=1) <= max_reproj_px)
+        out.append(p[ok])
+    return np.concatenate(out, 0) if out else np.zeros((0, 3))
+
+
+def _dirs_world(xy, K, c2w):
+    d = np.stack([(xy[:, 0] - K[0, 2]) / K[0, 0], (xy[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(xy))], -1)
+    return d @ c2w[:3, :3].T
+
+
+def _project(p, K, c2w):
+    R, t = c2w[:3, :3], c2w[:3, 3]
+    pc = (p - t) @ R
+    z = pc[:, 2]
+    zs = np.where(np.abs(z) > 1e-12, z, 1e-12)
+    return np.stack([K[0, 0] * pc[:, 0] / zs + K[0, 2], K[1, 1] * pc[:, 1] / zs + K[1, 2]], -1), z
+
+
+def compute_normalization(
+    c2w: np.ndarray, K: list[np.ndarray], sizes: list[tuple[int, int]], points: np.ndarray | None = None,
+    source: str = "points", margin: float = 1.05, near: float | None = None, far: float | None = None,
+) -> SceneNormalization:
+    """Normalisation from the cameras (F, 4, 4) and scene points (M, 3) (or None).
+
+    centre / scale: the axis-aligned box of the camera centres and the 1-99 % percentile box
+    of the points, grown by ``margin``, mapped to [-1, 1]^3.  near / far: 1st and 99th
+    percentile of the z-depths of the points seen by each camera (inside its image), times 0.5
+    and 1.2; far is capped at the largest distance from a camera to a corner of the cube.
+    """
+    centres = np.asarray(c2w, dtype=np.float64)[:, :3, 3]
+    if not np.all(np.isfinite(centres)):
+        raise WsclocError("initial labels contain non-finite camera positions")
+    pts = None if points is None or len(points) < 20 else np.asarray(points, dtype=np.float64)
+    if pts is not None:
+        lo_p, hi_p = np.percentile(pts, 1, axis=0), np.percentile(pts, 99, axis=0)
+        lo, hi = np.minimum(lo_p, centres.min(0)), np.maximum(hi_p, centres.max(0))
+    else:
+        # Cameras only: assume the scene extends about as far again around the cameras.
+        spread = float(np.max(centres.max(0) - centres.min(0))) if len(centres) > 1 else 0.0
+        if spread <= 1e-9:
+            raise WsclocError(
+                "cannot derive scene bounds: no SfM points, no triangulable matches, and all initial camera "
+                "centres coincide; pass --scene-scale / --near / --far explicitly")
+        mid = 0.5 * (centres.max(0) + centres.min(0))
+        lo, hi = mid - spread, mid + spread
+        source = "cameras"
+        warnings.warn("no scene points for normalisation: scene extent guessed from the camera spread", stacklevel=2)
+    centre = 0.5 * (lo + hi)
+    scale = 0.5 * float(np.max(hi - lo)) * margin
+    if scale <= 0 or not math.isfinite(scale):
+        raise WsclocError(f"degenerate scene extent {lo} .. {hi}")
+    corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
+    cn = (centres - centre) / scale
+    far_cap = float(np.max(np.linalg.norm(cn[:, None] - corners[None], axis=-1)))
+    if pts is not None:
+        depths = []
+        for P, Kk, (w, h) in zip(c2w, K, sizes):
+            uv, z = _project(pts, Kk, P)
+            ok = (z > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] <= w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] <= h - 0.5)
+            depths.append(z[ok] / scale)
+        d = np.concatenate(depths) if depths else np.zeros(0)
+    else:
+        d = np.zeros(0)
+    if len(d) >= 20:
+        near_auto = max(0.5 * float(np.percentile(d, 1)), 1e-3)
+        far_auto = min(1.2 * float(np.percentile(d, 99)), far_cap)
+    else:
+        near_auto, far_auto = 0.02, far_cap
+    near = near_auto if near is None else float(near)
+    far = far_auto if far is None else float(far)
+    if not (0 <= near < far):
+        raise WsclocError(f"near / far must satisfy 0 <= near < far, got near={near:g}, far={far:g} (normalised units)")
+    return SceneNormalization(centre=centre, scale=scale, near=near, far=far, source=source)
+
+
+# -- ray batches --------------------------------------------------------------------------------
+
+
+@dataclass
+class RayBatch:
+    frame: torch.Tensor  # (R,) long, index into the training frames
+    xy: torch.Tensor  # (R, 2) float64 normalised camera coordinates ((u - cx) / fx, (v - cy) / fy)
+    rgb: torch.Tensor  # (R, 3) float32 target colour in [0, 1]
+    is_keypoint: torch.Tensor  # (R,) bool
+
+
+class TrainingRays:
+    """The training images, their keypoints and the sampler of ray batches.
+
+    images: list of (H, W, 3) uint8; K: list of (3, 3); dist: list of OpenCV distortion tuples;
+    keypoints: list of (Ni, 2) float pixel positions (may be empty).  Everything lives on CPU;
+    batches move to the device in the trainer.
+    """
+
+    def __init__(self, images: list[np.ndarray], K: list[np.ndarray], dist: list[tuple] | None = None,
+                 keypoints: list[np.ndarray] | None = None):
+        self.n = len(images)
+        self.images = [torch.from_numpy(np.ascontiguousarray(im)).float().div_(255.0) for im in images]
+        self.K = [np.asarray(k, dtype=np.float64) for k in K]
+        self.dist = dist or [()] * self.n
+        kps = keypoints or [np.zeros((0, 2))] * self.n
+        self.keypoints = [torch.from_numpy(np.asarray(k, dtype=np.float64).reshape(-1, 2)) for k in kps]
+        self._xy_maps: list[torch.Tensor | None] = [None] * self.n
+        for i in range(self.n):
+            if any(abs(c) > 0 for c in self.dist[i]):
+                h, w = self.images[i].shape[:2]
+                grid = np.stack(np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64)), -1)
+                self._xy_maps[i] = torch.from_numpy(self.undistort(i, grid.reshape(-1, 2)).reshape(h, w, 2))
+
+    def undistort(self, i: int, uv: np.ndarray) -> np.ndarray:
+        """Pixels (M, 2) of frame i -> normalised camera coordinates (M, 2) (undistorted)."""
+        K = self.K[i]
+        uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+        if not any(abs(c) > 0 for c in self.dist[i]):
+            return np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1]], -1)
+        import cv2
+
+        pts = cv2.undistortPoints(uv.reshape(-1, 1, 2), K, np.asarray(self.dist[i], dtype=np.float64))
+        return pts.reshape(-1, 2).astype(np.float64)
+
+    def size(self, i: int) -> tuple[int, int]:
+        h, w = self.images[i].shape[:2]
+        return w, h
+
+    def sample(self, generator: torch.Generator, frames: torch.Tensor, rays_per_frame: int,
+               keypoint_fraction: float) -> RayBatch:
+        """``rays_per_frame`` rays from each frame in ``frames`` (long (B,)); a
+        ``keypoint_fraction`` of them at keypoints (when the frame has any)."""
+        fr, xy, rgb, kp = [], [], [], []
+        for f in frames.tolist():
+            img = self.images[f]
+            h, w = img.shape[:2]
+            kpts = self.keypoints[f]
+            n_kp = int(round(rays_per_frame * keypoint_fraction)) if len(kpts) else 0
+            n_uni = rays_per_frame - n_kp
+            if n_uni:
+                idx = torch.randint(0, h * w, (n_uni,), generator=generator)
+                v, u = idx // w, idx % w
+                rgb.append(img[v, u])
+                if self._xy_maps[f] is not None:
+                    xy.append(self._xy_maps[f][v, u])
+                else:
+                    K = self.K[f]
+                    xy.append(torch.stack([(u.double() - K[0, 2]) / K[0, 0], (v.double() - K[1, 2]) / K[1, 1]], -1))
+                kp.append(torch.zeros(n_uni, dtype=torch.bool))
+            if n_kp:
+                sel = torch.randint(0, len(kpts), (n_kp,), generator=generator)
+                uv = kpts[sel]
+                rgb.append(bilinear(img, uv))
+                xy.append(torch.from_numpy(self.undistort(f, uv.numpy())))
+                kp.append(torch.ones(n_kp, dtype=torch.bool))
+            fr.append(torch.full((rays_per_frame,), f, dtype=torch.long))
+        return RayBatch(frame=torch.cat(fr), xy=torch.cat(xy), rgb=torch.cat(rgb), is_keypoint=torch.cat(kp))
+
+
+def bilinear(img: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+    """Colour of (H, W, C) ``img`` at float pixel positions (M, 2) (pixel centres at integers,
+    clamped to the image)."""
+    h, w = img.shape[:2]
+    u = uv[:, 0].clamp(0, w - 1).float()
+    v = uv[:, 1].clamp(0, h - 1).float()
+    u0, v0 = u.floor().long().clamp(max=w - 2 if w > 1 else 0), v.floor().long().clamp(max=h - 2 if h > 1 else 0)
+    u1, v1 = (u0 + 1).clamp(max=w - 1), (v0 + 1).clamp(max=h - 1)
+    a, b = (u - u0.float())[:, None], (v - v0.float())[:, None]
+    return (img[v0, u0] * (1 - a) * (1 - b) + img[v0, u1] * a * (1 - b) + img[v1, u0] * (1 - a) * b + img[v1, u1] * a * b)
+
+
+def matched_keypoints(names: list[str], features: dict, matches: dict) -> list[np.ndarray]:
+    """For each training frame (by name, in ``names`` order) the keypoints (Ni, 2) that take
+    part in a verified match with an adjacent kept frame (duplicates removed)."""
+    used: dict[int, set] = {}
+    for (i, j), m in zip(matches["pairs"], matches["matches"]):
+        used.setdefault(int(i), set()).update(int(a) for a in m[:, 0])
+        used.setdefault(int(j), set()).update(int(b) for b in m[:, 1])
+    out = []
+    for name in names:
+        fi = features["index"].get(name)
+        if fi is None:
+            out.append(np.zeros((0, 2)))
+            continue
+        ids = sorted(used.get(fi, ()))
+        out.append(np.asarray(features["keypoints"][fi], dtype=np.float64)[ids].reshape(-1, 2))
+    return out
