@@ -20,6 +20,7 @@ COMMAND_MODULES = [
     "wscloc.formats.command",
     "wscloc.stages.prepare",
     "wscloc.stages.label",
+    "wscloc.stages.nerf",
     "wscloc.stages.pose",
     "wscloc.stages.run",
 ]
