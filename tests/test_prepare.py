@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 from pathlib import Path
 
@@ -123,6 +124,7 @@ def test_histogram_rounds_each_bin():
 
 # -- matching and verification ---------------------------------------------------------------
 
+@functools.lru_cache(maxsize=1)
 def _moving_patch_pair():
     """Two renders of the planes, the second camera 0.25 m to the right and turned 3 deg, plus a
     textured 'moving object' pasted 30 px lower in the second image than in the first: its
@@ -467,11 +469,8 @@ def _look(pos, yaw_deg) -> np.ndarray:
 
 
 def test_verified_matches_follow_the_synthetic_scene_geometry():
-    try:
-        from wscloc.synth.renderer import render
-        from wscloc.synth.scene import make_scene
-    except ImportError:  # TEMPORARY until the synth module is committed
-        pytest.skip("wscloc.synth renderer not written yet")
+    from wscloc.synth import make_scene, render
+
     scene = make_scene("tiny", seed=0)
     c1, c2 = _look([-1.2, -0.3, 1.3], 10.0), _look([-1.1, -0.15, 1.32], 14.0)
     rgb1, _ = render(scene, INTR, c1)
@@ -487,7 +486,31 @@ def test_verified_matches_follow_the_synthetic_scene_geometry():
     put_err = epipolar_distances(F, k1.xy[res.putative[:, 0]], k2.xy[res.putative[:, 1]])
     err = epipolar_distances(F, k1.xy[res.matches[:, 0]], k2.xy[res.matches[:, 1]])
     assert (put_err > 3).sum() >= 1
-    assert len(res.matches) >= 50 and np.median(err) < 0.5 and (err > 3).sum() == 0
+    assert len(res.matches) >= 200 and np.median(err) < 0.5 and (err > 3).sum() <= 0.01 * len(err)
     # Verification removes the wrong raw matches as well.
     raw_err_v = epipolar_distances(F, k1.xy[raw.matches[:, 0]], k2.xy[raw.matches[:, 1]])
     assert np.median(raw_err_v) < 0.5 and (raw_err_v > 3).sum() <= 0.05 * (raw_err > 3).sum()
+
+
+def test_prepare_on_the_tiny_synthetic_dataset(tmp_path):
+    """`wscloc synth --preset tiny` (7-Scenes layout, 64x48) through load_scene: every file is
+    there and readable; at 64x48 SIFT finds too few keypoints to verify pairs, which prepare
+    says in a warning rather than failing."""
+    from wscloc.synth import preset_config, synthesize
+
+    data = tmp_path / "tiny"
+    synthesize(data, preset_config("tiny"), progress=False)
+    rd = prepare(data, tmp_path / "run", PrepareConfig(every=2), progress=False, verbose=False)
+    frames = rd.frames()
+    train = [f for f in frames if f.split == "train"]
+    assert len(train) == 10 and len([f for f in frames if f.split == "test"]) == 10
+    assert {f.time_index for f in train} == {0, 2, 4, 6, 8}
+    assert all(rd.image_path(f).is_file() and f.gt_c2w is not None for f in frames)
+    feats = load_features(rd)
+    matches = load_matches(rd, feats)
+    assert feats["names"] == [f.name for f in train] and len(matches["pairs"]) == 8
+    assert all(len(k) > 0 for k in feats["keypoints"])
+    summary = json.loads((rd.prepare_dir / "summary.json").read_text())
+    n_unmatched = sum(1 for m in matches["matches"] if len(m) == 0)
+    assert summary["unmatched_pairs"] == n_unmatched
+    assert any("verified matches" in w for w in summary["warnings"]) == (2 * n_unmatched > 8)

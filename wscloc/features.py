@@ -78,7 +78,10 @@ class SiftConfig:
 
     max_keypoints: int = 2000  # the strongest by response; 0 keeps all
     n_octave_layers: int = 3
-    contrast_threshold: float = 0.04  # OpenCV divides it by n_octave_layers
+    # OpenCV divides it by n_octave_layers; 0.02 is COLMAP's default peak threshold (0.02 / 3) in
+    # OpenCV units.  OpenCV's own 0.04 finds a third of the keypoints and about half the
+    # verified matches on the degraded synthetic room at --every 5 and 10.
+    contrast_threshold: float = 0.02
     edge_threshold: float = 10.0
     sigma: float = 1.6
     # Maps pixel x of the base octave to 2x exactly when upsampling, removing OpenCV's

@@ -237,6 +237,14 @@ def prepare_scene(
 
         with atomic_directory(run_path, overwrite=overwrite) as tmp:
             summary = _build(tmp, frames, train, sizes, stems, config, use_e, progress)
+            n_pairs, n_unmatched = summary["pairs"], summary["unmatched_pairs"]
+            if n_pairs and n_unmatched * 2 > n_pairs:
+                w, h = summary["working_sizes"][0]
+                warnings.append(
+                    f"{n_unmatched} of {n_pairs} adjacent pairs have fewer than {config.match.min_inliers} verified "
+                    f"matches (median {summary['keypoints_per_frame'].get('median', 0):.0f} SIFT keypoints per frame "
+                    f"at {w}x{h}): try a larger working size, a smaller --every or a lower --contrast-threshold"
+                )
             summary.update(
                 data=data, source_format=scene.source_format, warnings=warnings,
                 kept_per_sequence=kept_per_seq, test_frames=len(test),
@@ -261,7 +269,7 @@ def _build(tmp: Path, frames, train, sizes, stems, config: PrepareConfig, use_e:
     from tqdm import tqdm
 
     from ..features import create_sift, extract_sift, luminance_histogram, match_pair, save_features, save_matches
-    from ..io import atomic_write_json, read_image, write_image
+    from ..io import atomic_write_json, read_image
 
     rd = RunDir(tmp)
     rd.images_dir.mkdir(parents=True)
@@ -279,7 +287,7 @@ def _build(tmp: Path, frames, train, sizes, stems, config: PrepareConfig, use_e:
         w, h = config.working_size(w0, h0)
         if (w, h) != (w0, h0):
             rgb = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
-        write_image(rd.images_dir / f"{stem}.png", rgb)
+        _write_png(rd.images_dir / f"{stem}.png", rgb)
         run_frames.append(RunFrame(
             name=f.name, image=f"{stem}.png", sequence=f.sequence, time_index=int(f.time_index), split=f.split,
             intrinsics=f.intrinsics.scaled(w, h), histogram=luminance_histogram(rgb).tolist(),
@@ -322,6 +330,18 @@ def _build(tmp: Path, frames, train, sizes, stems, config: PrepareConfig, use_e:
         "unmatched_pairs": int(sum(1 for m in n_m if m == 0)),
         "seconds": {"images": round(t_io, 3), "sift": round(t_sift, 3), "matching": round(t_match, 3)},
     }
+
+
+def _write_png(path: Path, rgb: np.ndarray) -> None:
+    """8-bit RGB PNG via OpenCV: about 3x faster than PIL at its default compression, which
+    matters for thousands of frames.  The run directory is already a temporary one, renamed
+    into place at the end, so a plain write is as safe as an atomic one here."""
+    import cv2
+
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]))
+    if not ok:
+        raise WsclocError(f"{path}: OpenCV could not encode the image")
+    path.write_bytes(buf.tobytes())
 
 
 def _stats(values) -> dict:
