@@ -398,6 +398,7 @@ def test_load_features_rejects_missing_and_bad_files(tmp_path):
 def test_prepare_on_7scenes_sample(tmp_path):
     run = tmp_path / "run"
     rd = prepare(STAIRS, run, PrepareConfig(every=1), progress=False, verbose=False)
+    assert json.loads(rd.run_json.read_text())["data"] == str(STAIRS.resolve())
     frames = rd.frames()
     train, test = [f for f in frames if f.split == "train"], [f for f in frames if f.split == "test"]
     assert len(train) == 6 and len(test) == 6  # TrainSplit: sequences 2, 3; TestSplit: 1, 4

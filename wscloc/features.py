@@ -11,7 +11,9 @@ Files (written by ``wscloc prepare``, read by the label and NeRF stages)::
 
     RUN/prepare/features.npz   names (N,) str                 kept training frames, frames.json order
                                kp_{i} (Ni, 2) float32         (x, y) pixels, working resolution,
-                                                              OpenCV pixel-centre convention
+                                                              OpenCV pixel-centre convention, as
+                                                              observed (distorted if the camera
+                                                              has distortion coefficients)
                                desc_{i} (Ni, 128) float32     SIFT descriptors (integer-valued)
                                scale_{i}, angle_{i} (Ni,)     keypoint size (px) and angle (deg)
     RUN/prepare/matches.npz    pairs (P, 2) int32             indices into names, adjacent kept

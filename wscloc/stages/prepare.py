@@ -186,7 +186,8 @@ def prepare(
     data_path: str | Path, run_path: str | Path, config: PrepareConfig | None = None, *,
     overwrite: bool = False, progress: bool = True, verbose: bool = True,
 ) -> RunDir:
-    """Load the dataset at ``data_path`` and write a new run directory at ``run_path``.
+    """Load the dataset at ``data_path`` and write a new run directory at ``run_path``
+    (run.json records the dataset's absolute path).
 
     An existing non-empty ``run_path`` is an error unless ``overwrite`` (then it must be a run
     directory; it is replaced only when the new one is complete).  Returns its `RunDir`.
@@ -197,7 +198,7 @@ def prepare(
     data_path, run_path = Path(data_path), Path(run_path)
     _check_run_path(run_path, data_path, overwrite)  # before loading: fail fast
     scene = load_scene(data_path, config.format)
-    return prepare_scene(scene, run_path, config, data=str(data_path), overwrite=overwrite,
+    return prepare_scene(scene, run_path, config, data=str(data_path.resolve()), overwrite=overwrite,
                          progress=progress, verbose=verbose)
 
 
