@@ -79,6 +79,13 @@ def test_trace_matches_brute_force_face_intersection(tiny_scene):
     assert np.mean(face == face_ref) > 0.999  # only exact edge ties may differ
 
 
+def test_untextured_scene_has_the_same_geometry(tiny_scene):
+    flat = make_scene("tiny", 0, textures=False)
+    assert [b.to_dict() for b in flat.boxes] == [b.to_dict() for b in tiny_scene.boxes]
+    np.testing.assert_array_equal(flat.light_position, tiny_scene.light_position)
+    assert not np.allclose(make_scene("tiny", 1, textures=False).room.half, flat.room.half)  # another seed, another room
+
+
 def test_depth_is_z_depth_against_a_wall(tiny_scene):
     room_only = replace(tiny_scene, boxes=[tiny_scene.room])
     K = Intrinsics(40, 30, 30.0, 30.0, 19.5, 14.5)
@@ -197,7 +204,7 @@ def test_layout_poses_and_splits(tiny_dataset):
 
 def test_paths_are_handheld_like_and_test_runs_near_train():
     cfg = preset_config("room", 3)
-    scene = make_scene("room", 3)
+    scene = make_scene("room", 3, textures=False)  # geometry only: fast
     paths = make_paths(scene, cfg)
     poses = [p.frame_poses() for p in paths]
     for p, P in zip(paths, poses):
@@ -217,8 +224,8 @@ def test_paths_are_handheld_like_and_test_runs_near_train():
 
 def test_synthesis_is_deterministic_and_seed_dependent(tmp_path):
     cfg = preset_config("tiny", 5).with_overrides({"frames": 3, "sequences": 2, "test_sequences": [2]})
-    for name in ("a", "b"):
-        synthesize(tmp_path / name, cfg, progress=False)
+    synthesize(tmp_path / "a", cfg, progress=False, workers=1)
+    synthesize(tmp_path / "b", cfg, progress=False, workers=2)  # processes do not change the bytes
     synthesize(tmp_path / "c", replace(cfg, seed=6), progress=False)
     files = sorted(p.relative_to(tmp_path / "a") for p in (tmp_path / "a").rglob("*") if p.is_file())
     assert len(files) == 2 * 3 * 3 + 4

@@ -54,7 +54,9 @@ def register(sub) -> None:
     p.add_argument("--sequences", type=int, help="number of sequences")
     p.add_argument("--frames", type=int, help="frames per sequence")
     p.add_argument("--test-sequences", metavar="N,N", help="comma-separated 1-based test sequence numbers")
-    p.add_argument("--workers", type=int, default=1, help="render in this many processes (default: 1)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="render in this many processes; the output is the same (default: 2 for datasets of "
+                        "more than about 64 frames at 320x240, else 1)")
     p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists (atomically, on success)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -104,7 +106,7 @@ def run(args) -> int:
 
     from .generate import synthesize
 
-    if args.workers < 1:
+    if args.workers is not None and args.workers < 1:
         raise WsclocError(f"--workers: expected a positive integer, got {args.workers}")
     cfg = config_from_args(args)
     start = time.perf_counter()

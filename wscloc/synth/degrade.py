@@ -43,8 +43,8 @@ class Degradations:
     gamma_jitter: float = 0.12  # gamma in 1 +- this
     white_balance: float = 0.04  # per-channel log-gain amplitude
     exposure_every: float = 10.0  # frames between exposure knots (how fast auto-exposure drifts)
-    read_noise: float = 0.01  # sigma of the constant noise (image in [0, 1])
-    shot_noise: float = 0.025  # sigma = shot_noise * sqrt(intensity)
+    read_noise: float = 0.006  # sigma of the constant noise (image in [0, 1])
+    shot_noise: float = 0.018  # sigma = shot_noise * sqrt(intensity)
     readout: float = 0.3  # top-to-bottom readout time (frame intervals)
 
     @classmethod

@@ -46,7 +46,7 @@ class SynthConfig:
     sequences: int = 6
     frames: int = 80  # per sequence
     test_sequences: tuple[int, ...] = (3, 5)  # 1-based sequence numbers
-    step_m: float = 0.045  # mean camera motion per frame
+    step_m: float = 0.04  # mean camera motion per frame
     degradations: Degradations = field(default_factory=Degradations.all_on)
 
     @property
@@ -165,16 +165,23 @@ def _capture(task: tuple[int, int]):
                          st["cfg"].degradations)
 
 
+def default_workers(cfg: SynthConfig) -> int:
+    """Processes to render with: up to 2 (the machines we target) for datasets big enough to
+    repay starting them, 1 otherwise."""
+    return min(2, os.cpu_count() or 1) if cfg.sequences * cfg.frames * cfg.width * cfg.height >= 64 * 320 * 240 else 1
+
+
 def synthesize(out: str | os.PathLike, cfg: SynthConfig, *, overwrite: bool = False,
-               progress: bool = True, workers: int = 1) -> dict:
+               progress: bool = True, workers: int | None = None) -> dict:
     """Render the dataset of ``cfg`` into ``out`` (7-Scenes layout, see the module doc).
 
-    ``workers`` > 1 renders frames in that many processes (the output is identical).
-    Returns the content of synth.json.
+    ``workers`` > 1 renders frames in that many processes (the output is identical);
+    None: ``default_workers(cfg)``.  Returns the content of synth.json.
     """
     from tqdm import tqdm
 
     cfg.validate()
+    workers = default_workers(cfg) if workers is None else int(workers)
     out = Path(out)
     if out.exists() and not overwrite and (not out.is_dir() or any(out.iterdir())):
         raise WsclocError(f"{out}: already exists and is not empty (choose another output or pass --overwrite)")

@@ -179,19 +179,6 @@ def _bilinear(atlas, face, level, s, t) -> np.ndarray:
     return top
 
 
-def _face_table(scene: SynthScene) -> np.ndarray:
-    """(F, 11) per-face constants for shading: u (3), v (3), normal (3), origin . u, origin . v."""
-    table = scene.__dict__.get("_face_table")
-    if table is None:
-        table = np.concatenate([
-            scene.face_u, scene.face_v, scene.face_normal,
-            np.einsum("fj,fj->f", scene.face_origin, scene.face_u)[:, None],
-            np.einsum("fj,fj->f", scene.face_origin, scene.face_v)[:, None],
-        ], 1)
-        scene.__dict__["_face_table"] = table
-    return table
-
-
 def shade(scene: SynthScene, origins: np.ndarray, dirs: np.ndarray, t: np.ndarray, face: np.ndarray,
           pixel_angle: float, lod_bias: float = -0.5) -> np.ndarray:
     """Colour (N, 3) float32 of the hits ``(t, face)`` of rays (origins, dirs), black where
@@ -207,7 +194,7 @@ def shade(scene: SynthScene, origins: np.ndarray, dirs: np.ndarray, t: np.ndarra
             return np.zeros((N, 3), np.float32)
         origins, dirs, t, face = origins[ok], dirs[ok], t[ok], face[ok]
     p = origins + t[:, None] * dirs
-    ft = np.take(_face_table(scene), face, axis=0)
+    ft = np.take(scene.shading_table, face, axis=0)
     u, v, n = ft[:, 0:3], ft[:, 3:6], ft[:, 6:9]
     s_m = np.einsum("nj,nj->n", p, u) - ft[:, 9]  # metres along the face's u and v
     v_m = np.einsum("nj,nj->n", p, v) - ft[:, 10]

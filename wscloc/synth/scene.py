@@ -14,6 +14,7 @@ surface point has the same colour in every view: exact photo-consistency for tes
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -22,12 +23,13 @@ from ..errors import WsclocError
 # Grey images used as surface materials (tinted and tiled at a physical scale).
 MATERIALS = ("brick", "grass", "gravel")
 # Images cut into pieces and pasted as posters; (name, grid rows, grid cols).
+# Smooth images (retina, moon, clock, cell, colorwheel) are left out: too little texture.
 PHOTOS = (
-    ("astronaut", 3, 3), ("coffee", 3, 4), ("chelsea", 2, 3), ("rocket", 3, 4),
-    ("hubble_deep_field", 4, 4), ("immunohistochemistry", 3, 3), ("retina", 4, 4),
-    ("camera", 3, 3), ("page", 1, 3), ("text", 1, 3), ("clock", 2, 3), ("coins", 2, 3),
-    ("moon", 2, 2), ("cell", 2, 2), ("colorwheel", 1, 1),
+    ("astronaut", 4, 4), ("coffee", 4, 5), ("chelsea", 3, 4), ("rocket", 3, 5),
+    ("hubble_deep_field", 5, 5), ("immunohistochemistry", 4, 4), ("camera", 4, 4),
+    ("page", 1, 3), ("text", 1, 3), ("coins", 2, 3), ("motorcycle_left", 4, 5),
 )
+MIN_PIECE_DETAIL = 0.035  # mean absolute gradient of a piece resampled to 96 px
 
 
 @dataclass(frozen=True)
@@ -42,8 +44,8 @@ class ScenePreset:
 
 
 SCENE_PRESETS = {
-    "tiny": ScenePreset(((3.8, 4.2), (3.4, 3.8), (2.3, 2.5)), 2, 2, 0.02, (3, 5)),
-    "room": ScenePreset(((4.8, 5.4), (4.0, 4.6), (2.5, 2.8)), 3, 5, 0.005, (6, 9)),
+    "tiny": ScenePreset(((3.8, 4.2), (3.4, 3.8), (2.3, 2.5)), 2, 2, 0.02, (5, 8)),
+    "room": ScenePreset(((4.8, 5.4), (4.0, 4.6), (2.5, 2.8)), 3, 5, 0.005, (12, 18)),
 }
 
 
@@ -117,6 +119,15 @@ class SynthScene:
     look_region: float = 0.3  # look-at targets within this fraction of the half extents
     info: dict = field(default_factory=dict)
 
+    @cached_property
+    def shading_table(self) -> np.ndarray:
+        """(F, 11) per-face constants for shading: u (3), v (3), normal (3), origin . u, origin . v."""
+        return np.concatenate([
+            self.face_u, self.face_v, self.face_normal,
+            np.einsum("fj,fj->f", self.face_origin, self.face_u)[:, None],
+            np.einsum("fj,fj->f", self.face_origin, self.face_v)[:, None],
+        ], 1)
+
     @property
     def room(self) -> Box:
         return self.boxes[0]
@@ -152,7 +163,7 @@ def _load_skimage(name: str) -> np.ndarray:
     import skimage.data
 
     try:
-        img = getattr(skimage.data, name)()
+        img = skimage.data.stereo_motorcycle()[0] if name == "motorcycle_left" else getattr(skimage.data, name)()
     except Exception as e:  # a data file missing from this scikit-image installation
         raise WsclocError(
             f"scikit-image image {name!r} cannot be loaded offline ({type(e).__name__}: {e}); "
@@ -211,6 +222,13 @@ def _random_tint(rng: np.random.Generator, saturation: tuple[float, float] = (0.
     return np.array(colorsys.hsv_to_rgb(h, s, v), dtype=np.float32)
 
 
+def _detail(img: np.ndarray) -> float:
+    """Mean absolute gradient of an image resampled to 96 pixels wide (texture at poster scale)."""
+    g = img.mean(-1) if img.ndim == 3 else img
+    g = _resize(g, 96, max(2, round(96 * g.shape[0] / g.shape[1])))
+    return float(np.abs(np.diff(g, axis=0)).mean() + np.abs(np.diff(g, axis=1)).mean())
+
+
 def _photo_pieces(rng: np.random.Generator) -> list[tuple[str, np.ndarray]]:
     """Every photograph cut into a grid of pieces, shuffled, to be consumed from the end;
     each piece is used once."""
@@ -221,7 +239,7 @@ def _photo_pieces(rng: np.random.Generator) -> list[tuple[str, np.ndarray]]:
         for r in range(rows):
             for c in range(cols):
                 piece = img[r * h // rows:(r + 1) * h // rows, c * w // cols:(c + 1) * w // cols]
-                if piece.std() > 0.06:  # skip near-uniform pieces (the black border of retina)
+                if _detail(piece) > MIN_PIECE_DETAIL:  # skip smooth pieces (sky, blank paper)
                     pieces.append((f"{name}[{r},{c}]", piece))
     originals = [pieces[i] for i in rng.permutation(len(pieces))]
     # Mirrored copies, used only once the originals run out: SIFT does not match a mirror
@@ -455,9 +473,10 @@ def _place_boxes(rng: np.random.Generator, spec: ScenePreset, room_half: np.ndar
 # ----------------------------------------------------------------------------- the scene
 
 
-def make_scene(preset: str = "room", seed: int = 0) -> SynthScene:
+def make_scene(preset: str = "room", seed: int = 0, textures: bool = True) -> SynthScene:
     """Build the scene of ``preset`` ("tiny" or "room") for ``seed``: geometry, textures and
-    light.  Deterministic: the same arguments give the same scene."""
+    light.  Deterministic: the same arguments give the same scene.  ``textures=False`` gives
+    the same geometry and light with flat grey surfaces, fast (for geometry-only uses)."""
     if preset not in SCENE_PRESETS:
         raise WsclocError(f"unknown synthetic preset {preset!r} (expected one of {sorted(SCENE_PRESETS)})")
     spec = SCENE_PRESETS[preset]
@@ -467,15 +486,17 @@ def make_scene(preset: str = "room", seed: int = 0) -> SynthScene:
     room = Box(np.array([0.0, 0.0, room_half[2]]), np.eye(3), room_half, True, "room")
     ring = (0.44, 0.70)
     boxes = [room] + _place_boxes(rng, spec, room_half, (0.52, 0.62))
+    light = np.array([rng.uniform(-0.3, 0.3) * room_half[0], rng.uniform(-0.3, 0.3) * room_half[1], size[2] - 0.25])
 
-    pieces = _photo_pieces(rng)
-    textures, texel, usage = [], [], {}
+    pieces = _photo_pieces(rng) if textures else []
+    images, texel, usage = [], [], {}
     face_rows = []
     for b, box in enumerate(boxes):
         for f, (origin, u, v, fsize, normal) in enumerate(_box_faces(box)):
             face_rows.append((origin, u, v, fsize, normal))
-            if not box.inside and f == 4:  # a box's bottom rests on the floor or a box: never seen
-                textures.append(np.full((1, 1, 3), 0.5, np.float32))
+            # A box's bottom rests on the floor or on a box: never seen.
+            if not textures or (not box.inside and f == 4):
+                images.append(np.full((1, 1, 3), 0.5, np.float32))
                 texel.append(float(max(fsize)))
                 continue
             w = max(2, int(np.ceil(fsize[0] / spec.texel_m)))
@@ -483,19 +504,18 @@ def make_scene(preset: str = "room", seed: int = 0) -> SynthScene:
             tex, material = _material_texture(rng, w, h, spec.texel_m)
             if box.inside:
                 count = int(rng.integers(spec.posters_per_wall[0], spec.posters_per_wall[1] + 1))
-                used = _paste_posters(rng, tex, spec.texel_m, count, pieces, (0.3, 0.9))
+                used = _paste_posters(rng, tex, spec.texel_m, count, pieces, (0.25, 0.8))
             elif min(fsize) > 0.3:
                 used = _paste_posters(rng, tex, spec.texel_m, 2, pieces, (0.15, 0.7 * min(fsize)))
             else:
                 used = []
             usage[f"{box.name}#{b}.face{f}"] = [material] + used
-            textures.append(tex)
+            images.append(tex)
             texel.append(spec.texel_m)
 
     origin, u, v, fsize, normal = (np.array(x, dtype=np.float64) for x in zip(*face_rows))
-    light = np.array([rng.uniform(-0.3, 0.3) * room_half[0], rng.uniform(-0.3, 0.3) * room_half[1], size[2] - 0.25])
     return SynthScene(
         preset=preset, seed=int(seed), boxes=boxes, face_origin=origin, face_u=u, face_v=v,
-        face_size=fsize, face_normal=normal, atlas=_build_atlas(textures, texel),
+        face_size=fsize, face_normal=normal, atlas=_build_atlas(images, texel),
         light_position=light, camera_ring=ring, info={"textures": usage},
     )

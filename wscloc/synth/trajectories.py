@@ -22,30 +22,23 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 
 from ..errors import WsclocError
+from ..geometry import axis_angle_to_matrix
 from .scene import SynthScene
 
 WORLD_UP = np.array([0.0, 0.0, 1.0])
-
-
-def _axis_angle_to_matrix(rotvec: np.ndarray) -> np.ndarray:
-    # TEMPORARY (scipy): switch to wscloc.geometry.axis_angle_to_matrix once it lands.
-    from scipy.spatial.transform import Rotation
-
-    rv = np.asarray(rotvec, dtype=np.float64)
-    return Rotation.from_rotvec(rv.reshape(-1, 3)).as_matrix().reshape(rv.shape[:-1] + (3, 3))
 
 
 @dataclass(frozen=True)
 class PathStyle:
     """How a camera moves.  Lengths in metres, angles in degrees, times in frames."""
 
-    step_m: float = 0.045  # mean distance per frame
+    step_m: float = 0.04  # mean distance per frame
     speed_jitter: float = 0.35  # speed varies by +-35 % between knots
     knot_every: float = 8.0  # frames between position knots
-    target_every: float = 16.0  # frames between look-at knots
+    target_every: float = 24.0  # frames between look-at knots
     inward: float = 0.8  # weight of "look at the middle" versus "look along the path"
-    roll_deg: float = 4.0  # slow roll amplitude
-    shake_deg: float = 0.35  # hand shake amplitude (rotation)
+    roll_deg: float = 3.0  # slow roll amplitude
+    shake_deg: float = 0.25  # hand shake amplitude (rotation)
     shake_every: float = 1.5  # frames between shake knots
     jitter_m: float = 0.003  # hand shake amplitude (position)
     max_pitch_deg: float = 50.0  # steepest view up or down
@@ -85,7 +78,7 @@ class Trajectory:
         R_look = np.stack([right, down, forward], -1)  # columns: camera x, y, z in the world
         rv = self.shake(t)
         rv[..., 2] += self.roll(t)
-        R = R_look @ _axis_angle_to_matrix(rv)  # roll and shake in the camera frame
+        R = R_look @ axis_angle_to_matrix(rv)  # roll and shake in the camera frame
         pose = np.zeros(t.shape + (4, 4))
         pose[..., :3, :3] = R
         pose[..., :3, 3] = centre
@@ -106,7 +99,7 @@ def _noise_spline(rng: np.random.Generator, t0: float, t1: float, every: float, 
 def make_trajectory(scene: SynthScene, rng: np.random.Generator, n_frames: int, style: PathStyle = PathStyle(),
                     start_angle: float | None = None, max_tries: int = 200) -> Trajectory:
     """A random handheld path of ``n_frames`` frames in the free space of ``scene``: the
-    centre stays at least 0.25 m from every surface at every instant between frames."""
+    centre stays at least 0.4 m from every surface at every instant between frames."""
     if n_frames < 2:
         raise WsclocError(f"a synthetic sequence needs at least 2 frames, got {n_frames}")
     half = scene.room.half
@@ -133,7 +126,7 @@ def make_trajectory(scene: SynthScene, rng: np.random.Generator, n_frames: int, 
             rho = float(np.clip(rho + radial / float(np.mean(half[:2])), ring_lo, ring_hi))
             z = float(np.clip(z + vertical, h_lo, h_hi))
         position = CubicSpline(knots, np.array(pts))
-        if not np.all(scene.is_free(position(check_t), margin=0.25)):
+        if not np.all(scene.is_free(position(check_t), margin=0.4)):
             continue
         t_knots = np.arange(-2 * style.target_every, t_end + 2 * style.target_every + 1e-9, style.target_every)
         targets = np.stack([
