@@ -124,7 +124,7 @@ def make_run(root: Path, scene, n: int = 12, labels: tuple[str, ...] = ("initial
     root = Path(root)
     run = RunDir(root)
     RunDir.write_run_json(root, "synthetic tiny (test fixture)")
-    poses = trajectory(scene, n)
+    poses = trajectory(scene, n, span=min(1.2, 0.1 * (n - 1)) * np.pi)  # ~18 degrees between frames
     test_poses = trajectory(scene, 3, start=0.1, span=0.8 * np.pi)
     frames = []
     for k, p in enumerate(poses):

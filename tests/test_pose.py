@@ -546,3 +546,31 @@ def test_command_line_trains_the_baseline_and_reports_bad_input(scene, tmp_path,
     assert main(base + ["--steps", "4"]) == 2
     assert "(differs in: steps); pass --overwrite" in capsys.readouterr().err
     assert main(base + ["--steps", "4", "--overwrite"]) == 0
+
+
+def test_the_runs_radiance_field_plugs_in_through_the_protocol(scene, tmp_path):
+    """The trained WFT-NeRF of a run (a few steps of the tiny preset) as the Renderer: colour
+    images at any pose, depth differentiable in the pose, and a full WSCLoc training step."""
+    from wscloc.nerf.stage import run_nerf
+    from wscloc.nerf.train import make_config
+    from wscloc.pose.renderer import Renderer, load_renderer
+
+    run, poses = make_run(tmp_path / "run", scene, n=6, labels=("initial",))
+    run_nerf(run.path, make_config("tiny", steps=4, checkpoint_every=4, device="cpu"), progress_bar=False,
+             log=lambda m: None, max_test_views=1)
+    r = load_renderer(run)
+    assert isinstance(r, Renderer) and r.identity.startswith("step_")
+    names = [f.name for f in run.frames("train")]
+    K = INTRINSICS.scaled(24, 18)
+    rgb = r.render_rgb(torch.as_tensor(poses[:2]), K, names[:2])
+    assert rgb.shape == (2, 18, 24, 3) and float(rgb.min()) >= 0 and float(rgb.max()) <= 1
+    c2w = torch.as_tensor(poses[:2]).clone().requires_grad_()
+    uv = torch.as_tensor(np.array([[[10.0, 12.0], [20.0, 5.0], [30.5, 20.0]]] * 2))
+    d = r.render_depth_at(c2w, uv, [INTRINSICS] * 2, names[:2])
+    assert d.shape == (2, 3)
+    torch.nan_to_num(d).sum().backward()
+    assert torch.isfinite(c2w.grad).all()
+    cfg = PoseTrainConfig(model="posenet", input_width=24, labels="refined", steps=2, batch_size=4, if_pairs=1,
+                          if_matches=16, if_start=0.0, val_fraction=0.0, rvs_config=RVSConfig(views_per_frame=1), **SMALL)
+    result = train_pose(run, cfg, progress=False, log=lambda m: None)
+    assert result["synthetic_views"] == 6 and result["interframe_pairs"] == 5

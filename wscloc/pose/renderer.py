@@ -59,4 +59,12 @@ def load_renderer(run, device: torch.device | str = "cpu") -> Renderer:
             f"{nerf_dir}: no trained radiance field; run `wscloc nerf {run.path}` first, "
             f"or train without it (`--no-rvs --no-if`)"
         )
-    return nerf_api.load_pose_renderer(run, device=device)
+    renderer = nerf_api.load_pose_renderer(run, device=device)
+    if not getattr(renderer, "identity", ""):
+        # which field rendered a cached view: the latest checkpoint's name, size and time, so
+        # a retrained radiance field never reuses views rendered by the old one
+        found = sorted((Path(nerf_dir) / "checkpoints").glob("step_*.safetensors"))
+        if found:
+            st = found[-1].stat()
+            renderer.identity = f"{found[-1].name}:{st.st_size}:{st.st_mtime_ns}"
+    return renderer
