@@ -118,3 +118,25 @@ def test_cli_help_and_version(capsys):
         main(["--version"])
     assert e.value.code == 0
     assert "wscloc" in capsys.readouterr().out
+
+
+def test_outputs_get_umask_permissions_not_owner_only(tmp_path):
+    import os
+    import stat
+
+    mask = os.umask(0o022)
+    os.umask(mask)
+    atomic_write_text(tmp_path / "f.txt", "x")
+    with atomic_directory(tmp_path / "d") as tmp:
+        pass
+    assert stat.S_IMODE((tmp_path / "f.txt").stat().st_mode) == 0o666 & ~mask
+    assert stat.S_IMODE((tmp_path / "d").stat().st_mode) == 0o777 & ~mask
+
+
+def test_cli_does_not_import_torch():
+    import subprocess
+    import sys
+
+    code = "import sys, wscloc.cli; wscloc.cli.build_parser(); print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "False"

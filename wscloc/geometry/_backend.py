@@ -8,26 +8,30 @@ from __future__ import annotations
 
 import numpy as np
 
-try:  # torch is a dependency, but keep geometry importable without it
-    import torch as _torch
-except ImportError:  # pragma: no cover
-    _torch = None
+import sys
+
+
+def _T():
+    # torch is looked up, never imported, here: a tensor can only exist once torch is loaded,
+    # so numpy-only callers (the CLI, loaders, `prepare`) don't pay torch's import time.
+    return sys.modules["torch"]
 
 
 def is_torch(x) -> bool:
-    return _torch is not None and isinstance(x, _torch.Tensor)
+    t = sys.modules.get("torch")
+    return t is not None and isinstance(x, t.Tensor)
 
 
 def xp_of(*xs):
     """The array module (numpy or torch) of the inputs; torch wins if any input is a tensor."""
-    return _torch if any(is_torch(x) for x in xs) else np
+    return _T() if any(is_torch(x) for x in xs) else np
 
 
 def as_float(x):
     """Tensors are kept as they are (dtype, device, graph); anything else becomes a float64
     numpy array (integers and lists included; float32 numpy arrays are kept as float32)."""
     if is_torch(x):
-        return x if x.is_floating_point() else x.to(_torch.float64)
+        return x if x.is_floating_point() else x.to(_T().float64)
     x = np.asarray(x)
     return x if x.dtype in (np.float32, np.float64) else x.astype(np.float64)
 
@@ -45,7 +49,7 @@ def match(x, like):
     if is_torch(like):
         if is_torch(x):
             return x.to(dtype=like.dtype, device=like.device)
-        return _torch.as_tensor(np.asarray(x), dtype=like.dtype, device=like.device)
+        return _T().as_tensor(np.asarray(x), dtype=like.dtype, device=like.device)
     if is_torch(x):
         x = x.detach().cpu().numpy()
     return np.asarray(x, dtype=like.dtype)
@@ -62,31 +66,31 @@ def constant(arr: np.ndarray, like):
     key = (id(arr), like.dtype, like.device)
     out = _CONSTANTS.get(key)
     if out is None:
-        out = _CONSTANTS[key] = _torch.as_tensor(arr, dtype=like.dtype, device=like.device)
+        out = _CONSTANTS[key] = _T().as_tensor(arr, dtype=like.dtype, device=like.device)
     return out
 
 
 def eye(n: int, like):
     if is_torch(like):
-        return _torch.eye(n, dtype=like.dtype, device=like.device)
+        return _T().eye(n, dtype=like.dtype, device=like.device)
     return np.eye(n, dtype=like.dtype)
 
 
 def zeros(shape, like):
     if is_torch(like):
-        return _torch.zeros(tuple(shape), dtype=like.dtype, device=like.device)
+        return _T().zeros(tuple(shape), dtype=like.dtype, device=like.device)
     return np.zeros(tuple(shape), dtype=like.dtype)
 
 
 def full(shape, value, like):
     if is_torch(like):
-        return _torch.full(tuple(shape), value, dtype=like.dtype, device=like.device)
+        return _T().full(tuple(shape), value, dtype=like.dtype, device=like.device)
     return np.full(tuple(shape), value, dtype=like.dtype)
 
 
 def clamp(x, lo=None, hi=None):
     if is_torch(x):
-        return _torch.clamp(x, min=lo, max=hi)
+        return _T().clamp(x, min=lo, max=hi)
     return np.clip(x, lo, hi)
 
 
