@@ -22,7 +22,7 @@ import io
 import math
 import shutil
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
@@ -116,6 +116,34 @@ def load_pairs(run: RunDir, names: list[str], min_matches: int) -> list[InterFra
     return out
 
 
+@dataclass
+class _Setup:
+    """What a training run works with (built by PoseTrainer._setup)."""
+
+    first: RunFrame  # a kept frame: its size is the size query images should have
+    train_frames: list[RunFrame]
+    train_c2w: np.ndarray  # (N, 4, 4) labels
+    val_frames: list[RunFrame]
+    val_c2w: np.ndarray
+    real_images: torch.Tensor  # (N, 3, H, W) uint8
+    val_images: torch.Tensor | None
+    width: int
+    height: int
+    scale: float  # RMS spread of the training camera centres, label units
+    units_per_metre: float
+    units_source: str
+    label_to_gt: dict | None
+    model: PoseRegressor
+    optimizer: torch.optim.Optimizer
+    synth: ViewSynthesizer | None = None
+    pairs: list[InterFramePair] = field(default_factory=list)
+    pool: int = 0  # real frames + synthetic views
+    steps_per_epoch: int = 1
+    views: object = None  # the current round of SyntheticViews
+    views_images: torch.Tensor | None = None
+    views_round: int | None = None
+
+
 def _save_state(path: Path, optimizer: torch.optim.Optimizer, step: int) -> None:
     buf = io.BytesIO()
     state = {"optimizer": optimizer.state_dict(), "step": int(step), "torch_rng": torch.get_rng_state()}
@@ -204,30 +232,74 @@ class PoseTrainer:
             return read_json(self.out / "model.json")
         t_start = time.time()
         torch.manual_seed(cfg.seed)
+        st = self._setup()
+        if start > 0:
+            self._resume(st.model, st.optimizer)
+            self.log(f"pose: resuming from step {start}")
 
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(self.out / "tensorboard"))
+        bar = None
+        if self.progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=cfg.steps, initial=start, desc=f"pose ({cfg.model})", unit="step", dynamic_ncols=True)
+        last_val: dict = {}
+        history = []
+        for step in range(start, cfg.steps):
+            loss, pose_loss, terms, lr = self._step(st, step)
+            if step % cfg.log_every == 0 or step == cfg.steps - 1:
+                writer.add_scalar("loss/total", loss, step)
+                writer.add_scalar("loss/pose", pose_loss, step)
+                writer.add_scalar("lr", lr, step)
+                if terms is not None:
+                    writer.add_scalar("loss/interframe_point", float(terms.point.detach()), step)
+                    writer.add_scalar("loss/interframe_kl", float(terms.kl.detach()), step)
+            done = step + 1
+            if st.val_images is not None and (done % cfg.val_every == 0 or done == cfg.steps):
+                last_val = self._evaluate(st.model, st.val_images, st.val_c2w, st.units_per_metre)
+                for k, v in last_val.items():
+                    writer.add_scalar(f"val/{k}", v, step)
+                history.append({"step": done, **last_val})
+            if done % cfg.checkpoint_every == 0 and done < cfg.steps:
+                save_model(self.out, st.model, {"step": done}, stem="checkpoint")
+                _save_state(self.out / "checkpoint_state.pt", st.optimizer, done)
+            if bar is not None:
+                post = {"loss": f"{loss:.4f}"}
+                if terms is not None:
+                    post["if"] = f"{float(terms.total.detach()):.4f}"
+                if last_val:
+                    post["val_t"] = f"{last_val['median_translation']:.3g}"
+                    post["val_r"] = f"{last_val['median_rotation_deg']:.3g}"
+                bar.set_postfix(post)
+                bar.update(1)
+        if bar is not None:
+            bar.close()
+        writer.close()
+        return self._finish(st, last_val, history, time.time() - t_start if start == 0 else None)
+
+    def _setup(self) -> "_Setup":
+        """Frames, labels, images, validation split, normalisation, model, optimiser, view
+        synthesis and inter-frame pairs."""
+        cfg = self.config
         frames, labels = self._frames_and_labels()
         width, height = input_size(cfg, frames)
-        val_idx = validation_indices(len(frames), cfg.val_fraction)
         is_val = np.zeros(len(frames), bool)
-        is_val[val_idx] = True
+        is_val[validation_indices(len(frames), cfg.val_fraction)] = True
         train_frames = [f for f, v in zip(frames, is_val) if not v]
-        train_c2w = labels[~is_val]
         val_frames = [f for f, v in zip(frames, is_val) if v]
-        val_c2w = labels[is_val]
+        train_c2w, val_c2w = labels[~is_val], labels[is_val]
         self.log(f"pose: {cfg.model} on {len(train_frames)} frames with {cfg.labels} labels "
                  f"({len(val_frames)} held out for validation), input {width}x{height}, device {self.device}")
 
         def load(fs):
             return data.to_tensor(np.stack([data.resize_rgb(read_image(self.run.image_path(f)), width, height) for f in fs]))
 
-        real_images = load(train_frames)
-        val_images = load(val_frames) if val_frames else None
-
         centres = train_c2w[:, :3, 3]
         centre = centres.mean(0)
         scale = float(np.sqrt(np.mean(np.sum((centres - centre) ** 2, -1)))) if len(centres) > 1 else 1.0
         scale = scale if scale > 1e-9 else 1.0
-
         gt = np.stack([f.gt_c2w for f in frames]) if all(f.gt_c2w is not None for f in frames) else None
         units_per_metre, units_source = label_units_per_metre(labels, gt, cfg.rvs_config)
         label_to_gt = None
@@ -242,149 +314,113 @@ class PoseTrainer:
         model = build_model(cfg.model_config(width, height))
         model.set_normalisation(centre, scale)
         model.to(self.device).train()
-        params = [p for p in model.parameters() if p.requires_grad]
-        optimizer = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
-
-        # view synthesis
-        synth = None
-        if cfg.rvs:
-            every = run_every(self.run, self.run.frames("train"))
-            vpf = cfg.rvs_config.views_per_frame if cfg.rvs_config.views_per_frame is not None else default_views_per_frame(every)
-            if vpf > 0:
-                renderer = self._renderer_or_load()
-                synth = ViewSynthesizer(
-                    renderer, [f.name for f in train_frames], train_c2w,
-                    [f.intrinsics.scaled(width, height) for f in train_frames], cfg.rvs_config, vpf,
-                    units_per_metre, self.out / "rvs", identity=str(getattr(renderer, "identity", "")),
-                )
-                self.log(f"pose: view synthesis x{vpf} per frame ({vpf * len(train_frames)} views), "
-                         f"+-{cfg.rvs_config.translation_m:g} m = +-{synth.translation:.4g} label units "
-                         f"({units_source}), +-{cfg.rvs_config.rotation_deg:g} deg, redrawn every "
-                         f"{cfg.rvs_config.refresh_epochs} epochs")
-        n_synth = synth.views_per_frame * len(train_frames) if synth is not None else 0
-
-        # inter-frame pairs
-        pairs: list[InterFramePair] = []
+        optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.lr,
+                                     weight_decay=cfg.weight_decay)
+        st = _Setup(frames[0], train_frames, train_c2w, val_frames, val_c2w, load(train_frames),
+                    load(val_frames) if val_frames else None, width, height, scale, units_per_metre, units_source,
+                    label_to_gt, model, optimizer)
+        st.synth = self._synthesizer(st)
         if cfg.interframe:
-            pairs = load_pairs(self.run, [f.name for f in train_frames], cfg.if_min_matches)
-            if not pairs:
+            st.pairs = load_pairs(self.run, [f.name for f in train_frames], cfg.if_min_matches)
+            if not st.pairs:
                 self.log("pose: no pair of consecutive training frames has enough verified matches; "
                          "inter-frame loss off")
             else:
                 self._renderer_or_load()
-                self.log(f"pose: inter-frame loss on {len(pairs)} frame pairs "
-                         f"(median {int(np.median([len(p.uv_i) for p in pairs]))} matches), from step "
+                self.log(f"pose: inter-frame loss on {len(st.pairs)} frame pairs "
+                         f"(median {int(np.median([len(p.uv_i) for p in st.pairs]))} matches), from step "
                          f"{int(cfg.if_start * cfg.steps)}")
-        K_work = [torch.as_tensor(f.intrinsics.K) for f in train_frames]
+        pool = len(train_frames) + (len(st.synth.frames) * st.synth.views_per_frame if st.synth else 0)
+        st.pool = pool
+        st.steps_per_epoch = max(1, math.ceil(pool / cfg.batch_size))
+        return st
 
-        if start > 0:
-            self._resume(model, optimizer)
-            self.log(f"pose: resuming from step {start}")
+    def _synthesizer(self, st: "_Setup") -> ViewSynthesizer | None:
+        cfg = self.config
+        if not cfg.rvs:
+            return None
+        every = run_every(self.run, self.run.frames("train"))
+        vpf = cfg.rvs_config.views_per_frame if cfg.rvs_config.views_per_frame is not None else default_views_per_frame(every)
+        if vpf <= 0:
+            return None
+        renderer = self._renderer_or_load()
+        synth = ViewSynthesizer(
+            renderer, [f.name for f in st.train_frames], st.train_c2w,
+            [f.intrinsics.scaled(st.width, st.height) for f in st.train_frames], cfg.rvs_config, vpf,
+            st.units_per_metre, self.out / "rvs", identity=str(getattr(renderer, "identity", "")),
+        )
+        self.log(f"pose: view synthesis x{vpf} per frame ({vpf * len(st.train_frames)} views), "
+                 f"+-{cfg.rvs_config.translation_m:g} m = +-{synth.translation:.4g} label units "
+                 f"({st.units_source}), +-{cfg.rvs_config.rotation_deg:g} deg, redrawn every "
+                 f"{cfg.rvs_config.refresh_epochs} epochs")
+        return synth
 
-        from torch.utils.tensorboard import SummaryWriter
+    def _step(self, st: "_Setup", step: int):
+        """One optimiser step; returns (loss, pose loss, inter-frame terms or None, lr)."""
+        cfg = self.config
+        n_real = len(st.train_frames)
+        epoch = step // st.steps_per_epoch
+        if st.synth is not None:
+            r = st.synth.round_of_epoch(epoch)
+            if r != st.views_round:
+                st.views = st.synth.views(r, progress=self.progress)
+                st.views_images = data.to_tensor(st.views.images)
+                st.views_round = r
+        # the pool batch (indices < n_real: real frames, then synthetic views), one
+        # permutation per epoch, seeded by (seed, epoch): a resumed run draws the same batches
+        perm = np.random.default_rng([cfg.seed, epoch]).permutation(st.pool)
+        pos = (step % st.steps_per_epoch) * cfg.batch_size
+        idx = perm[pos:pos + cfg.batch_size]
+        real, syn = idx[idx < n_real], idx[idx >= n_real] - n_real
+        parts = [st.real_images[real]]
+        targets = [torch.as_tensor(st.train_c2w[real])]
+        if len(syn):
+            parts.append(st.views_images[syn])
+            targets.append(torch.as_tensor(st.views.c2w[syn]))
+        use_if = bool(st.pairs) and step >= int(cfg.if_start * cfg.steps)
+        chosen: list[InterFramePair] = []
+        if use_if:
+            prng = np.random.default_rng([cfg.seed, step, 1])
+            chosen = [st.pairs[k] for k in prng.choice(len(st.pairs), size=cfg.if_pairs, replace=len(st.pairs) < cfg.if_pairs)]
+            a, b = [p.i for p in chosen], [p.j for p in chosen]
+            parts += [st.real_images[a], st.real_images[b]]
+            targets += [torch.as_tensor(st.train_c2w[a]), torch.as_tensor(st.train_c2w[b])]
+        images = data.to_float(torch.cat(parts), self.device)
+        target = torch.cat(targets).to(self.device)
 
-        writer = SummaryWriter(str(self.out / "tensorboard"))
-        pool = len(train_frames) + n_synth
-        steps_per_epoch = max(1, math.ceil(pool / cfg.batch_size))
-        views, views_round = None, None
-        bar = None
-        if self.progress:
-            from tqdm import tqdm
+        lr = cfg.lr * (cfg.lr_final + (1 - cfg.lr_final) * 0.5 * (1 + math.cos(math.pi * step / cfg.steps)))
+        for g in st.optimizer.param_groups:
+            g["lr"] = lr
+        raw = st.model(images)
+        pose_loss = st.model.loss(raw, target)
+        loss = pose_loss
+        terms = None
+        if use_if:
+            n = len(chosen)
+            c2w_pred = st.model.raw_to_c2w(raw[-2 * n:])
+            terms = self._interframe(c2w_pred[:n], c2w_pred[n:], chosen, st.train_frames, st.scale, prng)
+            loss = loss + terms.total.to(loss.dtype)
+        st.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        st.optimizer.step()
+        value = float(loss.detach())
+        if not math.isfinite(value):
+            raise RuntimeError(f"pose: loss became {value} at step {step}; lower the learning rate")
+        return value, float(pose_loss.detach()), terms, lr
 
-            bar = tqdm(total=cfg.steps, initial=start, desc=f"pose ({cfg.model})", unit="step", dynamic_ncols=True)
-        last_val: dict = {}
-        history = []
-        for step in range(start, cfg.steps):
-            epoch = step // steps_per_epoch
-            if synth is not None:
-                r = synth.round_of_epoch(epoch)
-                if r != views_round:
-                    views, views_round = synth.views(r, progress=self.progress), r
-                    views_tensor = data.to_tensor(views.images)
-            # the pool batch: real frames first, then synthetic views
-            perm = np.random.default_rng([cfg.seed, epoch]).permutation(pool)
-            pos = (step % steps_per_epoch) * cfg.batch_size
-            idx = perm[pos:pos + cfg.batch_size]
-            if len(idx) == 0:
-                idx = perm[: cfg.batch_size]
-            real = idx[idx < len(train_frames)]
-            syn = idx[idx >= len(train_frames)] - len(train_frames)
-            parts = [real_images[real]]
-            targets = [torch.as_tensor(train_c2w[real])]
-            if len(syn):
-                parts.append(views_tensor[syn])
-                targets.append(torch.as_tensor(views.c2w[syn]))
-            use_if = bool(pairs) and step >= int(cfg.if_start * cfg.steps)
-            chosen = []
-            if use_if:
-                prng = np.random.default_rng([cfg.seed, step, 1])
-                chosen = [pairs[k] for k in prng.choice(len(pairs), size=cfg.if_pairs, replace=len(pairs) < cfg.if_pairs)]
-                a = [p.i for p in chosen]
-                b = [p.j for p in chosen]
-                parts += [real_images[a], real_images[b]]
-                targets += [torch.as_tensor(train_c2w[a]), torch.as_tensor(train_c2w[b])]
-            images = data.to_float(torch.cat(parts), self.device)
-            target = torch.cat(targets).to(self.device)
-
-            lr = cfg.lr * (cfg.lr_final + (1 - cfg.lr_final) * 0.5 * (1 + math.cos(math.pi * step / cfg.steps)))
-            for g in optimizer.param_groups:
-                g["lr"] = lr
-            raw = model(images)
-            pose_loss = model.loss(raw, target)
-            loss = pose_loss
-            terms = None
-            if use_if:
-                n = len(chosen)
-                c2w_pred = model.raw_to_c2w(raw[-2 * n:])
-                terms = self._interframe(c2w_pred[:n], c2w_pred[n:], chosen, train_frames, K_work, scale, prng)
-                loss = loss + terms.total.to(loss.dtype)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-
-            if not math.isfinite(float(loss.detach())):
-                raise RuntimeError(f"pose: loss became {float(loss)} at step {step}; lower the learning rate")
-            if step % cfg.log_every == 0 or step == cfg.steps - 1:
-                writer.add_scalar("loss/total", float(loss.detach()), step)
-                writer.add_scalar("loss/pose", float(pose_loss.detach()), step)
-                writer.add_scalar("lr", lr, step)
-                if terms is not None:
-                    writer.add_scalar("loss/interframe_point", float(terms.point.detach()), step)
-                    writer.add_scalar("loss/interframe_kl", float(terms.kl.detach()), step)
-            done = step + 1
-            if val_images is not None and (done % cfg.val_every == 0 or done == cfg.steps):
-                last_val = self._evaluate(model, val_images, val_c2w, units_per_metre)
-                for k, v in last_val.items():
-                    writer.add_scalar(f"val/{k}", v, step)
-                history.append({"step": done, **last_val})
-                model.train()
-            if done % cfg.checkpoint_every == 0 and done < cfg.steps:
-                save_model(self.out, model, {"step": done}, stem="checkpoint")
-                _save_state(self.out / "checkpoint_state.pt", optimizer, done)
-            if bar is not None:
-                post = {"loss": f"{float(loss.detach()):.4f}"}
-                if terms is not None:
-                    post["if"] = f"{float(terms.total.detach()):.4f}"
-                if last_val:
-                    post["val_t"] = f"{last_val['median_translation']:.3g}"
-                    post["val_r"] = f"{last_val['median_rotation_deg']:.3g}"
-                bar.set_postfix(post)
-                bar.update(1)
-        if bar is not None:
-            bar.close()
-
-        fit = self._evaluate(model, real_images, train_c2w, units_per_metre)
+    def _finish(self, st: "_Setup", last_val: dict, history: list, seconds: float | None) -> dict:
+        cfg = self.config
+        fit = self._evaluate(st.model, st.real_images, st.train_c2w, st.units_per_metre)
         result = {
-            "labels": cfg.labels, "input_size": [width, height], "steps": cfg.steps,
-            "source_size": [frames[0].intrinsics.width, frames[0].intrinsics.height],
-            "train_frames": [f.name for f in train_frames], "val_frames": [f.name for f in val_frames],
-            "label_scale": scale, "units_per_metre": units_per_metre, "units_per_metre_from": units_source,
-            "label_to_gt": label_to_gt, "train_fit": fit, "val": last_val, "val_history": history,
-            "synthetic_views": n_synth, "interframe_pairs": len(pairs),
-            "train_seconds": round(time.time() - t_start, 1) if start == 0 else None,
+            "labels": cfg.labels, "input_size": [st.width, st.height], "steps": cfg.steps,
+            "source_size": [st.first.intrinsics.width, st.first.intrinsics.height],
+            "train_frames": [f.name for f in st.train_frames], "val_frames": [f.name for f in st.val_frames],
+            "label_scale": st.scale, "units_per_metre": st.units_per_metre, "units_per_metre_from": st.units_source,
+            "label_to_gt": st.label_to_gt, "train_fit": fit, "val": last_val, "val_history": history,
+            "synthetic_views": st.pool - len(st.train_frames), "interframe_pairs": len(st.pairs),
+            "train_seconds": None if seconds is None else round(seconds, 1),
         }
-        writer.close()
-        save_model(self.out, model, result)  # model.json last: marks the finished model
+        save_model(self.out, st.model, result)  # model.json last: marks the finished model
         for stale in ("checkpoint.json", "checkpoint.safetensors", "checkpoint_state.pt"):
             (self.out / stale).unlink(missing_ok=True)
         self.log(f"pose: training fit median {fit['median_translation']:.4g} units / {fit['median_rotation_deg']:.3g} deg"
@@ -392,7 +428,7 @@ class PoseTrainer:
                     if last_val else "") + f"; model in {self.out}")
         return read_json(self.out / "model.json")
 
-    def _interframe(self, c2w_i, c2w_j, chosen, frames, K_work, scale, prng):
+    def _interframe(self, c2w_i, c2w_j, chosen, frames, scale, prng):
         cfg = self.config
         M = cfg.if_matches
         uv_i = np.zeros((len(chosen), M, 2))
@@ -410,8 +446,8 @@ class PoseTrainer:
         renderer = self._renderer_or_load()
         d_i = renderer.render_depth_at(c2w_i, uv_i_t, [frames[p.i].intrinsics for p in chosen], [frames[p.i].name for p in chosen])
         d_j = renderer.render_depth_at(c2w_j, uv_j_t, [frames[p.j].intrinsics for p in chosen], [frames[p.j].name for p in chosen])
-        K_i = torch.stack([K_work[p.i] for p in chosen]).to(dev)
-        K_j = torch.stack([K_work[p.j] for p in chosen]).to(dev)
+        K_i = torch.stack([torch.as_tensor(frames[p.i].intrinsics.K) for p in chosen]).to(dev)
+        K_j = torch.stack([torch.as_tensor(frames[p.j].intrinsics.K) for p in chosen]).to(dev)
         return interframe_loss(
             c2w_i, c2w_j, uv_i_t, uv_j_t, d_i, d_j, K_i, K_j, mask=torch.as_tensor(mask, device=dev), scale=scale,
             point_weight=cfg.if_point_weight, kl_weight=cfg.if_kl_weight,
