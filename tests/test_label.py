@@ -233,3 +233,113 @@ def test_bad_options():
         LabelConfig(require_all=True, drop_unregistered=True)
     with pytest.raises(WsclocError, match="preset"):
         LabelConfig(sfm_preset="fast")
+
+
+def test_sfm_on_textureless_images_is_a_clear_error_and_leaves_run_as_it_was(tmp_path, capsys):
+    run = make_run(tmp_path, n=6, textureless=True)
+    before = sorted(p.relative_to(run) for p in run.rglob("*"))
+    assert main(["label", str(run), "--init", "sfm"]) == 2
+    err = capsys.readouterr().err
+    assert "COLMAP" in err and "--every" in err
+    assert sorted(p.relative_to(run) for p in run.rglob("*")) == before
+
+
+# -- the COLMAP path on a tiny synthetic scene -----------------------------------------------
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    """A prepared run of the built-in tiny scene: one training sequence of 12 clean frames,
+    240 x 180 (the preset's 64 x 48 is too small for SIFT)."""
+    root = tmp_path_factory.mktemp("tiny")
+    data, run = root / "data", root / "run"
+    assert main(["synth", str(data), "--preset", "tiny", "--width", "240", "--sequences", "2", "--frames", "12",
+                 "--test-sequences", "2", "--quiet"]) == 0
+    assert main(["prepare", str(data), str(run)]) == 0
+    return run
+
+
+def _relative_rotation_errors(poses: dict, frames: list[RunFrame]) -> np.ndarray:
+    from wscloc.geometry import rotation_distance
+
+    out = []
+    for a, b in zip(frames, frames[1:]):
+        rel_est = poses[a.name][:3, :3].T @ poses[b.name][:3, :3]
+        rel_gt = a.gt_c2w[:3, :3].T @ b.gt_c2w[:3, :3]
+        out.append(float(rotation_distance(rel_est, rel_gt, degrees=True)))
+    return np.array(out)
+
+
+def test_sfm_labels_on_tiny_scene_register_and_match_ground_truth(tiny_run, capsys):
+    import shutil
+
+    run = tiny_run
+    shutil.rmtree(run / "labels", ignore_errors=True)
+    assert main(["label", str(run), "--init", "sfm"]) == 0
+    frames = RunDir(run).frames("train")
+    poses, flags, labels = _read_labels(run)
+    assert {f["status"] for f in labels["frames"]} == {"registered"} and len(poses) == len(frames)
+    c2w = {n: p[1] for n, p in poses.items()}
+    # Frame-to-frame rotations agree with ground truth (independent of the alignment, which is
+    # poorly conditioned on the short straight path of the tiny scene).
+    assert _relative_rotation_errors(c2w, frames).max() < 1.0
+    # Independent recomputation of the report from the written model.
+    from wscloc.geometry import aligned_pose_errors
+
+    est = np.stack([c2w[f.name] for f in frames])
+    gt = np.stack([f.gt_c2w for f in frames])
+    ref = aligned_pose_errors(est, gt)
+    q = json.loads((run / "labels" / "initial" / "quality.json").read_text())
+    assert q["errors"]["translation_median"] == pytest.approx(float(np.median(ref["trans_err"])), rel=1e-6, abs=1e-9)
+    assert q["errors"]["rotation_median_deg"] == pytest.approx(float(np.median(ref["rot_err_deg"])), rel=1e-6, abs=1e-9)
+    assert q["alignment"]["scale"] == pytest.approx(ref["sim3"][0], rel=1e-6)
+    extent = np.linalg.norm(gt[:, :3, 3].max(0) - gt[:, :3, 3].min(0))
+    assert q["errors"]["translation_median"] < 0.02 * extent
+    # SfM points are written for the NeRF stage's scene normalisation.
+    pts = (run / "labels" / "initial" / "points3D.txt").read_text().splitlines()
+    assert sum(1 for line in pts if line and not line.startswith("#")) > 50
+    cfg = json.loads((run / "labels" / "initial" / "config.json").read_text())
+    assert cfg["init"] == "sfm" and labels["sfm"]["steps"]
+
+
+def test_frame_without_sfm_pose_is_interpolated_and_flagged(tiny_run, tmp_path):
+    """A kept frame COLMAP cannot register (its image replaced by a flat grey one) gets a pose
+    interpolated from its neighbours, flagged in the model and the report; with
+    --drop-unregistered it is left out; with --require-all the command fails."""
+    import shutil
+
+    from wscloc.io import read_image
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run, ignore=shutil.ignore_patterns("labels"))
+    frames = RunDir(run).frames("train")
+    victim = frames[5]
+    img = read_image(RunDir(run).image_path(victim))
+    write_image(RunDir(run).image_path(victim), np.full_like(img, 120))
+    assert main(["label", str(run), "--init", "sfm"]) == 0
+    poses, flags, labels = _read_labels(run)
+    status = {f["name"]: f for f in labels["frames"]}
+    assert status[victim.name]["status"] == "interpolated" and "reason" in status[victim.name]
+    assert flags[victim.name] == ("interpolated",)
+    expected = interpolate_pose(poses[frames[4].name][1], poses[frames[6].name][1], 0.5)
+    np.testing.assert_allclose(poses[victim.name][1], expected, atol=1e-9)
+    q = json.loads((run / "labels" / "initial" / "quality.json").read_text())
+    assert q["interpolated"] == 1 and q["registered"] == len(frames) - 1
+
+    assert main(["label", str(run), "--init", "sfm", "--drop-unregistered"]) == 0
+    poses, _, labels = _read_labels(run)
+    assert victim.name not in poses and labels["dropped"][0]["name"] == victim.name
+
+    before = (run / "labels" / "initial" / "labels.json").read_bytes()
+    assert main(["label", str(run), "--init", "sfm", "--require-all"]) == 2
+    assert (run / "labels" / "initial" / "labels.json").read_bytes() == before
+
+
+def test_colmap_defaults_preset_runs_on_the_same_frames(tiny_run, tmp_path):
+    from wscloc.sfm import SfmImage, SfmOptions, run_sfm
+
+    rd = RunDir(tiny_run)
+    frames = rd.frames("train")
+    images = [SfmImage(f.name, f.image, f.sequence, f.time_index, f.intrinsics) for f in frames]
+    res = run_sfm(images, rd.images_dir, tmp_path / "w", SfmOptions.from_preset("colmap-defaults"))
+    assert set(res.poses) <= {f.name for f in frames} and len(res.poses) >= 3
+    assert [s.name for s in res.steps] == ["features", "matching", "mapping"]

@@ -64,18 +64,35 @@ class SfmImage:
 
 @dataclass
 class SfmOptions:
-    preset: str = "sparse"
+    """SfM settings.  Each of our steps beyond COLMAP's defaults is a switch, so that it can be
+    measured on its own (benchmarks/labels.py); `from_preset` gives the two presets."""
+
+    preset: str = "sparse"  # a label only: which preset these options started from
     features: str = "colmap"  # "colmap": COLMAP's SIFT; "prepare": import prepare's SIFT + matches
     max_num_features: int = 8192
-    exhaustive_max_images: int = 80  # also match all pairs when there are at most this many images
-    sequential_overlap: int = 5  # kept frames ahead in the same sequence to match with
-    guided_matching: bool = True
+    # Pairs: all pairs when there are at most this many images, else capture-order pairs only.
+    exhaustive_max_images: int = 80
+    sequence_pairs: bool = True  # add each frame's next `sequential_overlap` kept frames
+    sequential_overlap: int = 5
+    guided_matching: bool = False
+    # Pairs far apart in capture order (loop closures, other sequences) are where repeated
+    # texture produces wrong but "verified" geometry: keep them only if the essential matrix
+    # explains them (COLMAP's CALIBRATED configuration) with enough inliers.
+    loop_filter: bool = True
+    near_window: int = 2  # kept frames apart in one sequence that count as near in time
+    loop_min_inliers: int = 30
+    loop_max_epipolar_px: float = 2.0  # a held-out pair must agree with the model's geometry:
+    loop_min_agreement: float = 0.6  # this fraction of its matches within that distance
+    loop_restore_untested: bool = False  # also put back held-out pairs with a frame outside the model
+    prepare_matches: bool = True  # with features="prepare": import prepare's verified matches
+    relaxed: bool = True  # relaxed two-view / initial-pair / registration thresholds (below)
     two_view_min_inliers: int = 12
     init_min_num_inliers: int = 40
     init_min_tri_angle: float = 4.0
     abs_pose_min_num_inliers: int = 15
     abs_pose_min_inlier_ratio: float = 0.15
     min_model_size: int = 3
+    two_view_tracks: bool = False  # triangulate points seen by two frames only (off: they add outliers)
     register_leftovers: bool = True
     leftover_abs_pose_min_num_inliers: int = 10
     leftover_abs_pose_min_inlier_ratio: float = 0.1
@@ -91,8 +108,22 @@ class SfmOptions:
             raise WsclocError(f"SfM preset must be one of {PRESETS}, got {self.preset!r}")
         if self.features not in FEATURE_SOURCES:
             raise WsclocError(f"SfM features must be one of {FEATURE_SOURCES}, got {self.features!r}")
-        if self.preset == "colmap-defaults" and self.features != "colmap":
-            raise WsclocError("the colmap-defaults preset extracts its own features (use features='colmap')")
+
+    @classmethod
+    def from_preset(cls, preset: str = "sparse", **overrides) -> "SfmOptions":
+        """``sparse``: every step on; ``colmap-defaults``: COLMAP's defaults (exhaustive
+        matching, default thresholds, intrinsics refined, largest model only)."""
+        if preset == "colmap-defaults":
+            base = dict(preset=preset, exhaustive_max_images=10**9, sequence_pairs=False, guided_matching=False,
+                        loop_filter=False,
+                        relaxed=False, two_view_tracks=False, register_leftovers=False, merge_models=False,
+                        refine_intrinsics=True)
+        elif preset == "sparse":
+            base = dict(preset=preset)
+        else:
+            raise WsclocError(f"SfM preset must be one of {PRESETS}, got {preset!r}")
+        base.update(overrides)
+        return cls(**base)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -184,8 +215,7 @@ def _matching_options(opt: SfmOptions):
     mo = pycolmap.FeatureMatchingOptions()
     mo.num_threads = opt.num_threads
     mo.use_gpu = False
-    if opt.preset == "sparse":
-        mo.guided_matching = opt.guided_matching
+    mo.guided_matching = opt.guided_matching
     return mo
 
 
@@ -194,7 +224,7 @@ def _verification_options(opt: SfmOptions):
 
     vo = pycolmap.TwoViewGeometryOptions()
     vo.ransac.random_seed = opt.seed
-    if opt.preset == "sparse":
+    if opt.relaxed:
         vo.min_num_inliers = opt.two_view_min_inliers
     return vo
 
@@ -208,13 +238,17 @@ def _pipeline_options(opt: SfmOptions, leftovers: bool = False):
     po.mapper.random_seed = opt.seed
     po.triangulation.random_seed = opt.seed
     po.extract_colors = True
-    refine = opt.refine_intrinsics if opt.preset == "sparse" else True
+    refine = opt.refine_intrinsics
     po.ba_refine_focal_length = refine
     po.ba_refine_principal_point = False
     po.ba_refine_extra_params = refine
     po.mapper.abs_pose_refine_focal_length = refine
     po.mapper.abs_pose_refine_extra_params = refine
-    if opt.preset == "colmap-defaults":
+    po.triangulation.ignore_two_view_tracks = not opt.two_view_tracks
+    if leftovers:
+        po.multiple_models = False
+        po.mapper.max_reg_trials = 10
+    if not opt.relaxed:
         return po
     po.min_num_matches = min(po.min_num_matches, opt.two_view_min_inliers)
     po.min_model_size = opt.min_model_size
@@ -224,13 +258,10 @@ def _pipeline_options(opt: SfmOptions, leftovers: bool = False):
     po.mapper.init_max_reg_trials = 4
     po.mapper.abs_pose_min_num_inliers = opt.abs_pose_min_num_inliers
     po.mapper.abs_pose_min_inlier_ratio = opt.abs_pose_min_inlier_ratio
-    po.mapper.max_reg_trials = 5
-    po.triangulation.ignore_two_view_tracks = False  # sparse views: most tracks have length 2
+    po.mapper.max_reg_trials = 10 if leftovers else 5
     if leftovers:
-        po.multiple_models = False
         po.mapper.abs_pose_min_num_inliers = opt.leftover_abs_pose_min_num_inliers
         po.mapper.abs_pose_min_inlier_ratio = opt.leftover_abs_pose_min_inlier_ratio
-        po.mapper.max_reg_trials = 10
     return po
 
 
@@ -328,10 +359,10 @@ def _pairs(images: list[SfmImage], opt: SfmOptions) -> list[tuple[str, str]]:
     for im in images:
         by_seq.setdefault(im.sequence, []).append(im)
     pairs: set[tuple[str, str]] = set()
-    if opt.preset == "colmap-defaults" or len(images) <= opt.exhaustive_max_images:
+    if len(images) <= opt.exhaustive_max_images or not opt.sequence_pairs:
         names = [im.image for im in images]
         pairs.update((a, b) for i, a in enumerate(names) for b in names[i + 1:])
-    if opt.preset == "sparse":
+    if opt.sequence_pairs:
         for seq in by_seq.values():
             seq = sorted(seq, key=lambda im: im.time_index)
             for i, a in enumerate(seq):
@@ -352,6 +383,94 @@ def _match(db_path: Path, work: Path, pairs: list[tuple[str, str]], opt: SfmOpti
         str(db_path), matching_options=_matching_options(opt), pairing_options=po,
         verification_options=_verification_options(opt), device=pycolmap.Device.cpu,
     )
+
+
+def _capture_order(images: list[SfmImage]) -> dict[str, tuple[str, int]]:
+    """COLMAP image name -> (sequence, position among the kept frames of that sequence)."""
+    by_seq: dict[str, list[SfmImage]] = {}
+    for im in images:
+        by_seq.setdefault(im.sequence, []).append(im)
+    order: dict[str, tuple[str, int]] = {}
+    for seq, ims in by_seq.items():
+        for k, im in enumerate(sorted(ims, key=lambda im: im.time_index)):
+            order[im.image] = (seq, k)
+    return order
+
+
+def _hold_out_far_pairs(db_path: Path, images: list[SfmImage], opt: SfmOptions) -> dict:
+    """Take the verified geometry of pairs far apart in capture order out of the database,
+    unless it is a calibrated (essential-matrix) geometry with at least ``loop_min_inliers``
+    inliers.  Returns {(name_a, name_b): TwoViewGeometry} of the pairs held out, for
+    `_restore_far_pairs` to check against the model and put back."""
+    import pycolmap
+
+    order = _capture_order(images)
+    calibrated = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
+    held: dict[tuple[str, str], object] = {}
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        names = {img.image_id: img.name for img in db.read_all_images()}
+        pair_ids, geoms = db.read_two_view_geometries()
+        for pid, g in zip(pair_ids, geoms):
+            a, b = pycolmap.pair_id_to_image_pair(pid)
+            (sa, ka), (sb, kb) = order[names[a]], order[names[b]]
+            if not len(g.inlier_matches):
+                continue
+            if sa == sb and abs(ka - kb) <= opt.near_window:
+                continue
+            if g.config == calibrated and len(g.inlier_matches) >= opt.loop_min_inliers:
+                continue
+            held[(names[a], names[b])] = g
+            db.delete_inlier_matches(a, b)
+    finally:
+        db.close()
+    return held
+
+
+def _restore_far_pairs(db_path: Path, held: dict, rec, opt: SfmOptions) -> tuple[int, int]:
+    """Put held-out pairs back where the model does not contradict them.
+
+    A pair of two frames registered in ``rec`` goes back only if at least
+    ``loop_min_agreement`` of its inlier matches lie within ``loop_max_epipolar_px`` (Sampson
+    distance) of the epipolar geometry of the model's two poses; a pair with a frame outside
+    the model stays out unless ``loop_restore_untested`` (weak far-apart pairs are what
+    repeated texture fakes).  Returns (restored, rejected)."""
+    import pycolmap
+
+    from .features import fundamental_from_poses, sampson_distances
+
+    posed = {img.name: img for img in rec.images.values() if img.has_pose}
+    restored = rejected = 0
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        for (na, nb), g in held.items():
+            ia, ib = db.read_image_with_name(na).image_id, db.read_image_with_name(nb).image_id
+            if na not in posed or nb not in posed:
+                if opt.loop_restore_untested:
+                    db.update_two_view_geometry(ia, ib, g)
+                    restored += 1
+                continue
+            inl = np.asarray(g.inlier_matches, dtype=np.int64).reshape(-1, 2)
+            # Everything in COLMAP's pixel convention: its keypoints with its calibration.
+            ka = db.read_keypoints(ia)[inl[:, 0], :2].astype(np.float64)
+            kb = db.read_keypoints(ib)[inl[:, 1], :2].astype(np.float64)
+            img_a, img_b = posed[na], posed[nb]
+            F = fundamental_from_poses(
+                np.asarray(img_a.camera.calibration_matrix()), c2w_from_cam_from_world(img_a.cam_from_world()),
+                np.asarray(img_b.camera.calibration_matrix()), c2w_from_cam_from_world(img_b.cam_from_world()),
+            )
+            agree = float(np.mean(sampson_distances(F, ka, kb) < opt.loop_max_epipolar_px))
+            if agree < opt.loop_min_agreement:
+                rejected += 1
+                continue
+            if db.exists_two_view_geometry(ia, ib):  # held out = emptied, not deleted
+                db.update_two_view_geometry(ia, ib, g)
+            else:
+                db.write_two_view_geometry(ia, ib, g)
+            restored += 1
+    finally:
+        db.close()
+    return restored, rejected
 
 
 def _import_prepare_matches(db_path: Path, images: list[SfmImage], matches: dict | None,
@@ -513,16 +632,55 @@ def _merge(main_rec, others: list, verified: dict[tuple[str, str], np.ndarray], 
             continue
         scale = float(np.cbrt(np.linalg.det(M[:, :3])))
         R = M[:, :3] / scale
-        poses = _c2w_by_image_name(rec)
-        for n in new:
+        moved = {}
+        for n, c2w_src in _c2w_by_image_name(rec).items():
             c2w = np.eye(4)
-            c2w[:3, :3] = R @ poses[n][:3, :3]
-            c2w[:3, 3] = M[:, :3] @ poses[n][:3, 3] + M[:, 3]
-            added[n] = c2w
+            c2w[:3, :3] = R @ c2w_src[:3, :3]
+            c2w[:3, 3] = M[:, :3] @ c2w_src[:3, 3] + M[:, 3]
+            moved[n] = c2w
+        # Repeated texture can make a consistent but wrong set of 3D-3D correspondences: the
+        # moved frames must also agree epipolarly with the main model's frames they match.
+        if not _merge_agrees(rec, moved, new, main_rec, verified, opt):
+            continue
+        added.update({n: moved[n] for n in new})
         known |= set(new)
         xyz = np.array([p.xyz for p in rec.points3D.values()], dtype=np.float64).reshape(-1, 3)
         merged_pts.append(xyz @ M[:, :3].T + M[:, 3])
     return added, (np.concatenate(merged_pts) if merged_pts else np.zeros((0, 3)))
+
+
+def _epipolar_agreement(cam_a, c2w_a, xy_a, cam_b, c2w_b, xy_b, max_px: float) -> float:
+    """Fraction of matches (xy_a[i], xy_b[i]) (COLMAP pixels) within ``max_px`` Sampson
+    distance of the epipolar geometry of the two poses."""
+    from .features import fundamental_from_poses, sampson_distances
+
+    F = fundamental_from_poses(np.asarray(cam_a.calibration_matrix()), c2w_a,
+                               np.asarray(cam_b.calibration_matrix()), c2w_b)
+    return float(np.mean(sampson_distances(F, xy_a, xy_b) < max_px)) if len(xy_a) else 0.0
+
+
+def _merge_agrees(rec, moved: dict, new: list[str], main_rec, verified: dict, opt: SfmOptions) -> bool:
+    """True if the moved frames ``new`` of ``rec`` agree epipolarly with the main model: at
+    least two of their verified pairs with main frames agree and more agree than not."""
+    main_imgs = {img.name: img for img in main_rec.images.values() if img.has_pose}
+    main_c2w = _c2w_by_image_name(main_rec)
+    src_imgs = {img.name: img for img in rec.images.values() if img.has_pose}
+    agree = disagree = 0
+    for n in new:
+        for m_name, m_img in main_imgs.items():
+            m = verified.get((n, m_name))
+            if m is None or len(m) == 0:
+                continue
+            s_img = src_imgs[n]
+            xy_s = np.array([s_img.points2D[int(k)].xy for k in m[:, 0]], dtype=np.float64)
+            xy_m = np.array([m_img.points2D[int(k)].xy for k in m[:, 1]], dtype=np.float64)
+            frac = _epipolar_agreement(s_img.camera, moved[n], xy_s, m_img.camera, main_c2w[m_name], xy_m,
+                                       opt.loop_max_epipolar_px)
+            if frac >= opt.loop_min_agreement:
+                agree += 1
+            else:
+                disagree += 1
+    return agree >= 2 and agree > disagree
 
 
 # -- why a frame did not register -----------------------------------------------------------
@@ -531,7 +689,7 @@ def explain_unregistered(db_path: Path, rec, names: list[str], opt: SfmOptions) 
     """For COLMAP image names not in ``rec``: the reason, from the database and the model."""
     import pycolmap
 
-    po = _pipeline_options(opt)
+    po = _pipeline_options(opt, leftovers=opt.register_leftovers)
     min_two_view = _verification_options(opt).min_num_inliers
     abs_min = po.mapper.abs_pose_min_num_inliers
     registered = {img.image_id: img for img in rec.images.values() if img.has_pose}
@@ -632,7 +790,11 @@ def run_sfm(
     pairs = _pairs(images, opt)
     _match(db_path, work, pairs, opt)
     detail = f"{len(pairs)} pairs"
-    if opt.preset == "sparse" and opt.features == "prepare":
+    held: dict = {}
+    if opt.loop_filter:
+        held = _hold_out_far_pairs(db_path, images, opt)
+        detail += f", {len(held)} far-apart pairs held out"
+    if opt.features == "prepare" and opt.prepare_matches:
         detail += f", {_import_prepare_matches(db_path, images, matches, opt)} pairs from prepare's matches"
     steps.append(SfmStep("matching", 0, time.perf_counter() - t0, detail))
     log(f"sfm: matching {detail} in {steps[-1].seconds:.1f} s")
@@ -650,7 +812,14 @@ def run_sfm(
                          f"models of {model_sizes} images"))
     log(f"sfm: mapping: models of {model_sizes} images in {steps[-1].seconds:.1f} s")
 
-    if opt.preset == "sparse" and opt.register_leftovers and main.num_reg_images() < len(images):
+    if held:
+        t0 = time.perf_counter()
+        restored, rejected = _restore_far_pairs(db_path, held, main, opt)
+        steps.append(SfmStep("loop check", main.num_reg_images(), time.perf_counter() - t0,
+                             f"{restored} far-apart pairs restored, {rejected} contradict the model"))
+        log(f"sfm: far-apart pairs: {restored} restored, {rejected} rejected (contradict the model)")
+
+    if opt.register_leftovers and main.num_reg_images() < len(images):
         t0 = time.perf_counter()
         start = work / "start"
         if start.exists():
@@ -666,8 +835,9 @@ def run_sfm(
     poses_by_image = _c2w_by_image_name(main)
     merged_names: list[str] = []
     merged_points = np.zeros((0, 3))
-    if opt.preset == "sparse" and opt.merge_models and len(models) > 1 and len(poses_by_image) < len(images):
+    if opt.merge_models and len(models) > 1 and len(poses_by_image) < len(images):
         t0 = time.perf_counter()
+        # Pairs still held out are not used: they could vouch for the wrong Sim(3) they imply.
         added, merged_points = _merge(main, models[1:], _verified_matches(db_path), opt)
         merged_names = sorted(added)
         poses_by_image.update(added)

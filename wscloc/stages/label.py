@@ -77,8 +77,10 @@ class LabelConfig:
     def sfm_options(self):
         from ..sfm import SfmOptions
 
-        return SfmOptions(preset=self.sfm_preset, features=self.sfm_features,
-                          refine_intrinsics=self.refine_intrinsics, seed=self.seed)
+        overrides = dict(features=self.sfm_features, seed=self.seed)
+        if self.refine_intrinsics:
+            overrides["refine_intrinsics"] = True
+        return SfmOptions.from_preset(self.sfm_preset, **overrides)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -151,7 +153,15 @@ def label_quality(
         }
 
     everything = np.ones(len(names), bool)
-    out["alignment"] = {"fit_frames": int(fit.sum()), "scale": float(s), "rotation": np.asarray(R).tolist(), "translation": np.asarray(t).tolist()}
+    # Umeyama on camera centres fixes the rotation about the line of a straight path poorly:
+    # say so, so nobody reads an alignment artefact as label error.
+    centred = gt[fit, :3, 3] - gt[fit, :3, 3].mean(0)
+    sv = np.linalg.svd(centred, compute_uv=False)
+    conditioning = float(sv[1] / sv[0]) if sv[0] > 0 else 0.0
+    if conditioning < 0.1:
+        out["note"] = (f"camera centres nearly collinear (second/first singular value {conditioning:.3f}): the "
+                       f"alignment's rotation about the path is poorly determined, rotation errors may be inflated")
+    out["alignment"] = {"fit_frames": int(fit.sum()), "conditioning": conditioning, "scale": float(s), "rotation": np.asarray(R).tolist(), "translation": np.asarray(t).tolist()}
     out["errors"] = summary(everything)
     registered = np.array([flags[n] == "registered" for n in names])
     if registered.any() and not registered.all():
@@ -176,6 +186,8 @@ def format_quality(q: dict, units: str = "m") -> str:
     if "errors_registered" in q:
         r = q["errors_registered"]
         line += (f"\n  registered only: median {r['translation_median']:.4f} {units} / {r['rotation_median_deg']:.3f} deg")
+    if "note" in q:
+        line += f"\n  note: {q['note']}"
     return line
 
 

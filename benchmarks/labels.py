@@ -1,0 +1,272 @@
+"""Benchmark of stage 2's SfM labels (our version of the paper's Table 3, left column).
+
+For each dataset and keep rate (--every 1 / 5 / 10 = 100 / 20 / 10 %) it prepares a run and
+reconstructs the kept training frames with COLMAP (pycolmap) several ways, on the same
+frames: COLMAP's defaults, then our steps switched on one after the other (the ladder), then
+the whole `wscloc label --init sfm` stage (which also interpolates frames SfM left out).  For
+each: frames registered, label error after one Sim(3) alignment to ground truth (registered
+frames; for the stage: all labelled frames), run time.
+
+Datasets: the built-in ``room`` scene with capture degradations (``room``) and without
+(``room-clean``), rendered with ``wscloc synth``; ``dino``: the Middlebury dino ring in
+../shared/data/middlebury_dino_ring (48 views, gantry calibration as ground truth), converted
+here to a COLMAP model with ground-truth poses (no reader in wscloc.formats reads its
+dino_par.txt).
+
+Usage (results go to WORK/results.json and, with --update-docs, to docs/BENCHMARKS.md):
+
+    python benchmarks/labels.py --work /tmp/wscloc-bench-labels --update-docs
+
+Rendered scenes and prepared runs are cached in WORK; delete it to start over.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import re
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+DINO = REPO.parent / "shared" / "data" / "middlebury_dino_ring"
+DOC = REPO / "docs" / "BENCHMARKS.md"
+BEGIN, END = "<!-- labels:begin -->", "<!-- labels:end -->"
+
+# The ladder: each entry adds one step to the previous one (SfmOptions overrides on top of
+# the colmap-defaults preset).  The last rung equals the `sparse` preset.
+LADDER = [
+    ("COLMAP defaults", {}),
+    ("+ intrinsics fixed", {"refine_intrinsics": False}),
+    ("+ capture-order pairs, loop filter", {"sequence_pairs": True, "exhaustive_max_images": 80, "loop_filter": True}),
+    ("+ relaxed thresholds", {"relaxed": True}),
+    ("+ register leftovers", {"register_leftovers": True}),
+    ("+ merge models (= ours)", {"merge_models": True}),
+]
+
+
+def wscloc(*args: str) -> None:
+    cmd = [sys.executable, "-m", "wscloc.cli", *args]
+    print("$ wscloc " + " ".join(args), flush=True)
+    subprocess.run(cmd, check=True, cwd=REPO)
+
+
+def make_dino(out: Path) -> None:
+    """The dino ring as a COLMAP project (images/ + sparse/0 with ground-truth poses)."""
+    from wscloc.formats.colmap import write_colmap_text
+    from wscloc.geometry.camera import Intrinsics
+
+    entries = []
+    for line in (DINO / "dino_par.txt").read_text().splitlines()[1:]:
+        tok = line.split()
+        if len(tok) != 22 or not (DINO / "images" / tok[0]).is_file():
+            continue
+        v = np.array(tok[1:], dtype=np.float64)
+        K, R, t = v[:9].reshape(3, 3), v[9:18].reshape(3, 3), v[18:21]
+        c2w = np.eye(4)
+        c2w[:3, :3], c2w[:3, 3] = R.T, -R.T @ t  # the file gives world-to-camera K [R | t]
+        # Pixel convention of the calibration: taken as OpenCV's (centre of the top-left
+        # pixel at 0); at fx = 3310 a half-pixel shift is 0.01 degrees.
+        entries.append((tok[0], Intrinsics(640, 480, K[0, 0], K[1, 1], K[0, 2], K[1, 2]), c2w))
+    tmp = out.with_name(out.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    (tmp / "images").mkdir(parents=True)
+    for name, _, _ in entries:
+        shutil.copy2(DINO / "images" / name, tmp / "images" / name)
+    write_colmap_text(tmp / "sparse" / "0", entries, sidecar={"poses": "gt"})
+    os.replace(tmp, out)
+
+
+def dataset(work: Path, name: str) -> Path:
+    out = work / "data" / name
+    if out.exists():
+        return out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if name == "room":
+        wscloc("synth", str(out), "--preset", "room")
+    elif name == "room-clean":
+        wscloc("synth", str(out), "--preset", "room", "--no-degrade")
+    elif name == "dino":
+        make_dino(out)
+    else:
+        raise SystemExit(f"unknown dataset {name}")
+    return out
+
+
+def prepared(work: Path, name: str, every: int) -> Path:
+    run = work / "runs" / f"{name}-every{every}"
+    if not (run / "prepare" / "frames.json").is_file():
+        shutil.rmtree(run, ignore_errors=True)
+        wscloc("prepare", str(dataset(work, name)), str(run), "--every", str(every))
+    return run
+
+
+def sfm_variant(run: Path, options, work: Path) -> dict:
+    """Run SfM with ``options`` on the run's kept frames; registered count, errors, time."""
+    from wscloc.run_dir import RunDir
+    from wscloc.sfm import SfmImage, run_sfm
+    from wscloc.stages.label import label_quality
+
+    rd = RunDir(run)
+    frames = rd.frames("train")
+    images = [SfmImage(f.name, f.image, f.sequence, f.time_index, f.intrinsics) for f in frames]
+    features = matches = None
+    if options.features == "prepare":
+        from wscloc.features import load_features, load_matches
+
+        feats = load_features(rd)
+        features = {n: (feats["keypoints"][i], feats["descriptors"][i]) for i, n in enumerate(feats["names"])}
+        m = load_matches(rd, feats)
+        matches = {(feats["names"][i], feats["names"][j]): mm for (i, j), mm in zip(m["pairs"], m["matches"])}
+    scratch = work / "scratch"
+    shutil.rmtree(scratch, ignore_errors=True)
+    t0 = time.perf_counter()
+    try:
+        res = run_sfm(images, rd.images_dir, scratch, options, features=features, matches=matches)
+    except Exception as e:  # a variant that builds no model is a result, not a crash
+        return {"registered": 0, "frames": len(frames), "error": str(e)[:200], "seconds": time.perf_counter() - t0}
+    seconds = time.perf_counter() - t0
+    out = {"registered": len(res.poses), "frames": len(frames), "seconds": seconds, "models": res.model_sizes}
+    gt = {f.name: f.gt_c2w for f in frames}
+    if len(res.poses) >= 3:
+        q = label_quality(res.poses, gt, {n: "registered" for n in res.poses}, total=len(frames))
+        out.update(t_med=q["errors"]["translation_median"], r_med=q["errors"]["rotation_median_deg"],
+                   t_mean=q["errors"]["translation_mean"], r_mean=q["errors"]["rotation_mean_deg"],
+                   scale=q["alignment"]["scale"])
+    return out
+
+
+def label_stage(run: Path) -> dict:
+    """The whole stage, `wscloc label RUN --init sfm`, timed; its quality.json."""
+    t0 = time.perf_counter()
+    wscloc("label", str(run), "--init", "sfm", "--min-registered", "0")
+    seconds = time.perf_counter() - t0
+    q = json.loads((run / "labels" / "initial" / "quality.json").read_text())
+    out = {"registered": q["registered"], "interpolated": q["interpolated"], "labelled": q["labelled"],
+           "frames": q["frames"], "seconds": seconds}
+    if "errors" in q:
+        out.update(t_med=q["errors"]["translation_median"], r_med=q["errors"]["rotation_median_deg"],
+                   t_mean=q["errors"]["translation_mean"], r_mean=q["errors"]["rotation_mean_deg"],
+                   scale=q["alignment"]["scale"])
+    return out
+
+
+def machine() -> str:
+    try:
+        import pycolmap
+
+        colmap = f"pycolmap {pycolmap.__version__}"
+    except ImportError:  # pragma: no cover
+        colmap = "no pycolmap"
+    return f"{platform.machine()}, {os.cpu_count()} cores, no GPU used, Python {platform.python_version()}, {colmap}"
+
+
+def fmt(r: dict) -> tuple[str, str, str]:
+    reg = f"{r['registered']}/{r['frames']} ({100 * r['registered'] / max(r['frames'], 1):.0f} %)"
+    if "interpolated" in r:
+        reg += f" + {r['interpolated']} interp."
+    err = (f"{r['t_med']:.3f} / {r['r_med']:.2f}" + f" ({r['t_mean']:.3f} / {r['r_mean']:.2f})") if "t_med" in r else "-"
+    return reg, err, f"{r['seconds']:.0f}"
+
+
+def table(results: list[dict]) -> str:
+    lines = ["| dataset | kept | method | registered | median t (GT units) / R (deg) (mean) | time (s) |",
+             "| --- | --- | --- | --- | --- | --- |"]
+    for r in results:
+        reg, err, sec = fmt(r["result"])
+        lines.append(f"| {r['dataset']} | {r['kept']} | {r['method']} | {reg} | {err} | {sec} |")
+    return "\n".join(lines)
+
+
+def update_docs(section: str) -> None:
+    text = DOC.read_text() if DOC.is_file() else (
+        "# Benchmarks\n\nMeasured numbers, each with the command that produced it and the machine it ran on.\n")
+    block = f"{BEGIN}\n{section}\n{END}"
+    if BEGIN in text and END in text:
+        text = re.sub(re.escape(BEGIN) + ".*?" + re.escape(END), lambda m: block, text, flags=re.S)
+    else:
+        text = text.rstrip("\n") + "\n\n" + block + "\n"
+    DOC.write_text(text)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--work", type=Path, default=Path("/tmp/wscloc-bench-labels"), help="cache and scratch folder")
+    ap.add_argument("--datasets", nargs="+", default=["room", "room-clean", "dino"])
+    ap.add_argument("--every", nargs="+", type=int, default=[10, 5, 1])
+    ap.add_argument("--ladder-every", nargs="+", type=int, default=[10, 5],
+                    help="keep rates that get the full ladder (the others: defaults and ours only)")
+    ap.add_argument("--update-docs", action="store_true", help="write the results into docs/BENCHMARKS.md")
+    args = ap.parse_args(argv)
+
+    os.environ.setdefault("OMP_NUM_THREADS", "2")
+    from wscloc.sfm import SfmOptions
+
+    work = args.work
+    work.mkdir(parents=True, exist_ok=True)
+    results: list[dict] = []
+    t_all = time.perf_counter()
+    for name in args.datasets:
+        if name == "dino" and not DINO.is_dir():
+            print(f"skipping dino: {DINO} not found")
+            continue
+        for every in args.every:
+            run = prepared(work, name, every)
+            kept = f"{100 // every} % (every {every})"
+            if every in args.ladder_every:
+                rungs, overrides = [], {}
+                for label, step in LADDER:
+                    overrides = {**overrides, **step}
+                    rungs.append((label, overrides))
+                rungs.append(("ours, prepare's SIFT + matches", {**overrides, "features": "prepare"}))
+            else:
+                # 100 %: hundreds of frames; exhaustive matching would take hours on 2 cores, so
+                # the baseline is COLMAP's defaults with its sequential matching (overlap 10).
+                rungs = [("COLMAP defaults (sequential, overlap 10)",
+                          {"exhaustive_max_images": 0, "sequence_pairs": True, "sequential_overlap": 10}),
+                         ("ours", None)]
+            for label, ov in rungs:
+                opts = SfmOptions.from_preset("sparse") if ov is None else SfmOptions.from_preset("colmap-defaults", **ov)
+                print(f"[{name} {kept}] {label} ...", flush=True)
+                r = sfm_variant(run, opts, work)
+                print(f"    {fmt(r)}", flush=True)
+                results.append({"dataset": name, "kept": kept, "method": label, "result": r})
+            r = label_stage(run)
+            print(f"    {fmt(r)}", flush=True)
+            results.append({"dataset": name, "kept": kept, "method": "`wscloc label --init sfm` (ours + interpolation)",
+                            "result": r})
+            (work / "results.json").write_text(json.dumps(results, indent=2))
+    total = time.perf_counter() - t_all
+    md = table(results)
+    print(md)
+    print(f"total {total:.0f} s on {machine()}")
+    if args.update_docs:
+        cmd = "python benchmarks/labels.py " + " ".join(argv if argv is not None else sys.argv[1:])
+        update_docs(section_text(md, cmd, total))
+    return 0
+
+
+def section_text(md: str, cmd: str, total: float) -> str:
+    return f"""## Stage 2: SfM label quality (`benchmarks/labels.py`)
+
+Command: `{cmd}` (total {total / 60:.1f} min including rendering and `prepare`, on {machine()}).
+
+Each row reconstructs the same kept training frames. "registered": frames with an SfM pose in the
+largest model (plus frames merged from smaller ones); errors are of the registered frames after one
+Sim(3) alignment (Umeyama on camera centres) to ground truth, median (mean). The ladder adds one
+step at a time to COLMAP's defaults; the last `wscloc label` row is the whole stage, whose labels
+also include frames interpolated in time (their errors are in the numbers of that row).
+
+{md}
+"""
+
+
+if __name__ == "__main__":
+    sys.exit(main())
