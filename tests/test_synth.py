@@ -79,6 +79,35 @@ def test_trace_matches_brute_force_face_intersection(tiny_scene):
     assert np.mean(face == face_ref) > 0.999  # only exact edge ties may differ
 
 
+def test_screen_space_culling_is_exact(tiny_scene):
+    """render() traces each box only inside its projected rectangle; the result must equal
+    tracing every box against every ray, for global and per-row (rolling shutter) poses,
+    including cameras right next to a box."""
+    from wscloc.synth.renderer import _rays
+
+    K = Intrinsics(48, 36, 40.0, 40.0, 23.5, 17.5)
+    rng = np.random.default_rng(3)
+    cases = []
+    for box in tiny_scene.objects[:3]:  # a camera 15 cm from a box face, looking past it
+        centre = box.centre + box.rotation[:, 0] * (box.half[0] + 0.15)
+        cases.append(_look_at(centre, centre + box.rotation[:, 1] + [0, 0, -0.2]))
+    for _ in range(4):
+        centre = np.array([*(rng.uniform(-0.6, 0.6, 2) * tiny_scene.room.half[:2]), 1.3])
+        if tiny_scene.is_free(centre[None], 0.1)[0]:
+            cases.append(_look_at(centre, rng.uniform(-1, 1, 3) * 0.5 + [0, 0, 0.8]))
+    for c2w in cases:
+        # per-row poses: a 10 cm, 8 degree sweep from the top row to the bottom one
+        rows = np.repeat(c2w[None], K.height, 0)
+        ang = np.radians(np.linspace(-4, 4, K.height))
+        for r, a in enumerate(ang):
+            rows[r, :3, :3] = c2w[:3, :3] @ np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+            rows[r, :3, 3] += c2w[:3, 0] * 0.1 * (r / K.height - 0.5)
+        for pose in (c2w, rows):
+            _, depth = render(tiny_scene, K, pose, with_rgb=False)
+            t_all, _ = trace(tiny_scene, *_rays(K, pose))
+            np.testing.assert_array_equal(depth.reshape(-1), t_all)
+
+
 def test_untextured_scene_has_the_same_geometry(tiny_scene):
     flat = make_scene("tiny", 0, textures=False)
     assert [b.to_dict() for b in flat.boxes] == [b.to_dict() for b in tiny_scene.boxes]

@@ -15,9 +15,10 @@ intrinsics.json, synth.json.
 
 presets:
   tiny   64 x 48 pixels, 3 sequences x 10 frames (2 train, 1 test), clean: renders in seconds
-  room   320 x 240 pixels (7-Scenes field of view, fx = 292.5), a room of about 5 x 4.3 x 2.6 m,
-         6 sequences x 80 frames (train 1, 2, 4, 6; test 3, 5), about 4.5 cm and 2-3 degrees
-         of motion per frame, with every capture degradation on
+  room   320 x 240 pixels (7-Scenes field of view, fx = 292.5), a room of about 5 x 4.3 x 2.6 m
+         with 8-14 boxes, 6 sequences x 80 frames (train 1, 2, 4, 6; test 3, 5), about 4 cm
+         and 1.5-2 degrees of motion per frame, with every capture degradation on; about
+         150 s of CPU time (about 80 s on 2 idle cores)
 
 degradations (defaults: on for room, off for tiny): motion blur (mean of sub-frame renders
 over a per-frame exposure time along the path), exposure (per-frame gain, gamma and white
