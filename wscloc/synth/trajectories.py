@@ -19,9 +19,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.interpolate import CubicSpline
+from typing import TYPE_CHECKING
 
 from ..errors import WsclocError
+
+if TYPE_CHECKING:  # scipy.interpolate costs a second to import; only path making needs it
+    from scipy.interpolate import CubicSpline
 from ..geometry import axis_angle_to_matrix
 from .scene import SynthScene
 
@@ -90,7 +93,9 @@ class Trajectory:
         return self.pose_at(np.arange(self.n_frames, dtype=np.float64))
 
 
-def _noise_spline(rng: np.random.Generator, t0: float, t1: float, every: float, amplitude: float, dims: int) -> CubicSpline:
+def _noise_spline(rng: np.random.Generator, t0: float, t1: float, every: float, amplitude: float, dims: int) -> "CubicSpline":
+    from scipy.interpolate import CubicSpline
+
     knots = np.arange(t0 - 2 * every, t1 + 2 * every + 1e-9, every)
     values = rng.normal(0.0, amplitude, size=(len(knots), dims))
     return CubicSpline(knots, values[:, 0] if dims == 1 else values)
@@ -100,6 +105,8 @@ def make_trajectory(scene: SynthScene, rng: np.random.Generator, n_frames: int, 
                     start_angle: float | None = None, max_tries: int = 200) -> Trajectory:
     """A random handheld path of ``n_frames`` frames in the free space of ``scene``: the
     centre stays at least 0.4 m from every surface at every instant between frames."""
+    from scipy.interpolate import CubicSpline
+
     if n_frames < 2:
         raise WsclocError(f"a synthetic sequence needs at least 2 frames, got {n_frames}")
     half = scene.room.half
