@@ -110,6 +110,15 @@ class RunDir:
     def stage_dir(self, stage: str) -> Path:
         return self.path / stage
 
+    def pose_dir(self, name: str | None = None) -> Path:
+        """RUN/pose/ for the default pose model, RUN/pose/NAME/ for a named one (`wscloc run`
+        trains 'baseline' and 'wscloc' side by side)."""
+        if name is None:
+            return self.stage_dir("pose")
+        if not name or "/" in name or name.startswith("."):
+            raise WsclocError(f"pose model name must be a plain folder name, got {name!r}")
+        return self.stage_dir("pose") / name
+
     # -- metadata ------------------------------------------------------------------------
     @staticmethod
     def write_run_json(directory: Path, data: str) -> None:

@@ -72,13 +72,13 @@ class Localizer:
         self.train_size = tuple(meta.get("source_size") or ()) or None
 
     @classmethod
-    def from_run(cls, run: str | Path | RunDir, device: str | None = None) -> "Localizer":
+    def from_run(cls, run: str | Path | RunDir, device: str | None = None, name: str | None = None) -> "Localizer":
         from .train import pick_device
 
         run = run if isinstance(run, RunDir) else RunDir(run)
         run.check()
         dev = pick_device(device)
-        model, meta = load_model(run.stage_dir("pose"), device=dev)
+        model, meta = load_model(run.pose_dir(name), device=dev)
         frames = run.frames("train")
         meta = dict(meta)
         if frames and not meta.get("source_size"):
@@ -188,11 +188,12 @@ def localization_note(meta: dict, run: RunDir | None = None) -> dict:
 
 
 def localize_run(run: str | Path | RunDir, images: Sequence[str | Path], out: str | Path, batch_size: int = 32,
-                 device: str | None = None) -> Localization:
-    """Localize ``images`` with RUN's trained regressor and write ``out`` (+ out.json)."""
+                 device: str | None = None, name: str | None = None) -> Localization:
+    """Localize ``images`` with RUN's trained regressor (RUN/pose/, or RUN/pose/NAME/) and write
+    ``out`` (+ out.json)."""
     run = run if isinstance(run, RunDir) else RunDir(run)
     if not images:
         raise WsclocError("no images to localize (give image files or directories)")
-    loc = Localizer.from_run(run, device=device).localize(images, batch_size=batch_size)
+    loc = Localizer.from_run(run, device=device, name=name).localize(images, batch_size=batch_size)
     write_hloc(out, loc.names, loc.c2w, localization_note(loc.meta, run))
     return loc

@@ -159,7 +159,8 @@ class PoseTrainer:
     on)."""
 
     def __init__(self, run: str | Path | RunDir, config: PoseTrainConfig, renderer: Renderer | None = None,
-                 log: Callable[[str], None] = print, progress: bool = True, overwrite: bool = False):
+                 log: Callable[[str], None] = print, progress: bool = True, overwrite: bool = False,
+                 name: str | None = None):
         model_class(config.model)  # an unknown model name fails before any work
         self.run = run if isinstance(run, RunDir) else RunDir(run)
         self.config = config
@@ -167,7 +168,7 @@ class PoseTrainer:
         self.progress = progress
         self.overwrite = overwrite
         self.run.check()
-        self.out = self.run.stage_dir("pose")
+        self.out = self.run.pose_dir(name)
         self.device = pick_device(config.device)
         self._renderer = renderer
 

@@ -30,7 +30,7 @@ def _pose(args) -> int:
 
         torch.set_num_threads(args.threads)
     train_pose(args.run, config, log=lambda m: print(m, file=sys.stderr), progress=not args.quiet,
-               overwrite=args.overwrite)
+               overwrite=args.overwrite, name=args.name)
     return 0
 
 
@@ -41,7 +41,8 @@ def _localize(args) -> int:
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        loc = localize_run(args.run, args.images, args.out, batch_size=args.batch_size, device=args.device)
+        loc = localize_run(args.run, args.images, args.out, batch_size=args.batch_size, device=args.device,
+                           name=args.name)
     for w in caught:
         print(f"wscloc localize: warning: {w.message}", file=sys.stderr)
     sim3 = loc.meta.get("label_to_gt")
@@ -113,6 +114,9 @@ def register(sub) -> None:
     p.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
     p.add_argument("--threads", type=int, default=0, help="CPU threads for torch (default: torch's choice)")
     p.add_argument("--overwrite", action="store_true", help="discard RUN/pose/ and train again")
+    p.add_argument("--name", default=None,
+                   help="train into RUN/pose/NAME/ (several models side by side; `wscloc run` trains 'baseline' "
+                        "and 'wscloc'); default RUN/pose/")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_pose)
 
@@ -129,5 +133,6 @@ def register(sub) -> None:
     q.add_argument("images", metavar="IMAGES", nargs="*", help="image files or directories of images")
     q.add_argument("--out", required=True, metavar="FILE", help="output file (hloc format)")
     q.add_argument("--batch-size", type=int, default=32)
+    q.add_argument("--name", default=None, help="the pose model in RUN/pose/NAME/ (default RUN/pose/)")
     q.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
     q.set_defaults(func=_localize)
