@@ -1,5 +1,249 @@
-"""`wscloc run`: every stage in order (filled in as stages land)."""
+"""`wscloc run [DATA] [RUN] [--preset quick|standard|paper]`: every stage in order.
+
+prepare -> label -> nerf -> pose (baseline and WSCLoc) -> eval.  With no DATA the built-in
+synthetic `room` scene is generated first (beside RUN, as ``RUN.scene/``).
+
+A stage whose outputs are complete is skipped: every stage writes its outputs atomically and
+its last file marks it finished (prepare: ``prepare/frames.json``; label:
+``labels/initial/labels.json``; nerf: ``labels/refined/labels.json``; pose:
+``model.json``).  An interrupted stage resumes from its own checkpoints when rerun (nerf and
+pose save them periodically).  Eval always runs again: it is cheap and reads the others.
+
+Presets set each stage's configuration; explicit flags (``--every``, ``--init``) win.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ..errors import WsclocError
+
+# Each preset: the synthetic scene it generates when no DATA is given, and per-stage options.
+# `standard` is the default: about 10 minutes on 2 CPU cores for the built-in scene.
+PRESETS: dict[str, dict] = {
+    "quick": dict(
+        synth=dict(width=160, height=120),
+        every=10,
+        nerf=dict(preset="small", backend="grid", steps=600),
+        pose=dict(backbone="resnet18", steps=300, batch_size=8),
+    ),
+    "standard": dict(
+        synth=dict(),
+        every=10,
+        nerf=dict(preset="small", backend="grid", steps=2000),
+        pose=dict(backbone="resnet18", steps=1500, batch_size=16),
+    ),
+    "paper": dict(
+        synth=dict(),
+        every=10,
+        nerf=dict(preset="paper", backend="mlp"),
+        pose=dict(),
+    ),
+}
+
+# The two pose models every run trains: the paper's baseline (the regressor on raw SfM
+# labels, no synthesis, no inter-frame loss) and WSCLoc.
+POSE_RUNS = {
+    "baseline": dict(labels="initial", rvs=False, interframe=False),
+    "wscloc": dict(labels="refined", rvs=True, interframe=True),
+}
+
+
+@dataclass
+class RunOptions:
+    data: str | None = None
+    run: str = "wscloc-run"
+    preset: str = "standard"
+    every: int | None = None
+    init: str = "sfm"
+    model: str = "posenet"
+    seed: int = 0
+    device: str | None = None
+    progress: bool = True
+    extra: dict = field(default_factory=dict)
+
+
+def _log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _stage(name: str, done: bool, fn, timings: dict) -> None:
+    if done:
+        _log(f"run: {name}: complete, skipped")
+        timings[name] = 0.0
+        return
+    _log(f"run: {name} ...")
+    t0 = time.perf_counter()
+    fn()
+    timings[name] = time.perf_counter() - t0
+    _log(f"run: {name}: done in {timings[name]:.0f} s")
+
+
+def builtin_scene_path(run: Path) -> Path:
+    return run.with_name(run.name + ".scene")
+
+
+def check_data(data: Path) -> None:
+    """Fail before any work when DATA cannot be read (unknown format, missing files)."""
+    from ..formats import load_scene
+
+    if not data.exists():
+        raise WsclocError(f"{data}: dataset not found")
+    scene = load_scene(data)
+    if not scene.train:
+        raise WsclocError(f"{data}: the dataset has no training frames")
+
+
+def run_all(opts: RunOptions) -> dict:
+    from ..io import read_json
+    from ..run_dir import RunDir
+
+    if opts.preset not in PRESETS:
+        raise WsclocError(f"unknown preset {opts.preset!r}; choose one of {', '.join(PRESETS)}")
+    preset = PRESETS[opts.preset]
+    run_path = Path(opts.run)
+    run = RunDir(run_path)
+    every = opts.every or preset["every"]
+    timings: dict[str, float] = {}
+
+    if opts.data is None:
+        data = builtin_scene_path(run_path)
+        _stage("synth", (data / "synth.json").is_file(), lambda: _synth(data, opts, preset), timings)
+    else:
+        data = Path(opts.data)
+    if not run.frames_json.is_file():
+        check_data(data)  # before any work: an unreadable DATA stops here
+
+    def prepared() -> bool:
+        if not run.frames_json.is_file():
+            return False
+        run.check()
+        had = read_json(run.prepare_dir / "config.json").get("every")
+        if had != every:
+            raise WsclocError(f"{run_path} was prepared with --every {had}, not {every}; use another RUN directory")
+        return True
+
+    _stage("prepare", prepared(), lambda: _prepare(data, run_path, every, opts), timings)
+    _stage("label", (run.labels_dir("initial") / "labels.json").is_file(), lambda: _label(run_path, opts), timings)
+    _stage("nerf", (run.labels_dir("refined") / "labels.json").is_file(),
+           lambda: _nerf(run_path, preset, opts), timings)
+    for name, switches in POSE_RUNS.items():
+        out = run.stage_dir("pose") / name
+        _stage(f"pose ({name})", (out / "model.json").is_file(),
+               lambda name=name, switches=switches: _pose(run_path, name, switches, preset, opts), timings)
+    _stage("eval", False, lambda: None, timings)
+    metrics = _eval(run_path)
+    timings["total"] = sum(timings.values())
+    print(summary_table(metrics, run_path, timings))
+    return metrics
+
+
+def _synth(out: Path, opts: RunOptions, preset: dict) -> None:
+    from ..synth import preset_config, synthesize
+
+    cfg = preset_config("room", opts.seed)
+    if preset["synth"]:
+        cfg = cfg.with_overrides(preset["synth"])
+    synthesize(out, cfg, progress=opts.progress)
+
+
+def _prepare(data: Path, run_path: Path, every: int, opts: RunOptions) -> None:
+    from .prepare import PrepareConfig, prepare
+
+    prepare(data, run_path, PrepareConfig(every=every), progress=opts.progress)
+
+
+def _label(run_path: Path, opts: RunOptions) -> None:
+    from .label import LabelConfig, run_label
+
+    run_label(run_path, LabelConfig(init=opts.init, seed=opts.seed))
+
+
+def _nerf(run_path: Path, preset: dict, opts: RunOptions) -> None:
+    from ..nerf.stage import run_nerf
+    from ..nerf.train import make_config
+
+    p = dict(preset["nerf"])
+    overrides = {k: v for k, v in p.items() if k != "preset"}
+    overrides["seed"] = opts.seed
+    if opts.device:
+        overrides["device"] = opts.device
+    run_nerf(run_path, make_config(p["preset"], **overrides), progress_bar=opts.progress, log=_log)
+
+
+def _pose(run_path: Path, name: str, switches: dict, preset: dict, opts: RunOptions) -> None:
+    from ..pose.config import PoseTrainConfig
+    from ..pose.train import train_pose
+
+    cfg = PoseTrainConfig(model=opts.model, seed=opts.seed, device=opts.device, **preset["pose"], **switches)
+    if opts.model != "posenet":
+        cfg.backbone = None  # a preset's backbone is PoseNet's; other models keep their own
+    train_pose(run_path, cfg, name=name, log=_log, progress=opts.progress)
+
+
+def _eval(run_path: Path) -> dict:
+    from .eval import evaluate
+
+    return evaluate(run_path)
+
+
+def summary_table(metrics: dict, run_path: Path, timings: dict) -> str:
+    """The short table `wscloc run` ends with."""
+    lines = ["", "WSCLoc run summary", ""]
+    lq = metrics.get("labels", {})
+    rows = [("labels, initial", lq.get("initial")), ("labels, refined (WFT-NeRF)", lq.get("refined"))]
+    models = metrics.get("models", {})
+    for name, m in models.items():
+        rows.append((f"test split, {name}", m.get("test")))
+    lines.append(f"{'':32s} {'median t':>10s} {'median R':>10s} {'frames':>7s}")
+    for label, q in rows:
+        if not q:
+            lines.append(f"{label:32s} {'n/a':>10s} {'n/a':>10s}")
+            continue
+        lines.append(f"{label:32s} {q['trans_median']:9.3f}m {q['rot_median_deg']:8.2f}deg {q['count']:7d}")
+    if metrics.get("test_psnr") is not None:
+        lines.append(f"\ntest-view PSNR (WFT-NeRF): {metrics['test_psnr']:.2f} dB")
+    lines.append(f"time: {timings.get('total', 0):.0f} s ("
+                 + ", ".join(f"{k} {v:.0f} s" for k, v in timings.items() if k != "total" and v) + ")")
+    report = metrics.get("report")
+    if report:
+        lines.append(f"report: {report}")
+    lines.append(f"run directory: {run_path}")
+    return "\n".join(lines)
+
+
+def _command(args) -> int:
+    opts = RunOptions(
+        data=args.data, run=args.run, preset=args.preset, every=args.every, init=args.init, model=args.model,
+        seed=args.seed, device=args.device, progress=not args.quiet,
+    )
+    run_all(opts)
+    return 0
 
 
 def register(sub) -> None:
-    pass
+    p = sub.add_parser(
+        "run", help="all stages: prepare, label, nerf, pose, eval (no DATA: the built-in synthetic scene)",
+        description=(
+            "Run every stage in order on DATA into RUN, skipping stages whose outputs are complete and resuming "
+            "an interrupted one. With no DATA, the built-in synthetic room scene (exact ground truth) is generated "
+            "as RUN.scene/. Trains two pose regressors: 'baseline' (raw SfM labels, no view synthesis, no "
+            "inter-frame loss) and 'wscloc' (refined labels, view synthesis, inter-frame loss), and ends with a "
+            "table and the report's path. Presets: quick (a few minutes), standard (default, about 10 minutes on "
+            "2 CPU cores for the built-in scene), paper (the paper's sizes; GPU)."
+        ),
+    )
+    p.add_argument("data", metavar="DATA", nargs="?", default=None, help="dataset (default: the built-in scene)")
+    p.add_argument("run", metavar="RUN", nargs="?", default="wscloc-run", help="run directory (default: wscloc-run)")
+    p.add_argument("--preset", choices=tuple(PRESETS), default="standard", help="stage settings (default: standard)")
+    p.add_argument("--every", type=int, default=None, metavar="K", help="keep every K-th training frame (default 10)")
+    p.add_argument("--init", choices=("sfm", "input", "gt", "noisy"), default="sfm",
+                   help="initial labels (default: sfm, COLMAP on the kept frames)")
+    p.add_argument("--model", default="posenet", help="pose regressor: posenet or dfnet (default posenet)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=_command)
