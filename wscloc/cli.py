@@ -22,6 +22,7 @@ COMMAND_MODULES = [
     "wscloc.stages.label",
     "wscloc.stages.nerf",
     "wscloc.stages.pose",
+    "wscloc.stages.eval",
     "wscloc.stages.run",
 ]
 

@@ -1,0 +1,362 @@
+"""`wscloc eval` and the report, on a tiny complete run (tiny synthetic scene, a few steps of
+each stage): metrics against an independent computation from the written predictions and the
+ground truth, missing stages, pose-model discovery, no ground truth, the HTML report."""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import shutil
+import subprocess
+import sys
+from html.parser import HTMLParser
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from pose_fixtures import make_run  # noqa: E402
+
+from wscloc.errors import WsclocError  # noqa: E402
+from wscloc.stages.eval import EvalConfig, evaluate, find_pose_models, format_summary  # noqa: E402
+
+SMALL = dict(backbone="mobilenet_v3_small", hidden_dim=64, dropout=0.0, input_width=24, batch_size=8, val_fraction=0.25)
+FAST = dict(render_frames=2, synthetic_views=2, render_width=40)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def complete_run(tmp_path_factory):
+    """prepare (exact fixture) -> noisy initial labels -> 4 WFT-NeRF steps -> baseline in
+    RUN/pose-baseline and WSCLoc (RVS + inter-frame loss) in RUN/pose, 2 steps each."""
+    from wscloc.nerf.stage import run_nerf
+    from wscloc.nerf.train import make_config
+    from wscloc.pose.config import PoseTrainConfig, RVSConfig
+    from wscloc.pose.train import train_pose
+    from wscloc.synth.scene import make_scene
+
+    torch.set_num_threads(1)
+    scene = make_scene("tiny", 0)
+    root = tmp_path_factory.mktemp("eval")
+    run, _ = make_run(root / "run", scene, n=8, labels=("initial",), label_noise=0.05)
+    run_nerf(run.path, make_config("tiny", steps=4, checkpoint_every=4, device="cpu", eval_max_frames=2),
+             progress_bar=False, log=lambda m: None, max_test_views=2)
+    quiet = dict(progress=False, log=lambda m: None)
+    train_pose(run, PoseTrainConfig(labels="initial", rvs=False, interframe=False, steps=2, **SMALL), **quiet)
+    shutil.move(str(run.stage_dir("pose")), str(run.path / "pose-baseline"))
+    train_pose(run, PoseTrainConfig(labels="refined", steps=2, if_pairs=1, if_matches=16, if_start=0.0,
+                                    rvs_config=RVSConfig(views_per_frame=1), **SMALL), **quiet)
+    metrics = evaluate(run.path, EvalConfig(**FAST), log=lambda m: None)
+    return run, metrics
+
+
+# -- independent reference computations -------------------------------------------------------
+
+
+def read_hloc_ref(path: Path) -> dict[str, np.ndarray]:
+    """name -> c2w from 'name qw qx qy qz tx ty tz' (world-to-camera), parsed here with scipy."""
+    out = {}
+    for line in path.read_text().splitlines():
+        name, *v = line.split()
+        qw, qx, qy, qz, tx, ty, tz = map(float, v)
+        R_w2c = Rotation.from_quat([qx, qy, qz, qw]).as_matrix()
+        c2w = np.eye(4)
+        c2w[:3, :3] = R_w2c.T
+        c2w[:3, 3] = -R_w2c.T @ np.array([tx, ty, tz])
+        out[name] = c2w
+    return out
+
+
+def sim3_ref(src: np.ndarray, dst: np.ndarray):
+    """Least-squares dst ~ s R src + t: rotation by scipy's Wahba solver on centred points,
+    then the optimal scale for that rotation and the translation."""
+    ms, md = src.mean(0), dst.mean(0)
+    X, Y = src - ms, dst - md
+    rot, _ = Rotation.align_vectors(Y, X)
+    R = rot.as_matrix()
+    s = float(np.sum(Y * (X @ R.T)) / np.sum(X * X))
+    return s, R, md - s * R @ ms
+
+
+def errors_ref(pred: dict, gt: dict, s, R, t):
+    names = sorted(gt)
+    trans, rot = [], []
+    for n in names:
+        c = s * R @ pred[n][:3, 3] + t
+        trans.append(np.linalg.norm(c - gt[n][:3, 3]))
+        rot.append(np.degrees(Rotation.from_matrix(gt[n][:3, :3].T @ (R @ pred[n][:3, :3])).magnitude()))
+    return names, np.array(trans), np.array(rot)
+
+
+# -- metrics ----------------------------------------------------------------------------------
+
+
+def test_metrics_match_an_independent_computation(complete_run):
+    from wscloc.formats.colmap import read_colmap_poses
+    from wscloc.pose.localize import localize_run
+
+    run, metrics = complete_run
+    ev = run.stage_dir("eval")
+    on_disk = json.loads((ev / "metrics.json").read_text())
+    assert on_disk["models"].keys() == metrics["models"].keys() == {"pose", "pose-baseline"}
+    assert metrics["main"] == "pose"
+    assert metrics["models"]["pose"]["kind"] == "wscloc" and metrics["models"]["pose-baseline"]["kind"] == "baseline"
+    assert metrics["models"]["pose"]["labels"] == "refined" and metrics["models"]["pose-baseline"]["labels"] == "initial"
+    assert metrics["models"]["pose"]["predictions"] == "predictions.txt"
+    assert metrics["models"]["pose-baseline"]["predictions"] == "predictions_pose-baseline.txt"
+
+    frames = run.frames()
+    test_gt = {f.name: f.gt_c2w for f in frames if f.split == "test"}
+    train_gt = {f.name: f.gt_c2w for f in frames if f.split == "train"}
+    assert metrics["test_frames"] == len(test_gt) == 3
+    for name, kind in (("pose", "refined"), ("pose-baseline", "initial")):
+        m = metrics["models"][name]
+        pred = read_hloc_ref(ev / m["predictions"])
+        assert sorted(pred) == sorted(test_gt)  # the full test split, by frame name
+        model_json = json.loads((run.path / name / "model.json").read_text())
+        fit = model_json["train_frames"] + model_json["val_frames"]
+        assert len(model_json["val_frames"]) == 2 and len(fit) == 8  # validation frames are training frames too
+        labels = {n: c2w for n, (_, c2w) in read_colmap_poses(run.labels_dir(kind)).items()}
+        s, R, t = sim3_ref(np.stack([labels[n][:3, 3] for n in fit]), np.stack([train_gt[n][:3, 3] for n in fit]))
+        assert m["alignment"]["scale"] == pytest.approx(s, rel=1e-9)
+        assert np.allclose(m["alignment"]["rotation"], R, atol=1e-9)
+        assert m["alignment"]["fit_frames"] == 8
+        names, tr, rot = errors_ref(pred, test_gt, s, R, t)
+        e = m["errors"]
+        assert e["count"] == 3
+        assert e["trans_median"] == pytest.approx(np.median(tr), rel=1e-7)
+        assert e["trans_mean"] == pytest.approx(np.mean(tr), rel=1e-7)
+        assert e["rot_median_deg"] == pytest.approx(np.median(rot), rel=1e-6, abs=1e-9)
+        assert e["rot_mean_deg"] == pytest.approx(np.mean(rot), rel=1e-6, abs=1e-9)
+        per = {p["name"]: p for p in m["per_frame"]}
+        assert [per[n]["translation"] for n in names] == pytest.approx(tr, rel=1e-7)
+        for th in m["thresholds"]:
+            want = np.mean((tr < th["translation"]) & (rot < th["rotation_deg"]))
+            assert th["fraction"] == pytest.approx(want)
+        assert [(t["translation"], t["rotation_deg"]) for t in m["thresholds"]] == [(0.05, 5), (0.25, 2), (0.5, 5), (5, 10)]
+        # the hloc note carries the evaluation's Sim(3)
+        note = json.loads((ev / (m["predictions"] + ".json")).read_text())
+        assert note["label_to_ground_truth_sim3"]["scale"] == pytest.approx(s, rel=1e-9)
+
+    # predictions.txt holds the main (RUN/pose) model's poses: what `wscloc localize` gives
+    test_frames = [f for f in frames if f.split == "test"]
+    loc = localize_run(run, [run.image_path(f) for f in test_frames], run.path / "loc.txt")
+    pred = read_hloc_ref(ev / "predictions.txt")
+    for f, c2w in zip(test_frames, loc.c2w):
+        assert np.allclose(pred[f.name], c2w, atol=1e-9)
+
+    # label quality equals what the nerf stage wrote (same function, same alignment); PSNR is its
+    stored = json.loads((run.labels_dir("refined") / "quality.json").read_text())
+    for kind, want in (("initial", stored["initial"]), ("refined", stored["errors"])):
+        got = metrics["labels"][kind]["errors"]
+        assert got.keys() == want.keys() and all(got[k] == pytest.approx(want[k], rel=1e-9) for k in got)
+    nerf_metrics = json.loads((run.stage_dir("nerf") / "metrics.json").read_text())
+    assert metrics["psnr"]["test_views"]["psnr_mean"] == pytest.approx(nerf_metrics["test_views"]["psnr_mean"])
+    assert metrics["psnr"]["test_views"]["views"] == 2
+
+    text = format_summary(metrics)
+    assert "WSCLoc (PoseNet)" in text and "PoseNet on initial labels" in text and "report:" in text
+
+
+def test_pose_models_are_found_generically_and_can_be_chosen(complete_run, tmp_path):
+    run, _ = complete_run
+    copy = tmp_path / "run"
+    shutil.copytree(run.path, copy, ignore=shutil.ignore_patterns("eval"))
+    shutil.copytree(copy / "pose-baseline", copy / "pose" / "dfnet-variant")  # RUN/pose/NAME/ layout
+    (copy / "pose-baseline" / "model.json").rename(copy / "pose-baseline" / "model.json.bak")  # unfinished now
+    (copy / "pose-baseline" / "checkpoint.json").write_text('{"step": 1}')
+    from wscloc.run_dir import RunDir
+
+    models, unfinished = find_pose_models(RunDir(copy))
+    assert [m.name for m in models] == ["pose", "pose/dfnet-variant"] and unfinished == ["pose-baseline"]
+    m = evaluate(copy, EvalConfig(pose=["pose/dfnet-variant"], report=False), log=lambda s: None)
+    assert list(m["models"]) == ["pose/dfnet-variant"] and m["main"] == "pose/dfnet-variant"
+    assert (copy / "eval" / "predictions.txt").is_file() and not (copy / "eval" / "report.html").exists()
+    assert any("pose-baseline" in n and "interrupted" in n for n in m["notes"])
+    m = evaluate(copy, EvalConfig(main="pose/dfnet-variant", report=False), log=lambda s: None)
+    assert m["main"] == "pose/dfnet-variant" and set(m["models"]) == {"pose", "pose/dfnet-variant"}
+    assert (copy / "eval" / "predictions_pose.txt").is_file()
+    with pytest.raises(WsclocError, match="--pose 'nope'.*found pose, pose/dfnet-variant"):
+        evaluate(copy, EvalConfig(pose=["nope"]), log=lambda s: None)
+
+    from wscloc.cli import main
+
+    assert main(["eval", str(copy), "--pose", "pose", "--no-report"]) == 0
+    assert list(json.loads((copy / "eval" / "metrics.json").read_text())["models"]) == ["pose"]
+
+
+def test_a_failed_evaluation_leaves_the_previous_one(complete_run, tmp_path, monkeypatch):
+    run, _ = complete_run
+    copy = tmp_path / "run"
+    shutil.copytree(run.path, copy)
+    before = (copy / "eval" / "metrics.json").read_bytes()
+    import wscloc.pose.localize as localize
+
+    def broken(*a, **k):
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(localize, "write_hloc", broken)
+    with pytest.raises(RuntimeError, match="disk full"):
+        evaluate(copy, EvalConfig(report=False), log=lambda s: None)
+    assert (copy / "eval" / "metrics.json").read_bytes() == before
+    assert sorted(p.name for p in copy.iterdir() if p.name.startswith(".")) == []  # no temporary left
+
+
+# -- bad input --------------------------------------------------------------------------------
+
+
+def test_missing_stages_say_which_stage_to_run(complete_run, tmp_path, capsys):
+    from wscloc.cli import main
+
+    run, _ = complete_run
+    src = run.path
+
+    def partial_copy(name, keep):
+        dst = tmp_path / name
+        dst.mkdir()
+        for item in ["run.json", *keep]:
+            p = src / item
+            (shutil.copytree if p.is_dir() else shutil.copy2)(p, dst / item)
+        return dst
+
+    with pytest.raises(WsclocError, match="run directory not found"):
+        evaluate(tmp_path / "nowhere")
+    no_prepare = partial_copy("a", [])
+    with pytest.raises(WsclocError, match="stage 'prepare' has not finished.*wscloc prepare"):
+        evaluate(no_prepare)
+    no_labels = partial_copy("b", ["prepare"])
+    with pytest.raises(WsclocError, match=r"stages label, nerf, pose missing; run `wscloc label .*`; then `wscloc nerf"):
+        evaluate(no_labels)
+    only_labels = partial_copy("c", ["prepare", "labels"])
+    with pytest.raises(WsclocError, match=r"stages nerf, pose missing.*`wscloc nerf .*--partial.*`wscloc pose"):
+        evaluate(only_labels)
+    no_pose = partial_copy("d", ["prepare", "labels", "nerf"])
+    assert main(["eval", str(no_pose)]) == 2
+    err = capsys.readouterr().err
+    assert "stage pose missing; run `wscloc pose" in err and "Traceback" not in err
+    baseline_only = partial_copy("e", ["prepare", "pose-baseline"])
+    shutil.copytree(src / "labels" / "initial", baseline_only / "labels" / "initial")
+    with pytest.raises(WsclocError, match="stage nerf missing.*--partial"):
+        evaluate(baseline_only)
+    m = evaluate(baseline_only, EvalConfig(partial=True, **FAST), log=lambda s: None)
+    assert list(m["models"]) == ["pose-baseline"] and m["psnr"] is None
+    assert "refined" not in m["labels"] and m["labels"]["initial"]["errors"]["count"] == 8
+    assert any("stage nerf" in n for n in m["notes"])
+    assert (baseline_only / "eval" / "report.html").is_file()
+
+
+def test_without_ground_truth_it_reports_what_it_can(complete_run, tmp_path):
+    run, _ = complete_run
+    copy = tmp_path / "run"
+    shutil.copytree(run.path, copy, ignore=shutil.ignore_patterns("eval"))
+    fj = copy / "prepare" / "frames.json"
+    frames = json.loads(fj.read_text())
+    for f in frames["frames"]:
+        f["gt_c2w"] = None
+    fj.write_text(json.dumps(frames))
+    nerf_metrics = copy / "nerf" / "metrics.json"  # a dataset without ground truth has no test-view PSNR
+    nm = json.loads(nerf_metrics.read_text())
+    del nm["test_views"]
+    nerf_metrics.write_text(json.dumps(nm))
+    m = evaluate(copy, EvalConfig(pose=["pose-baseline"], **FAST), log=lambda s: None)
+    assert m["ground_truth"] is False and "errors" not in m["models"]["pose-baseline"]
+    assert m["labels"].get("initial") is None and "test_views" not in (m["psnr"] or {})
+    assert any("no ground-truth poses" in n for n in m["notes"])
+    assert len(read_hloc_ref(copy / "eval" / "predictions.txt")) == 3
+    # no cached synthetic views for the baseline: views rendered at perturbed poses instead
+    assert "synthetic_views.png" in m["report"]["figures"]
+    assert "no ground-truth poses" in (copy / "eval" / "report.html").read_text()
+
+
+# -- the report -------------------------------------------------------------------------------
+
+
+class _Page(HTMLParser):
+    def __init__(self):
+        super().__init__()
+        self.tables, self.imgs, self.links, self.headers, self.scripts = 0, [], [], [], 0
+        self._in_th = False
+
+    def handle_starttag(self, tag, attrs):
+        a = dict(attrs)
+        if tag == "table":
+            self.tables += 1
+        elif tag == "img":
+            self.imgs.append(a.get("src", ""))
+        elif tag in ("link", "a") and a.get("href"):
+            self.links.append(a["href"])
+        elif tag == "script":
+            self.scripts += 1
+        elif tag == "th":
+            self._in_th = True
+
+    def handle_endtag(self, tag):
+        if tag == "th":
+            self._in_th = False
+
+    def handle_data(self, data):
+        if self._in_th:
+            self.headers.append(data)
+
+
+def test_report_is_self_contained_with_tables_and_images(complete_run):
+    from PIL import Image
+
+    run, metrics = complete_run
+    ev = run.stage_dir("eval")
+    page = _Page()
+    page.feed((ev / "report.html").read_text(encoding="utf-8"))
+    assert page.tables == 4 and page.scripts == 0 and page.links == []
+    for h in ("median t (m)", "mean r (deg)", "< 0.05 m, 5°", "< 5 m, 10°", "Sim(3) scale", "PSNR", "RVS", "IF"):
+        assert h in page.headers, h
+    figures = metrics["report"]["figures"]
+    assert figures == ["trajectories.png", "error_cdf.png", "renders_train.png", "renders_test.png", "synthetic_views.png"]
+    assert len(page.imgs) == len(figures)
+    for src, name in zip(page.imgs, figures):
+        assert src.startswith("data:image/png;base64,")
+        png = base64.b64decode(src.split(",", 1)[1], validate=True)
+        assert png == (ev / name).read_bytes()
+        with Image.open(io.BytesIO(png)) as im:
+            im.verify()
+            assert im.size[0] > 200 and im.size[1] > 100
+    md = (ev / "report.md").read_text()
+    for name in figures:
+        assert f"]({name})" in md
+    assert "| WSCLoc (PoseNet) (main) | pose |" in md and "| PoseNet on initial labels | pose-baseline |" in md
+
+
+def _chromium() -> str | None:
+    for c in ("/usr/bin/chromium", "/usr/bin/chromium-browser", "/usr/bin/google-chrome"):
+        if Path(c).is_file():
+            return c
+    return None
+
+
+@pytest.mark.skipif(_chromium() is None, reason="needs headless Chromium (apt-get install -y chromium)")
+def test_report_renders_in_headless_chromium(complete_run, tmp_path):
+    from PIL import Image
+
+    run, _ = complete_run
+    page = run.stage_dir("eval") / "report.html"
+    shot = tmp_path / "report.png"
+    base = [_chromium(), "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
+            f"--user-data-dir={tmp_path / 'profile'}", "--window-size=1280,2400"]
+    subprocess.run(base + [f"--screenshot={shot}", page.as_uri()], check=True, capture_output=True, timeout=120)
+    dom = subprocess.run(base + ["--dump-dom", page.as_uri()], check=True, capture_output=True, timeout=120,
+                         text=True).stdout
+    assert dom.count("<table") == 4 and dom.count("data:image/png;base64,") == 5
+    with Image.open(shot) as im:
+        px = np.asarray(im.convert("L"), dtype=np.float64)
+    assert px.shape == (2400, 1280) and px.std() > 10  # a page with content, not a blank or error page
