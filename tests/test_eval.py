@@ -39,8 +39,9 @@ def _one_thread():
 
 @pytest.fixture(scope="module")
 def complete_run(tmp_path_factory):
-    """prepare (exact fixture) -> noisy initial labels -> 4 WFT-NeRF steps -> baseline in
-    RUN/pose-baseline and WSCLoc (RVS + inter-frame loss) in RUN/pose, 2 steps each."""
+    """prepare (exact fixture) -> noisy initial labels -> 4 WFT-NeRF steps -> baseline and
+    WSCLoc (RVS + inter-frame loss) in RUN/pose/baseline and RUN/pose/wscloc (the layout of
+    `wscloc run`), 2 steps each."""
     from wscloc.nerf.stage import run_nerf
     from wscloc.nerf.train import make_config
     from wscloc.pose.config import PoseTrainConfig, RVSConfig
@@ -54,10 +55,10 @@ def complete_run(tmp_path_factory):
     run_nerf(run.path, make_config("tiny", steps=4, checkpoint_every=4, device="cpu", eval_max_frames=2),
              progress_bar=False, log=lambda m: None, max_test_views=2)
     quiet = dict(progress=False, log=lambda m: None)
-    train_pose(run, PoseTrainConfig(labels="initial", rvs=False, interframe=False, steps=2, **SMALL), **quiet)
-    shutil.move(str(run.stage_dir("pose")), str(run.path / "pose-baseline"))
+    train_pose(run, PoseTrainConfig(labels="initial", rvs=False, interframe=False, steps=2, **SMALL), name="baseline",
+               **quiet)
     train_pose(run, PoseTrainConfig(labels="refined", steps=2, if_pairs=1, if_matches=16, if_start=0.0,
-                                    rvs_config=RVSConfig(views_per_frame=1), **SMALL), **quiet)
+                                    rvs_config=RVSConfig(views_per_frame=1), **SMALL), name="wscloc", **quiet)
     metrics = evaluate(run.path, EvalConfig(**FAST), log=lambda m: None)
     return run, metrics
 
@@ -110,18 +111,19 @@ def test_metrics_match_an_independent_computation(complete_run):
     run, metrics = complete_run
     ev = run.stage_dir("eval")
     on_disk = json.loads((ev / "metrics.json").read_text())
-    assert on_disk["models"].keys() == metrics["models"].keys() == {"pose", "pose-baseline"}
-    assert metrics["main"] == "pose"
-    assert metrics["models"]["pose"]["kind"] == "wscloc" and metrics["models"]["pose-baseline"]["kind"] == "baseline"
-    assert metrics["models"]["pose"]["labels"] == "refined" and metrics["models"]["pose-baseline"]["labels"] == "initial"
-    assert metrics["models"]["pose"]["predictions"] == "predictions.txt"
-    assert metrics["models"]["pose-baseline"]["predictions"] == "predictions_pose-baseline.txt"
+    assert on_disk["models"].keys() == metrics["models"].keys() == {"pose/wscloc", "pose/baseline"}
+    assert metrics["main"] == "pose/wscloc"
+    wscloc, baseline = metrics["models"]["pose/wscloc"], metrics["models"]["pose/baseline"]
+    assert wscloc["kind"] == "wscloc" and baseline["kind"] == "baseline"
+    assert (wscloc["labels"], wscloc["rvs"], wscloc["interframe"]) == ("refined", True, True)
+    assert (baseline["labels"], baseline["rvs"], baseline["interframe"]) == ("initial", False, False)
+    assert wscloc["predictions"] == "predictions.txt" and baseline["predictions"] == "predictions_baseline.txt"
 
     frames = run.frames()
     test_gt = {f.name: f.gt_c2w for f in frames if f.split == "test"}
     train_gt = {f.name: f.gt_c2w for f in frames if f.split == "train"}
     assert metrics["test_frames"] == len(test_gt) == 3
-    for name, kind in (("pose", "refined"), ("pose-baseline", "initial")):
+    for name, kind in (("pose/wscloc", "refined"), ("pose/baseline", "initial")):
         m = metrics["models"][name]
         pred = read_hloc_ref(ev / m["predictions"])
         assert sorted(pred) == sorted(test_gt)  # the full test split, by frame name
@@ -150,18 +152,20 @@ def test_metrics_match_an_independent_computation(complete_run):
         note = json.loads((ev / (m["predictions"] + ".json")).read_text())
         assert note["label_to_ground_truth_sim3"]["scale"] == pytest.approx(s, rel=1e-9)
 
-    # predictions.txt holds the main (RUN/pose) model's poses: what `wscloc localize` gives
+    # predictions.txt holds the main (WSCLoc) model's poses: what `wscloc localize` gives
     test_frames = [f for f in frames if f.split == "test"]
-    loc = localize_run(run, [run.image_path(f) for f in test_frames], run.path / "loc.txt")
+    loc = localize_run(run, [run.image_path(f) for f in test_frames], run.path / "loc.txt", name="wscloc")
     pred = read_hloc_ref(ev / "predictions.txt")
     for f, c2w in zip(test_frames, loc.c2w):
         assert np.allclose(pred[f.name], c2w, atol=1e-9)
 
     # label quality equals what the nerf stage wrote (same function, same alignment); PSNR is its
     stored = json.loads((run.labels_dir("refined") / "quality.json").read_text())
+    names = {"count": "count", "trans_median": "translation_median", "trans_mean": "translation_mean",
+             "rot_median_deg": "rotation_median_deg", "rot_mean_deg": "rotation_mean_deg"}
     for kind, want in (("initial", stored["initial"]), ("refined", stored["errors"])):
         got = metrics["labels"][kind]["errors"]
-        assert got.keys() == want.keys() and all(got[k] == pytest.approx(want[k], rel=1e-9) for k in got)
+        assert got.keys() == names.keys() and all(got[k] == pytest.approx(want[names[k]], rel=1e-9) for k in got)
     nerf_metrics = json.loads((run.stage_dir("nerf") / "metrics.json").read_text())
     assert metrics["psnr"]["test_views"]["psnr_mean"] == pytest.approx(nerf_metrics["test_views"]["psnr_mean"])
     assert metrics["psnr"]["test_views"]["views"] == 2
@@ -174,27 +178,28 @@ def test_pose_models_are_found_generically_and_can_be_chosen(complete_run, tmp_p
     run, _ = complete_run
     copy = tmp_path / "run"
     shutil.copytree(run.path, copy, ignore=shutil.ignore_patterns("eval"))
-    shutil.copytree(copy / "pose-baseline", copy / "pose" / "dfnet-variant")  # RUN/pose/NAME/ layout
-    (copy / "pose-baseline" / "model.json").rename(copy / "pose-baseline" / "model.json.bak")  # unfinished now
-    (copy / "pose-baseline" / "checkpoint.json").write_text('{"step": 1}')
+    shutil.copytree(copy / "pose" / "baseline", copy / "pose-extra")  # a model directly under RUN
+    (copy / "pose" / "baseline" / "model.json").rename(copy / "pose" / "baseline" / "model.json.bak")  # unfinished
+    (copy / "pose" / "baseline" / "checkpoint.json").write_text('{"step": 1}')
     from wscloc.run_dir import RunDir
 
     models, unfinished = find_pose_models(RunDir(copy))
-    assert [m.name for m in models] == ["pose", "pose/dfnet-variant"] and unfinished == ["pose-baseline"]
-    m = evaluate(copy, EvalConfig(pose=["pose/dfnet-variant"], report=False), log=lambda s: None)
-    assert list(m["models"]) == ["pose/dfnet-variant"] and m["main"] == "pose/dfnet-variant"
+    assert [m.name for m in models] == ["pose-extra", "pose/wscloc"] and unfinished == ["pose/baseline"]
+    m = evaluate(copy, EvalConfig(pose=["pose-extra"], report=False), log=lambda s: None)
+    assert list(m["models"]) == ["pose-extra"] and m["main"] == "pose-extra"
     assert (copy / "eval" / "predictions.txt").is_file() and not (copy / "eval" / "report.html").exists()
-    assert any("pose-baseline" in n and "interrupted" in n for n in m["notes"])
-    m = evaluate(copy, EvalConfig(main="pose/dfnet-variant", report=False), log=lambda s: None)
-    assert m["main"] == "pose/dfnet-variant" and set(m["models"]) == {"pose", "pose/dfnet-variant"}
-    assert (copy / "eval" / "predictions_pose.txt").is_file()
-    with pytest.raises(WsclocError, match="--pose 'nope'.*found pose, pose/dfnet-variant"):
+    assert any("pose/baseline" in n and "interrupted" in n for n in m["notes"])
+    m = evaluate(copy, EvalConfig(main="pose-extra", report=False), log=lambda s: None)
+    assert m["main"] == "pose-extra" and list(m["models"]) == ["pose-extra", "pose/wscloc"]
+    assert (copy / "eval" / "predictions_wscloc.txt").is_file()
+    with pytest.raises(WsclocError, match="--pose 'nope'.*found pose-extra, pose/wscloc"):
         evaluate(copy, EvalConfig(pose=["nope"]), log=lambda s: None)
 
     from wscloc.cli import main
 
-    assert main(["eval", str(copy), "--pose", "pose", "--no-report"]) == 0
-    assert list(json.loads((copy / "eval" / "metrics.json").read_text())["models"]) == ["pose"]
+    # NAME of RUN/pose/NAME/ (as given to `wscloc pose --name`) works too
+    assert main(["eval", str(copy), "--pose", "wscloc", "--no-report"]) == 0
+    assert list(json.loads((copy / "eval" / "metrics.json").read_text())["models"]) == ["pose/wscloc"]
 
 
 def test_a_failed_evaluation_leaves_the_previous_one(complete_run, tmp_path, monkeypatch):
@@ -246,12 +251,12 @@ def test_missing_stages_say_which_stage_to_run(complete_run, tmp_path, capsys):
     assert main(["eval", str(no_pose)]) == 2
     err = capsys.readouterr().err
     assert "stage pose missing; run `wscloc pose" in err and "Traceback" not in err
-    baseline_only = partial_copy("e", ["prepare", "pose-baseline"])
+    baseline_only = partial_copy("e", ["prepare", "pose/baseline"])
     shutil.copytree(src / "labels" / "initial", baseline_only / "labels" / "initial")
     with pytest.raises(WsclocError, match="stage nerf missing.*--partial"):
         evaluate(baseline_only)
     m = evaluate(baseline_only, EvalConfig(partial=True, **FAST), log=lambda s: None)
-    assert list(m["models"]) == ["pose-baseline"] and m["psnr"] is None
+    assert list(m["models"]) == ["pose/baseline"] and m["psnr"] is None
     assert "refined" not in m["labels"] and m["labels"]["initial"]["errors"]["count"] == 8
     assert any("stage nerf" in n for n in m["notes"])
     assert (baseline_only / "eval" / "report.html").is_file()
@@ -270,8 +275,8 @@ def test_without_ground_truth_it_reports_what_it_can(complete_run, tmp_path):
     nm = json.loads(nerf_metrics.read_text())
     del nm["test_views"]
     nerf_metrics.write_text(json.dumps(nm))
-    m = evaluate(copy, EvalConfig(pose=["pose-baseline"], **FAST), log=lambda s: None)
-    assert m["ground_truth"] is False and "errors" not in m["models"]["pose-baseline"]
+    m = evaluate(copy, EvalConfig(pose=["baseline"], **FAST), log=lambda s: None)
+    assert m["ground_truth"] is False and "errors" not in m["models"]["pose/baseline"]
     assert m["labels"].get("initial") is None and "test_views" not in (m["psnr"] or {})
     assert any("no ground-truth poses" in n for n in m["notes"])
     assert len(read_hloc_ref(copy / "eval" / "predictions.txt")) == 3
@@ -334,7 +339,7 @@ def test_report_is_self_contained_with_tables_and_images(complete_run):
     md = (ev / "report.md").read_text()
     for name in figures:
         assert f"]({name})" in md
-    assert "| WSCLoc (PoseNet) (main) | pose |" in md and "| PoseNet on initial labels | pose-baseline |" in md
+    assert "| WSCLoc (PoseNet) (main) | pose/wscloc |" in md and "| PoseNet on initial labels | pose/baseline |" in md
 
 
 def _chromium() -> str | None:

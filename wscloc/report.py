@@ -137,9 +137,10 @@ def plot_trajectories(d: ReportData) -> bytes | None:
         for j, (title, pos) in enumerate(d.test_predictions.items()):
             c = MODEL_COLOURS[j % len(MODEL_COLOURS)]
             if d.test_gt:  # error segments of every model, faint
+                from matplotlib.collections import LineCollection
+
                 seg = np.stack([d.test_gt[0][:, [a, b]], pos[:, [a, b]]], 1)
-                for s in seg:
-                    ax.plot(s[:, 0], s[:, 1], "-", color=c, lw=0.6, alpha=0.45, zorder=2)
+                ax.add_collection(LineCollection(seg, colors=c, linewidths=0.6, alpha=0.45, zorder=2))
             ax.scatter(pos[:, a], pos[:, b], color=c, marker="^" if j == 0 else "v", s=18, label=title, zorder=4 - j * 0.01)
         ax.set_title("test split: predictions" + (" vs ground truth" if d.test_gt else " (label frame)"))
         _finish_axes(ax, names[a], names[b], unit)
@@ -287,9 +288,9 @@ def tables(m: dict) -> list[tuple[str, list[str], list[list[str]], str]]:
                 continue
             e = q.get("errors") or {}
             src = f"initial ({lab.get('init')})" if kind == "initial" and lab.get("init") else kind
-            rows.append([src, f"{q.get('labelled')}/{q.get('frames')}", _f(e.get("translation_median"), ".4g"),
-                         _f(e.get("translation_mean"), ".4g"), _f(e.get("rotation_median_deg"), ".3g"),
-                         _f(e.get("rotation_mean_deg"), ".3g"), _f((q.get("alignment") or {}).get("scale"), ".4g")])
+            rows.append([src, f"{q.get('labelled')}/{q.get('frames')}", _f(e.get("trans_median"), ".4g"),
+                         _f(e.get("trans_mean"), ".4g"), _f(e.get("rot_median_deg"), ".3g"),
+                         _f(e.get("rot_mean_deg"), ".3g"), _f((q.get("alignment") or {}).get("scale"), ".4g")])
         note = "Labels of the kept training frames after one Sim(3) alignment to ground truth (fitted on registered / given frames)."
         notes = [q.get("note") for q in (lab.get("initial"), lab.get("refined")) if q and q.get("note")]
         if notes:
@@ -357,8 +358,8 @@ def headline(m: dict) -> list[str]:
     e0 = (lab.get("initial") or {}).get("errors")
     e1 = (lab.get("refined") or {}).get("errors")
     if e0 and e1:
-        out.append(f"Label error (median): {e0['translation_median']:.3g} m / {e0['rotation_median_deg']:.3g}° initial → "
-                   f"{e1['translation_median']:.3g} m / {e1['rotation_median_deg']:.3g}° after WFT-NeRF.")
+        out.append(f"Label error (median): {e0['trans_median']:.3g} m / {e0['rot_median_deg']:.3g}° initial → "
+                   f"{e1['trans_median']:.3g} m / {e1['rot_median_deg']:.3g}° after WFT-NeRF.")
     te = ((m.get("psnr") or {}).get("test_views") or {}).get("psnr_mean")
     if te is not None:
         out.append(f"WFT-NeRF test-view PSNR {te:.2f} dB.")
@@ -405,7 +406,7 @@ def write_report(directory: str | Path, d: ReportData) -> dict:
     test_rows = [r for r in d.render_rows if r.title.startswith("test")]
     add("renders_train.png", "WFT-NeRF on training frames",
         "Real kept frames beside WFT-NeRF renders at their refined labels (own time and appearance codes) and "
-        "rendered depth (label units; black: nothing seen).", plot_render_rows(train_rows, "training frames"))
+        "rendered depth (metres when ground truth is known, else label units; black: nothing seen).", plot_render_rows(train_rows, "training frames"))
     add("renders_test.png", "WFT-NeRF on test frames",
         "Real test frames beside renders at the ground-truth pose (mapped into the label frame by the training "
         "frames' Sim(3); appearance from the test image's histogram), its depth, and a render at the main model's "

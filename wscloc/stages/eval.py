@@ -137,7 +137,9 @@ class PoseModel:
         return f"{a}, {self.labels} labels, {'RVS' if self.rvs else 'no RVS'}, {'IF' if self.interframe else 'no IF'}"
 
     def file_stem(self) -> str:
-        return re.sub(r"[^A-Za-z0-9._-]+", "_", self.name)
+        """Name for predictions_<stem>.txt: the directory without a leading "pose/"."""
+        short = self.name[len("pose/"):] if self.name.startswith("pose/") else self.name
+        return re.sub(r"[^A-Za-z0-9._-]+", "_", short)
 
     def summary(self) -> dict:
         m = self.meta.get("model", {})
@@ -182,16 +184,23 @@ def find_pose_models(run: RunDir) -> tuple[list[PoseModel], list[str]]:
             models.append(PoseModel(name, d, cfg, meta))
         elif (d / "checkpoint.json").is_file() and (d / "config.json").is_file():
             unfinished.append(name)
-    return models, unfinished
+    return sorted(models, key=lambda m: m.name), sorted(unfinished)
+
+
+def resolve_model(models: list[PoseModel], name: str, what: str = "--pose") -> PoseModel:
+    """The model called ``name``: its directory relative to RUN, or NAME of RUN/pose/NAME/
+    (the ``--name`` given to `wscloc pose`)."""
+    for cand in (name.strip("/"), f"pose/{name.strip('/')}"):
+        for m in models:
+            if m.name == cand:
+                return m
+    raise WsclocError(f"{what} {name!r}: no finished pose model of that name; found {', '.join(m.name for m in models)}")
 
 
 def pick_main(models: list[PoseModel], main: str | None = None) -> PoseModel:
     """The model written to predictions.txt (see the module docstring)."""
     if main is not None:
-        for m in models:
-            if m.name == main:
-                return m
-        raise WsclocError(f"--main {main!r}: no such pose model; found {', '.join(m.name for m in models)}")
+        return resolve_model(models, main, "--main")
     wscloc = [m for m in models if m.is_wscloc]
     pool = wscloc or models
     for m in pool:
@@ -253,6 +262,14 @@ def label_to_gt_sim3(model: PoseModel, labels: dict[str, np.ndarray], train: dic
     return float(s), np.asarray(R), np.asarray(t), names
 
 
+def _summary_names(e: dict | None) -> dict | None:
+    """label_quality's error summary under summarize_errors' key names (one naming in metrics.json)."""
+    if not e:
+        return None
+    return {"count": e["count"], "trans_median": e["translation_median"], "trans_mean": e["translation_mean"],
+            "rot_median_deg": e["rotation_median_deg"], "rot_mean_deg": e["rotation_mean_deg"]}
+
+
 def threshold_fractions(trans: np.ndarray, rot: np.ndarray, thresholds) -> list[dict]:
     """Fraction of frames with translation < T AND rotation < R, per (T, R)."""
     n = len(trans)
@@ -282,9 +299,7 @@ def _label_quality(run: RunDir, kind: str, train: list[RunFrame]) -> dict | None
     gt = {f.name: f.gt_c2w for f in train if f.gt_c2w is not None}
     if not gt or any(n not in gt for n in poses):
         return None
-    q = label_quality(poses, gt, _label_flags(d), total=len(train))
-    q["per_frame"] = q.get("per_frame", [])
-    return q
+    return label_quality(poses, gt, _label_flags(d), total=len(train))
 
 
 # -- the evaluation ------------------------------------------------------------------------------
@@ -324,14 +339,14 @@ def evaluate(run_path: str | Path, config: EvalConfig | None = None, log: Callab
     train_by_name = {f.name: f for f in train}
     models: list[PoseModel] = stages["models"]
     if cfg.pose:
-        known = {m.name: m for m in models}
-        unknown = [n for n in cfg.pose if n not in known]
-        if unknown:
-            raise WsclocError(f"--pose {unknown[0]!r}: no finished pose model of that name in {run.path}; "
-                              f"found {', '.join(known)}")
-        models = [known[n] for n in dict.fromkeys(cfg.pose)]
+        chosen = [resolve_model(models, n) for n in cfg.pose]
+        models = [m for m in models if any(m is c for c in chosen)]
     main = pick_main(models, cfg.main)
     models = [main] + [m for m in models if m is not main]
+    stems = [m.file_stem() for m in models]
+    if len(set(stems)) < len(stems):  # e.g. RUN/baseline and RUN/pose/baseline: use full paths
+        stems = [re.sub(r"[^A-Za-z0-9._-]+", "_", m.name) for m in models]
+    stem_of = {m.name: st for m, st in zip(models, stems)}
     if not test:
         raise WsclocError(f"{run.frames_json}: the run has no test frames; nothing to evaluate")
     device = pick_device(cfg.device)
@@ -361,7 +376,7 @@ def evaluate(run_path: str | Path, config: EvalConfig | None = None, log: Callab
                     "predictions never enter the alignment",
         "test_frames": len(test), "test_frames_with_gt": len(test_gt), "train_frames": len(train),
         "ground_truth": gt_train and bool(test_gt), "thresholds": [list(t) for t in cfg.thresholds],
-        "main": main.name, "models": {}, "labels": {}, "psnr": None, "notes": notes,
+        "main": main.name, "models": {}, "labels": {}, "psnr": None, "test_psnr": None, "notes": notes,
         "device": str(device),
     }
 
@@ -373,7 +388,8 @@ def evaluate(run_path: str | Path, config: EvalConfig | None = None, log: Callab
         if q is not None:
             metrics["labels"][kind] = {k: q[k] for k in ("frames", "labelled", "registered", "interpolated", "given")
                                        if k in q}
-            metrics["labels"][kind].update({"errors": q.get("errors"), "errors_registered": q.get("errors_registered"),
+            metrics["labels"][kind].update({"errors": _summary_names(q.get("errors")),
+                                            "errors_registered": _summary_names(q.get("errors_registered")),
                                             "alignment": q.get("alignment"), "note": q.get("note")})
     init_cfg = run.labels_dir("initial") / "config.json"
     metrics["labels"]["init"] = read_json(init_cfg).get("init") if init_cfg.is_file() else None
@@ -392,7 +408,7 @@ def evaluate(run_path: str | Path, config: EvalConfig | None = None, log: Callab
         for w in caught:
             log(f"eval: {m.name}: {w.message}")
         predictions[m.name] = loc.c2w
-        entry = {**m.summary(), "predictions": "predictions.txt" if m is main else f"predictions_{m.file_stem()}.txt"}
+        entry = {**m.summary(), "predictions": "predictions.txt" if m is main else f"predictions_{stem_of[m.name]}.txt"}
         if gt_train and test_gt:
             s, R, t, fit = label_to_gt_sim3(m, label_sets[m.labels], train_by_name)
             entry.update(_errors(loc.c2w, test, s, R, t, cfg.thresholds))
@@ -414,6 +430,7 @@ def evaluate(run_path: str | Path, config: EvalConfig | None = None, log: Callab
 
         renderer = NerfRenderer.load(run, device=str(device))
         metrics["psnr"] = _psnr(run, renderer, cfg, log)
+        metrics["test_psnr"] = ((metrics["psnr"] or {}).get("test_views") or {}).get("psnr_mean")
 
     # -- write ----------------------------------------------------------------------------
     with atomic_directory(run.stage_dir("eval"), overwrite=True) as tmp:
@@ -550,10 +567,21 @@ def _report_data(run, metrics, models, train, test, quality, predictions, aligne
     if renderer is None:
         return d
 
-    # renders of training frames at their refined poses, with their own codes
+    # the ground-truth frame -> label frame Sim(3) of the radiance field's training frames (as
+    # the nerf stage's test-view PSNR uses it): test poses to render, depth in metres
     t0 = time.perf_counter()
+    train_by_name = {g.name: g for g in train}
+    fit = [f for f in train if f.name in renderer.index and f.gt_c2w is not None]
+    to_label = None
+    if gt_ok and len(fit) >= 3:
+        refined = np.stack([renderer.refined_c2w(f.name) for f in fit])
+        try:
+            to_label = umeyama(np.stack([f.gt_c2w[:3, 3] for f in fit]), refined[:, :3, 3], with_scale=True)
+        except WsclocError:
+            to_label = None
+    depth_scale, depth_unit = (1.0 / float(to_label[0]), "m") if to_label is not None else (1.0, "label units")
     if cfg.render_frames > 0:
-        train_by_name = {g.name: g for g in train}
+        # training frames at their refined labels, with their own codes
         names = [n for n in renderer.names if n in train_by_name]
         for i in _spread(len(names), cfg.render_frames):
             f = train_by_name[names[i]]
@@ -562,17 +590,9 @@ def _report_data(run, metrics, models, train, test, quality, predictions, aligne
             d.render_rows.append(RenderRow(f"training frame {f.name}", [
                 Panel("real frame", read_image(run.image_path(f))),
                 Panel("WFT-NeRF at the refined label", out.rgb[0]),
-                Panel("depth (label units)", out.depth[0], "depth"),
+                Panel(f"depth ({depth_unit})", out.depth[0] * depth_scale, "depth"),
             ]))
         # test frames: at the ground-truth pose mapped into the label frame, and at the prediction
-        fit = [f for f in train if f.name in renderer.index and f.gt_c2w is not None]
-        to_label = None
-        if gt_ok and len(fit) >= 3:
-            refined = np.stack([renderer.refined_c2w(f.name) for f in fit])
-            try:
-                to_label = umeyama(np.stack([f.gt_c2w[:3, 3] for f in fit]), refined[:, :3, 3], with_scale=True)
-            except WsclocError:
-                to_label = None
         errs = {p["name"]: p for p in metrics["models"][main.name].get("per_frame", [])}
         for i in [test_order[k] for k in _spread(len(test_order), cfg.render_frames)]:
             f = test[i]
@@ -583,16 +603,16 @@ def _report_data(run, metrics, models, train, test, quality, predictions, aligne
                 P_gt = np.asarray(align_poses_sim3(f.gt_c2w[None], *to_label))[0]
                 codes = renderer.codes_from_histogram(f.histogram, like_frame=renderer.nearest_frame(P_gt))
                 out = renderer.render(np.stack([P_gt, P_pred]), K, codes)
-                panels += [Panel("WFT-NeRF at the ground-truth pose", out.rgb[0]),
-                           Panel("depth at ground truth (label units)", out.depth[0], "depth")]
                 e = errs.get(f.name)
-                cap = f" ({e['translation']:.3g} / {e['rotation_deg']:.3g} deg off)" if e else ""
-                panels.append(Panel(f"at the {main.title()} prediction{cap}", out.rgb[1]))
+                off = f"\n({e['translation']:.3g} m, {e['rotation_deg']:.3g}° off)" if e else ""
+                panels += [Panel("WFT-NeRF at the\nground-truth pose", out.rgb[0]),
+                           Panel(f"its depth ({depth_unit})", out.depth[0] * depth_scale, "depth"),
+                           Panel(f"WFT-NeRF at the {main.title()}\nprediction{off}", out.rgb[1])]
             else:
                 codes = renderer.codes_from_histogram(f.histogram, like_frame=renderer.nearest_frame(P_pred))
                 out = renderer.render(P_pred, K, codes)
-                panels += [Panel(f"WFT-NeRF at the {main.title()} prediction", out.rgb[0]),
-                           Panel("depth (label units)", out.depth[0], "depth")]
+                panels += [Panel(f"WFT-NeRF at the\n{main.title()} prediction", out.rgb[0]),
+                           Panel(f"its depth ({depth_unit})", out.depth[0] * depth_scale, "depth")]
             d.render_rows.append(RenderRow(f"test frame {f.name}", panels))
     # synthetic views
     if cfg.synthetic_views > 0:
@@ -684,10 +704,10 @@ def format_summary(metrics: dict) -> str:
     lab = metrics.get("labels", {})
     if lab.get("initial", {}).get("errors"):
         e0 = lab["initial"]["errors"]
-        row = f"label error (median, training frames): initial {e0['translation_median']:.4g} / {e0['rotation_median_deg']:.3g} deg"
+        row = f"label error (median, training frames): initial {e0['trans_median']:.4g} / {e0['rot_median_deg']:.3g} deg"
         if lab.get("refined", {}).get("errors"):
             e1 = lab["refined"]["errors"]
-            row += f" -> refined {e1['translation_median']:.4g} / {e1['rotation_median_deg']:.3g} deg"
+            row += f" -> refined {e1['trans_median']:.4g} / {e1['rot_median_deg']:.3g} deg"
         lines.append(row)
     rows = []
     for name, m in metrics.get("models", {}).items():
