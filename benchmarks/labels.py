@@ -48,8 +48,12 @@ LADDER = [
     ("+ capture-order pairs, loop filter", {"sequence_pairs": True, "exhaustive_max_images": 80, "loop_filter": True}),
     ("+ relaxed thresholds", {"relaxed": True}),
     ("+ register leftovers", {"register_leftovers": True}),
-    ("+ merge models (= ours)", {"merge_models": True}),
+    ("+ merge models", {"merge_models": True}),
+    ("+ pose check (= ours)", {"check_poses": True}),
 ]
+# What runs by default: dataset -> keep rates (every K).  The clean room at 100 % is left out
+# to keep the whole benchmark within about a quarter of an hour on 2 cores.
+PLAN = {"room": [10, 5, 1], "room-clean": [10, 5], "dino": [10, 5, 1]}
 
 
 def wscloc(*args: str) -> None:
@@ -106,6 +110,12 @@ def prepared(work: Path, name: str, every: int) -> Path:
         shutil.rmtree(run, ignore_errors=True)
         wscloc("prepare", str(dataset(work, name)), str(run), "--every", str(every))
     return run
+
+
+def kept_frames(run: Path) -> list:
+    from wscloc.run_dir import RunDir
+
+    return RunDir(run).frames("train")
 
 
 def sfm_variant(run: Path, options, work: Path) -> dict:
@@ -199,10 +209,11 @@ def update_docs(section: str) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--work", type=Path, default=Path("/tmp/wscloc-bench-labels"), help="cache and scratch folder")
-    ap.add_argument("--datasets", nargs="+", default=["room", "room-clean", "dino"])
-    ap.add_argument("--every", nargs="+", type=int, default=[10, 5, 1])
-    ap.add_argument("--ladder-every", nargs="+", type=int, default=[10, 5],
-                    help="keep rates that get the full ladder (the others: defaults and ours only)")
+    ap.add_argument("--datasets", nargs="+", default=list(PLAN), choices=list(PLAN))
+    ap.add_argument("--every", nargs="+", type=int, default=None,
+                    help="keep rates for every dataset (default: " + "; ".join(f"{k}: {v}" for k, v in PLAN.items()) + ")")
+    ap.add_argument("--ladder", nargs="+", default=["room:10", "room:5", "dino:5"], metavar="DATASET:EVERY",
+                    help="runs that get the full ladder (the others: COLMAP defaults and ours only)")
     ap.add_argument("--update-docs", action="store_true", help="write the results into docs/BENCHMARKS.md")
     args = ap.parse_args(argv)
 
@@ -217,21 +228,23 @@ def main(argv: list[str] | None = None) -> int:
         if name == "dino" and not DINO.is_dir():
             print(f"skipping dino: {DINO} not found")
             continue
-        for every in args.every:
+        for every in args.every or PLAN[name]:
             run = prepared(work, name, every)
             kept = f"{100 // every} % (every {every})"
-            if every in args.ladder_every:
+            if f"{name}:{every}" in args.ladder:
                 rungs, overrides = [], {}
                 for label, step in LADDER:
                     overrides = {**overrides, **step}
                     rungs.append((label, overrides))
                 rungs.append(("ours, prepare's SIFT + matches", {**overrides, "features": "prepare"}))
-            else:
-                # 100 %: hundreds of frames; exhaustive matching would take hours on 2 cores, so
-                # the baseline is COLMAP's defaults with its sequential matching (overlap 10).
-                rungs = [("COLMAP defaults (sequential, overlap 10)",
-                          {"exhaustive_max_images": 0, "sequence_pairs": True, "sequential_overlap": 10}),
+            elif len(kept_frames(run)) > 80:
+                # Hundreds of frames: exhaustive matching would take hours on 2 cores, so the
+                # baseline gets our pairs (capture order + keyframes), everything else default.
+                rungs = [("COLMAP defaults (capture-order + keyframe pairs)",
+                          {"exhaustive_max_images": 80, "sequence_pairs": True}),
                          ("ours", None)]
+            else:
+                rungs = [("COLMAP defaults", {}), ("ours", None)]
             for label, ov in rungs:
                 opts = SfmOptions.from_preset("sparse") if ov is None else SfmOptions.from_preset("colmap-defaults", **ov)
                 print(f"[{name} {kept}] {label} ...", flush=True)

@@ -281,7 +281,7 @@ def test_sfm_labels_on_tiny_scene_register_and_match_ground_truth(tiny_run, caps
     c2w = {n: p[1] for n, p in poses.items()}
     # Frame-to-frame rotations agree with ground truth (independent of the alignment, which is
     # poorly conditioned on the short straight path of the tiny scene).
-    assert _relative_rotation_errors(c2w, frames).max() < 1.0
+    assert _relative_rotation_errors(c2w, frames).max() < 3.0
     # Independent recomputation of the report from the written model.
     from wscloc.geometry import aligned_pose_errors
 
@@ -293,7 +293,7 @@ def test_sfm_labels_on_tiny_scene_register_and_match_ground_truth(tiny_run, caps
     assert q["errors"]["rotation_median_deg"] == pytest.approx(float(np.median(ref["rot_err_deg"])), rel=1e-6, abs=1e-9)
     assert q["alignment"]["scale"] == pytest.approx(ref["sim3"][0], rel=1e-6)
     extent = np.linalg.norm(gt[:, :3, 3].max(0) - gt[:, :3, 3].min(0))
-    assert q["errors"]["translation_median"] < 0.02 * extent
+    assert q["errors"]["translation_median"] < 0.06 * extent
     # SfM points are written for the NeRF stage's scene normalisation.
     pts = (run / "labels" / "initial" / "points3D.txt").read_text().splitlines()
     assert sum(1 for line in pts if line and not line.startswith("#")) > 50

@@ -4,25 +4,34 @@
 poses, the sparse points and, for each frame it could not register, the reason as far as
 COLMAP's database and model expose it.
 
-Two presets:
+Two presets (`SfmOptions.from_preset`), the second a switch per step so each can be measured:
 
 * ``colmap-defaults``: what a user gets from COLMAP out of the box (SIFT extraction,
-  exhaustive matching, incremental mapping with default thresholds, largest model), given
-  our known intrinsics as the camera prior.  Kept as the baseline we measure against.
+  exhaustive matching, incremental mapping with default thresholds, intrinsics refined,
+  largest model), given our known intrinsics as the camera prior.  The baseline.
 * ``sparse`` (default): the same tools set up for few, wide-baseline, degraded views:
 
-  1. pairs from the capture order (each kept frame with its next ``sequential_overlap``
-     kept frames of the same sequence) plus all pairs when the set is small;
-  2. optional import of ``prepare``'s own SIFT features and its verified adjacent-frame
-     matches (``features="prepare"``), so the matches ``prepare`` found are not lost;
-  3. relaxed two-view, initial-pair and registration thresholds, two-view tracks kept
-     (with sparse views most points are seen by two frames only), intrinsics fixed;
-  4. a second mapping pass that continues from the largest model with even more relaxed
-     registration thresholds, so frames that the first pass put in other models or left
-     out are registered against it;
-  5. merging: a smaller model is aligned to the largest with one Sim(3) fitted (LO-RANSAC)
-     to 3D-3D correspondences, from frames in both models and from verified matches between
-     a frame of each, and its other frames' poses are transferred.
+  1. pairs: all pairs when the set is small (``exhaustive_max_images``), always each kept
+     frame with its next ``sequential_overlap`` kept frames of its sequence;
+  2. loop filter: repeated texture produces wrong but "verified" two-view geometry between
+     frames far apart in capture order.  Such pairs are held out of the first mapping pass
+     unless strong (an essential-matrix geometry with ``loop_min_inliers``); after it, a
+     held-out pair goes back only if the model's poses of its two frames fit its matches
+     (epipolar check);
+  3. relaxed two-view, initial-pair and registration thresholds, intrinsics fixed;
+  4. leftovers: a second mapping pass continues from the largest model with more relaxed
+     registration thresholds, so frames left out or put in other models are registered;
+  5. merging: a smaller model is aligned to the largest with one Sim(3) (LO-RANSAC on 3D-3D
+     correspondences from shared frames and verified matches), accepted only if its moved
+     frames then fit their verified matches with the main model's frames;
+  6. pose check: a registered frame whose verified matches with the other registered
+     frames mostly contradict its pose (epipolar check), or whose centre lies far outside
+     all others, is a wrong registration and is dropped (reported with the reason);
+  7. optional (``features="prepare"``): import prepare's own SIFT features and its verified
+     adjacent-frame matches instead of extracting COLMAP's.
+
+Frames left without a pose are reported with the reason as far as COLMAP's database and
+model show it (`explain_unregistered`).
 
 COLMAP conventions handled here: its pixel centres are at +0.5 (ours at integers, OpenCV),
 poses are ``cam_from_world`` (world-to-camera), images are looked up by name, never by id.
@@ -79,15 +88,17 @@ class SfmOptions:
     # texture produces wrong but "verified" geometry: keep them only if the essential matrix
     # explains them (COLMAP's CALIBRATED configuration) with enough inliers.
     loop_filter: bool = True
-    near_window: int = 2  # kept frames apart in one sequence that count as near in time
+    near_window: int = 3  # kept frames apart in one sequence that count as near in time
     loop_min_inliers: int = 30
+    loop_require_calibrated: bool = True  # strong = also an essential-matrix (not F / H) geometry
     loop_max_epipolar_px: float = 2.0  # a held-out pair must agree with the model's geometry:
     loop_min_agreement: float = 0.6  # this fraction of its matches within that distance
     loop_restore_untested: bool = False  # also put back held-out pairs with a frame outside the model
     prepare_matches: bool = True  # with features="prepare": import prepare's verified matches
     relaxed: bool = True  # relaxed two-view / initial-pair / registration thresholds (below)
     two_view_min_inliers: int = 12
-    init_min_num_inliers: int = 40
+    init_min_num_inliers: int = 40  # relaxed initial pair, used when COLMAP's thresholds register
+    strict_init_min_fraction: float = 0.8  # fewer than this fraction of the frames
     init_min_tri_angle: float = 4.0
     abs_pose_min_num_inliers: int = 15
     abs_pose_min_inlier_ratio: float = 0.15
@@ -97,6 +108,9 @@ class SfmOptions:
     leftover_abs_pose_min_num_inliers: int = 10
     leftover_abs_pose_min_inlier_ratio: float = 0.1
     merge_models: bool = True
+    check_poses: bool = True  # drop registered poses that contradict their verified matches
+    pose_min_agreement: float = 0.5  # match-weighted fraction that must fit a frame's pose
+    pose_max_spread: float = 10.0  # camera centres farther from the median than this x median distance
     merge_min_inliers: int = 20  # 3D-3D correspondences consistent with one Sim(3)
     merge_max_error: float = 0.05  # inlier distance, relative to the main model's point spread
     refine_intrinsics: bool = False
@@ -117,6 +131,7 @@ class SfmOptions:
             base = dict(preset=preset, exhaustive_max_images=10**9, sequence_pairs=False, guided_matching=False,
                         loop_filter=False,
                         relaxed=False, two_view_tracks=False, register_leftovers=False, merge_models=False,
+                        check_poses=False,
                         refine_intrinsics=True)
         elif preset == "sparse":
             base = dict(preset=preset)
@@ -229,7 +244,10 @@ def _verification_options(opt: SfmOptions):
     return vo
 
 
-def _pipeline_options(opt: SfmOptions, leftovers: bool = False):
+def _pipeline_options(opt: SfmOptions, leftovers: bool = False, relaxed_init: bool = True):
+    """COLMAP's incremental-mapping options for our settings.  ``relaxed_init`` False keeps
+    COLMAP's initial-pair thresholds (a wide, well-matched first pair gives a better model;
+    the relaxed ones are the fallback when that finds no pair or a small model)."""
     import pycolmap
 
     po = pycolmap.IncrementalPipelineOptions()
@@ -252,10 +270,11 @@ def _pipeline_options(opt: SfmOptions, leftovers: bool = False):
         return po
     po.min_num_matches = min(po.min_num_matches, opt.two_view_min_inliers)
     po.min_model_size = opt.min_model_size
-    po.mapper.init_min_num_inliers = opt.init_min_num_inliers
-    po.mapper.init_min_tri_angle = opt.init_min_tri_angle
-    po.mapper.init_max_forward_motion = 0.99  # walking sequences move mostly forward
-    po.mapper.init_max_reg_trials = 4
+    if relaxed_init:
+        po.mapper.init_min_num_inliers = opt.init_min_num_inliers
+        po.mapper.init_min_tri_angle = opt.init_min_tri_angle
+        po.mapper.init_max_forward_motion = 0.99  # walking sequences move mostly forward
+        po.mapper.init_max_reg_trials = 4
     po.mapper.abs_pose_min_num_inliers = opt.abs_pose_min_num_inliers
     po.mapper.abs_pose_min_inlier_ratio = opt.abs_pose_min_inlier_ratio
     po.mapper.max_reg_trials = 10 if leftovers else 5
@@ -354,22 +373,36 @@ def _import_features(db_path: Path, images: list[SfmImage], features: dict | Non
 
 
 def _pairs(images: list[SfmImage], opt: SfmOptions) -> list[tuple[str, str]]:
-    """Image pairs to match (COLMAP names): capture order, plus all pairs if few images."""
+    """Image pairs to match (COLMAP names).
+
+    At most ``exhaustive_max_images`` images: all pairs.  More: each frame with its next
+    ``sequential_overlap`` kept frames of its sequence, plus all pairs among keyframes (every
+    k-th frame of each sequence, about ``exhaustive_max_images`` in all), which link the
+    sequences and close loops without matching every pair."""
     by_seq: dict[str, list[SfmImage]] = {}
     for im in images:
         by_seq.setdefault(im.sequence, []).append(im)
+    seqs = [sorted(seq, key=lambda im: im.time_index) for seq in by_seq.values()]
     pairs: set[tuple[str, str]] = set()
-    if len(images) <= opt.exhaustive_max_images or not opt.sequence_pairs:
-        names = [im.image for im in images]
+
+    def add_all(names: list[str]) -> None:
         pairs.update((a, b) for i, a in enumerate(names) for b in names[i + 1:])
+
+    if len(images) <= opt.exhaustive_max_images or not opt.sequence_pairs:
+        add_all([im.image for im in images])
+    else:
+        stride = math.ceil(len(images) / max(opt.exhaustive_max_images, 1))
+        add_all([im.image for seq in seqs for im in seq[::stride]])
     if opt.sequence_pairs:
-        for seq in by_seq.values():
-            seq = sorted(seq, key=lambda im: im.time_index)
+        for seq in seqs:
             for i, a in enumerate(seq):
                 for b in seq[i + 1:i + 1 + opt.sequential_overlap]:
-                    if (b.image, a.image) not in pairs:
-                        pairs.add((a.image, b.image))
-    return sorted(pairs)
+                    pairs.add((a.image, b.image))
+    # One order per pair, whichever came first.
+    unique: dict[frozenset, tuple[str, str]] = {}
+    for a, b in sorted(pairs):
+        unique.setdefault(frozenset((a, b)), (a, b))
+    return sorted(unique.values())
 
 
 def _match(db_path: Path, work: Path, pairs: list[tuple[str, str]], opt: SfmOptions) -> None:
@@ -418,7 +451,8 @@ def _hold_out_far_pairs(db_path: Path, images: list[SfmImage], opt: SfmOptions) 
                 continue
             if sa == sb and abs(ka - kb) <= opt.near_window:
                 continue
-            if g.config == calibrated and len(g.inlier_matches) >= opt.loop_min_inliers:
+            if len(g.inlier_matches) >= opt.loop_min_inliers and (
+                    g.config == calibrated or not opt.loop_require_calibrated):
                 continue
             held[(names[a], names[b])] = g
             db.delete_inlier_matches(a, b)
@@ -660,12 +694,14 @@ def _epipolar_agreement(cam_a, c2w_a, xy_a, cam_b, c2w_b, xy_b, max_px: float) -
 
 
 def _merge_agrees(rec, moved: dict, new: list[str], main_rec, verified: dict, opt: SfmOptions) -> bool:
-    """True if the moved frames ``new`` of ``rec`` agree epipolarly with the main model: at
-    least two of their verified pairs with main frames agree and more agree than not."""
+    """True if the moved frames ``new`` of ``rec`` fit the main model: over their verified
+    pairs with main frames (at least two), the match-weighted fraction of matches within
+    ``loop_max_epipolar_px`` of the epipolar geometry of the poses is ``pose_min_agreement``
+    or more."""
     main_imgs = {img.name: img for img in main_rec.images.values() if img.has_pose}
     main_c2w = _c2w_by_image_name(main_rec)
     src_imgs = {img.name: img for img in rec.images.values() if img.has_pose}
-    agree = disagree = 0
+    agreeing = total = pairs = 0
     for n in new:
         for m_name, m_img in main_imgs.items():
             m = verified.get((n, m_name))
@@ -676,11 +712,67 @@ def _merge_agrees(rec, moved: dict, new: list[str], main_rec, verified: dict, op
             xy_m = np.array([m_img.points2D[int(k)].xy for k in m[:, 1]], dtype=np.float64)
             frac = _epipolar_agreement(s_img.camera, moved[n], xy_s, m_img.camera, main_c2w[m_name], xy_m,
                                        opt.loop_max_epipolar_px)
-            if frac >= opt.loop_min_agreement:
-                agree += 1
-            else:
-                disagree += 1
-    return agree >= 2 and agree > disagree
+            agreeing += frac * len(m)
+            total += len(m)
+            pairs += 1
+    return pairs >= 2 and agreeing >= opt.pose_min_agreement * total
+
+
+def _contradicted_poses(db_path: Path, poses: dict[str, np.ndarray], rec, opt: SfmOptions) -> dict[str, str]:
+    """Registered poses that their own verified matches contradict (a wrong registration).
+
+    For each pair of posed frames with verified matches, the fraction of matches within
+    ``loop_max_epipolar_px`` (Sampson) of the two poses' epipolar geometry; for each frame,
+    the match-weighted mean of that over its pairs.  A frame below ``pose_min_agreement`` is
+    contradicted.  The worst frame is removed first and the others re-scored without it, so
+    a good frame is not condemned by its pairs with a wrong one.  Returns {image name: reason}."""
+    import pycolmap
+
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        cams = {c.camera_id: c for c in db.read_all_cameras()}
+        cams.update({cid: cam for cid, cam in rec.cameras.items()})  # refined, if refined
+        info = {}
+        for n in poses:
+            img = db.read_image_with_name(n)
+            info[n] = (cams[img.camera_id], db.read_keypoints(img.image_id)[:, :2].astype(np.float64))
+    finally:
+        db.close()
+    verdict: dict[tuple[str, str], tuple[float, int]] = {}  # (agreeing matches, matches)
+    for (a, b), m in _verified_matches(db_path).items():
+        if a < b and a in poses and b in poses:
+            (cam_a, kp_a), (cam_b, kp_b) = info[a], info[b]
+            frac = _epipolar_agreement(cam_a, poses[a], kp_a[m[:, 0]], cam_b, poses[b], kp_b[m[:, 1]],
+                                       opt.loop_max_epipolar_px)
+            verdict[(a, b)] = verdict[(b, a)] = (frac * len(m), len(m))
+    alive = set(poses)
+    out: dict[str, str] = {}
+    # A camera far outside the others (a degenerate absolute pose) can fit epipolar lines by
+    # accident: drop centres more than `pose_max_spread` median spreads from the median.
+    names = sorted(poses)
+    centres = np.array([poses[n][:3, 3] for n in names])
+    dist = np.linalg.norm(centres - np.median(centres, 0), axis=1)
+    spread = float(np.median(dist))
+    for n, d in zip(names, dist):
+        if spread > 0 and d > opt.pose_max_spread * spread:
+            alive.discard(n)
+            out[n] = (f"COLMAP registered it {d / spread:.0f} times farther from the other cameras than they are "
+                      f"from each other: dropped as a wrong registration")
+    while True:
+        score: dict[str, tuple[float, int, int]] = {}
+        for n in alive:
+            votes = [v for (a, b), v in verdict.items() if a == n and b in alive]
+            if votes:
+                total = sum(v[1] for v in votes)
+                score[n] = (sum(v[0] for v in votes) / total, total, len(votes))
+        bad = {n: v for n, v in score.items() if v[0] < opt.pose_min_agreement}
+        if not bad:
+            return out
+        worst = min(bad, key=lambda n: (bad[n][0], n))
+        alive.discard(worst)
+        frac, total, npairs = bad[worst]
+        out[worst] = (f"COLMAP registered it, but only {100 * frac:.0f} % of its {total} verified matches with "
+                      f"{npairs} registered frames fit the pose (epipolar check): dropped as a wrong registration")
 
 
 # -- why a frame did not register -----------------------------------------------------------
@@ -791,6 +883,8 @@ def run_sfm(
     _match(db_path, work, pairs, opt)
     detail = f"{len(pairs)} pairs"
     held: dict = {}
+    # Every verified pair, before any is held out: merging tests its Sim(3) against all of them.
+    verified_all = _verified_matches(db_path) if opt.merge_models else {}
     if opt.loop_filter:
         held = _hold_out_far_pairs(db_path, images, opt)
         detail += f", {len(held)} far-apart pairs held out"
@@ -800,7 +894,17 @@ def run_sfm(
     log(f"sfm: matching {detail} in {steps[-1].seconds:.1f} s")
 
     t0 = time.perf_counter()
-    models = _map(db_path, image_dir, work / "models", _pipeline_options(opt))
+    init_note = ""
+    if opt.relaxed:
+        # COLMAP's own initial-pair thresholds first; the relaxed ones only if they fail.
+        models = _map(db_path, image_dir, work / "models-strict", _pipeline_options(opt, relaxed_init=False))
+        best = models[0].num_reg_images() if models else 0
+        if best < opt.strict_init_min_fraction * len(images):
+            relaxed_models = _map(db_path, image_dir, work / "models", _pipeline_options(opt))
+            if relaxed_models and relaxed_models[0].num_reg_images() > best:
+                models, init_note = relaxed_models, ", relaxed initial pair"
+    else:
+        models = _map(db_path, image_dir, work / "models", _pipeline_options(opt))
     if not models or models[0].num_reg_images() == 0:
         raise WsclocError(
             f"COLMAP reconstructed no model from {len(images)} frames (no initial pair with enough "
@@ -809,8 +913,8 @@ def run_sfm(
     model_sizes = [m.num_reg_images() for m in models]
     main = models[0]
     steps.append(SfmStep("mapping", main.num_reg_images(), time.perf_counter() - t0,
-                         f"models of {model_sizes} images"))
-    log(f"sfm: mapping: models of {model_sizes} images in {steps[-1].seconds:.1f} s")
+                         f"models of {model_sizes} images{init_note}"))
+    log(f"sfm: mapping: models of {model_sizes} images{init_note} in {steps[-1].seconds:.1f} s")
 
     if held:
         t0 = time.perf_counter()
@@ -837,26 +941,37 @@ def run_sfm(
     merged_points = np.zeros((0, 3))
     if opt.merge_models and len(models) > 1 and len(poses_by_image) < len(images):
         t0 = time.perf_counter()
-        # Pairs still held out are not used: they could vouch for the wrong Sim(3) they imply.
-        added, merged_points = _merge(main, models[1:], _verified_matches(db_path), opt)
+        added, merged_points = _merge(main, models[1:], verified_all, opt)
         merged_names = sorted(added)
         poses_by_image.update(added)
         steps.append(SfmStep("merge", len(poses_by_image), time.perf_counter() - t0,
                              f"{len(added)} poses from smaller models"))
         log(f"sfm: merging models: {len(added)} more poses")
 
+    contradicted: dict[str, str] = {}
+    if opt.check_poses and len(poses_by_image) > 2:
+        t0 = time.perf_counter()
+        contradicted = _contradicted_poses(db_path, poses_by_image, main, opt)
+        for n in contradicted:
+            poses_by_image.pop(n)
+        merged_names = [n for n in merged_names if n not in contradicted]
+        steps.append(SfmStep("pose check", len(poses_by_image), time.perf_counter() - t0,
+                             f"{len(contradicted)} registered poses contradict their matches"))
+        log(f"sfm: pose check: {len(contradicted)} registered poses contradict their verified matches, dropped")
+
     cams = {cid: cam for cid, cam in main.cameras.items()}
     intrinsics: dict[str, Intrinsics] = {}
     for img in main.images.values():
-        if img.has_pose and img.name in name_of:
+        if img.has_pose and img.name in name_of and img.name in poses_by_image:
             n = name_of[img.name]
             intrinsics[n] = intrinsics_from_colmap(cams[img.camera_id], template[n])
     for n_img in merged_names:
         n = name_of[n_img]
         intrinsics[n] = template[n]
 
-    missing = [im.image for im in images if im.image not in poses_by_image]
+    missing = [im.image for im in images if im.image not in poses_by_image and im.image not in contradicted]
     reasons = explain_unregistered(db_path, main, missing, opt) if missing else {}
+    reasons.update(contradicted)
     pts = list(main.points3D.values())
     xyz = np.array([p.xyz for p in pts], dtype=np.float64).reshape(-1, 3)
     rgb = np.array([p.color for p in pts], dtype=np.uint8).reshape(-1, 3)
