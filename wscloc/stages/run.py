@@ -25,7 +25,7 @@ from ..errors import WsclocError
 # `standard` is the default: about 10 minutes on 2 CPU cores for the built-in scene.
 PRESETS: dict[str, dict] = {
     "quick": dict(
-        synth=dict(width=160, height=120),
+        synth=dict(),
         every=10,
         nerf=dict(preset="small", backend="grid", steps=600),
         pose=dict(backbone="resnet18", steps=300, batch_size=8),
@@ -43,6 +43,8 @@ PRESETS: dict[str, dict] = {
         pose=dict(),
     ),
 }
+
+BUILTIN = "builtin"  # DATA naming the built-in synthetic scene
 
 # The two pose models every run trains: the paper's baseline (the regressor on raw SfM
 # labels, no synthesis, no inter-frame loss) and WSCLoc.
@@ -91,7 +93,8 @@ def check_data(data: Path) -> None:
     from ..formats import load_scene
 
     if not data.exists():
-        raise WsclocError(f"{data}: dataset not found")
+        raise WsclocError(f"{data}: dataset not found (for the built-in scene in a chosen run directory: "
+                          f"`wscloc run builtin RUN`)")
     scene = load_scene(data)
     if not scene.train:
         raise WsclocError(f"{data}: the dataset has no training frames")
@@ -109,7 +112,7 @@ def run_all(opts: RunOptions) -> dict:
     every = opts.every or preset["every"]
     timings: dict[str, float] = {}
 
-    if opts.data is None:
+    if opts.data is None or opts.data == BUILTIN:
         data = builtin_scene_path(run_path)
         _stage("synth", (data / "synth.json").is_file(), lambda: _synth(data, opts, preset), timings)
     else:
@@ -131,13 +134,14 @@ def run_all(opts: RunOptions) -> dict:
     _stage("nerf", (run.labels_dir("refined") / "labels.json").is_file(),
            lambda: _nerf(run_path, preset, opts), timings)
     for name, switches in POSE_RUNS.items():
-        out = run.stage_dir("pose") / name
+        out = run.pose_dir(name)
         _stage(f"pose ({name})", (out / "model.json").is_file(),
                lambda name=name, switches=switches: _pose(run_path, name, switches, preset, opts), timings)
-    _stage("eval", False, lambda: None, timings)
-    metrics = _eval(run_path)
+    result: dict = {}
+    _stage("eval", False, lambda: result.update(metrics=_eval(run_path)), timings)
+    metrics = result["metrics"]
     timings["total"] = sum(timings.values())
-    print(summary_table(metrics, run_path, timings))
+    print(summary_table(metrics, timings))
     return metrics
 
 
@@ -190,29 +194,12 @@ def _eval(run_path: Path) -> dict:
     return evaluate(run_path)
 
 
-def summary_table(metrics: dict, run_path: Path, timings: dict) -> str:
-    """The short table `wscloc run` ends with."""
-    lines = ["", "WSCLoc run summary", ""]
-    lq = metrics.get("labels", {})
-    rows = [("labels, initial", lq.get("initial")), ("labels, refined (WFT-NeRF)", lq.get("refined"))]
-    models = metrics.get("models", {})
-    for name, m in models.items():
-        rows.append((f"test split, {name}", m.get("test")))
-    lines.append(f"{'':32s} {'median t':>10s} {'median R':>10s} {'frames':>7s}")
-    for label, q in rows:
-        if not q:
-            lines.append(f"{label:32s} {'n/a':>10s} {'n/a':>10s}")
-            continue
-        lines.append(f"{label:32s} {q['trans_median']:9.3f}m {q['rot_median_deg']:8.2f}deg {q['count']:7d}")
-    if metrics.get("test_psnr") is not None:
-        lines.append(f"\ntest-view PSNR (WFT-NeRF): {metrics['test_psnr']:.2f} dB")
-    lines.append(f"time: {timings.get('total', 0):.0f} s ("
-                 + ", ".join(f"{k} {v:.0f} s" for k, v in timings.items() if k != "total" and v) + ")")
-    report = metrics.get("report")
-    if report:
-        lines.append(f"report: {report}")
-    lines.append(f"run directory: {run_path}")
-    return "\n".join(lines)
+def summary_table(metrics: dict, timings: dict) -> str:
+    """The table `wscloc run` ends with: eval's summary plus where the time went."""
+    from .eval import format_summary
+
+    spent = ", ".join(f"{k} {v:.0f} s" for k, v in timings.items() if k != "total" and v)
+    return f"\nWSCLoc run summary\n{format_summary(metrics)}\ntime: {timings.get('total', 0):.0f} s ({spent})"
 
 
 def _command(args) -> int:
@@ -236,7 +223,8 @@ def register(sub) -> None:
             "2 CPU cores for the built-in scene), paper (the paper's sizes; GPU)."
         ),
     )
-    p.add_argument("data", metavar="DATA", nargs="?", default=None, help="dataset (default: the built-in scene)")
+    p.add_argument("data", metavar="DATA", nargs="?", default=None,
+                   help=f"dataset, or '{BUILTIN}' for the built-in synthetic scene (the default)")
     p.add_argument("run", metavar="RUN", nargs="?", default="wscloc-run", help="run directory (default: wscloc-run)")
     p.add_argument("--preset", choices=tuple(PRESETS), default="standard", help="stage settings (default: standard)")
     p.add_argument("--every", type=int, default=None, metavar="K", help="keep every K-th training frame (default 10)")
