@@ -215,7 +215,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ladder", nargs="+", default=["room:10", "room:5", "dino:5"], metavar="DATASET:EVERY",
                     help="runs that get the full ladder (the others: COLMAP defaults and ours only)")
     ap.add_argument("--update-docs", action="store_true", help="write the results into docs/BENCHMARKS.md")
+    ap.add_argument("--append", action="store_true", help="add to WORK/results.json instead of replacing it")
+    ap.add_argument("--from-results", action="store_true",
+                    help="do not run anything: format WORK/results.json (with --update-docs: into the docs)")
     args = ap.parse_args(argv)
+    if args.from_results:
+        saved = json.loads((args.work / "results.json").read_text())
+        if isinstance(saved, list):  # written by an earlier version: results only
+            saved = {"results": saved, "command": command(["--work", str(args.work)]),
+                     "seconds": sum(r["result"]["seconds"] for r in saved)}
+        md = table(saved["results"])
+        print(md)
+        if args.update_docs:
+            update_docs(section_text(md, saved["command"], saved["seconds"]))
+        return 0
 
     os.environ.setdefault("OMP_NUM_THREADS", "2")
     from wscloc.sfm import SfmOptions
@@ -224,6 +237,13 @@ def main(argv: list[str] | None = None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     results: list[dict] = []
     t_all = time.perf_counter()
+    previous = None
+    if args.append and (work / "results.json").is_file():
+        previous = json.loads((work / "results.json").read_text())
+        if isinstance(previous, list):
+            previous = {"results": previous, "command": command(["--work", str(work)]),
+                        "seconds": sum(r["result"]["seconds"] for r in previous)}
+        results = list(previous["results"])
     for name in args.datasets:
         if name == "dino" and not DINO.is_dir():
             print(f"skipping dino: {DINO} not found")
@@ -255,15 +275,29 @@ def main(argv: list[str] | None = None) -> int:
             print(f"    {fmt(r)}", flush=True)
             results.append({"dataset": name, "kept": kept, "method": "`wscloc label --init sfm` (ours + interpolation)",
                             "result": r})
-            (work / "results.json").write_text(json.dumps(results, indent=2))
+            save(work, results, argv, time.perf_counter() - t_all, previous)
     total = time.perf_counter() - t_all
+    save(work, results, argv, total, previous)
+    if previous:
+        total += previous["seconds"]
     md = table(results)
     print(md)
     print(f"total {total:.0f} s on {machine()}")
     if args.update_docs:
-        cmd = "python benchmarks/labels.py " + " ".join(argv if argv is not None else sys.argv[1:])
-        update_docs(section_text(md, cmd, total))
+        update_docs(section_text(md, json.loads((work / "results.json").read_text())["command"], total))
     return 0
+
+
+def command(argv: list[str] | None) -> str:
+    return "python benchmarks/labels.py " + " ".join(argv if argv is not None else sys.argv[1:])
+
+
+def save(work: Path, results: list[dict], argv, seconds: float, previous: dict | None = None) -> None:
+    cmd = command(argv)
+    if previous:  # several invocations: list every command, add up the time
+        cmd, seconds = f"{previous['command']}` and `{cmd}", previous["seconds"] + seconds
+    data = {"command": cmd, "machine": machine(), "seconds": seconds, "results": results}
+    (work / "results.json").write_text(json.dumps(data, indent=2))
 
 
 def section_text(md: str, cmd: str, total: float) -> str:

@@ -343,3 +343,40 @@ def test_colmap_defaults_preset_runs_on_the_same_frames(tiny_run, tmp_path):
     res = run_sfm(images, rd.images_dir, tmp_path / "w", SfmOptions.from_preset("colmap-defaults"))
     assert set(res.poses) <= {f.name for f in frames} and len(res.poses) >= 3
     assert [s.name for s in res.steps] == ["features", "matching", "mapping"]
+
+
+# -- sfm helpers -----------------------------------------------------------------------------
+
+def test_pairs_capture_order_plus_keyframes():
+    from wscloc.sfm import SfmImage, SfmOptions, _pairs
+
+    ims = [SfmImage(f"{s}/{i}", f"{s}_{i:03d}.png", s, 10 * i, K_SMALL) for s in "ab" for i in range(50)]
+    few = _pairs(ims[:12], SfmOptions())
+    assert len(few) == 12 * 11 // 2  # small set: every pair
+    many = set(_pairs(ims, SfmOptions(exhaustive_max_images=20, keyframes=20, sequential_overlap=3)))
+    assert all(frozenset(p) for p in many) and len({frozenset(p) for p in many}) == len(many)
+    # Capture order: each frame with its next 3 in its own sequence.
+    assert {("a_010.png", "a_011.png"), ("a_010.png", "a_013.png")} <= many
+    assert ("a_010.png", "a_014.png") not in many
+    # Keyframes (every 5th of 100) link the two sequences.
+    assert ("a_000.png", "b_000.png") in many and ("a_005.png", "b_045.png") in many
+    assert not any(a[0] != b[0] and (int(a[2:5]) % 5 or int(b[2:5]) % 5) for a, b in many)
+
+
+def test_colmap_conventions():
+    from wscloc.sfm import c2w_from_cam_from_world, colmap_camera_params, sift_descriptors_to_colmap
+
+    model, params = colmap_camera_params(K_SMALL)
+    assert model == "PINHOLE" and params == [60.0, 60.0, 32.0, 24.0]  # COLMAP's pixel centres at +0.5
+    model, params = colmap_camera_params(Intrinsics(64, 48, 60.0, 61.0, 31.5, 23.5, (0.1, -0.01, 0.0, 0.001)))
+    assert model == "OPENCV" and params[4:] == [0.1, -0.01, 0.0, 0.001]
+    import pycolmap
+
+    c2w = _trajectory(3)[2]
+    R, t = c2w[:3, :3].T, -c2w[:3, :3].T @ c2w[:3, 3]
+    cam_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(R), t)
+    np.testing.assert_allclose(c2w_from_cam_from_world(cam_from_world), c2w, atol=1e-12)
+    d = np.abs(np.random.default_rng(0).normal(size=(5, 128))) * 40
+    u8 = sift_descriptors_to_colmap(d)
+    ref = np.sqrt(d / d.sum(1, keepdims=True))  # L1-root: unit L2 norm
+    np.testing.assert_allclose(u8 / 512.0, np.minimum(ref, 255 / 512), atol=1 / 1024 + 1e-12)

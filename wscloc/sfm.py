@@ -79,8 +79,11 @@ class SfmOptions:
     preset: str = "sparse"  # a label only: which preset these options started from
     features: str = "colmap"  # "colmap": COLMAP's SIFT; "prepare": import prepare's SIFT + matches
     max_num_features: int = 8192
-    # Pairs: all pairs when there are at most this many images, else capture-order pairs only.
+    peak_threshold: float | None = None  # COLMAP SIFT's contrast threshold (None: its default, 1/150)
+    # Pairs: all pairs when there are at most this many images, else capture-order pairs plus
+    # all pairs among `keyframes` evenly spread frames.
     exhaustive_max_images: int = 80
+    keyframes: int = 40
     sequence_pairs: bool = True  # add each frame's next `sequential_overlap` kept frames
     sequential_overlap: int = 5
     guided_matching: bool = False
@@ -326,6 +329,8 @@ def _create_database(db_path: Path, images: list[SfmImage], image_dir: Path, opt
             eo.num_threads = opt.num_threads
             eo.use_gpu = False
             eo.sift.max_num_features = opt.max_num_features
+            if opt.peak_threshold is not None:
+                eo.sift.peak_threshold = opt.peak_threshold
             pycolmap.extract_features(
                 str(db_path), str(image_dir), image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
                 reader_options=reader, extraction_options=eo, device=pycolmap.Device.cpu,
@@ -377,8 +382,8 @@ def _pairs(images: list[SfmImage], opt: SfmOptions) -> list[tuple[str, str]]:
 
     At most ``exhaustive_max_images`` images: all pairs.  More: each frame with its next
     ``sequential_overlap`` kept frames of its sequence, plus all pairs among keyframes (every
-    k-th frame of each sequence, about ``exhaustive_max_images`` in all), which link the
-    sequences and close loops without matching every pair."""
+    k-th frame of each sequence, about ``keyframes`` in all), which link the sequences and
+    close loops without matching every pair."""
     by_seq: dict[str, list[SfmImage]] = {}
     for im in images:
         by_seq.setdefault(im.sequence, []).append(im)
@@ -391,7 +396,7 @@ def _pairs(images: list[SfmImage], opt: SfmOptions) -> list[tuple[str, str]]:
     if len(images) <= opt.exhaustive_max_images or not opt.sequence_pairs:
         add_all([im.image for im in images])
     else:
-        stride = math.ceil(len(images) / max(opt.exhaustive_max_images, 1))
+        stride = math.ceil(len(images) / max(opt.keyframes, 1))
         add_all([im.image for seq in seqs for im in seq[::stride]])
     if opt.sequence_pairs:
         for seq in seqs:

@@ -284,7 +284,8 @@ def noisy_poses(frames: list[RunFrame], noise_t: float, noise_r_deg: float, scal
 
 # -- the stage -------------------------------------------------------------------------------
 
-def _sfm_labels(run: RunDir, frames: list[RunFrame], cfg: LabelConfig, work: Path, log) -> dict:
+def _sfm_labels(run: RunDir, frames: list[RunFrame], cfg: LabelConfig, work: Path, log):
+    """Run SfM on the kept frames (`wscloc.sfm.run_sfm`); errors for too few registered."""
     from ..sfm import SfmImage, run_sfm
 
     images = [SfmImage(f.name, f.image, f.sequence, f.time_index, f.intrinsics) for f in frames]
@@ -310,7 +311,7 @@ def _sfm_labels(run: RunDir, frames: list[RunFrame], cfg: LabelConfig, work: Pat
     if cfg.require_all and res.unregistered:
         listed = "; ".join(f"{k}: {v}" for k, v in res.unregistered.items())
         raise WsclocError(f"--require-all: {len(res.unregistered)} kept frame(s) got no SfM pose: {listed}")
-    return {"result": res}
+    return res
 
 
 def run_label(run_path: str | Path, cfg: LabelConfig, log=None) -> dict:
@@ -359,7 +360,7 @@ def _write_labels(run: RunDir, frames: list[RunFrame], cfg: LabelConfig, out_dir
         if cfg.init == "sfm":
             work = tmp / "sfm" if cfg.keep_sfm else Path(tempfile.mkdtemp(prefix="wscloc-sfm-"))
             try:
-                res = _sfm_labels(run, frames, cfg, work, log)["result"]
+                res = _sfm_labels(run, frames, cfg, work, log)
             finally:
                 if not cfg.keep_sfm:
                     shutil.rmtree(work, ignore_errors=True)
