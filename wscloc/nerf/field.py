@@ -193,6 +193,7 @@ class MLPFieldConfig:
     colour_width: int = 64  # width of the colour branches (NeRF: width // 2)
     transient_depth: int = 4  # layers of the transient (top) MLP (NeRF-W: 4)
     shared_trunk: bool = False  # True: coarse and fine share the trunk (one network)
+    view_dependent: bool = True  # False: colour ignores the view direction (Lambertian)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -283,6 +284,8 @@ class MLPField(RadianceField):
         return self.pe_xyz(x, self._alpha(progress, self.pe_xyz.num_freqs))
 
     def _encode_dir(self, d: torch.Tensor, progress: float | None) -> torch.Tensor:
+        if not self.cfg.view_dependent:
+            d = torch.zeros_like(d)
         return self.pe_dir(d, self._alpha(progress, self.pe_dir.num_freqs))
 
     def _alpha(self, progress: float | None, num_freqs: int) -> float | None:

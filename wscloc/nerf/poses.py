@@ -17,9 +17,13 @@ range and sample spacing scale by s too (``wscloc.nerf.render``).  Rays themselv
 on the centre and the rotation, so a frame's scale is weakly observable on its own; the
 SE(3)-only ablation (``use_scale=False``) holds sigma at 0.
 
-Gauge.  A global similarity of all cameras and the scene is unobservable.  ``gauge="first"``
-(default) freezes the first frame's correction at 0 (this fixes the global rotation and
-translation; the global scale is then held by that frame's fixed scale and depth range);
+Gauge.  A global similarity of all cameras and the scene is unobservable.  ``gauge="mean"``
+(default) removes, after every step, the part of the corrections that is a global similarity
+of all cameras (:meth:`PoseCorrections.apply_gauge`), so the refined trajectory keeps the
+initial one's mean pose, position and scale.  ``gauge="first"`` freezes the first frame's
+correction at 0 (this fixes the global rotation and translation; the global scale is then held
+by that frame's fixed scale and depth range) -- measured on our test scenes, the other frames
+then drift together away from that one frame's error, so it is not the default;
 ``gauge="prior"`` frees every frame and adds ``prior_weight * mean ||xi||^2`` to the loss;
 ``gauge="none"`` frees everything (for tests).  Evaluation aligns labels to ground truth with
 one Sim(3) anyway, so only the conditioning, not the reported error, depends on the gauge.
@@ -38,14 +42,14 @@ from torch import nn
 from ..errors import WsclocError
 from ..geometry.lie import sim3_exp
 
-GAUGES = ("first", "prior", "none")
+GAUGES = ("mean", "first", "prior", "none")
 
 
 class PoseCorrections(nn.Module):
     """sim(3) corrections of F frames.  init_c2w: (F, 4, 4) rigid c2w in normalised
     coordinates (float64)."""
 
-    def __init__(self, init_c2w: np.ndarray | torch.Tensor, use_scale: bool = True, gauge: str = "first",
+    def __init__(self, init_c2w: np.ndarray | torch.Tensor, use_scale: bool = True, gauge: str = "mean",
                  side: str = "left"):
         super().__init__()
         if gauge not in GAUGES:
@@ -100,6 +104,58 @@ class PoseCorrections(nn.Module):
         s = np.cbrt(np.linalg.det(P[:, :3, :3]))
         P[:, :3, :3] /= s[:, None, None]
         return P
+
+    def _gauge_basis(self) -> torch.Tensor:
+        """(F, 7, k) first-order change of each frame's correction under a global similarity
+        g of every camera (G @ P_i, g in sim(3), k = 7, or 6 without scale): the identity
+        for left corrections, Ad(P0_i^-1) for right ones."""
+        k = 7 if self.use_scale else 6
+        if self.side == "left":
+            return torch.eye(7, k, dtype=torch.float64, device=self.init_c2w.device).expand(self.num_frames, 7, k)
+        P0 = self.init_c2w
+        P0inv = torch.linalg.inv(P0)
+        cols = []
+        for j in range(k):
+            g = torch.zeros(7, dtype=torch.float64, device=P0.device)
+            g[j] = 1.0
+            G = torch.zeros(4, 4, dtype=torch.float64, device=P0.device)
+            G[:3, :3] = torch.tensor([[0.0, -g[5], g[4]], [g[5], 0.0, -g[3]], [-g[4], g[3], 0.0]],
+                                     dtype=torch.float64, device=P0.device) + g[6] * torch.eye(3, dtype=torch.float64,
+                                                                                               device=P0.device)
+            G[:3, 3] = g[:3]
+            A = P0inv @ G @ P0  # (F, 4, 4) the same algebra element in each camera's frame
+            M = A[:, :3, :3]
+            sig = torch.diagonal(M, dim1=-2, dim2=-1).sum(-1) / 3.0
+            W = M - sig[:, None, None] * torch.eye(3, dtype=torch.float64, device=P0.device)
+            phi = torch.stack([W[:, 2, 1] - W[:, 1, 2], W[:, 0, 2] - W[:, 2, 0], W[:, 1, 0] - W[:, 0, 1]], -1) / 2
+            cols.append(torch.cat([A[:, :3, 3], phi, sig[:, None]], -1))
+        return torch.stack(cols, -1)
+
+    def apply_gauge(self) -> None:
+        """``gauge="mean"``: remove the component of the corrections that is a global
+        similarity of all cameras (least squares over the frames, first order; for left
+        corrections simply their mean).  Called after each optimiser step.  The gauge of the
+        joint problem is then pinned to the initial trajectory as a whole -- its mean pose,
+        position and scale -- instead of to one frame, whose own error the others would
+        otherwise have to follow."""
+        if self.gauge != "mean" or self.num_frames < 2:
+            return
+        with torch.no_grad():
+            if not hasattr(self, "_basis"):
+                self._basis = self._gauge_basis()
+            A = self._basis  # (F, 7, k)
+            xi = torch.cat([self.rho, self.phi, self.sigma], -1)  # (F, 7)
+            if not self.use_scale:
+                xi = xi.clone()
+                xi[:, 6] = 0
+            lhs = torch.einsum("fik,fil->kl", A, A)
+            rhs = torch.einsum("fik,fi->k", A, xi)
+            g = torch.linalg.solve(lhs, rhs)
+            delta = torch.einsum("fik,k->fi", A, g)
+            self.rho.sub_(delta[:, :3])
+            self.phi.sub_(delta[:, 3:6])
+            if self.use_scale:
+                self.sigma.sub_(delta[:, 6:])
 
     def prior(self) -> torch.Tensor:
         """mean ||xi||^2 over the free frames (the ``prior`` gauge's regulariser)."""

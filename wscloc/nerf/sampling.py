@@ -187,6 +187,8 @@ class RayBatch:
     xy: torch.Tensor  # (R, 2) float64 normalised camera coordinates ((u - cx) / fx, (v - cy) / fy)
     rgb: torch.Tensor  # (R, 3) float32 target colour in [0, 1]
     is_keypoint: torch.Tensor  # (R,) bool
+    partner: torch.Tensor | None = None  # (R,) long: frame of the keypoint's match, -1 if none
+    partner_xy: torch.Tensor | None = None  # (R, 2) float64 normalised camera coordinates there
 
 
 class TrainingRays:
@@ -198,13 +200,28 @@ class TrainingRays:
     """
 
     def __init__(self, images: list[np.ndarray], K: list[np.ndarray], dist: list[tuple] | None = None,
-                 keypoints: list[np.ndarray] | None = None):
+                 keypoints: list[np.ndarray] | None = None, partners: list[tuple[np.ndarray, np.ndarray]] | None = None):
         self.n = len(images)
         self.images = [torch.from_numpy(np.ascontiguousarray(im)).float().div_(255.0) for im in images]
         self.K = [np.asarray(k, dtype=np.float64) for k in K]
         self.dist = dist or [()] * self.n
         kps = keypoints or [np.zeros((0, 2))] * self.n
         self.keypoints = [torch.from_numpy(np.asarray(k, dtype=np.float64).reshape(-1, 2)) for k in kps]
+        # partners[i] = (frame (Ni,), pixel (Ni, 2)): where keypoint row k of frame i is matched
+        self.partner = [torch.full((len(k),), -1, dtype=torch.long) for k in self.keypoints]
+        self.partner_xy = [torch.zeros(len(k), 2, dtype=torch.float64) for k in self.keypoints]
+        for i, pr in enumerate(partners or []):
+            if pr is None or len(pr[0]) == 0:
+                continue
+            fr, uv = np.asarray(pr[0]).reshape(-1), np.asarray(pr[1], dtype=np.float64).reshape(-1, 2)
+            if len(fr) != len(self.keypoints[i]):
+                raise ValueError(f"frame {i}: {len(fr)} partners for {len(self.keypoints[i])} keypoints")
+            self.partner[i] = torch.from_numpy(fr.astype(np.int64))
+            xy = np.zeros_like(uv)
+            for j in np.unique(fr):
+                sel = fr == j
+                xy[sel] = self.undistort(int(j), uv[sel])
+            self.partner_xy[i] = torch.from_numpy(xy)
         self._xy_maps: list[torch.Tensor | None] = [None] * self.n
         for i in range(self.n):
             if any(abs(c) > 0 for c in self.dist[i]):
@@ -231,7 +248,7 @@ class TrainingRays:
                keypoint_fraction: float) -> RayBatch:
         """``rays_per_frame`` rays from each frame in ``frames`` (long (B,)); a
         ``keypoint_fraction`` of them at keypoints (when the frame has any)."""
-        fr, xy, rgb, kp = [], [], [], []
+        fr, xy, rgb, kp, part, part_xy = [], [], [], [], [], []
         for f in frames.tolist():
             img = self.images[f]
             h, w = img.shape[:2]
@@ -248,14 +265,19 @@ class TrainingRays:
                     K = self.K[f]
                     xy.append(torch.stack([(u.double() - K[0, 2]) / K[0, 0], (v.double() - K[1, 2]) / K[1, 1]], -1))
                 kp.append(torch.zeros(n_uni, dtype=torch.bool))
+                part.append(torch.full((n_uni,), -1, dtype=torch.long))
+                part_xy.append(torch.zeros(n_uni, 2, dtype=torch.float64))
             if n_kp:
                 sel = torch.randint(0, len(kpts), (n_kp,), generator=generator)
                 uv = kpts[sel]
                 rgb.append(bilinear(img, uv))
                 xy.append(torch.from_numpy(self.undistort(f, uv.numpy())))
                 kp.append(torch.ones(n_kp, dtype=torch.bool))
+                part.append(self.partner[f][sel])
+                part_xy.append(self.partner_xy[f][sel])
             fr.append(torch.full((rays_per_frame,), f, dtype=torch.long))
-        return RayBatch(frame=torch.cat(fr), xy=torch.cat(xy), rgb=torch.cat(rgb), is_keypoint=torch.cat(kp))
+        return RayBatch(frame=torch.cat(fr), xy=torch.cat(xy), rgb=torch.cat(rgb), is_keypoint=torch.cat(kp),
+                        partner=torch.cat(part), partner_xy=torch.cat(part_xy))
 
 
 def bilinear(img: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
@@ -270,19 +292,32 @@ def bilinear(img: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
     return (img[v0, u0] * (1 - a) * (1 - b) + img[v0, u1] * a * (1 - b) + img[v1, u0] * (1 - a) * b + img[v1, u1] * a * b)
 
 
-def matched_keypoints(names: list[str], features: dict, matches: dict) -> list[np.ndarray]:
-    """For each training frame (by name, in ``names`` order) the keypoints (Ni, 2) that take
-    part in a verified match with an adjacent kept frame (duplicates removed)."""
-    used: dict[int, set] = {}
-    for (i, j), m in zip(matches["pairs"], matches["matches"]):
-        used.setdefault(int(i), set()).update(int(a) for a in m[:, 0])
-        used.setdefault(int(j), set()).update(int(b) for b in m[:, 1])
-    out = []
-    for name in names:
-        fi = features["index"].get(name)
-        if fi is None:
-            out.append(np.zeros((0, 2)))
+def match_table(names: list[str], features: dict, matches: dict):
+    """Keypoint rows of each training frame (in ``names`` order) from the verified matches
+    with its adjacent kept frames, one row per match and direction.  Returns
+    (keypoints: list of (Ni, 2) pixels, partners: list of (frame index (Ni,), partner pixel
+    (Ni, 2))).  Frames that are not training frames here are skipped."""
+    idx = {n: i for i, n in enumerate(names)}
+    kp_rows: list[list] = [[] for _ in names]
+    pr_rows: list[list] = [[] for _ in names]
+    pu_rows: list[list] = [[] for _ in names]
+    fnames = features["names"]
+    for (a, b), m in zip(matches["pairs"], matches["matches"]):
+        ia, ib = idx.get(fnames[a]), idx.get(fnames[b])
+        if ia is None or ib is None or len(m) == 0:
             continue
-        ids = sorted(used.get(fi, ()))
-        out.append(np.asarray(features["keypoints"][fi], dtype=np.float64)[ids].reshape(-1, 2))
-    return out
+        ka = np.asarray(features["keypoints"][a], dtype=np.float64)[m[:, 0]]
+        kb = np.asarray(features["keypoints"][b], dtype=np.float64)[m[:, 1]]
+        for i, j, ki, kj in ((ia, ib, ka, kb), (ib, ia, kb, ka)):
+            kp_rows[i].append(ki)
+            pr_rows[i].append(np.full(len(ki), j))
+            pu_rows[i].append(kj)
+    keypoints, partners = [], []
+    for i in range(len(names)):
+        if kp_rows[i]:
+            keypoints.append(np.concatenate(kp_rows[i]))
+            partners.append((np.concatenate(pr_rows[i]), np.concatenate(pu_rows[i])))
+        else:
+            keypoints.append(np.zeros((0, 2)))
+            partners.append((np.zeros(0, np.int64), np.zeros((0, 2))))
+    return keypoints, partners

@@ -24,7 +24,7 @@ from ..errors import WsclocError
 from ..io import atomic_write_json, read_image, read_json
 from ..run_dir import RunDir
 from .api import NerfRenderer, psnr_np
-from .sampling import matched_keypoints, triangulate_matches
+from .sampling import match_table, triangulate_matches
 from .train import NerfConfig, TestView, Trainer, TrainingData, pick_device
 
 
@@ -63,14 +63,14 @@ def load_training_data(run: RunDir, log=print) -> TrainingData:
     names = [f.name for f in kept]
     # scene points: the SfM points of the labels, else matches triangulated with the labels
     points, source = _label_points(find_model(labels_dir)), "SfM points of the initial labels"
-    keypoints = None
+    keypoints = partners = None
     feats = matches = None
     if run.features_npz.is_file() and run.matches_npz.is_file():
         from ..features import load_features, load_matches
 
         feats = load_features(run)
         matches = load_matches(run, feats)
-        keypoints = matched_keypoints(names, feats, matches)
+        keypoints, partners = match_table(names, feats, matches)
     else:
         log("nerf: no prepare/features.npz or matches.npz: uniform rays only")
     if (points is None or len(points) < 20) and feats is not None:
@@ -91,7 +91,7 @@ def load_training_data(run: RunDir, log=print) -> TrainingData:
             tests.append(TestView(f.name, None, f.intrinsics, f.gt_c2w, np.asarray(f.histogram)))
     data = TrainingData(
         names=names, images=images, intrinsics=intr, init_c2w=init, histograms=np.stack([f.histogram for f in kept]),
-        sequences=[f.sequence for f in kept], time_indices=[f.time_index for f in kept], keypoints=keypoints,
+        sequences=[f.sequence for f in kept], time_indices=[f.time_index for f in kept], keypoints=keypoints, partners=partners,
         points=points, points_source=source, gt_c2w=gt, flags={n: status.get(n, "given") for n in names}, test=tests)
     return data
 

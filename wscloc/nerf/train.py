@@ -65,20 +65,26 @@ class NerfConfig:
     steps: int = 2000
     lr_field: float = 1e-3  # paper: 1e-3
     lr_field_end: float = 1e-4
-    lr_rho: float = 1e-3  # translation part of sim(3)
-    lr_rho_end: float = 1e-5
-    lr_phi: float = 1e-3  # rotation part
-    lr_phi_end: float = 1e-5
+    # Pose rates decay 10x (BARF decays 100x over 2e5 steps; our runs are short).
+    lr_rho: float = 1e-3  # translation part of sim(3), normalised units per step (Adam)
+    lr_rho_end: float = 1e-4
+    lr_phi: float = 1e-3  # rotation part, radians
+    lr_phi_end: float = 1e-4
     lr_sigma: float = 3e-4  # log scale
-    lr_sigma_end: float = 3e-6
-    pose_start: float = 0.0  # progress at which pose updates begin
+    lr_sigma_end: float = 3e-5
+    pose_start: float = 0.1  # progress at which pose updates begin (when coarse-to-fine starts)
     use_scale: bool = True  # ablation: False = SE(3) corrections only
-    gauge: str = "first"  # first | prior | none (see wscloc.nerf.poses)
+    gauge: str = "mean"  # mean | first | prior | none (see wscloc.nerf.poses)
     prior_weight: float = 0.0
     correction_side: str = "left"  # P = Exp(xi) P0 (paper) | "right": P = P0 Exp(xi)
     beta_min: float = 0.1
     transient_weight: float = 0.01
     coarse_weight: float = 1.0
+    # Beyond the paper (off by default): reprojection loss of the matched keypoint rays -- the
+    # rendered depth at a keypoint, back-projected and projected into the matched frame, should
+    # land on the match (Huber, pixels).  Constrains the sparse-view poses geometrically.
+    match_weight: float = 0.01  # the paper preset sets 0 (ablation flag --no-match)
+    match_huber_px: float = 2.0
     regularization_weight: float = 0.0  # weight of the field's own prior (grid backend: total variation)
     max_shift: float = 0.5  # limits on the corrections (normalised units / deg / log scale)
     max_rotation_deg: float = 30.0
@@ -118,7 +124,7 @@ PRESETS: dict[str, dict] = {
     # DFNet NeRF-H scale: 8 x 128, skip at 4, xyz 10 / dir 4 frequencies, 64 + 64 samples,
     # 1536 rays per step from one image, 1e5 steps (GPU).
     "paper": dict(field_options=dict(depth=8, width=128, skip=4, xyz_freqs=10, dir_freqs=4),
-                  n_coarse=64, n_fine=64, rays_per_step=1536, frames_per_step=1, steps=100_000,
+                  n_coarse=64, n_fine=64, rays_per_step=1536, frames_per_step=1, steps=100_000, match_weight=0.0,
                   checkpoint_every=5000, log_every=100, eval_every=10_000),
     # Trains on a CPU in minutes (tiny images); same structure, smaller everything.
     "small": dict(field_options=dict(depth=4, width=64, skip=2, xyz_freqs=8, dir_freqs=4, colour_width=32,
@@ -128,6 +134,7 @@ PRESETS: dict[str, dict] = {
     "tiny": dict(field_options=dict(depth=3, width=32, skip=0, xyz_freqs=6, dir_freqs=2, colour_width=16,
                                     transient_depth=1),
                  n_coarse=16, n_fine=16, rays_per_step=256, frames_per_step=0, steps=200, log_every=20,
+                 lr_field=1e-2, lr_field_end=1e-3, lr_rho=3e-3, lr_rho_end=3e-4, lr_phi=3e-3, lr_phi_end=3e-4,
                  checkpoint_every=100, time_freqs=4, render_chunk=2048),
 }
 
@@ -137,7 +144,9 @@ def make_config(preset: str = "small", **overrides) -> NerfConfig:
     if preset not in PRESETS:
         raise WsclocError(f"unknown NeRF preset {preset!r}; choose one of {', '.join(PRESETS)}")
     d = {k: (dict(v) if isinstance(v, dict) else v) for k, v in PRESETS[preset].items()}
-    fo = dict(d.get("field_options", {}))
+    # the preset's field options belong to its backend: another backend starts from its defaults
+    same_backend = overrides.get("backend", d.get("backend", "mlp")) == d.get("backend", "mlp")
+    fo = dict(d.get("field_options", {})) if same_backend else {}
     fo.update(overrides.pop("field_options", {}) or {})
     d.update(overrides)
     d["field_options"] = fo
@@ -193,6 +202,7 @@ class TrainingData:
     sequences: list[str]
     time_indices: list[int]
     keypoints: list[np.ndarray] | None = None  # (Ni, 2) matched SIFT keypoints per frame
+    partners: list | None = None  # per frame (frame index (Ni,), pixel (Ni, 2)) of each keypoint's match
     points: np.ndarray | None = None  # (M, 3) scene points for the normalisation
     points_source: str = ""
     gt_c2w: np.ndarray | None = None  # (F, 4, 4) ground truth (evaluation only)
@@ -279,7 +289,10 @@ class Trainer:
         self.poses = PoseCorrections(self.norm.c2w_to_normalised(data.init_c2w), use_scale=cfg.use_scale,
                                      gauge=cfg.gauge, side=cfg.correction_side).to(self.device)
         kps = None if cfg.uniform_rays else data.keypoints
-        self.rays = TrainingRays(data.images, K, [k.dist for k in data.intrinsics], kps)
+        parts = None if cfg.uniform_rays else data.partners
+        self.rays = TrainingRays(data.images, K, [k.dist for k in data.intrinsics], kps, parts)
+        self._focal = torch.tensor([math.sqrt(k.fx * k.fy) for k in data.intrinsics], dtype=torch.float64,
+                                   device=self.device)
         self.generator = torch.Generator().manual_seed(cfg.seed)
         self.field_opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr_field)
         pose_groups = [{"params": [self.poses.rho], "lr": cfg.lr_rho, "name": "rho"},
@@ -329,12 +342,18 @@ class Trainer:
             frames = torch.arange(n)
         per_frame = max(1, c.rays_per_step // len(frames))
         batch = self.rays.sample(self.generator, frames, per_frame, 0.0 if c.uniform_rays else c.keypoint_fraction)
-        rays = self.make_rays(batch.frame, batch.xy)
+        c2w_all = self.poses.c2w()
+        rays = self.make_rays(batch.frame, batch.xy, c2w_all)
         out = render_any(self.model.field, rays, c.n_coarse, c.n_fine, progress=p, perturb=True,
                          generator=self.generator, with_transient=c.transient, beta_min=c.beta_min)
         target = batch.rgb.to(self.device)
         terms = nerfw_loss(out, target, coarse_weight=c.coarse_weight, transient_weight=c.transient_weight)
         loss = terms["total"]
+        if c.match_weight > 0 and p >= c.pose_start and batch.partner is not None:
+            m = self._match_loss(batch, rays, out, c2w_all)
+            if m is not None:
+                terms["match"] = c.match_weight * m
+                loss = loss + terms["match"].to(loss.dtype)
         if c.regularization_weight > 0 and hasattr(self.model.field, "regularization"):
             terms["regularization"] = c.regularization_weight * self.model.field.regularization()
             loss = loss + terms["regularization"]
@@ -342,7 +361,7 @@ class Trainer:
             loss = loss + c.prior_weight * self.poses.prior().to(loss.dtype)
         if not torch.isfinite(loss):
             bad = [k for k, v in terms.items() if not torch.isfinite(v)]
-            self._diverged(f"the loss is {float(loss)} (non-finite terms: {', '.join(bad)})")
+            self._diverged(f"the loss is {float(loss.detach())} (non-finite terms: {', '.join(bad)})")
         self.field_opt.zero_grad(set_to_none=True)
         self.pose_opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -360,6 +379,7 @@ class Trainer:
                 keep = keep.to(self.device)
                 saved = [prm.detach().clone() for prm in (self.poses.rho, self.poses.phi, self.poses.sigma)]
             self.pose_opt.step()
+            self.poses.apply_gauge()
             if len(frames) < n:
                 with torch.no_grad():
                     for prm, old in zip((self.poses.rho, self.poses.phi, self.poses.sigma), saved):
@@ -374,6 +394,31 @@ class Trainer:
         if out.rgb_coarse is not None:
             rec["psnr_coarse"] = psnr(out.rgb_coarse, target)
         return rec
+
+    def _match_loss(self, batch, rays: Rays, out, c2w_all: torch.Tensor) -> torch.Tensor | None:
+        """Mean Huber reprojection error (pixels) of the keypoint rays with a match: the point
+        at the rendered depth, seen from the matched frame, against the match."""
+        sel = (batch.partner >= 0).to(self.device)
+        if not bool(sel.any()):
+            return None
+        sel &= out.opacity.detach() > 0.5
+        if not bool(sel.any()):
+            return None
+        o, d, s = rays.origins[sel], rays.dirs[sel], rays.scale[sel]
+        X = o + (out.depth[sel].to(o.dtype) / s)[:, None] * d
+        j = batch.partner.to(self.device)[sel]
+        Pj = c2w_all[j]
+        M = Pj[:, :3, :3]
+        sj2 = (M * M).sum((-1, -2)) / 3.0  # s_j^2
+        pc = (M.transpose(-1, -2) @ (X - Pj[:, :3, 3])[..., None])[..., 0] / sj2[:, None]
+        ok = pc[:, 2] > 1e-6
+        if not bool(ok.any()):
+            return None
+        xy = pc[ok, :2] / pc[ok, 2:]
+        res = (xy - batch.partner_xy.to(self.device)[sel][ok]) * self._focal[j[ok]][:, None]
+        hub = torch.nn.functional.huber_loss(res, torch.zeros_like(res), delta=self.cfg.match_huber_px,
+                                             reduction="none").sum(-1)
+        return hub.mean()
 
     def _diverged(self, what: str) -> None:
         where = f"the last good checkpoint {self.last_checkpoint} is kept" if self.last_checkpoint else \

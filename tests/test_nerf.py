@@ -1,0 +1,629 @@
+"""Stage 3 (WFT-NeRF): encodings, field interface, renderer closed forms, sim(3) pose
+gradients against finite differences, training on a tiny analytic scene, checkpoints and
+resume, bad input, the run-directory stage and the rendering API."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from wscloc.errors import WsclocError
+from wscloc.geometry.camera import Intrinsics, pixel_grid, pixel_to_ray
+from wscloc.geometry.lie import so3_exp
+from wscloc.nerf.encodings import (HistogramEmbedding, PositionalEncoding, TimeEncoding, c2f_alpha,
+                                   coarse_to_fine_weights, time_coordinates)
+from wscloc.nerf.field import CoarseOutput, FieldOutput, FieldSpec, MLPField, MLPFieldConfig, RadianceField, build_field
+from wscloc.nerf.poses import PoseCorrections
+from wscloc.nerf.render import Rays, camera_rays, nerfw_loss, render_rays, sample_pdf
+from wscloc.nerf.sampling import SceneNormalization, TrainingRays, bilinear, compute_normalization, triangulate_matches
+from wscloc.nerf.train import (NerfConfig, Trainer, TrainingData, TrainingDiverged, label_errors, make_config,
+                               read_checkpoint)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)  # tiny tensors: threads only add overhead on a shared 2-core machine
+    yield
+    torch.set_num_threads(n)
+
+
+# -- an analytic scene: the inside of a textured box ---------------------------------------------
+
+HALF = np.array([1.0, 0.8, 0.6])
+
+
+def _texture(face: int, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    rng = np.random.default_rng(face)
+    out = np.zeros(u.shape + (3,))
+    for c in range(3):
+        val = 0.5
+        for _ in range(3):
+            a, b = rng.uniform(-10, 10, 2)
+            val = val + 0.15 * np.sin(a * u + b * v + rng.uniform(0, 2 * np.pi))
+        out[..., c] = val
+    return np.clip(out, 0, 1)
+
+
+BLOCK_CENTRE, BLOCK_HALF = np.array([0.75, 0.05, -0.25]), np.array([0.12, 0.18, 0.35])  # a pillar near the far wall
+
+
+def trace_box(o: np.ndarray, d: np.ndarray):
+    """Colour and ray parameter of the first hit of rays o + t d (from inside the room) on the
+    room's walls or on the pillar in it (near surfaces give the parallax translation needs)."""
+    t_exit = np.full(len(d), np.inf)
+    face = np.zeros(len(d), int)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for ax in range(3):
+            for side, bound in ((1, HALF[ax]), (0, -HALF[ax])):
+                t = (bound - o[:, ax]) / d[:, ax]
+                ok = (t > 0) & (t < t_exit)
+                t_exit[ok], face[ok] = t[ok], 2 * ax + side
+        # the pillar, seen from outside: slab intersection, entry face
+        lo, hi = (BLOCK_CENTRE - BLOCK_HALF - o) / d, (BLOCK_CENTRE + BLOCK_HALF - o) / d
+        t_near = np.minimum(lo, hi)
+        t_in, ax_in = t_near.max(1), t_near.argmax(1)
+        t_out = np.maximum(lo, hi).min(1)
+        hit = (t_in < t_out) & (t_in > 0) & (t_in < t_exit)
+        t_exit[hit] = t_in[hit]
+        face[hit] = 6 + 2 * ax_in[hit] + (d[hit, ax_in[hit]] < 0)
+    p = o + t_exit[:, None] * d
+    rgb = np.zeros((len(d), 3))
+    for f in range(12):
+        m = face == f
+        others = [i for i in range(3) if i != (f % 6) // 2]
+        rgb[m] = _texture(f, p[m, others[0]], p[m, others[1]])
+    return rgb, t_exit
+
+
+def render_box(K: Intrinsics, c2w: np.ndarray, ss: int = 2) -> np.ndarray:
+    acc = 0.0
+    for du in range(ss):
+        for dv in range(ss):
+            uv = pixel_grid(K.width, K.height) + (np.array([du, dv]) + 0.5) / ss - 0.5
+            o, d = pixel_to_ray(uv.reshape(-1, 2), K.K, c2w)
+            acc = acc + trace_box(np.broadcast_to(o, d.shape), d)[0]
+    return (acc / ss ** 2).reshape(K.height, K.width, 3)
+
+
+def look_c2w(centre, yaw, pitch=0.0) -> np.ndarray:
+    fwd = np.array([np.cos(yaw) * np.cos(pitch), np.sin(yaw) * np.cos(pitch), np.sin(pitch)])
+    right = np.cross([0, 0, -1.0], fwd)
+    right /= np.linalg.norm(right)
+    down = np.cross(fwd, right)
+    c2w = np.eye(4)
+    c2w[:3, :3] = np.stack([right, down, fwd], 1)
+    c2w[:3, 3] = centre
+    return c2w
+
+
+def box_scene(n: int = 6, w: int = 40, h: int = 30):
+    """n frames at w x h around the box centre, their poses and a point sample of the walls."""
+    K = Intrinsics(w, h, 0.9 * w, 0.9 * w, (w - 1) / 2, (h - 1) / 2)
+    poses, images = [], []
+    for i in range(n):
+        a = 2 * np.pi * i / n
+        c = np.array([0.3 * np.cos(a), 0.25 * np.sin(a), 0.05 * np.sin(2 * a)])
+        P = look_c2w(c, yaw=0.5 * np.sin(a) + 0.2, pitch=0.1 * np.cos(a))
+        poses.append(P)
+        images.append((render_box(K, P) * 255).round().astype(np.uint8))
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(400, 3))
+    _, t = trace_box(np.zeros((400, 3)), d)
+    return K, np.stack(poses), images, d * t[:, None]
+
+
+def perturb(poses: np.ndarray, t_sigma: float, r_deg: float, seed: int = 1) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    out = poses.copy()
+    for i in range(len(poses)):
+        out[i, :3, :3] = so3_exp(rng.normal(size=3) * math.radians(r_deg) / math.sqrt(3)) @ poses[i, :3, :3]
+        out[i, :3, 3] += rng.normal(size=3) * t_sigma / math.sqrt(3)
+    return out
+
+
+def box_matches(K: Intrinsics, P: np.ndarray, step: int = 3):
+    """Exact correspondences between adjacent frames (i, i + 1), as prepare's SIFT matches
+    would be: pixels of frame i on a grid, traced to the scene and projected into frame
+    i + 1 where visible there.  Returns TrainingData's (keypoints, partners)."""
+    from wscloc.geometry.camera import project
+
+    n = len(P)
+    kp = [[] for _ in range(n)]
+    part = [[] for _ in range(n)]
+    puv = [[] for _ in range(n)]
+    uv = pixel_grid(K.width, K.height)[1::step, 1::step].reshape(-1, 2) + 0.3
+    for i in range(n - 1):
+        j = i + 1
+        o, d = pixel_to_ray(uv, K.K, P[i])
+        _, t = trace_box(np.broadcast_to(o, d.shape), d)
+        X = o + t[:, None] * d
+        uvj, zj = project(X, K.K, P[j])
+        inside = (zj > 0) & (uvj[:, 0] > 0) & (uvj[:, 0] < K.width - 1) & (uvj[:, 1] > 0) & (uvj[:, 1] < K.height - 1)
+        oj, dj = pixel_to_ray(uvj, K.K, P[j])
+        _, tj = trace_box(np.broadcast_to(oj, dj.shape), dj)
+        ok = inside & (np.abs(tj - zj) < 1e-6 * np.maximum(1, zj))  # not occluded in frame j
+        for a, b, ua, ub in ((i, j, uv[ok], uvj[ok]), (j, i, uvj[ok], uv[ok])):
+            kp[a].append(ua)
+            part[a].append(np.full(len(ua), b))
+            puv[a].append(ub)
+    keypoints = [np.concatenate(k) for k in kp]
+    partners = [(np.concatenate(a), np.concatenate(b)) for a, b in zip(part, puv)]
+    return keypoints, partners
+
+
+def box_data(n=6, noise=(0.0, 0.0), seed=1, matches: bool = False) -> TrainingData:
+    K, P, images, points = box_scene(n)
+    P0 = perturb(P, *noise, seed=seed) if noise[0] or noise[1] else P
+    kp, partners = box_matches(K, P) if matches else (None, None)
+    return TrainingData(names=[f"f{i}" for i in range(n)], images=images, intrinsics=[K] * n, init_c2w=P0,
+                        histograms=np.tile([5, 10, 15, 20, 20, 15, 10, 5, 0, 0], (n, 1)), sequences=["s"] * n,
+                        time_indices=list(range(n)), points=points, gt_c2w=P, keypoints=kp, partners=partners)
+
+
+@pytest.fixture(scope="module")
+def scene6():
+    return box_scene(6)
+
+
+# -- encodings ---------------------------------------------------------------------------------
+
+
+def test_coarse_to_fine_weights_closed_form():
+    w = coarse_to_fine_weights(2.5, 5)
+    expected = [(1 - math.cos(math.pi * min(max(2.5 - j, 0), 1))) / 2 for j in range(5)]
+    assert torch.allclose(w, torch.tensor(expected, dtype=torch.float32), atol=1e-6)
+    assert torch.equal(coarse_to_fine_weights(None, 4), torch.ones(4))
+    assert c2f_alpha(0.05, 10, 0.1, 0.5) == 0.0 and c2f_alpha(0.3, 10, 0.1, 0.5) == pytest.approx(5.0)
+    assert c2f_alpha(0.9, 10, 0.1, 0.5) == 10.0 and c2f_alpha(None, 10, 0.1, 0.5) is None
+
+
+def test_positional_encoding_values_and_annealing():
+    pe = PositionalEncoding(3, 4)
+    x = torch.tensor([[0.1, -0.2, 0.3]])
+    full = pe(x)
+    assert full.shape == (1, 3 * 9) and pe.out_dim == 27
+    assert torch.allclose(full[0, :3], x[0])  # raw input always passed
+    # band j = 2: sin(4 pi x), cos(4 pi x)
+    band = full[0, 3:].reshape(4, 6)[2]
+    assert torch.allclose(band[:3], torch.sin(4 * math.pi * x[0]), atol=1e-6)
+    assert torch.allclose(band[3:], torch.cos(4 * math.pi * x[0]), atol=1e-6)
+    annealed = pe(x, alpha=0.0)
+    assert torch.allclose(annealed[0, :3], x[0]) and torch.all(annealed[0, 3:] == 0)
+
+
+def test_histogram_embedding_dfnet_arithmetic():
+    emb = HistogramEmbedding(10, 5, 1000)
+    assert emb.dim == 50 and HistogramEmbedding(10, 2, 1000).dim == 20
+    h = torch.tensor([[0, 10, 20, 30, 40, 0, 0, 0, 0, 100]])
+    code = emb(h)
+    assert code.shape == (1, 50)
+    # the code is the shared table's rows at the percentages, concatenated bin by bin
+    assert torch.equal(code[0, 5:10], emb.table.weight[10]) and torch.equal(code[0, 45:50], emb.table.weight[100])
+    emb.mark_seen(torch.tensor([[10, 20, 30]]))
+    snapped = emb.snap(torch.tensor([[12, 27, 99]]))
+    assert snapped.tolist() == [[10, 30, 30]]
+    with pytest.raises(ValueError):
+        emb(torch.zeros(1, 9, dtype=torch.long))
+
+
+def test_time_encoding_and_coordinates():
+    tau = time_coordinates(["seq-10", "seq-2", "seq-2"], [0, 5, 0])
+    assert tau == [1.0, 0.5, 0.0]  # natural sequence order, then time index
+    te = TimeEncoding("sinusoidal", 3)
+    t = torch.tensor([0.25])
+    expected = [math.sin(math.pi * 0.25 * 2 ** k) for k in range(3)] + [math.cos(math.pi * 0.25 * 2 ** k) for k in range(3)]
+    assert torch.allclose(te(t)[0], torch.tensor(expected), atol=1e-6)
+    assert TimeEncoding("none").dim == 0 and TimeEncoding("none")(t).shape == (1, 0)
+    learned = TimeEncoding("learned", 2, num_frames=3)
+    mid = learned(torch.tensor([0.25]))  # half-way between frames 0 and 1
+    assert torch.allclose(mid[0], 0.5 * (learned.codes[0] + learned.codes[1]))
+
+
+# -- field interface -----------------------------------------------------------------------------
+
+
+def test_mlp_field_interface_shapes_and_ranges():
+    spec = FieldSpec(appearance_dim=50, transient_dim=20, time_dim=8)
+    f = build_field("mlp", spec, dict(depth=3, width=32, skip=1, xyz_freqs=4, dir_freqs=2))
+    assert isinstance(f, RadianceField) and f.backend_name == "mlp"
+    n = 50
+    x = torch.randn(n, 3) * 2  # includes points outside the cube
+    d = torch.nn.functional.normalize(torch.randn(n, 3), dim=-1)
+    a, tr, tc = torch.randn(n, 50), torch.randn(n, 20), torch.randn(n, 8)
+    out = f(x, d, a, tr, tc, progress=0.3)
+    assert isinstance(out, FieldOutput) and out.sigma.shape == (n,) and out.rgb.shape == (n, 3)
+    assert out.transient_sigma.shape == (n,) and out.transient_rgb.shape == (n, 3) and out.transient_beta.shape == (n,)
+    for v in (out.sigma, out.transient_sigma, out.transient_beta):
+        assert torch.all(v >= 0) and torch.all(torch.isfinite(v))
+    assert torch.all((out.rgb >= 0) & (out.rgb <= 1))
+    assert f(x, d, a, tr, tc, with_transient=False).transient_sigma is None
+    co = f.coarse(x, d, a, tc, progress=0.3)
+    assert isinstance(co, CoarseOutput) and co.rgb.shape == (n, 3)
+    assert torch.allclose(co.sigma, f.density(x, progress=0.3))
+    # coarse-to-fine off: progress is ignored
+    f_off = MLPField(FieldSpec(50, 20, 8, coarse_to_fine=False), MLPFieldConfig(depth=2, width=16, skip=0))
+    assert torch.allclose(f_off.density(x, 0.0), f_off.density(x, None))
+    with pytest.raises(WsclocError, match="unknown field backend"):
+        build_field("nope", spec)
+
+
+class SlabField(RadianceField):
+    """Analytic field: density ``sigma`` for x > x0 (a wall), constant colour."""
+
+    backend_name = "slab"
+
+    def __init__(self, x0=0.5, sigma=1e4, colour=(0.2, 0.4, 0.6)):
+        super().__init__()
+        self.spec = FieldSpec(0, 0, 0, transient=False)
+        self.x0, self.s = x0, sigma
+        self.register_buffer("c", torch.tensor(colour, dtype=torch.float64))
+        self.dummy = torch.nn.Parameter(torch.zeros((), dtype=torch.float64))
+
+    def density(self, x, progress=None):
+        return torch.where(x[:, 0] > self.x0, torch.full_like(x[:, 0], self.s), torch.zeros_like(x[:, 0])) + 0 * self.dummy
+
+    def coarse(self, x, dirs, appearance, time_code, progress=None):
+        return CoarseOutput(self.density(x), self.c.expand(len(x), 3))
+
+    def forward(self, x, dirs, appearance, transient, time_code, progress=None, with_transient=True):
+        return FieldOutput(self.density(x), self.c.expand(len(x), 3))
+
+
+def _rays_of(c2w, xy, near, far):
+    r = xy.shape[0]
+    o, d = camera_rays(c2w.expand(r, 4, 4), xy)
+    s = torch.linalg.det(c2w[:3, :3]).abs() ** (1 / 3)
+    z = torch.zeros(r, 0, dtype=torch.float64)
+    return Rays(o, d, s.expand(r), torch.full((r,), near, dtype=torch.float64),
+                torch.full((r,), far, dtype=torch.float64), z, z, z)
+
+
+@pytest.mark.parametrize("scale", [1.0, 0.5, 2.0])
+def test_render_wall_depth_and_colour_with_sim3_scale(scale):
+    """A wall at x = 0.5 seen by a camera at the origin looking along +x: depth 0.5 in world
+    units for any sim(3) scale; the camera-unit depth range scales with s."""
+    field = SlabField()
+    c2w = torch.eye(4, dtype=torch.float64)
+    c2w[:3, :3] = scale * torch.tensor(look_c2w([0, 0, 0], 0.0)[:3, :3])
+    xy = torch.tensor([[0.0, 0.0], [0.1, -0.05]], dtype=torch.float64)
+    out = render_rays(field, _rays_of(c2w, xy, 0.01, 2.0), 256, 64)
+    assert torch.allclose(out.opacity, torch.ones(2, dtype=torch.float64), atol=1e-6)
+    assert torch.allclose(out.rgb, field.c.expand(2, 3), atol=1e-6)
+    assert torch.allclose(out.depth, torch.full((2,), 0.5, dtype=torch.float64), atol=2e-2)
+    # the wall is beyond the camera's range when the camera is scaled down enough
+    far_out = render_rays(field, _rays_of(c2w, xy, 0.01, 0.45 / scale), 64, 0, coarse_only=True)
+    assert torch.all(far_out.opacity < 1e-6)
+
+
+def test_uniform_medium_opacity_closed_form():
+    class Fog(SlabField):
+        def density(self, x, progress=None):
+            return torch.full_like(x[:, 0], 0.7) + 0 * self.dummy
+
+    field = Fog()
+    c2w = torch.eye(4, dtype=torch.float64)
+    xy = torch.tensor([[0.0, 0.0], [0.3, 0.2]], dtype=torch.float64)
+    out = render_rays(field, _rays_of(c2w, xy, 0.2, 1.2), 32, 0)
+    length = 1.0 * torch.sqrt(1 + (xy ** 2).sum(-1))  # world length of the segment z in [0.2, 1.2]
+    assert torch.allclose(out.opacity, 1 - torch.exp(-0.7 * length), atol=1e-6)
+
+
+def test_sample_pdf_follows_weights():
+    bins = torch.linspace(0, 1, 5, dtype=torch.float64)[None]
+    w = torch.tensor([[0.0, 0.0, 1.0, 0.0]], dtype=torch.float64)
+    z = sample_pdf(bins, w, 100, perturb=False, generator=None)
+    assert torch.all((z > 0.5 - 1e-3) & (z < 0.75 + 1e-3)).item() or (z > 0.49).float().mean() > 0.97
+
+
+def test_nerfw_loss_terms():
+    from wscloc.nerf.render import RenderOutput
+
+    rgb = torch.tensor([[0.5, 0.5, 0.5]])
+    out = RenderOutput(rgb=rgb, depth=torch.zeros(1), opacity=torch.ones(1), beta=torch.tensor([0.2]),
+                       transient_sigma=torch.tensor([[1.0, 3.0]]))
+    target = torch.tensor([[0.6, 0.5, 0.3]])
+    t = nerfw_loss(out, target)
+    assert t["colour"].item() == pytest.approx(((0.01 + 0.04) / 3) / (2 * 0.04))
+    assert t["log_beta"].item() == pytest.approx(3 + math.log(0.2))
+    assert t["transient_density"].item() == pytest.approx(0.01 * 2.0)
+
+
+# -- pose corrections: gradients against finite differences --------------------------------------
+
+
+@pytest.mark.parametrize("side", ["left", "right"])
+def test_pose_gradients_match_finite_differences(side, scene6):
+    K, P, images, points = scene6
+    data = TrainingData(names=[f"f{i}" for i in range(3)], images=images[:3], intrinsics=[K] * 3, init_c2w=P[:3],
+                        histograms=np.full((3, 10), 10), sequences=["s"] * 3, time_indices=[0, 1, 2], points=points)
+    tr = Trainer(data, make_config("tiny", correction_side=side, gauge="none"))
+    tr.model.double()
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for prm in (tr.poses.rho, tr.poses.phi, tr.poses.sigma):
+            prm.copy_(torch.randn(prm.shape, generator=g, dtype=torch.float64) * 0.02)
+    b = tr.rays.sample(g, torch.arange(3), 8, 0.0)
+    w = torch.randn(len(b.frame), 3, generator=g, dtype=torch.float64)
+
+    def f():
+        out = render_rays(tr.model.field, tr.make_rays(b.frame, b.xy), 8, 0, progress=0.3, with_transient=True)
+        return (out.rgb * w).sum() + 0.1 * out.depth.sum() + out.beta.sum()
+
+    f().backward()
+    for name in ("rho", "phi", "sigma"):
+        prm = getattr(tr.poses, name)
+        num = torch.zeros_like(prm)
+        with torch.no_grad():
+            for idx in np.ndindex(*prm.shape):
+                old = prm[idx].item()
+                prm[idx] = old + 1e-6
+                fp = f().item()
+                prm[idx] = old - 1e-6
+                fm = f().item()
+                prm[idx] = old
+                num[idx] = (fp - fm) / 2e-6
+        assert torch.allclose(prm.grad, num, atol=1e-6, rtol=1e-5), (name, prm.grad, num)
+        assert num.abs().max() > 1e-4  # the check is not vacuous
+
+
+def test_pose_corrections_compose_and_gauge():
+    P0 = np.stack([look_c2w([0.1 * i, 0, 0], 0.1 * i) for i in range(3)])
+    pc = PoseCorrections(P0, gauge="first", side="left")
+    with torch.no_grad():
+        pc.phi[:] = 0.1
+        pc.sigma[:] = math.log(2.0)
+    from wscloc.geometry.lie import sim3_exp
+
+    xi = pc.xi().detach()
+    assert torch.all(xi[0] == 0)  # gauge: the first frame is frozen
+    E = sim3_exp(xi[1])
+    assert torch.allclose(pc.c2w()[1], E @ torch.as_tensor(P0[1]), atol=1e-12)
+    assert pc.scale()[1].item() == pytest.approx(2.0)
+    rig = pc.rigid_c2w()
+    assert np.allclose(rig[1, :3, :3] @ rig[1, :3, :3].T, np.eye(3), atol=1e-10)
+    right = PoseCorrections(P0, gauge="none", side="right")
+    with torch.no_grad():
+        right.rho[:] = torch.tensor([0.0, 0.0, 0.1], dtype=torch.float64)
+    # a camera-frame correction moves the centre along the camera's own z axis
+    moved = right.c2w()[2, :3, 3].detach().numpy() - P0[2, :3, 3]
+    assert np.allclose(moved, 0.1 * P0[2, :3, 2], atol=1e-12)
+    se3 = PoseCorrections(P0, use_scale=False)
+    assert not se3.sigma.requires_grad and torch.all(se3.scale() == 1)
+    with torch.no_grad():
+        right.phi[1] = math.radians(40)
+    with pytest.raises(WsclocError, match="grew without bound"):
+        right.check_bounds(0.5, 30.0, 0.7, ["a", "b", "c"])
+
+
+# -- normalisation and ray batches ---------------------------------------------------------------
+
+
+def test_normalization_and_triangulation(scene6):
+    K, P, images, points = scene6
+    norm = compute_normalization(P, [K.K] * len(P), [(K.width, K.height)] * len(P), points)
+    pn = norm.points_to_normalised(points)
+    cn = norm.c2w_to_normalised(P)[:, :3, 3]
+    assert np.all(np.abs(np.percentile(pn, [2, 98], axis=0)) <= 1.0) and np.all(np.abs(cn) <= 1.0)
+    assert 0 < norm.near < norm.far
+    assert np.allclose(norm.c2w_from_normalised(norm.c2w_to_normalised(P)), P)
+    # triangulate exact correspondences: projections of the wall points into frames 0 and 1
+    from wscloc.geometry.camera import project
+
+    uv0, z0 = project(points, K.K, P[0])
+    uv1, z1 = project(points, K.K, P[1])
+    ok = (z0 > 0) & (z1 > 0)
+    m = np.stack([np.nonzero(ok)[0]] * 2, -1)
+    X = triangulate_matches([P[0], P[1]], [K.K] * 2, [uv0, uv1], np.array([[0, 1]]), [m], min_angle_deg=0.5)
+    assert len(X) > 10
+    err = np.min(np.linalg.norm(X[:, None] - points[ok][None], axis=-1), axis=1)
+    assert np.max(err) < 1e-6
+    with pytest.raises(WsclocError, match="coincide"):
+        compute_normalization(np.stack([np.eye(4)] * 3), [K.K] * 3, [(40, 30)] * 3, None)
+
+
+def test_ray_batches_keypoints_and_colours(scene6):
+    K, P, images, _ = scene6
+    kps = [np.array([[3.25, 4.5], [10.0, 7.0]])] + [np.zeros((0, 2))] * 2
+    tr = TrainingRays(images[:3], [K.K] * 3, None, kps)
+    g = torch.Generator().manual_seed(0)
+    b = tr.sample(g, torch.tensor([0, 1]), 10, 0.5)
+    assert b.frame.tolist() == [0] * 10 + [1] * 10 and int(b.is_keypoint.sum()) == 5  # frame 1 has no keypoints
+    img = tr.images[0]
+    kp_rows = torch.nonzero(b.is_keypoint).flatten()
+    for r in kp_rows:
+        xy = b.xy[r].numpy()
+        uv = np.array([xy[0] * K.fx + K.cx, xy[1] * K.fy + K.cy])
+        assert np.min(np.linalg.norm(kps[0] - uv, axis=1)) < 1e-9
+        assert torch.allclose(b.rgb[r], bilinear(img, torch.tensor(uv)[None])[0])
+    # bilinear at an integer pixel is that pixel
+    assert torch.allclose(bilinear(img, torch.tensor([[10.0, 7.0]])), img[7, 10][None])
+    assert torch.allclose(bilinear(img, torch.tensor([[3.5, 4.0]])), 0.5 * (img[4, 3] + img[4, 4])[None])
+
+
+# -- training ------------------------------------------------------------------------------------
+
+def _fit_cfg(**kw) -> NerfConfig:
+    base = dict(steps=150, log_every=50, transient=False, time_encoding="none")
+    base.update(kw)
+    return make_config("tiny", **base)
+
+
+def rotation_errors_best_rotation(est: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """Per-frame rotation error (deg) after the best global rotation (chordal mean).  The
+    Sim(3) of ``label_errors`` is fitted on camera centres only; on this small ring of cameras
+    its own rotation error (centre noise / ring radius) swamps the per-frame rotation errors."""
+    from wscloc.geometry import project_to_so3, rotation_distance
+
+    R = project_to_so3(sum(g[:3, :3] @ e[:3, :3].T for e, g in zip(est, gt)))
+    return np.array([rotation_distance(R @ e[:3, :3], g[:3, :3], degrees=True) for e, g in zip(est, gt)])
+
+
+def test_training_refines_noisy_poses_and_raises_psnr():
+    """Noisy initial poses (8 cm / 6 deg, about 3-4 pixels at 40 x 30, in a 2 x 1.6 x 1.2 box)
+    and exact adjacent-frame matches (as prepare's SIFT gives): within 300 steps the label
+    errors go down and the training PSNR goes up."""
+    data = box_data(8, noise=(0.08, 6.0), matches=True)
+    tr = Trainer(data, _fit_cfg(steps=300, log_every=100))
+    e0 = label_errors(data.init_c2w, data.gt_c2w)
+    r0 = np.median(rotation_errors_best_rotation(data.init_c2w, data.gt_c2w))
+    hist = tr.train()
+    e1 = label_errors(tr.refined_c2w(), data.gt_c2w)
+    r1 = np.median(rotation_errors_best_rotation(tr.refined_c2w(), data.gt_c2w))
+    assert hist[-1]["psnr"] > hist[0]["psnr"] + 3.0
+    assert e1["median_translation"] < 0.7 * e0["median_translation"], (e0["median_translation"], e1["median_translation"])
+    assert r1 < 0.75 * r0, (r0, r1)
+
+
+def test_resume_matches_uninterrupted(tmp_path):
+    data = box_data(4, noise=(0.02, 2.0))
+    cfg = _fit_cfg(steps=20, checkpoint_every=10, transient=True, time_encoding="sinusoidal")
+    full = Trainer(data, cfg, out_dir=tmp_path / "a", tensorboard=False)
+    full.train()
+    part = Trainer(data, cfg, out_dir=tmp_path / "b", tensorboard=False)
+    part.train(stop_at=10)
+    again = Trainer(data, cfg, out_dir=tmp_path / "b", tensorboard=False)
+    assert again.resume() and again.step == 10
+    again.train()
+    for (k, a), (_, b) in zip(full.model.state_dict().items(), again.model.state_dict().items()):
+        assert torch.allclose(a.float(), b.float(), atol=1e-5), k
+    assert np.allclose(full.refined_c2w(), again.refined_c2w(), atol=1e-8)
+    # a different configuration or a corrupt file is refused with a clear message
+    other = Trainer(data, _fit_cfg(steps=20, lr_phi=5e-3, transient=True, time_encoding="sinusoidal"),
+                    out_dir=tmp_path / "b", tensorboard=False)
+    with pytest.raises(WsclocError, match="different configuration.*lr_phi"):
+        other.resume()
+    last = again.latest_checkpoint()
+    last.write_bytes(last.read_bytes()[:200])
+    with pytest.raises(WsclocError, match="corrupt or unreadable"):
+        Trainer(data, cfg, out_dir=tmp_path / "b", tensorboard=False).resume()
+    (tmp_path / "junk.safetensors").write_bytes(b"not a checkpoint at all")
+    with pytest.raises(WsclocError, match="corrupt or unreadable"):
+        read_checkpoint(tmp_path / "junk.safetensors")
+    fewer = box_data(3, noise=(0.02, 2.0))
+    with pytest.raises(WsclocError, match="different frames"):
+        Trainer(fewer, cfg, out_dir=tmp_path / "a", tensorboard=False).resume()
+
+
+def test_divergence_stops_and_keeps_last_checkpoint(tmp_path):
+    data = box_data(3)
+    tr = Trainer(data, _fit_cfg(steps=10, checkpoint_every=2), out_dir=tmp_path, tensorboard=False)
+    tr.train(stop_at=4)
+    good = tr.latest_checkpoint()
+    with torch.no_grad():
+        next(tr.model.field.parameters()).fill_(float("nan"))
+    with pytest.raises(TrainingDiverged, match="diverged at step 5.*last good checkpoint"):
+        tr.train()
+    assert tr.latest_checkpoint() == good and read_checkpoint(good)[0]["step"] == "4"
+
+
+def test_pose_correction_bound_is_an_error():
+    data = box_data(3, noise=(0.02, 2.0))
+    tr = Trainer(data, _fit_cfg(steps=5, max_rotation_deg=1e-4))
+    with pytest.raises(WsclocError, match="grew without bound"):
+        tr.train()
+
+
+def test_bad_training_data():
+    K, P, images, points = box_scene(2)
+    with pytest.raises(WsclocError, match="at least 2"):
+        TrainingData(["a"], images[:1], [K], P[:1], np.zeros((1, 10)), ["s"], [0])
+    bad = P.copy()
+    bad[1, 0, 3] = np.nan
+    with pytest.raises(WsclocError, match="non-finite"):
+        TrainingData(["a", "b"], images, [K, K], bad, np.zeros((2, 10)), ["s", "s"], [0, 1])
+    with pytest.raises(WsclocError, match="intrinsics"):
+        TrainingData(["a", "b"], images, [K, K.scaled(20, 15)], P, np.zeros((2, 10)), ["s", "s"], [0, 1])
+    with pytest.raises(WsclocError, match="unknown NeRF preset"):
+        make_config("huge")
+    with pytest.raises(WsclocError, match="unknown NeRF configuration keys"):
+        make_config("tiny", learning_rate=1.0)
+
+
+# -- the stage on a run directory, the commands and the rendering API ---------------------------
+
+
+@pytest.fixture(scope="module")
+def labelled_run(tmp_path_factory):
+    from wscloc.cli import main
+
+    root = tmp_path_factory.mktemp("nerf_run")
+    data, run = root / "data", root / "run"
+    assert main(["synth", str(data), "--preset", "tiny", "--quiet"]) == 0
+    assert main(["prepare", str(data), str(run), "--every", "2", "--quiet"]) == 0
+    return run
+
+
+def test_nerf_without_labels_is_an_error(labelled_run, capsys):
+    from wscloc.cli import main
+
+    assert main(["nerf", str(labelled_run), "--preset", "tiny", "--steps", "2", "--no-progress"]) == 2
+    assert "no initial labels" in capsys.readouterr().err
+
+
+def test_nerf_stage_and_render(labelled_run, tmp_path, capsys):
+    from wscloc.cli import main
+    from wscloc.nerf.api import NerfRenderer, load_pose_renderer
+
+    run = labelled_run
+    assert main(["label", str(run), "--init", "noisy"]) == 0
+    args = ["nerf", str(run), "--preset", "tiny", "--steps", "12", "--no-progress", "--set", "checkpoint_every=6",
+            "--max-test-views", "2"]
+    assert main(args) == 0
+    refined = run / "labels" / "refined"
+    for f in ("cameras.txt", "images.txt", "points3D.txt", "quality.json", "labels.json", "wscloc.json"):
+        assert (refined / f).is_file(), f
+    metrics = json.loads((run / "nerf" / "metrics.json").read_text())
+    assert metrics["steps"] == 12 and math.isfinite(metrics["train_views"]["psnr_mean"])
+    assert "test_views" in metrics and len(metrics["test_views"]["psnr"]) == 2
+    assert {"initial", "refined"} <= set(metrics["label_quality"])
+    from wscloc.formats.colmap import read_colmap_poses
+
+    poses = read_colmap_poses(refined)
+    frames = [f for f in __import__("wscloc.run_dir", fromlist=["RunDir"]).RunDir(run).frames("train")]
+    assert set(poses) == {f.name for f in frames}
+    # rerun: already trained, resumes at the end; a changed option is refused
+    assert main(args) == 0
+    assert main(args[:-2] + ["--set", "lr_rho=0.5", "--max-test-views", "2"]) == 2
+    assert "different configuration" in capsys.readouterr().err
+
+    r = NerfRenderer.load(run, device="cpu")
+    name = r.names[1]
+    intr = frames[1].intrinsics
+    out = r.render(np.stack([r.refined_c2w(name)] * 2), intr, [r.codes_for_frame(name), r.codes_between(r.names[0], name, 0.5)])
+    assert out.rgb.shape == (2, intr.height, intr.width, 3) and out.depth.shape == (2, intr.height, intr.width)
+    assert np.all((out.rgb >= 0) & (out.rgb <= 1))
+    c2w = torch.tensor(r.refined_c2w(name)[None], requires_grad=True)
+    uv = torch.tensor([[[10.0, 12.0], [30.0, 20.0]]], dtype=torch.float64)
+    d = r.depth_at(c2w, uv, intr, r.codes_for_frame(name), min_opacity=0.0)
+    assert d.shape == (1, 2)
+    d.sum().backward()
+    assert torch.all(torch.isfinite(c2w.grad)) and c2w.grad.abs().sum() > 0
+    img = np.zeros((10, 10, 3), np.uint8)
+    codes = r.codes_from_image(img, like_frame=name)
+    assert codes.histogram[0] == 100
+    pr = load_pose_renderer(run)
+    assert pr.render_rgb(torch.tensor(r.refined_c2w(name)[None]), intr, [name]).shape == (1, intr.height, intr.width, 3)
+
+    out_dir = tmp_path / "renders"
+    assert main(["render", str(run), "--frame", name, "--out", str(out_dir)]) == 0
+    stem = name.replace("/", "_")
+    for suffix in (".png", ".depth.png", ".depth_vis.png"):
+        assert (out_dir / (stem + suffix)).is_file()
+    from wscloc.geometry import matrix_to_quat_wxyz
+
+    P = r.refined_c2w(name)
+    Rcw = P[:3, :3].T
+    q, t = matrix_to_quat_wxyz(Rcw), -Rcw @ P[:3, 3]
+    (tmp_path / "poses.txt").write_text("novel " + " ".join(map(str, [*q, *t])) + "\n")
+    assert main(["render", str(run), "--pose", str(tmp_path / "poses.txt"), "--out", str(out_dir), "--width", "32"]) == 0
+    from wscloc.io import read_image
+
+    assert read_image(out_dir / "novel.png").shape == (24, 32, 3)
+    (tmp_path / "bad.txt").write_text("novel 1 0 0\n")
+    assert main(["render", str(run), "--pose", str(tmp_path / "bad.txt")]) == 2
