@@ -336,10 +336,7 @@ def render_rays_occupancy(
         if coarse_only:
             part = {"sigma": field.density(x, progress)}
         else:
-            if getattr(field, "accepts_ray_index", False):  # per-ray codes, applied once per ray
-                fo = field(x, vdir, app, trn, tim, progress, with_transient=with_transient, ray_index=ray)
-            else:
-                fo = field(x, vdir[ray], app[ray], trn[ray], tim[ray], progress, with_transient=with_transient)
+            fo = field(x, vdir[ray], app[ray], trn[ray], tim[ray], progress, with_transient=with_transient)
             part = {"sigma": fo.sigma, "rgb": fo.rgb}
             if with_transient and fo.transient_sigma is not None:
                 part.update(ts=fo.transient_sigma, trgb=fo.transient_rgb, beta=fo.transient_beta)
