@@ -317,10 +317,14 @@ def test_occupancy_renderer_matches_closed_form_slab_opacity_and_budget():
     assert torch.allclose(out.opacity, expect, atol=3e-3)
     # with a budget of 16 samples per ray (strided, larger steps) the integral still holds
     stats = {}
-    capped = render_rays_occupancy(field, rays, occupancy=None, candidates=2048, max_samples=16, termination=0.0,
-                                   stats=stats)
+    capped = render_rays_occupancy(field, rays, occupancy=None, candidates=2048, max_samples=16, fine_samples=0,
+                                   termination=0.0, stats=stats)
     assert stats["samples"] <= 16 * n
     assert torch.allclose(capped.opacity, expect, atol=0.06)
+    refined = render_rays_occupancy(field, rays, occupancy=None, candidates=2048, max_samples=16, fine_samples=32,
+                                    termination=0.0, stats=stats)
+    assert stats["samples"] <= 48 * n
+    assert torch.allclose(refined.opacity, expect, atol=0.02)
 
 
 def test_pose_gradients_through_the_occupancy_renderer():
@@ -372,3 +376,35 @@ def test_march_keeps_only_occupied_candidates_in_order():
     same_ray = m.ray[1:] == m.ray[:-1]
     assert (m.z[1:][same_ray] > m.z[:-1][same_ray]).all()
     assert (m.col[1:][same_ray] == m.col[:-1][same_ray] + 1).all()
+
+
+def test_per_ray_codes_give_the_same_outputs_as_per_sample_codes():
+    f = tiny_field()
+    g = torch.Generator().manual_seed(7)
+    r, n = 5, 40
+    ray = torch.randint(0, r, (n,), generator=g)
+    x = torch.rand(n, 3, generator=g) * 1.8 - 0.9
+    d = torch.nn.functional.normalize(torch.randn(r, 3, generator=g), dim=-1)
+    app, trn, tim = (torch.randn(r, k, generator=g) for k in (4, 3, 2))
+    a = f(x, d[ray], app[ray], trn[ray], tim[ray], progress=0.4)
+    b = f(x, d, app, trn, tim, progress=0.4, ray_index=ray)
+    for k in ("sigma", "rgb", "transient_sigma", "transient_rgb", "transient_beta"):
+        assert torch.allclose(getattr(a, k), getattr(b, k), atol=1e-6), k
+
+
+def test_over_budget_rays_are_refined_hierarchically():
+    field = BlobField(sharp=200.0)
+    rays = make_rays(48, seed=3)
+    exact = render_rays_occupancy(field, rays, occupancy=None, candidates=1024, max_samples=1024, termination=0.0)
+    st_strided, st_fine = {}, {}
+    strided = render_rays_occupancy(field, rays, occupancy=None, candidates=1024, max_samples=16, fine_samples=0,
+                                    termination=0.0, stats=st_strided)
+    fine = render_rays_occupancy(field, rays, occupancy=None, candidates=1024, max_samples=16, fine_samples=32,
+                                 termination=0.0, stats=st_fine)
+    assert st_strided["samples"] <= 16 * 48 and st_fine["samples"] <= 48 * 48 and st_fine["proposals"] > 0
+    err_strided = (strided.rgb - exact.rgb).abs().max()
+    err_fine = (fine.rgb - exact.rgb).abs().max()
+    assert err_fine < 0.1 * err_strided
+    assert err_fine < 5e-3 and (fine.opacity - exact.opacity).abs().max() < 5e-3
+    hit = exact.opacity > 0.5
+    assert hit.sum() > 10 and (fine.depth - exact.depth)[hit].abs().max() < 5e-3

@@ -85,6 +85,7 @@ class GridFieldConfig:
     bounded: bool = True  # zero density outside [-1, 1]^3 (the contract's "bounded backend")
     interpolation: str = "auto"  # auto | atlas | native: how dense levels are read (see module doc)
     mlp_dtype: str = "float32"  # float32 | bfloat16 (autocast of the MLPs only; grids stay fp32)
+    compile_mlps: bool = False  # torch.compile the MLPs (dynamic shapes); see benchmarks/nerf_speed.py
     occupancy_resolution: int = 64  # 0 = no occupancy grid
     occupancy_options: dict | None = None  # OccupancyConfig fields (see wscloc.nerf.occupancy)
 
@@ -252,6 +253,18 @@ class GridEncoding(nn.Module):
         return total
 
 
+def _first_layer(lin: nn.Linear, per_sample: torch.Tensor, conditioning: list[torch.Tensor],
+                 ray_index: torch.Tensor | None) -> torch.Tensor:
+    """``lin`` applied to [per_sample, *conditioning].  Without ``ray_index`` every input is
+    per sample (N, .); with it the conditioning is per ray (R, .) and its part of the layer
+    is computed once per ray, then gathered: W [f, c] + b = W_f f + (W_c c + b)."""
+    if ray_index is None:
+        return lin(torch.cat([per_sample] + conditioning, -1))
+    g = per_sample.shape[1]
+    per_ray = F.linear(torch.cat(conditioning, -1), lin.weight[:, g:], lin.bias)  # (R, H)
+    return F.linear(per_sample, lin.weight[:, :g]) + per_ray[ray_index]
+
+
 def _trunc_exp(x: torch.Tensor) -> torch.Tensor:
     # exp keeps surfaces sharp with small MLP outputs; the clamp bounds density (and its
     # gradient) at e^15.
@@ -282,6 +295,16 @@ class GridField(RadianceField):
                 self.transient_mlp[-1].bias[0] = -2.0  # transient density starts near 0 (softplus(-2) = 0.13)
         else:
             self.transient_mlp = None
+        # Compiled callables are kept outside the module registry, so the state dict (and the
+        # checkpoints) are the same with and without compilation.
+        self.__dict__["_run_geo"] = self.geo
+        # colour / transient MLPs after their first layer (which _first_layer applies)
+        self.__dict__["_run_colour"] = self.colour[1:]
+        self.__dict__["_run_transient"] = self.transient_mlp[1:] if self.transient_mlp is not None else None
+        if c.compile_mlps:
+            for key in ("_run_geo", "_run_colour", "_run_transient"):
+                if self.__dict__[key] is not None:
+                    self.__dict__[key] = torch.compile(self.__dict__[key], dynamic=True)
         if c.occupancy_resolution > 0:
             from .occupancy import OccupancyConfig, OccupancyGrid
 
@@ -309,7 +332,7 @@ class GridField(RadianceField):
         """(sigma (N,), feature (N, geo_features))."""
         h = self.encoding(x, self._level_weights(progress))
         with self._autocast(x):
-            out = self.geo(torch.cat([x, h], -1)).to(x.dtype)
+            out = self._run_geo(torch.cat([x, h], -1)).to(x.dtype)
         sigma = _trunc_exp(out[:, 0])
         if self.cfg.bounded:
             inside = (x.detach().abs() <= 1.0).all(-1)
@@ -324,19 +347,29 @@ class GridField(RadianceField):
         # The base network shares the geometry MLP with the static density: no separate colour.
         return CoarseOutput(sigma=self.density(x, progress), rgb=None)
 
-    def forward(self, x, dirs, appearance, transient, time_code, progress=None, with_transient=True):
+    def forward(self, x, dirs, appearance, transient, time_code, progress=None, with_transient=True,
+                ray_index: torch.Tensor | None = None):
+        """The interface's forward.  Extension (used by ``wscloc.nerf.occupancy``): with
+        ``ray_index`` (N,) long, ``dirs`` / ``appearance`` / ``transient`` / ``time_code`` are
+        per *ray* (R, ...) and sample n belongs to ray ``ray_index[n]``; the first layers of the
+        colour and transient MLPs then apply their per-ray part once per ray (same result,
+        fewer multiply-adds)."""
         sigma, feat = self._geometry(x, progress)
         d = self.pe_dir(dirs, self._dir_alpha(progress))
         with self._autocast(x):
-            rgb = torch.sigmoid(self.colour(torch.cat([feat, d, appearance, time_code], -1)).to(x.dtype))
+            h = _first_layer(self.colour[0], feat, [d, appearance, time_code], ray_index)
+            rgb = torch.sigmoid(self._run_colour(h).to(x.dtype))
         out = FieldOutput(sigma=sigma, rgb=rgb)
         if with_transient and self.transient_mlp is not None:
             with self._autocast(x):
-                t = self.transient_mlp(torch.cat([feat, transient], -1)).to(x.dtype)
+                h = _first_layer(self.transient_mlp[0], feat, [transient], ray_index)
+                t = self._run_transient(h).to(x.dtype)
             out.transient_sigma = F.softplus(t[:, 0])
             out.transient_rgb = torch.sigmoid(t[:, 1:4])
             out.transient_beta = F.softplus(t[:, 4])
         return out
+
+    accepts_ray_index = True  # forward() takes per-ray codes with ``ray_index`` (see forward)
 
     def regularization(self) -> torch.Tensor:
         """Total-variation prior on the grids (scalar); optional for the trainer."""

@@ -58,7 +58,8 @@ from .render import RenderOutput, Rays
 class OccupancyConfig:
     resolution: int = 64  # cells per axis over [-1, 1]^3
     candidates: int = 512  # candidate positions per ray (uniform over its segment in the cube)
-    max_samples: int = 64  # most samples evaluated per ray (more occupied candidates: strided)
+    max_samples: int = 32  # most candidates used as they are per ray (more: strided proposals)
+    fine_samples: int = 32  # extra samples per over-budget ray, drawn from the proposals' weights
     update_every: int = 16  # training renders between grid updates
     warmup: int = 64  # training renders before the first update (until then: all occupied)
     decay: float = 0.95  # per update, of the stored density estimates
@@ -219,6 +220,7 @@ class Marched:
     dz: torch.Tensor
     k: int
     candidates: int
+    strided: torch.Tensor | None = None  # (M,) bool: the sample's ray was over budget (strided)
 
 
 @torch.no_grad()
@@ -262,7 +264,80 @@ def march(occupancy: OccupancyGrid | None, o: torch.Tensor, d: torch.Tensor, nea
     col = keep.cumsum(1)[rows, cols] - 1
     k = int(col.max()) + 1 if col.numel() else 0
     return Marched(ray=rows, col=col, z=z[rows, cols], dz=(dz * stride.to(dt))[rows], k=k,
-                   candidates=r * candidates)
+                   candidates=r * candidates, strided=(stride > 1)[rows])
+
+
+@torch.no_grad()
+def refine_strided(field, m: Marched, o: torch.Tensor, d: torch.Tensor, progress: float | None, fine: int,
+                   perturb: bool, generator: torch.Generator | None) -> Marched:
+    """Hierarchical refinement of the over-budget (strided) rays of ``m``: their samples are
+    proposals, each standing for a bin [z - dz/2, z + dz/2]; the field's density at the
+    proposals (no gradient) gives compositing weights, and ``fine`` more depths per ray are
+    drawn from the piecewise-constant pdf over the bins (inverse transform, stratified).  Each
+    sample's interval is then its share of its bin, split at the midpoints between the samples
+    in the bin, so the intervals of a bin still add up to the bin.  Rays within budget keep
+    their samples.  Returns the new sample set, sorted front to back per ray."""
+    r = o.shape[0]
+    dev, dt = o.device, o.dtype
+    sel = m.strided.nonzero(as_tuple=True)[0]
+    if fine <= 0 or sel.numel() == 0:
+        return m
+    ray_p, col_p, z_p, dz_p = m.ray[sel], m.col[sel], m.z[sel], m.dz[sel]
+    k = m.k
+    sigma = field.density(o[ray_p] + z_p[:, None] * d[ray_p], progress).to(dt)
+    delta = _pad(dz_p * d.norm(dim=-1)[ray_p], ray_p, col_p, r, k)
+    alpha, trans = _composite(_pad(sigma, ray_p, col_p, r, k), delta)
+    valid = _pad(torch.ones_like(z_p), ray_p, col_p, r, k)
+    w = alpha * trans
+    # a surface seen by one proposal may begin in the bin before it: spread each weight to the
+    # neighbouring bins (3-tap max, as mip-NeRF does); a floor of 1 % of the ray's mean weight
+    # keeps every occupied bin reachable
+    w = torch.nn.functional.max_pool1d(w[:, None], 3, stride=1, padding=1)[:, 0]
+    w = (w + 0.01 * (w.sum(-1, keepdim=True) / valid.sum(-1, keepdim=True).clamp_min(1)) + 1e-8) * valid
+    strided_rays = torch.unique(ray_p)
+    pdf = w[strided_rays]
+    pdf = pdf / pdf.sum(-1, keepdim=True)
+    cdf = torch.cat([torch.zeros_like(pdf[:, :1]), pdf.cumsum(-1)], -1)  # (Rs, K + 1)
+    rs = strided_rays.numel()
+    if perturb:
+        u = (torch.arange(fine, device=dev, dtype=dt) + torch.rand(rs, fine, generator=generator).to(dev, dt)) / fine
+    else:
+        u = ((torch.arange(fine, device=dev, dtype=dt) + 0.5) / fine).expand(rs, fine)
+    u = u.clamp(0.0, 1.0 - 1e-7).contiguous()
+    b = (torch.searchsorted(cdf.contiguous(), u, right=True) - 1).clamp(0, k - 1)  # bin (= col) per draw
+    b = torch.minimum(b, (valid[strided_rays].sum(-1, keepdim=True).long() - 1).clamp_min(0))
+    frac = ((u - torch.gather(cdf, 1, b)) / torch.gather(pdf, 1, b).clamp_min(1e-12)).clamp(0.0, 1.0)
+    zc = _pad(z_p, ray_p, col_p, r, k)[strided_rays]
+    dzc = _pad(dz_p, ray_p, col_p, r, k)[strided_rays]
+    z_bin, dz_bin = torch.gather(zc, 1, b), torch.gather(dzc, 1, b)
+    z_f = (z_bin - 0.5 * dz_bin + frac * dz_bin).reshape(-1)
+    ray_f = strided_rays[:, None].expand(rs, fine).reshape(-1)
+    # bins are identified by their proposal sample's index in m
+    index_of = torch.full((r, k), -1, dtype=torch.long, device=dev)
+    index_of[m.ray, m.col] = torch.arange(m.ray.numel(), device=dev)
+    bin_f = index_of[strided_rays][torch.arange(rs, device=dev)[:, None], b].reshape(-1)
+    ray = torch.cat([m.ray, ray_f])
+    z = torch.cat([m.z, z_f])
+    binid = torch.cat([torch.arange(m.ray.numel(), device=dev), bin_f])
+    lo = (m.z - 0.5 * m.dz)[binid]
+    hi = (m.z + 0.5 * m.dz)[binid]
+    order = torch.argsort(z, stable=True)
+    order = order[torch.argsort(ray[order], stable=True)]
+    ray, z, binid, lo, hi = ray[order], z[order], binid[order], lo[order], hi[order]
+    n = z.numel()
+    same_prev = torch.zeros(n, dtype=torch.bool, device=dev)
+    same_prev[1:] = binid[1:] == binid[:-1]
+    same_next = torch.zeros(n, dtype=torch.bool, device=dev)
+    same_next[:-1] = same_prev[1:]
+    z_prev = torch.cat([z[:1], z[:-1]])
+    z_next = torch.cat([z[1:], z[-1:]])
+    left = torch.where(same_prev, 0.5 * (z_prev + z), lo)
+    right = torch.where(same_next, 0.5 * (z + z_next), hi)
+    counts = torch.bincount(ray, minlength=r)
+    start = torch.cumsum(counts, 0) - counts
+    col = torch.arange(n, device=dev) - start[ray]
+    return Marched(ray=ray, col=col, z=z, dz=(right - left).clamp_min(0.0), k=int(counts.max()),
+                   candidates=m.candidates, strided=None)
 
 
 def _composite(sigma: torch.Tensor, delta: torch.Tensor):
@@ -284,7 +359,7 @@ def render_rays_occupancy(
     perturb: bool = False, generator: torch.Generator | None = None, with_transient: bool = True,
     beta_min: float = 0.1, coarse_only: bool = False, candidates: int | None = None,
     max_samples: int | None = None, termination: float | None = None, chunk: int | None = None,
-    stats: dict | None = None,
+    fine_samples: int | None = None, stats: dict | None = None,
 ) -> RenderOutput:
     """Render R rays with occupancy-grid sampling and early termination (module doc).
 
@@ -301,6 +376,7 @@ def render_rays_occupancy(
     max_samples = cfg.max_samples if max_samples is None else max_samples
     termination = cfg.termination if termination is None else termination
     chunk = cfg.chunk if chunk is None else chunk
+    fine_samples = cfg.fine_samples if fine_samples is None else fine_samples
 
     dtype = next(field.parameters()).dtype
     o, d = rays.origins.to(dtype), rays.dirs.to(dtype)
@@ -312,6 +388,9 @@ def render_rays_occupancy(
     vdir = d / dnorm[:, None]
 
     m = march(occ, o.detach(), d.detach(), near, far, candidates, max_samples, perturb, generator)
+    n_proposals = int(m.strided.sum()) if fine_samples > 0 else 0
+    if n_proposals:
+        m = refine_strided(field, m, o.detach(), d.detach(), progress, fine_samples, perturb, generator)
     k = max(m.k, 1)
     delta_all = m.dz * dnorm.detach()[m.ray]  # world length of each sample's interval (no grad)
     max_tau = -math.log(termination) if termination > 0 else math.inf
@@ -336,7 +415,10 @@ def render_rays_occupancy(
         if coarse_only:
             part = {"sigma": field.density(x, progress)}
         else:
-            fo = field(x, vdir[ray], app[ray], trn[ray], tim[ray], progress, with_transient=with_transient)
+            if getattr(field, "accepts_ray_index", False):  # per-ray codes, applied once per ray
+                fo = field(x, vdir, app, trn, tim, progress, with_transient=with_transient, ray_index=ray)
+            else:
+                fo = field(x, vdir[ray], app[ray], trn[ray], tim[ray], progress, with_transient=with_transient)
             part = {"sigma": fo.sigma, "rgb": fo.rgb}
             if with_transient and fo.transient_sigma is not None:
                 part.update(ts=fo.transient_sigma, trgb=fo.transient_rgb, beta=fo.transient_beta)
@@ -363,7 +445,8 @@ def render_rays_occupancy(
     acc = w_s.sum(-1)
     depth = (w_s * z_pad).sum(-1) / acc.clamp_min(1e-6) * scale
     if stats is not None or occ is not None:
-        st = {"rays": r, "samples": n_eval, "marched": int(m.ray.numel()), "candidates": m.candidates}
+        st = {"rays": r, "samples": n_eval, "marched": int(m.ray.numel()), "candidates": m.candidates,
+              "proposals": n_proposals}
         if stats is not None:
             stats.update(st)
         if occ is not None:
