@@ -212,7 +212,7 @@ class PoseRegressor(nn.Module):
     """Base class: images (B, 3, H, W) in [0, 1] -> camera-to-world poses (B, 4, 4).
 
     Subclasses set ``name``, ``default_backbone``, ``raw_dim`` and implement :meth:`decode`
-    and :meth:`pose_loss`; they may override :meth:`head` or :meth:`features`.
+    and :meth:`pose_loss`; they may override :meth:`build_head` or :meth:`features`.
     """
 
     name: ClassVar[str] = ""
