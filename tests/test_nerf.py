@@ -6,8 +6,6 @@ from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
@@ -20,7 +18,7 @@ from wscloc.nerf.encodings import (HistogramEmbedding, PositionalEncoding, TimeE
 from wscloc.nerf.field import CoarseOutput, FieldOutput, FieldSpec, MLPField, MLPFieldConfig, RadianceField, build_field
 from wscloc.nerf.poses import PoseCorrections
 from wscloc.nerf.render import Rays, camera_rays, nerfw_loss, render_rays, sample_pdf
-from wscloc.nerf.sampling import SceneNormalization, TrainingRays, bilinear, compute_normalization, triangulate_matches
+from wscloc.nerf.sampling import TrainingRays, bilinear, compute_normalization, triangulate_matches
 from wscloc.nerf.train import (NerfConfig, Trainer, TrainingData, TrainingDiverged, label_errors, make_config,
                                read_checkpoint)
 

@@ -126,7 +126,7 @@ class NerfRenderer:
     def load(cls, run, checkpoint: str | Path | None = None, device: str | torch.device | None = None) -> "NerfRenderer":
         """Load RUN/nerf (the latest checkpoint unless ``checkpoint`` is given)."""
         from ..run_dir import RunDir
-        from .train import NerfConfig, pick_device, read_checkpoint
+        from .train import NerfConfig, pick_device
 
         run = run if isinstance(run, RunDir) else RunDir(run)
         nerf_dir = run.stage_dir("nerf")

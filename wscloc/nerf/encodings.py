@@ -102,18 +102,6 @@ class HistogramEmbedding(nn.Module):
         return self.table(h.clamp(0, self.vocab - 1)).flatten(-2)
 
 
-def luminance_histogram(rgb, bins: int = 10):
-    """10-bin histogram of Y = 0.299 R + 0.587 G + 0.114 B on [0, 1], as integer percentages
-    (DFNet NeRF-H).  ``rgb``: (H, W, 3) uint8 or float in [0, 1] (numpy).  Returns (bins,) int."""
-    import numpy as np
-
-    a = np.asarray(rgb)
-    a = a.astype(np.float64) / 255.0 if a.dtype == np.uint8 else a.astype(np.float64)
-    y = 0.299 * a[..., 0] + 0.587 * a[..., 1] + 0.114 * a[..., 2]
-    counts, _ = np.histogram(y, bins=bins, range=(0.0, 1.0))
-    return np.rint(100.0 * counts / max(y.size, 1)).astype(np.int64)
-
-
 class TimeEncoding(nn.Module):
     """Explicit per-frame time encoding (paper III-A, "Explicit time encoding").
 

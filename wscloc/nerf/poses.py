@@ -164,13 +164,11 @@ class PoseCorrections(nn.Module):
     def update_size(self) -> dict:
         """Size of the current corrections (normalised units and degrees): mean and max."""
         with torch.no_grad():
-            E = self.correction()
             P0 = self.init_c2w
             P = self.c2w()
             dc = (P[:, :3, 3] - P0[:, :3, 3]).norm(dim=-1)
             ang = self.xi()[:, 3:6].norm(dim=-1) * 180.0 / math.pi
             sig = self.xi()[:, 6].abs()
-            del E
         return {"centre_shift_mean": float(dc.mean()), "centre_shift_max": float(dc.max()),
                 "rotation_deg_mean": float(ang.mean()), "rotation_deg_max": float(ang.max()),
                 "log_scale_mean": float(sig.mean()), "log_scale_max": float(sig.max())}

@@ -11,7 +11,6 @@ ground truth is known, quality.json (``wscloc.stages.label.label_quality``).
 
 from __future__ import annotations
 
-import math
 import shutil
 import time
 import warnings

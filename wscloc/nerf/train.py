@@ -12,7 +12,6 @@ import dataclasses
 import json
 import math
 import time as _time
-import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -22,7 +21,7 @@ import torch
 
 from ..errors import WsclocError
 from ..geometry.camera import Intrinsics
-from ..io import atomic_write_bytes, atomic_write_json
+from ..io import atomic_write_bytes
 from .encodings import time_coordinates
 from .model import WFTNeRF, build_model
 from .poses import PoseCorrections
