@@ -12,8 +12,9 @@ labels (Umeyama on camera centres, stored in RUN/pose/model.json), never from te
 predictions; median / mean translation (m) and rotation (deg) errors.
 
 Every stage runs through the `wscloc` command line; the exact commands and their run times are
-printed and saved to WORK/results.json.  Outputs are reused when present (delete WORK/runK*
-to recompute).  Usage:
+printed and saved to WORK/results.json.  Both models live in one run directory per setting
+(RUN/pose/baseline/, RUN/pose/wscloc/); outputs are reused when present (delete WORK/runK to
+recompute).  Usage:
 
     python benchmarks/pose.py [--work /tmp/wscloc-bench-pose] [--every 10 5] [--steps 3000]
                               [--backbone mobilenet_v3_small] [--threads 2]
@@ -43,21 +44,22 @@ def sh(cmd: list[str], log: list[dict], what: str) -> float:
     return dt
 
 
-def evaluate(run_dir: Path) -> dict:
-    """Test-split errors of RUN's pose model, in metres and degrees after the training-frame Sim(3)."""
+def evaluate(run_dir: Path, name: str) -> dict:
+    """Test-split errors of the pose model RUN/pose/NAME, in metres and degrees after the
+    training-frame Sim(3)."""
     from wscloc.geometry import align_poses_sim3, pose_errors, summarize_errors
     from wscloc.pose.localize import Localizer
     from wscloc.run_dir import RunDir
 
     run = RunDir(run_dir)
     test = run.frames("test")
-    loc = Localizer.from_run(run)
+    loc = Localizer.from_run(run, name=name)
     t0 = time.time()
     res = loc.localize([run.image_path(f) for f in test], batch_size=64)
     infer_s = time.time() - t0
     sim3 = loc.meta["label_to_gt"]
     if sim3 is None:
-        raise SystemExit(f"{run_dir}: no Sim(3) from labels to ground truth in model.json")
+        raise SystemExit(f"{run.pose_dir(name)}: no Sim(3) from labels to ground truth in model.json")
     est = align_poses_sim3(res.c2w, sim3["scale"], np.asarray(sim3["rotation"]), np.asarray(sim3["translation"]))
     gt = np.stack([f.gt_c2w for f in test])
     t, r = pose_errors(est, gt)
@@ -112,22 +114,19 @@ def main() -> int:
     results = {}
     for every in args.every:
         run = work / f"run{every}"
-        base = work / f"run{every}-baseline"
         if not (run / "labels" / "initial").is_dir():
             shutil.rmtree(run, ignore_errors=True)
             sh(wscloc + ["prepare", str(data), str(run), "--every", str(every)], log, f"prepare every {every}")
             sh(wscloc + ["label", str(run)], log, f"label every {every}")
-        if not (base / "pose" / "model.json").is_file():
-            shutil.rmtree(base, ignore_errors=True)
-            shutil.copytree(run, base, ignore=shutil.ignore_patterns("nerf", "pose", "refined"))
-            sh(wscloc + ["pose", str(base), "--labels", "initial", "--no-rvs", "--no-if", *common], log,
-               f"pose baseline every {every}")
+        if not (run / "pose" / "baseline" / "model.json").is_file():
+            sh(wscloc + ["pose", str(run), "--name", "baseline", "--labels", "initial", "--no-rvs", "--no-if", *common],
+               log, f"pose baseline every {every}")
         if not (run / "labels" / "refined").is_dir():
             sh(wscloc + ["nerf", str(run), *shlex.split(args.nerf_args)], log, f"nerf every {every}")
-        if not (run / "pose" / "model.json").is_file():
-            sh(wscloc + ["pose", str(run), *common], log, f"pose wscloc every {every}")
+        if not (run / "pose" / "wscloc" / "model.json").is_file():
+            sh(wscloc + ["pose", str(run), "--name", "wscloc", *common], log, f"pose wscloc every {every}")
         res = {
-            "baseline": evaluate(base), "wscloc": evaluate(run),
+            "baseline": evaluate(run, "baseline"), "wscloc": evaluate(run, "wscloc"),
             "labels_initial": label_quality(run, "initial"), "labels_refined": label_quality(run, "refined"),
         }
         b, w = res["baseline"], res["wscloc"]

@@ -546,6 +546,16 @@ def test_command_line_trains_the_baseline_and_reports_bad_input(scene, tmp_path,
     assert main(base + ["--steps", "4"]) == 2
     assert "(differs in: steps); pass --overwrite" in capsys.readouterr().err
     assert main(base + ["--steps", "4", "--overwrite"]) == 0
+    # named models live beside the default one; overwriting the default keeps them
+    assert main(base + ["--name", "baseline"]) == 0
+    assert (run.stage_dir("pose") / "baseline" / "model.json").is_file()
+    assert main(base + ["--steps", "5", "--overwrite"]) == 0
+    assert (run.stage_dir("pose") / "baseline" / "model.json").is_file()
+    out2 = tmp_path / "q2.txt"
+    assert main(["localize", str(run.path), str(run.images_dir), "--out", str(out2), "--name", "baseline"]) == 0
+    assert read_hloc(out2)[0] == read_hloc(out)[0]
+    assert main(base + ["--name", "rvs"]) == 2
+    assert "reserved" in capsys.readouterr().err
 
 
 def test_the_runs_radiance_field_plugs_in_through_the_protocol(scene, tmp_path):

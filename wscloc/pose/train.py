@@ -88,6 +88,12 @@ def run_every(run: RunDir, frames: list[RunFrame]) -> int:
     return int(np.median(gaps)) if gaps else 1
 
 
+# What one pose model writes into its folder (RUN/pose/ or RUN/pose/NAME/).
+OWN_ENTRIES = ("config.json", "model.json", "model.safetensors", "checkpoint.json", "checkpoint.safetensors",
+               "checkpoint_state.pt", "rvs", "tensorboard")
+RESERVED_NAMES = ("rvs", "tensorboard")
+
+
 @dataclass
 class InterFramePair:
     i: int  # index into the training frames
@@ -168,6 +174,8 @@ class PoseTrainer:
         self.progress = progress
         self.overwrite = overwrite
         self.run.check()
+        if name in RESERVED_NAMES:
+            raise WsclocError(f"pose model name {name!r} is reserved (RUN/pose/{name}/ belongs to the default model)")
         self.out = self.run.pose_dir(name)
         self.device = pick_device(config.device)
         self._renderer = renderer
@@ -178,7 +186,10 @@ class PoseTrainer:
         fresh start, -1 when the same model is already trained)."""
         cfg_path = self.out / "config.json"
         if self.overwrite and self.out.exists():
-            shutil.rmtree(self.out)
+            # only this model's own files: RUN/pose/ also holds the named models' folders
+            for entry in OWN_ENTRIES:
+                for p in self.out.glob(entry):
+                    shutil.rmtree(p) if p.is_dir() else p.unlink()
         has_state = (self.out / "model.json").is_file() or (self.out / "checkpoint.json").is_file()
         if cfg_path.is_file() and has_state:
             old = read_json(cfg_path)

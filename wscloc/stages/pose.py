@@ -113,7 +113,7 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=c.seed)
     p.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
     p.add_argument("--threads", type=int, default=0, help="CPU threads for torch (default: torch's choice)")
-    p.add_argument("--overwrite", action="store_true", help="discard RUN/pose/ and train again")
+    p.add_argument("--overwrite", action="store_true", help="discard this model (RUN/pose/ or RUN/pose/NAME/) and train again")
     p.add_argument("--name", default=None,
                    help="train into RUN/pose/NAME/ (several models side by side; `wscloc run` trains 'baseline' "
                         "and 'wscloc'); default RUN/pose/")
