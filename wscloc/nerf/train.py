@@ -378,11 +378,11 @@ class Trainer:
                 keep = keep.to(self.device)
                 saved = [prm.detach().clone() for prm in (self.poses.rho, self.poses.phi, self.poses.sigma)]
             self.pose_opt.step()
-            self.poses.apply_gauge()
             if len(frames) < n:
                 with torch.no_grad():
                     for prm, old in zip((self.poses.rho, self.poses.phi, self.poses.sigma), saved):
                         prm[keep] = old[keep]
+            self.poses.apply_gauge()
         for prm in self.model.parameters():
             if not torch.all(torch.isfinite(prm)):
                 self._diverged("a radiance-field parameter became non-finite after the update")
