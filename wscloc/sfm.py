@@ -108,8 +108,9 @@ class SfmOptions:
     min_model_size: int = 3
     two_view_tracks: bool = False  # triangulate points seen by two frames only (off: they add outliers)
     register_leftovers: bool = True
-    leftover_abs_pose_min_num_inliers: int = 10
-    leftover_abs_pose_min_inlier_ratio: float = 0.1
+    leftover_abs_pose_min_num_inliers: int = 6  # low: the pose check catches wrong registrations
+    leftover_abs_pose_min_inlier_ratio: float = 0.05
+    leftover_rounds: int = 3
     merge_models: bool = True
     check_poses: bool = True  # drop registered poses that contradict their verified matches
     pose_min_agreement: float = 0.5  # match-weighted fraction that must fit a frame's pose
@@ -930,15 +931,23 @@ def run_sfm(
 
     if opt.register_leftovers and main.num_reg_images() < len(images):
         t0 = time.perf_counter()
-        start = work / "start"
-        if start.exists():
-            shutil.rmtree(start)
-        start.mkdir()
-        main.write(str(start))
-        cont = _map(db_path, image_dir, work / "leftovers", _pipeline_options(opt, leftovers=True), input_path=start)
-        if cont and cont[0].num_reg_images() >= main.num_reg_images():
+        before = main.num_reg_images()
+        # Each pass triangulates the points of the frames it adds, which can be what the next
+        # frame needs (a chain of frames leaving the model's coverage): repeat while it helps.
+        for round_ in range(opt.leftover_rounds):
+            start = work / f"start{round_}"
+            shutil.rmtree(start, ignore_errors=True)
+            start.mkdir()
+            main.write(str(start))
+            cont = _map(db_path, image_dir, work / f"leftovers{round_}", _pipeline_options(opt, leftovers=True),
+                        input_path=start)
+            if not cont or cont[0].num_reg_images() <= main.num_reg_images():
+                break
             main = cont[0]
-        steps.append(SfmStep("leftovers", main.num_reg_images(), time.perf_counter() - t0))
+            if main.num_reg_images() == len(images):
+                break
+        steps.append(SfmStep("leftovers", main.num_reg_images(), time.perf_counter() - t0,
+                             f"{main.num_reg_images() - before} more frames"))
         log(f"sfm: registering leftovers: {main.num_reg_images()} registered in {steps[-1].seconds:.1f} s")
 
     poses_by_image = _c2w_by_image_name(main)
