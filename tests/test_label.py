@@ -233,6 +233,8 @@ def test_bad_options():
         LabelConfig(require_all=True, drop_unregistered=True)
     with pytest.raises(WsclocError, match="preset"):
         LabelConfig(sfm_preset="fast")
+    with pytest.raises(WsclocError, match="--threads"):
+        LabelConfig(threads=0)
 
 
 def test_sfm_on_textureless_images_is_a_clear_error_and_leaves_run_as_it_was(tmp_path, capsys):

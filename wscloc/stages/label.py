@@ -58,6 +58,7 @@ class LabelConfig:
     drop_unregistered: bool = False  # drop frames without an SfM pose instead of interpolating
     min_registered: float = 0.5  # fewer registered kept frames than this fraction is an error
     keep_sfm: bool = False  # keep COLMAP's database and models in labels/initial/sfm/
+    threads: int = -1  # COLMAP threads (-1: all cores); 1 makes SfM reproducible run to run
 
     def __post_init__(self) -> None:
         if self.init not in INITS:
@@ -70,6 +71,8 @@ class LabelConfig:
             raise WsclocError(f"--scale-drift must be > -1 (a relative scale change), got {self.scale_drift!r}")
         if not 0 <= self.min_registered <= 1:
             raise WsclocError(f"--min-registered must be a fraction in [0, 1], got {self.min_registered!r}")
+        if self.threads == 0 or self.threads < -1:
+            raise WsclocError(f"--threads must be -1 (all cores) or a positive number, got {self.threads}")
         if self.require_all and self.drop_unregistered:
             raise WsclocError("--require-all and --drop-unregistered exclude each other")
         self.sfm_options()  # validates preset / feature source
@@ -77,7 +80,7 @@ class LabelConfig:
     def sfm_options(self):
         from ..sfm import SfmOptions
 
-        overrides = dict(features=self.sfm_features, seed=self.seed)
+        overrides = dict(features=self.sfm_features, seed=self.seed, num_threads=self.threads)
         if self.refine_intrinsics:
             overrides["refine_intrinsics"] = True
         return SfmOptions.from_preset(self.sfm_preset, **overrides)
@@ -440,7 +443,7 @@ def _command(args) -> int:
         init=args.init, noise_t=args.noise_t, noise_r=args.noise_r, scale_drift=args.scale_drift, seed=args.seed,
         sfm_preset=args.sfm_preset, sfm_features=args.sfm_features, refine_intrinsics=args.refine_intrinsics,
         require_all=args.require_all, drop_unregistered=args.drop_unregistered,
-        min_registered=args.min_registered, keep_sfm=args.keep_sfm,
+        min_registered=args.min_registered, keep_sfm=args.keep_sfm, threads=args.threads,
     )
     run_label(args.run, cfg)
     return 0
@@ -476,4 +479,7 @@ def register(sub) -> None:
     s.add_argument("--min-registered", type=float, default=0.5, metavar="FRACTION",
                    help="fail if fewer than this fraction of kept frames register (default 0.5)")
     s.add_argument("--keep-sfm", action="store_true", help="keep COLMAP's database and models in labels/initial/sfm/")
+    s.add_argument("--threads", type=int, default=-1,
+                   help="COLMAP threads (default -1: all cores); multi-threaded mapping differs slightly from run "
+                        "to run, --threads 1 is reproducible")
     p.set_defaults(func=_command)
