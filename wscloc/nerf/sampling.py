@@ -75,7 +75,7 @@ class SceneNormalization:
 
 def triangulate_matches(
     c2w: list[np.ndarray], K: list[np.ndarray], keypoints: list[np.ndarray], pairs: np.ndarray,
-    matches: list[np.ndarray], min_angle_deg: float = 1.0, max_reproj_px: float = 4.0,
+    matches: list[np.ndarray], min_angle_deg: float = 2.0, max_reproj_px: float = 4.0,
 ) -> np.ndarray:
     """Midpoint triangulation of matched keypoints with given poses.  Returns (M, 3) points
     that lie in front of both cameras, with a triangulation angle of at least
@@ -127,7 +127,7 @@ def compute_normalization(
 ) -> SceneNormalization:
     """Normalisation from the cameras (F, 4, 4) and scene points (M, 3) (or None).
 
-    centre / scale: the axis-aligned box of the camera centres and the 1-99 % percentile box
+    centre / scale: the axis-aligned box of the camera centres and the 2-98 % percentile box
     of the points, grown by ``margin``, mapped to [-1, 1]^3.  near / far: 1st and 99th
     percentile of the z-depths of the points seen by each camera (inside its image), times 0.5
     and 1.2; far is capped at the largest distance from a camera to a corner of the cube.
@@ -137,7 +137,7 @@ def compute_normalization(
         raise WsclocError("initial labels contain non-finite camera positions")
     pts = None if points is None or len(points) < 20 else np.asarray(points, dtype=np.float64)
     if pts is not None:
-        lo_p, hi_p = np.percentile(pts, 1, axis=0), np.percentile(pts, 99, axis=0)
+        lo_p, hi_p = np.percentile(pts, 2, axis=0), np.percentile(pts, 98, axis=0)
         lo, hi = np.minimum(lo_p, centres.min(0)), np.maximum(hi_p, centres.max(0))
     else:
         # Cameras only: assume the scene extends about as far again around the cameras.
