@@ -156,7 +156,12 @@ def sfm_variant(run: Path, options, work: Path) -> dict:
 def label_stage(run: Path) -> dict:
     """The whole stage, `wscloc label RUN --init sfm`, timed; its quality.json."""
     t0 = time.perf_counter()
-    wscloc("label", str(run), "--init", "sfm", "--min-registered", "0")
+    try:
+        wscloc("label", str(run), "--init", "sfm", "--min-registered", "0")
+    except subprocess.CalledProcessError:  # e.g. COLMAP built no model: a result, reported as such
+        n = len(kept_frames(run))
+        return {"registered": 0, "interpolated": 0, "labelled": 0, "frames": n, "seconds": time.perf_counter() - t0,
+                "error": "no model"}
     seconds = time.perf_counter() - t0
     q = json.loads((run / "labels" / "initial" / "quality.json").read_text())
     out = {"registered": q["registered"], "interpolated": q["interpolated"], "labelled": q["labelled"],
@@ -301,15 +306,22 @@ def save(work: Path, results: list[dict], argv, seconds: float, previous: dict |
 
 
 def section_text(md: str, cmd: str, total: float) -> str:
+    """The generated part of the labels section of docs/BENCHMARKS.md (notes on reading the
+    numbers are kept by hand below its end marker)."""
     return f"""## Stage 2: SfM label quality (`benchmarks/labels.py`)
 
-Command: `{cmd}` (total {total / 60:.1f} min including rendering and `prepare`, on {machine()}).
+Our version of the paper's Table 3, left column. Command: `{cmd}` ({total / 60:.0f} min, on
+{machine()}).
 
-Each row reconstructs the same kept training frames. "registered": frames with an SfM pose in the
-largest model (plus frames merged from smaller ones); errors are of the registered frames after one
-Sim(3) alignment (Umeyama on camera centres) to ground truth, median (mean). The ladder adds one
-step at a time to COLMAP's defaults; the last `wscloc label` row is the whole stage, whose labels
-also include frames interpolated in time (their errors are in the numbers of that row).
+Datasets: `room` = `wscloc synth --preset room` (4 training sequences x 80 frames, 320 x 240, motion
+blur, exposure changes, noise, rolling shutter), `room-clean` = the same with `--no-degrade`,
+`dino` = ../shared/data/middlebury_dino_ring (48 views on a ring, gantry calibration as ground
+truth, converted by the benchmark to a COLMAP model). Each row reconstructs the same kept training
+frames of one prepared run. "registered": frames with an SfM pose; errors: median (mean) over those
+frames after one Sim(3) alignment (Umeyama on camera centres) to ground truth, translation in
+ground-truth units (metres), rotation in degrees. The ladder adds one step at a time to COLMAP's
+defaults; the last row of each block is the whole stage, `wscloc label --init sfm`, whose labels also
+include the frames interpolated in time (their errors count in that row).
 
 {md}
 """
