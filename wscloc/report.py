@@ -375,7 +375,7 @@ h1{font-size:1.6em;margin-bottom:.2em}h2{font-size:1.2em;margin-top:1.8em;border
 .meta{color:#666;font-size:.88em}.headline{background:#f4f7fb;border-left:4px solid #1f77b4;padding:.6em 1em;margin:1em 0}
 .headline p{margin:.25em 0}.note{background:#fff8e5;border-left:4px solid #e0a800;padding:.4em 1em;margin:.5em 0;font-size:.92em}
 table{border-collapse:collapse;margin:.6em 0;font-size:.88em}th,td{border:1px solid #ddd;padding:.3em .6em;text-align:right}
-th{background:#f2f2f2}td:first-child,th:first-child,td:nth-child(2){text-align:left}tbody tr:nth-child(even){background:#fafafa}
+th{background:#f2f2f2}td:first-child,th:first-child,td:nth-child(2),th:nth-child(2){text-align:left}tbody tr:nth-child(even){background:#fafafa}
 .foot{color:#666;font-size:.84em;max-width:60em}figure{margin:1em 0}figure img{max-width:100%;border:1px solid #eee}
 figcaption{color:#555;font-size:.86em;margin-top:.3em}code{background:#f2f2f2;padding:0 .25em}
 """

@@ -651,10 +651,10 @@ def _synthetic_views(run, models, renderer, label_sets, train, metrics, cfg, rea
             if e["source"] in labels:
                 tr, rot = pose_errors(np.asarray(e["c2w"]), labels[e["source"]])
                 tr = float(tr) * scale if scale else float(tr)
-                cap = f"moved {tr:.3g} {'GT units' if scale else 'label units'}, turned {float(rot):.3g} deg"
+                cap = f"moved {tr:.3g} {'m' if scale else 'label units'}, turned {float(rot):.3g}°"
             out.append(SyntheticView(e["source"], read_image(run.image_path(src)), view, cap))
         if out:
-            return out, (f"cached views of {m.name} (round {meta.get('round')}, rendered by the frozen WFT-NeRF with "
+            return out, (f"Cached views of {m.name} (round {meta.get('round')}, rendered by the frozen WFT-NeRF with "
                          f"their source frame's time and appearance codes)")
     # none cached: render perturbations of a few refined training poses
     rv = RVSConfig()
@@ -674,8 +674,8 @@ def _synthetic_views(run, models, renderer, label_sets, train, metrics, cfg, rea
         img = renderer.render(v, K, renderer.codes_for_frame(n)).rgb[0]
         tr, rot = pose_errors(v, P[pick[j]])
         out.append(SyntheticView(n, read_image(run.image_path(f)), img,
-                                 f"moved {float(tr) / upm:.3g} m, turned {float(rot):.3g} deg"))
-    return out, (f"no cached views: rendered now at perturbed refined poses (uniform per axis, +-{rv.translation_m:g} m, "
+                                 f"moved {float(tr) / upm:.3g} m, turned {float(rot):.3g}°"))
+    return out, (f"No cached views: rendered now at perturbed refined poses (uniform per axis, +-{rv.translation_m:g} m, "
                  f"+-{rv.rotation_deg:g} deg) with the source frame's codes")
 
 
