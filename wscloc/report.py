@@ -429,7 +429,7 @@ def write_report(directory: str | Path, d: ReportData) -> dict:
         md += [f"## {heading}", "", _md_table(head, rows), ""] + ([f"_{foot}_", ""] if foot else [])
     for file, heading, caption, _ in figures:
         md += [f"## {heading}", "", f"![{heading}]({file})", "", f"_{caption}_", ""]
-    md += [f"Predictions (hloc format, world-to-camera in the label frame): "
+    md += ["Predictions (hloc format, world-to-camera in the label frame): "
            + ", ".join(f"`{v['predictions']}`" for v in m.get("models", {}).values()) + "; all numbers: `metrics.json`.", ""]
     atomic_write_text(directory / "report.md", "\n".join(md))
 

@@ -37,7 +37,7 @@ import math
 import re
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -523,8 +523,8 @@ def _render_size(intr, width: int):
 
 def _report_data(run, metrics, models, train, test, quality, predictions, aligned_pred, label_sets, renderer, cfg,
                  read_image, log):
-    from ..geometry import align_poses_sim3, pose_errors, umeyama
-    from ..report import Panel, RenderRow, ReportData, SyntheticView
+    from ..geometry import align_poses_sim3, umeyama
+    from ..report import Panel, RenderRow, ReportData
 
     main = models[0]
     gt_ok = metrics["ground_truth"]
