@@ -584,3 +584,29 @@ def test_the_runs_radiance_field_plugs_in_through_the_protocol(scene, tmp_path):
                           if_matches=16, if_start=0.0, val_fraction=0.0, rvs_config=RVSConfig(views_per_frame=1), **SMALL)
     result = train_pose(run, cfg, progress=False, log=lambda m: None)
     assert result["synthetic_views"] == 6 and result["interframe_pairs"] == 5
+
+
+def test_interpolated_labels_are_left_out_of_the_baseline_and_of_the_alignment(scene, tmp_path):
+    from wscloc.formats.colmap import write_colmap_text
+
+    run, poses = make_run(tmp_path / "run", scene, n=6)
+    frames = run.frames("train")
+    bad = poses.copy()
+    bad[2, :3, 3] += [0.5, -0.3, 0.2]  # an interpolated guess, far off
+    for kind in ("initial", "refined"):
+        write_colmap_text(run.labels_dir(kind), [(f.name, INTRINSICS, p) for f, p in zip(frames, bad)],
+                          flags={frames[2].name: ("interpolated",)})
+    cfg = dict(input_width=24, rvs=False, interframe=False, steps=1, val_fraction=0.0, **SMALL)
+    logs = []
+    base = train_pose(run, PoseTrainConfig(labels="initial", **cfg), name="b", progress=False, log=logs.append)
+    assert frames[2].name not in base["train_frames"] and len(base["train_frames"]) == 5
+    assert any("1 frames with interpolated initial labels left out" in m for m in logs)
+    ref = train_pose(run, PoseTrainConfig(labels="refined", **cfg), name="w", progress=False, log=lambda m: None)
+    assert frames[2].name in ref["train_frames"]
+    # the Sim(3) to ground truth ignores the interpolated label: exactly the identity here
+    sim3 = ref["label_to_gt"]
+    assert sim3["frames"] == 5 and sim3["scale"] == pytest.approx(1.0, abs=1e-9)
+    assert np.allclose(sim3["translation"], 0, atol=1e-9)
+    forced = train_pose(run, PoseTrainConfig(labels="initial", use_interpolated=True, **cfg), name="c",
+                        progress=False, log=lambda m: None)
+    assert len(forced["train_frames"]) == 6

@@ -208,26 +208,39 @@ class PoseTrainer:
         atomic_write_json(cfg_path, self.config.to_dict())
         return 0
 
-    def _frames_and_labels(self) -> tuple[list[RunFrame], np.ndarray]:
+    def _frames_and_labels(self) -> tuple[list[RunFrame], np.ndarray, np.ndarray]:
+        """Kept training frames with a label, their labels (N, 4, 4), and which of them were
+        registered or given rather than interpolated (N,) bool: those fix the Sim(3) to ground
+        truth, as in the label stage's quality report."""
+        cfg = self.config
         frames = self.run.frames("train")
-        labels = data.load_labels(self.run, self.config.labels)
-        kept, poses, missing = [], [], []
+        labels = data.load_labels(self.run, cfg.labels)
+        flags = data.load_label_flags(self.run, cfg.labels)
+        use_interp = cfg.use_interpolated if cfg.use_interpolated is not None else cfg.labels == "refined"
+        kept, poses, solid, missing, dropped = [], [], [], [], []
         for f in frames:
             c2w = data.frame_label(labels, f)
+            interp = "interpolated" in flags.get(f.name, ())
             if c2w is None:
                 missing.append(f.name)
+            elif interp and not use_interp:
+                dropped.append(f.name)
             else:
                 kept.append(f)
                 poses.append(c2w)
+                solid.append(not interp)
         if missing:
-            self.log(f"pose: {len(missing)} of {len(frames)} kept frames have no {self.config.labels} label "
+            self.log(f"pose: {len(missing)} of {len(frames)} kept frames have no {cfg.labels} label "
                      f"(not registered), left out: {', '.join(missing[:5])}{' ...' if len(missing) > 5 else ''}")
+        if dropped:
+            self.log(f"pose: {len(dropped)} frames with interpolated {cfg.labels} labels left out "
+                     f"(SfM did not register them): {', '.join(dropped[:5])}{' ...' if len(dropped) > 5 else ''}")
         if len(kept) < 2:
             raise WsclocError(
-                f"{self.run.labels_dir(self.config.labels)}: only {len(kept)} of the {len(frames)} kept training frames "
-                f"have a label; need at least 2 to train a pose regressor"
+                f"{self.run.labels_dir(cfg.labels)}: only {len(kept)} of the {len(frames)} kept training frames "
+                f"have a usable label; need at least 2 to train a pose regressor"
             )
-        return kept, np.stack(poses)
+        return kept, np.stack(poses), np.array(solid)
 
     def _renderer_or_load(self) -> Renderer:
         if self._renderer is None:
@@ -295,7 +308,7 @@ class PoseTrainer:
         """Frames, labels, images, validation split, normalisation, model, optimiser, view
         synthesis and inter-frame pairs."""
         cfg = self.config
-        frames, labels = self._frames_and_labels()
+        frames, labels, solid = self._frames_and_labels()
         width, height = input_size(cfg, frames)
         is_val = np.zeros(len(frames), bool)
         is_val[validation_indices(len(frames), cfg.val_fraction)] = True
@@ -313,13 +326,15 @@ class PoseTrainer:
         scale = float(np.sqrt(np.mean(np.sum((centres - centre) ** 2, -1)))) if len(centres) > 1 else 1.0
         scale = scale if scale > 1e-9 else 1.0
         gt = np.stack([f.gt_c2w for f in frames]) if all(f.gt_c2w is not None for f in frames) else None
-        units_per_metre, units_source = label_units_per_metre(labels, gt, cfg.rvs_config)
+        fit = solid if solid.sum() >= 3 else np.ones(len(frames), bool)  # interpolated guesses must not pull it
+        units_per_metre, units_source = label_units_per_metre(labels[fit], None if gt is None else gt[fit], cfg.rvs_config)
         label_to_gt = None
-        if gt is not None and len(frames) >= 3:
+        if gt is not None and fit.sum() >= 3:
             try:
-                s, R, t = umeyama(labels[:, :3, 3], gt[:, :3, 3], with_scale=True)
+                s, R, t = umeyama(labels[fit, :3, 3], gt[fit, :3, 3], with_scale=True)
                 label_to_gt = {"scale": float(s), "rotation": np.asarray(R).tolist(), "translation": np.asarray(t).tolist(),
-                               "frames": len(frames), "from": "Umeyama on the kept training frames' camera centres"}
+                               "frames": int(fit.sum()),
+                               "from": "Umeyama on the camera centres of the kept training frames (interpolated labels excluded)"}
             except WsclocError as e:  # collinear centres: leave the note out
                 self.log(f"pose: no Sim(3) from labels to ground truth ({e})")
 
