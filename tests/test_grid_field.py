@@ -153,7 +153,7 @@ def test_fits_a_known_3d_signal_quickly():
     spec = FieldSpec(appearance_dim=0, transient_dim=0, time_dim=0, transient=False)
     f = GridField(spec, GridFieldConfig(dense_resolutions=(8, 16), dense_features=4, plane_resolutions=(32,),
                                         plane_features=4, hidden=32, occupancy_resolution=0))
-    opt = torch.optim.Adam(f.parameters(), lr=1e-2)
+    opt = torch.optim.Adam(f.parameters(), lr=1e-3)  # the trainer's lr_field; the field scales it
 
     def target(x):  # smooth colour field and a density bump
         rgb = 0.5 + 0.4 * torch.stack([torch.sin(3 * x[:, 0]), torch.cos(2 * x[:, 1] + x[:, 2]), x[:, 2] * x[:, 0]], -1)
@@ -408,3 +408,17 @@ def test_over_budget_rays_are_refined_hierarchically():
     assert err_fine < 5e-3 and (fine.opacity - exact.opacity).abs().max() < 5e-3
     hit = exact.opacity > 0.5
     assert hit.sum() > 10 and (fine.depth - exact.depth)[hit].abs().max() < 5e-3
+
+
+def test_regularization_sparsity_and_tv_are_deterministic_and_differentiable():
+    f = tiny_field(tv_weight=0.5)
+    a = f.regularization()
+    assert a.ndim == 0 and torch.isfinite(a) and a > 0
+    a.backward()
+    assert f.encoding.dense[0].grad is not None and f.encoding.planes[-1].grad.abs().sum() > 0
+    g = tiny_field(tv_weight=0.5)
+    assert torch.allclose(g.regularization(), a)  # same counter, same points
+    assert int(f.regularization_calls) == 1 and "regularization_calls" in f.state_dict()
+    # the sparsity term is log(1 + 2 sigma^2) averaged over the points: zero for an empty field
+    h = tiny_field(tv_weight=0.0, density_bias=-30.0)
+    assert float(h.regularization().detach()) < 1e-6

@@ -43,10 +43,13 @@ Networks (the paper's base / middle / top split on one shared encoding).
 * transient MLP on [feature, transient code] -> transient density (softplus), colour
   (sigmoid) and raw uncertainty beta (softplus), NeRF-W.
 
-Learning rates.  Feature grids want about 10x the MLP learning rate.  The trainer uses one
-Adam learning rate for the whole field, so grids are stored as ``raw / grid_lr_scale`` and
-read as ``raw * grid_lr_scale``: Adam's step is invariant to the gradient's scale, so the
-grids move ``grid_lr_scale`` times faster than the MLP weights with no change to the trainer.
+Learning rates.  The trainer uses one Adam learning rate for the whole field (``lr_field``,
+1e-3 in its presets, the paper's MLP rate), but tiny MLPs on feature grids want about 1e-2
+and the grids about 1e-1 (measured on the room scene, benchmarks/nerf_speed.py).  So the
+grids are stored as ``raw / grid_lr_scale`` and read as ``raw * grid_lr_scale``, and the MLP
+weights likewise with ``mlp_lr_scale``: Adam's step is invariant to the gradient's scale, so a
+parameter read with scale s moves s times faster -- with no change to the trainer.  The
+defaults (100, 10) assume the trainer's lr_field = 1e-3.
 
 The occupancy grid (``wscloc.nerf.occupancy.OccupancyGrid``) is a submodule (``occupancy``) so
 its state is saved and restored with the field's state dict.
@@ -70,7 +73,7 @@ class GridFieldConfig:
 
     dense_resolutions: tuple[int, ...] = (16, 32, 64)  # per-axis resolutions of the 3-D levels
     dense_features: int = 4  # features per dense level
-    plane_resolutions: tuple[int, ...] = (128, 256, 512)  # resolutions of the tri-plane levels
+    plane_resolutions: tuple[int, ...] = (128, 256)  # resolutions of the tri-plane levels
     plane_features: int = 4  # features per plane level
     base_levels: int = 1  # coarsest levels that coarse-to-fine never switches off
     hidden: int = 64  # width of every MLP
@@ -78,7 +81,8 @@ class GridFieldConfig:
     colour_depth: int = 2  # hidden layers of the colour MLP
     transient_depth: int = 1  # hidden layers of the transient MLP
     dir_freqs: int = 4  # positional-encoding frequencies of the view direction
-    grid_lr_scale: float = 10.0  # grids learn this many times faster than the MLP weights
+    grid_lr_scale: float = 100.0  # grids learn this many times faster than the trainer's lr_field
+    mlp_lr_scale: float = 10.0  # MLP weights learn this many times faster than lr_field
     dense_init_std: float = 0.01
     plane_init_std: float = 0.01
     density_bias: float = -1.0  # initial log-density (exp(-1) = 0.37 per normalised unit)
@@ -88,6 +92,11 @@ class GridFieldConfig:
     compile_mlps: bool = False  # torch.compile the MLPs (dynamic shapes); see benchmarks/nerf_speed.py
     occupancy_resolution: int = 64  # 0 = no occupancy grid
     occupancy_options: dict | None = None  # OccupancyConfig fields (see wscloc.nerf.occupancy)
+    # regularization() = sparsity_weight * sparsity + tv_weight * total variation (the trainer
+    # multiplies it by its regularization_weight; 0 there = off)
+    sparsity_weight: float = 1.0
+    sparsity_points: int = 4096  # random points of the cube per call
+    tv_weight: float = 0.0
 
     def __post_init__(self) -> None:
         from ..errors import WsclocError
@@ -101,6 +110,10 @@ class GridFieldConfig:
                 raise WsclocError(f"grid field: resolutions must be >= 2, got {r}")
         if self.interpolation not in ("auto", "atlas", "native"):
             raise WsclocError(f"grid field: interpolation must be auto, atlas or native, got {self.interpolation!r}")
+        if self.sparsity_weight < 0 or self.tv_weight < 0 or self.sparsity_points < 0:
+            raise WsclocError("grid field: sparsity_weight, tv_weight and sparsity_points must be >= 0")
+        if self.grid_lr_scale <= 0 or self.mlp_lr_scale <= 0:
+            raise WsclocError("grid field: grid_lr_scale and mlp_lr_scale must be positive")
         if self.mlp_dtype not in ("float32", "bfloat16"):
             raise WsclocError(f"grid field: mlp_dtype must be float32 or bfloat16, got {self.mlp_dtype!r}")
         n_levels = len(self.dense_resolutions) + len(self.plane_resolutions)
@@ -125,13 +138,41 @@ class GridFieldConfig:
         return cls(**options)
 
 
-def _mlp(in_dim: int, width: int, depth: int, out_dim: int) -> nn.Sequential:
+class ScaledLinear(nn.Linear):
+    """nn.Linear whose parameters are stored divided by ``scale`` and read multiplied by it
+    (the same function and initialisation; ``scale`` times the effective learning rate under
+    Adam).  ``effective_weight`` / ``effective_bias`` are what the layer applies."""
+
+    def __init__(self, in_features: int, out_features: int, scale: float = 1.0):
+        super().__init__(in_features, out_features)
+        self.scale = float(scale)
+        with torch.no_grad():
+            self.weight.div_(self.scale)
+            self.bias.div_(self.scale)
+
+    @property
+    def effective_weight(self) -> torch.Tensor:
+        return self.weight * self.scale
+
+    @property
+    def effective_bias(self) -> torch.Tensor:
+        return self.bias * self.scale
+
+    def set_bias(self, index: int, value: float) -> None:
+        with torch.no_grad():
+            self.bias[index] = value / self.scale
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.linear(x, self.effective_weight, self.effective_bias)
+
+
+def _mlp(in_dim: int, width: int, depth: int, out_dim: int, scale: float) -> nn.Sequential:
     layers: list[nn.Module] = []
     d = in_dim
     for _ in range(depth):
-        layers += [nn.Linear(d, width), nn.ReLU(inplace=True)]
+        layers += [ScaledLinear(d, width, scale), nn.ReLU(inplace=True)]
         d = width
-    layers.append(nn.Linear(d, out_dim))
+    layers.append(ScaledLinear(d, out_dim, scale))
     return nn.Sequential(*layers)
 
 
@@ -142,38 +183,54 @@ def dense_lookup(grid: torch.Tensor, x: torch.Tensor, atlas: bool) -> torch.Tens
 
     ``atlas``: read the grid as a 2-D image of its z-slices stacked along the rows (C, R*R, R)
     and blend two bilinear lookups in z (same values; faster on CPU)."""
-    c, r = grid.shape[0], grid.shape[-1]
-    n = x.shape[0]
-    x = x.clamp(-1.0, 1.0)
+    xc = x.clamp(-1.0, 1.0)
     if not atlas:
-        g = grid.unsqueeze(0)  # (1, C, R, R, R)
-        out = F.grid_sample(g, x.view(1, 1, 1, n, 3), mode="bilinear", padding_mode="border", align_corners=True)
-        return out.view(c, n)
-    u = (x + 1.0) * (0.5 * (r - 1))  # continuous voxel coordinates in [0, R-1]
-    z0 = u[:, 2].detach().floor().clamp(0, r - 2)
-    fz = u[:, 2] - z0  # in [0, 1]; carries the z gradient
-    rows0 = z0 * r + u[:, 1]  # row of slice z0 (the y gradient flows through u[:, 1])
+        return _dense_native(grid, xc)
+    return _dense_atlas(grid, *((xc.t() + 1.0) * 0.5).unbind(0), xc[:, 0])
+
+
+def _dense_native(grid: torch.Tensor, xc: torch.Tensor) -> torch.Tensor:
+    c, n = grid.shape[0], xc.shape[0]
+    out = F.grid_sample(grid.unsqueeze(0), xc.view(1, 1, 1, n, 3), mode="bilinear", padding_mode="border",
+                        align_corners=True)
+    return out.view(c, n)
+
+
+def _dense_atlas(grid: torch.Tensor, ux: torch.Tensor, uy: torch.Tensor, uz: torch.Tensor,
+                 gx: torch.Tensor) -> torch.Tensor:
+    """Atlas lookup from the clamped coordinates mapped to [0, 1] (ux, uy, uz (N,)) and x in
+    [-1, 1] (gx (N,), the atlas column coordinate)."""
+    c, r = grid.shape[0], grid.shape[-1]
+    n = gx.shape[0]
+    vz = uz * (r - 1)  # continuous slice coordinate in [0, R-1]
+    z0 = vz.detach().floor().clamp(0, r - 2)
+    fz = vz - z0  # in [0, 1]; carries the z gradient
+    rows0 = z0 * r + uy * (r - 1)  # row of slice z0 (the y gradient flows through uy)
     h = r * r
     gy = torch.stack([rows0, rows0 + r]) * (2.0 / (h - 1)) - 1.0  # (2, N)
-    gx = x[:, 0].expand(2, n)
-    coords = torch.stack([gx, gy], -1).view(1, 2, n, 2)
+    coords = torch.stack([gx.expand(2, n), gy], -1).view(1, 2, n, 2)
     s = F.grid_sample(grid.view(1, c, h, r), coords, mode="bilinear", padding_mode="border", align_corners=True)
-    s = s.view(c, 2, n)
-    return s[:, 0] + (s[:, 1] - s[:, 0]) * fz
+    s0, s1 = s.view(c, 2, n).unbind(1)
+    return s0 + (s1 - s0) * fz
 
 
 _PLANE_AXES = ((0, 1), (0, 2), (1, 2))  # (W axis, H axis) of the xy, xz and yz planes
 
 
-def plane_lookup(planes: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+def plane_coords(xc: torch.Tensor) -> torch.Tensor:
+    """grid_sample coordinates (3, 1, N, 2) of the xy, xz and yz planes for clamped x (N, 3)."""
+    X, Y, Z = xc.t().unbind(0)
+    return torch.stack([torch.stack([X, Y], -1), torch.stack([X, Z], -1), torch.stack([Y, Z], -1)]).unsqueeze(1)
+
+
+def plane_lookup(planes: torch.Tensor, x: torch.Tensor, coords: torch.Tensor | None = None) -> torch.Tensor:
     """Bilinear lookups in three planes (3, C, R, R) -- xy, xz, yz, each indexed (H, W) =
-    (second axis, first axis) -- at x (N, 3) (clamped to the cube).  Returns the per-plane
-    features (3, C, N)."""
-    n = x.shape[0]
-    x = x.clamp(-1.0, 1.0)
-    coords = torch.stack([x[:, list(a)] for a in _PLANE_AXES], 0).view(3, 1, n, 2)
+    (second axis, first axis) -- at x (N, 3) (clamped to the cube), or at precomputed
+    ``coords`` from :func:`plane_coords`.  Returns the per-plane features (3, C, N)."""
+    if coords is None:
+        coords = plane_coords(x.clamp(-1.0, 1.0))
     out = F.grid_sample(planes, coords, mode="bilinear", padding_mode="border", align_corners=True)
-    return out.view(3, planes.shape[1], n)
+    return out.view(3, planes.shape[1], coords.shape[2])
 
 
 class GridEncoding(nn.Module):
@@ -223,20 +280,23 @@ class GridEncoding(nn.Module):
         n = x.shape[0]
         atlas = self.use_atlas(x.device)
         w = [1.0] * self.num_levels if weights is None else [float(v) for v in weights]
+        xc = x.clamp(-1.0, 1.0)  # once for all levels (the coordinate work is shared too)
+        u01 = ((xc.t() + 1.0) * 0.5).unbind(0) if atlas and len(self.dense) else None
         feats = []
         for i, g in enumerate(self.dense):
             if w[i] == 0.0:
                 feats.append(x.new_zeros(g.shape[0], n))
                 continue
-            f = dense_lookup(g, x, atlas) * self.scale
-            feats.append(f if w[i] == 1.0 else f * w[i])
+            f = _dense_atlas(g, *u01, xc[:, 0]) if atlas else _dense_native(g, xc)
+            feats.append(f * (self.scale * w[i]))
         k = len(self.dense)
+        pc = plane_coords(xc) if any(w[k:]) else None
         for j, p in enumerate(self.planes):
             if w[k + j] == 0.0:
                 feats.append(x.new_zeros(p.shape[1], n))
                 continue
-            pf = plane_lookup(p, x) * self.scale  # (3, C, N)
-            f = pf[0] * pf[1] * pf[2] - 1.0
+            p0, p1, p2 = plane_lookup(p, xc, pc).unbind(0)  # (C, N) each
+            f = p0 * p1 * p2 * self.scale ** 3 - 1.0
             feats.append(f if w[k + j] == 1.0 else f * w[k + j])
         return torch.cat(feats, 0).t()
 
@@ -253,7 +313,7 @@ class GridEncoding(nn.Module):
         return total
 
 
-def _first_layer(lin: nn.Linear, per_sample: torch.Tensor, conditioning: list[torch.Tensor],
+def _first_layer(lin: ScaledLinear, per_sample: torch.Tensor, conditioning: list[torch.Tensor],
                  ray_index: torch.Tensor | None) -> torch.Tensor:
     """``lin`` applied to [per_sample, *conditioning].  Without ``ray_index`` every input is
     per sample (N, .); with it the conditioning is per ray (R, .) and its part of the layer
@@ -261,8 +321,9 @@ def _first_layer(lin: nn.Linear, per_sample: torch.Tensor, conditioning: list[to
     if ray_index is None:
         return lin(torch.cat([per_sample] + conditioning, -1))
     g = per_sample.shape[1]
-    per_ray = F.linear(torch.cat(conditioning, -1), lin.weight[:, g:], lin.bias)  # (R, H)
-    return F.linear(per_sample, lin.weight[:, :g]) + per_ray[ray_index]
+    w = lin.effective_weight
+    per_ray = F.linear(torch.cat(conditioning, -1), w[:, g:], lin.effective_bias)  # (R, H)
+    return F.linear(per_sample, w[:, :g]) + per_ray[ray_index]
 
 
 def _trunc_exp(x: torch.Tensor) -> torch.Tensor:
@@ -283,18 +344,19 @@ class GridField(RadianceField):
         c, s = self.cfg, self.spec
         self.encoding = GridEncoding(c)
         self.pe_dir = PositionalEncoding(3, c.dir_freqs)
-        self.geo = _mlp(3 + self.encoding.out_dim, c.hidden, 1, 1 + c.geo_features)
+        ms = c.mlp_lr_scale
+        self.geo = _mlp(3 + self.encoding.out_dim, c.hidden, 1, 1 + c.geo_features, ms)
         nn.init.constant_(self.geo[-1].bias, 0.0)
-        with torch.no_grad():
-            self.geo[-1].bias[0] = c.density_bias
+        self.geo[-1].set_bias(0, c.density_bias)
         self.colour = _mlp(c.geo_features + self.pe_dir.out_dim + s.appearance_dim + s.time_dim, c.hidden,
-                           c.colour_depth, 3)
+                           c.colour_depth, 3, ms)
         if s.transient:
-            self.transient_mlp = _mlp(c.geo_features + s.transient_dim, c.hidden, c.transient_depth, 5)
-            with torch.no_grad():
-                self.transient_mlp[-1].bias[0] = -2.0  # transient density starts near 0 (softplus(-2) = 0.13)
+            self.transient_mlp = _mlp(c.geo_features + s.transient_dim, c.hidden, c.transient_depth, 5, ms)
+            self.transient_mlp[-1].set_bias(0, -2.0)  # transient density starts near 0 (softplus(-2) = 0.13)
         else:
             self.transient_mlp = None
+        self.register_buffer("regularization_calls", torch.zeros((), dtype=torch.long))
+        self._last_progress: float | None = None
         # Compiled callables are kept outside the module registry, so the state dict (and the
         # checkpoints) are the same with and without compilation.
         self.__dict__["_run_geo"] = self.geo
@@ -330,6 +392,8 @@ class GridField(RadianceField):
 
     def _geometry(self, x: torch.Tensor, progress: float | None):
         """(sigma (N,), feature (N, geo_features))."""
+        if self.training and torch.is_grad_enabled():
+            self._last_progress = progress  # for regularization()
         h = self.encoding(x, self._level_weights(progress))
         with self._autocast(x):
             out = self._run_geo(torch.cat([x, h], -1)).to(x.dtype)
@@ -372,8 +436,29 @@ class GridField(RadianceField):
     accepts_ray_index = True  # forward() takes per-ray codes with ``ray_index`` (see forward)
 
     def regularization(self) -> torch.Tensor:
-        """Total-variation prior on the grids (scalar); optional for the trainer."""
-        return self.encoding.tv_loss()
+        """The field's own prior (scalar), added by the trainer times its
+        ``regularization_weight``:
+
+        * sparsity: mean of log(1 + 2 sigma^2) (a Cauchy prior, as Plenoxels use) over
+          ``sparsity_points`` uniform random points of the cube, at the coarse-to-fine progress
+          of the latest training render.  Space no ray constrains -- behind walls, outside the
+          room -- then stays empty, so the occupancy grid can skip it; the prior's pull falls
+          as 1 / sigma, so surfaces the images need are kept.  The points come from a generator
+          seeded by a call counter (a buffer), so a resumed run repeats them.
+        * total variation of the grids (``tv_weight``, default off).
+        """
+        c = self.cfg
+        dev = next(self.parameters()).device
+        total = torch.zeros((), device=dev)
+        if c.sparsity_weight > 0 and c.sparsity_points > 0:
+            g = torch.Generator().manual_seed(7_000_003 + int(self.regularization_calls))
+            x = (torch.rand(c.sparsity_points, 3, generator=g) * 2.0 - 1.0).to(dev)
+            sigma = self.density(x, self._last_progress)
+            total = total + c.sparsity_weight * torch.log1p(2.0 * sigma ** 2).mean()
+        self.regularization_calls += 1
+        if c.tv_weight > 0:
+            total = total + c.tv_weight * self.encoding.tv_loss()
+        return total
 
     def config(self) -> dict:
         return {"backend": self.backend_name, "spec": self.spec.to_dict(), "grid": self.cfg.to_dict()}
@@ -389,6 +474,22 @@ def _grid_factory(spec: FieldSpec, options: dict) -> GridField:
 register_backend("grid", _grid_factory)
 
 
+# The trainer settings of the fast backend (overrides of the trainer's "small" preset): the
+# field's defaults above, 1000 steps of 1024 rays.  With the grid field's learning-rate scales
+# the trainer's lr_field (1e-3 -> 1e-4) needs no change.  ``wscloc.nerf.train`` may expose it
+# as a preset; ``fast_nerf_config`` builds the NerfConfig directly.
+FAST_PRESET: dict = dict(backend="grid", field_options={}, steps=1000, rays_per_step=1024, log_every=50,
+                         checkpoint_every=250)
+
+
+def fast_nerf_config(**overrides):
+    """NerfConfig of the fast backend: the trainer's "small" preset with :data:`FAST_PRESET`
+    and ``overrides`` on top."""
+    from .train import make_config
+
+    return make_config("small", **{**FAST_PRESET, **overrides})
+
+
 def describe(field: GridField) -> str:
     """One line: levels, parameter counts."""
     e = field.encoding
@@ -398,5 +499,6 @@ def describe(field: GridField) -> str:
            f"{n_mlp / 1e3:.1f} k MLP parameters"
 
 
-__all__ = ["GridField", "GridFieldConfig", "GridEncoding", "dense_lookup", "plane_lookup", "describe"]
+__all__ = ["GridField", "GridFieldConfig", "GridEncoding", "ScaledLinear", "dense_lookup", "plane_lookup", "describe",
+           "FAST_PRESET", "fast_nerf_config"]
 

@@ -9,8 +9,9 @@ the field's cheap :meth:`~wscloc.nerf.field.RadianceField.density` is evaluated 
 jittered point per cell (the jitter comes from a generator seeded by the update count, so a
 resumed run repeats it exactly) and the estimate becomes max(decay * old, new) (old
 densities fade, so a cell whose surface moved is freed within a few updates).  A cell is
-*occupied* when its estimate exceeds min(sigma_threshold, mean estimate), where
-sigma_threshold is the density whose opacity over one candidate step is ``alpha_threshold``;
+*occupied* when its estimate exceeds min(``density_threshold``, mean estimate): the default 4
+(per normalised unit) is an opacity of about 0.1 across one 64^3 cell, so faint floaters are
+not rendered at all (and so not trained into the images), as in instant-NGP;
 the mean cap keeps a young, still transparent field from being pruned away.  The occupied
 set is then grown by ``dilate`` cells (one point per cell can miss a thin surface, and the
 poses move during training).  Before
@@ -22,17 +23,21 @@ Rendering (:func:`render_rays_occupancy`)
 ------------------------------------------
 For each ray: the segment inside both [near, far] and the cube is split into ``candidates``
 equal steps (one random offset per ray when ``perturb``); only candidates in occupied cells
-are kept.  A ray with more than ``max_samples`` kept candidates takes every k-th of them (a
-random phase per ray when ``perturb``) with k times the step, so early training (everything
-occupied) costs at most ``max_samples`` per ray and a trained field a handful at its
-surfaces.  The kept samples are evaluated in chunks of ``chunk`` samples per ray, front to
-back; after each chunk a ray whose static transmittance fell below ``termination`` is
-dropped (early ray termination: it would add less than that to the colour).  Compositing is
+are kept.  A ray with at most ``max_samples`` kept candidates is rendered from exactly those
+(each with its step as interval).  A ray with more (early in training everything is occupied;
+later, rays that cross floaters) takes every k-th of them as *proposals*: the field's cheap
+density at the proposals (no gradient) gives compositing weights, and ``fine_samples``
+intervals are resampled from those weights (inverse transform of the piecewise-constant pdf,
+stratified, as a proposal sampler does), so the ray is rendered from ``fine_samples`` samples
+concentrated at its surfaces.  Either way the per-step cost is bounded and shrinks with the
+occupied volume.  The samples are evaluated in chunks of ``chunk`` per ray, front to back;
+after each chunk a ray whose static transmittance fell below ``termination`` is dropped
+(early ray termination: it would add less than that to the colour).  Compositing is
 NeRF-W's, exactly as ``wscloc.nerf.render.render_rays`` does it, with each sample's interval
-equal to its step (skipped space has no density, so it adds nothing).
+as its step (skipped space has no density, so it adds nothing).
 
-There is no separate coarse pass: the samples are placed by the occupancy grid instead of a
-coarse network, so ``rgb_coarse`` is None (the renderer's loss then has no coarse term) and
+There is no separate coarse network: samples are placed by the occupancy grid and the
+proposals, so ``rgb_coarse`` is None (the renderer's loss then has no coarse term) and
 ``depth_coarse`` / ``opacity_coarse`` repeat the fine values.
 
 Wiring
@@ -57,13 +62,13 @@ from .render import RenderOutput, Rays
 @dataclass
 class OccupancyConfig:
     resolution: int = 64  # cells per axis over [-1, 1]^3
-    candidates: int = 512  # candidate positions per ray (uniform over its segment in the cube)
+    candidates: int = 256  # candidate positions per ray (uniform over its segment in the cube)
     max_samples: int = 32  # most candidates used as they are per ray (more: strided proposals)
-    fine_samples: int = 32  # extra samples per over-budget ray, drawn from the proposals' weights
+    fine_samples: int = 32  # samples per over-budget ray, resampled from its proposals' weights
     update_every: int = 16  # training renders between grid updates
     warmup: int = 64  # training renders before the first update (until then: all occupied)
     decay: float = 0.95  # per update, of the stored density estimates
-    alpha_threshold: float = 0.01  # occupied when a candidate step's opacity exceeds this
+    density_threshold: float = 4.0  # occupied above this density (normalised units; see the module doc)
     termination: float = 1e-3  # early ray termination below this transmittance (0 = off)
     chunk: int = 16  # samples per ray between termination checks
     auto_update: bool = True  # advance the update schedule inside training renders
@@ -74,6 +79,8 @@ class OccupancyConfig:
     def __post_init__(self) -> None:
         from ..errors import WsclocError
 
+        if self.density_threshold < 0:
+            raise WsclocError(f"occupancy: density_threshold must be >= 0, got {self.density_threshold}")
         if self.dilate < 0:
             raise WsclocError(f"occupancy: dilate must be >= 0, got {self.dilate}")
         if self.resolution < 1 or self.candidates < 1 or self.max_samples < 1 or self.chunk < 1:
@@ -121,10 +128,8 @@ class OccupancyGrid(nn.Module):
 
     @property
     def sigma_threshold(self) -> float:
-        """Density whose opacity over one candidate step (cube diagonal / candidates) is
-        ``alpha_threshold``."""
-        step = 2.0 * math.sqrt(3.0) / self.cfg.candidates
-        return -math.log(1.0 - min(self.cfg.alpha_threshold, 0.999999)) / step
+        """The density above which a cell is occupied (before the mean cap)."""
+        return float(self.cfg.density_threshold)
 
     def occupied_fraction(self) -> float:
         return float(self.mask.float().mean())
@@ -270,13 +275,14 @@ def march(occupancy: OccupancyGrid | None, o: torch.Tensor, d: torch.Tensor, nea
 @torch.no_grad()
 def refine_strided(field, m: Marched, o: torch.Tensor, d: torch.Tensor, progress: float | None, fine: int,
                    perturb: bool, generator: torch.Generator | None) -> Marched:
-    """Hierarchical refinement of the over-budget (strided) rays of ``m``: their samples are
+    """Proposal resampling of the over-budget (strided) rays of ``m``.  Their samples are
     proposals, each standing for a bin [z - dz/2, z + dz/2]; the field's density at the
-    proposals (no gradient) gives compositing weights, and ``fine`` more depths per ray are
-    drawn from the piecewise-constant pdf over the bins (inverse transform, stratified).  Each
-    sample's interval is then its share of its bin, split at the midpoints between the samples
-    in the bin, so the intervals of a bin still add up to the bin.  Rays within budget keep
-    their samples.  Returns the new sample set, sorted front to back per ray."""
+    proposals (no gradient) gives compositing weights (spread to the neighbouring bins by a
+    3-tap max, with a floor of 1 % of the ray's mean weight).  ``fine + 1`` edges are drawn by
+    inverse transform from the piecewise-constant pdf over the bins (stratified; the first and
+    last at the ends of the ray's bins): the ``fine`` intervals between them tile the ray,
+    narrow where the weight is, and each becomes one sample at its midpoint with the interval
+    as its step.  Rays within budget keep their samples.  Returns the new set, front to back."""
     r = o.shape[0]
     dev, dt = o.device, o.dtype
     sel = m.strided.nonzero(as_tuple=True)[0]
@@ -290,54 +296,42 @@ def refine_strided(field, m: Marched, o: torch.Tensor, d: torch.Tensor, progress
     valid = _pad(torch.ones_like(z_p), ray_p, col_p, r, k)
     w = alpha * trans
     # a surface seen by one proposal may begin in the bin before it: spread each weight to the
-    # neighbouring bins (3-tap max, as mip-NeRF does); a floor of 1 % of the ray's mean weight
-    # keeps every occupied bin reachable
+    # neighbouring bins (3-tap max, as mip-NeRF does); the floor keeps every bin reachable
     w = torch.nn.functional.max_pool1d(w[:, None], 3, stride=1, padding=1)[:, 0]
     w = (w + 0.01 * (w.sum(-1, keepdim=True) / valid.sum(-1, keepdim=True).clamp_min(1)) + 1e-8) * valid
     strided_rays = torch.unique(ray_p)
+    rs = strided_rays.numel()
     pdf = w[strided_rays]
     pdf = pdf / pdf.sum(-1, keepdim=True)
     cdf = torch.cat([torch.zeros_like(pdf[:, :1]), pdf.cumsum(-1)], -1)  # (Rs, K + 1)
-    rs = strided_rays.numel()
+    j = torch.arange(1, fine, device=dev, dtype=dt)
     if perturb:
-        u = (torch.arange(fine, device=dev, dtype=dt) + torch.rand(rs, fine, generator=generator).to(dev, dt)) / fine
+        u = (j + torch.rand(rs, fine - 1, generator=generator).to(dev, dt) - 0.5) / fine
     else:
-        u = ((torch.arange(fine, device=dev, dtype=dt) + 0.5) / fine).expand(rs, fine)
-    u = u.clamp(0.0, 1.0 - 1e-7).contiguous()
-    b = (torch.searchsorted(cdf.contiguous(), u, right=True) - 1).clamp(0, k - 1)  # bin (= col) per draw
-    b = torch.minimum(b, (valid[strided_rays].sum(-1, keepdim=True).long() - 1).clamp_min(0))
-    frac = ((u - torch.gather(cdf, 1, b)) / torch.gather(pdf, 1, b).clamp_min(1e-12)).clamp(0.0, 1.0)
+        u = (j / fine).expand(rs, fine - 1)
+    n_bins = valid[strided_rays].sum(-1, keepdim=True).long()  # (Rs, 1)
     zc = _pad(z_p, ray_p, col_p, r, k)[strided_rays]
     dzc = _pad(dz_p, ray_p, col_p, r, k)[strided_rays]
-    z_bin, dz_bin = torch.gather(zc, 1, b), torch.gather(dzc, 1, b)
-    z_f = (z_bin - 0.5 * dz_bin + frac * dz_bin).reshape(-1)
-    ray_f = strided_rays[:, None].expand(rs, fine).reshape(-1)
-    # bins are identified by their proposal sample's index in m
-    index_of = torch.full((r, k), -1, dtype=torch.long, device=dev)
-    index_of[m.ray, m.col] = torch.arange(m.ray.numel(), device=dev)
-    bin_f = index_of[strided_rays][torch.arange(rs, device=dev)[:, None], b].reshape(-1)
-    ray = torch.cat([m.ray, ray_f])
-    z = torch.cat([m.z, z_f])
-    binid = torch.cat([torch.arange(m.ray.numel(), device=dev), bin_f])
-    lo = (m.z - 0.5 * m.dz)[binid]
-    hi = (m.z + 0.5 * m.dz)[binid]
-    order = torch.argsort(z, stable=True)
-    order = order[torch.argsort(ray[order], stable=True)]
-    ray, z, binid, lo, hi = ray[order], z[order], binid[order], lo[order], hi[order]
-    n = z.numel()
-    same_prev = torch.zeros(n, dtype=torch.bool, device=dev)
-    same_prev[1:] = binid[1:] == binid[:-1]
-    same_next = torch.zeros(n, dtype=torch.bool, device=dev)
-    same_next[:-1] = same_prev[1:]
-    z_prev = torch.cat([z[:1], z[:-1]])
-    z_next = torch.cat([z[1:], z[-1:]])
-    left = torch.where(same_prev, 0.5 * (z_prev + z), lo)
-    right = torch.where(same_next, 0.5 * (z + z_next), hi)
+    b = (torch.searchsorted(cdf.contiguous(), u.contiguous(), right=True) - 1).clamp(0, k - 1)
+    b = torch.minimum(b, n_bins - 1)
+    frac = ((u - torch.gather(cdf, 1, b)) / torch.gather(pdf, 1, b).clamp_min(1e-12)).clamp(0.0, 1.0)
+    inner = torch.gather(zc, 1, b) + (frac - 0.5) * torch.gather(dzc, 1, b)
+    first = zc[:, :1] - 0.5 * dzc[:, :1]
+    last_col = n_bins - 1
+    last = torch.gather(zc, 1, last_col) + 0.5 * torch.gather(dzc, 1, last_col)
+    edges = torch.cat([first, inner, last], -1)  # (Rs, fine + 1), sorted
+    z_f = 0.5 * (edges[:, 1:] + edges[:, :-1])
+    dz_f = (edges[:, 1:] - edges[:, :-1]).clamp_min(0.0)
+    keep = ~m.strided
+    ray = torch.cat([m.ray[keep], strided_rays[:, None].expand(rs, fine).reshape(-1)])
+    z = torch.cat([m.z[keep], z_f.reshape(-1)])
+    dz = torch.cat([m.dz[keep], dz_f.reshape(-1)])
+    order = torch.argsort(ray, stable=True)  # rays within budget come first: regroup by ray
+    ray, z, dz = ray[order], z[order], dz[order]
     counts = torch.bincount(ray, minlength=r)
     start = torch.cumsum(counts, 0) - counts
-    col = torch.arange(n, device=dev) - start[ray]
-    return Marched(ray=ray, col=col, z=z, dz=(right - left).clamp_min(0.0), k=int(counts.max()),
-                   candidates=m.candidates, strided=None)
+    col = torch.arange(ray.numel(), device=dev) - start[ray]
+    return Marched(ray=ray, col=col, z=z, dz=dz, k=int(counts.max()), candidates=m.candidates, strided=None)
 
 
 def _composite(sigma: torch.Tensor, delta: torch.Tensor):
