@@ -422,3 +422,42 @@ def test_regularization_sparsity_and_tv_are_deterministic_and_differentiable():
     # the sparsity term is log(1 + 2 sigma^2) averaged over the points: zero for an empty field
     h = tiny_field(tv_weight=0.0, density_bias=-30.0)
     assert float(h.regularization().detach()) < 1e-6
+
+
+def test_distortion_closed_form_and_its_gradient_joins_the_loss():
+    from wscloc.nerf.occupancy import distortion
+
+    w = torch.tensor([[0.5, 0.5, 0.0], [1.0, 0.0, 0.0]])
+    t = torch.tensor([[0.0, 1.0, 5.0], [2.0, 3.0, 4.0]])
+    delta = torch.tensor([[0.0, 0.0, 1.0], [0.3, 0.1, 0.1]])
+    # ray 0: 2 * 0.5 * 0.5 * |0 - 1| = 0.5; ray 1: one interval, 1/3 * 1 * 0.3 = 0.1
+    assert torch.allclose(distortion(w, t, delta), torch.tensor(0.3))
+    brute = sum(float(w[0, i] * w[0, j] * (t[0, i] - t[0, j]).abs()) for i in range(3) for j in range(3))
+    assert math.isclose(brute, 0.5)
+    # the renderer adds weight * distortion to any loss built from out.rgb
+    field = BlobField()
+    rays = make_rays(16)
+    kw = dict(occupancy=None, candidates=64, max_samples=64, termination=0.0)
+    lam = 0.3
+    out = render_rays_occupancy(field, rays, distortion_weight=lam, **kw)
+    g_auto = torch.autograd.grad(out.rgb.square().sum(), field.w)[0]
+    out2 = render_rays_occupancy(field, rays, distortion_weight=0.0, **kw)
+    assert not hasattr(out2, "distortion") and torch.allclose(out.rgb, out2.rgb)
+    g_plain = torch.autograd.grad(out2.rgb.square().sum(), field.w)[0]
+    # BlobField's colour parameters do not change the weights: the prior adds nothing there
+    assert torch.allclose(g_auto, g_plain)
+    # ... but it does reach the density: compare with the explicit sum on a density parameter
+    field.c.requires_grad_(True)
+    out = render_rays_occupancy(field, rays, distortion_weight=lam, **kw)
+    g_auto = torch.autograd.grad(out.rgb.square().sum(), field.c)[0]
+    out2 = render_rays_occupancy(field, rays, distortion_weight=0.0, **kw)
+    from wscloc.nerf.occupancy import _composite  # recompute the prior explicitly
+    m = march(None, rays.origins, rays.dirs, rays.near, rays.far, 64, 64, False, None)
+    x = rays.origins[m.ray] + m.z[:, None] * rays.dirs[m.ray]
+    dn = rays.dirs.norm(dim=-1)
+    pad = lambda v: torch.zeros(16, m.k, dtype=v.dtype).index_put((m.ray, m.col), v)
+    delta = pad(m.dz * dn[m.ray])
+    a, tr = _composite(pad(field.density(x)), delta)
+    explicit = out2.rgb.square().sum() + lam * distortion(a * tr, pad(m.z) * dn[:, None], delta)
+    g_explicit = torch.autograd.grad(explicit, field.c)[0]
+    assert torch.allclose(g_auto, g_explicit, rtol=1e-4, atol=1e-6) and g_auto.abs().sum() > 0

@@ -65,6 +65,7 @@ class OccupancyConfig:
     candidates: int = 256  # candidate positions per ray (uniform over its segment in the cube)
     max_samples: int = 32  # most candidates used as they are per ray (more: strided proposals)
     fine_samples: int = 32  # samples per over-budget ray, resampled from its proposals' weights
+    distortion_weight: float = 0.0  # mip-NeRF 360 distortion prior added to training renders' loss
     update_every: int = 16  # training renders between grid updates
     warmup: int = 64  # training renders before the first update (until then: all occupied)
     decay: float = 0.95  # per update, of the stored density estimates
@@ -353,7 +354,7 @@ def render_rays_occupancy(
     perturb: bool = False, generator: torch.Generator | None = None, with_transient: bool = True,
     beta_min: float = 0.1, coarse_only: bool = False, candidates: int | None = None,
     max_samples: int | None = None, termination: float | None = None, chunk: int | None = None,
-    fine_samples: int | None = None, stats: dict | None = None,
+    fine_samples: int | None = None, distortion_weight: float | None = None, stats: dict | None = None,
 ) -> RenderOutput:
     """Render R rays with occupancy-grid sampling and early termination (module doc).
 
@@ -371,6 +372,7 @@ def render_rays_occupancy(
     termination = cfg.termination if termination is None else termination
     chunk = cfg.chunk if chunk is None else chunk
     fine_samples = cfg.fine_samples if fine_samples is None else fine_samples
+    distortion_weight = cfg.distortion_weight if distortion_weight is None else distortion_weight
 
     dtype = next(field.parameters()).dtype
     o, d = rays.origins.to(dtype), rays.dirs.to(dtype)
@@ -461,7 +463,44 @@ def render_rays_occupancy(
         out.rgb = (trans[..., None] * (alpha_s[..., None] * rgb_s + alpha_t[..., None] * trgb)).sum(1)
         out.beta = beta_min + (trans * alpha_t * beta).sum(-1)
         out.transient_sigma = cat["ts"]
+    if distortion_weight > 0 and torch.is_grad_enabled() and out.rgb.requires_grad:
+        t_mid = (z_pad * dnorm[:, None]).detach()  # distance along the ray (normalised units)
+        dist = distortion(w_s, t_mid, delta.detach())
+        out.distortion = dist.detach()  # (an extra attribute, for logging)
+        out.rgb = _AddToLoss.apply(out.rgb, dist, float(distortion_weight))
     return out
+
+
+def distortion(w: torch.Tensor, t: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
+    """mip-NeRF 360's distortion loss, mean over rays: for each ray
+    sum_ij w_i w_j |t_i - t_j| + 1/3 sum_i w_i^2 delta_i, with the samples' weights w (R, K),
+    midpoints t (R, K) sorted along each ray, and intervals delta (R, K) (padding: w = 0).
+    Small when a ray's weight sits in one compact interval (a surface), large for fog.
+    O(K) per ray: sum_ij w_i w_j |t_i - t_j| = 2 sum_i w_i (t_i W_<i - (wt)_<i)."""
+    wt = w * t
+    w_before = torch.cumsum(w, -1) - w
+    wt_before = torch.cumsum(wt, -1) - wt
+    inter = 2.0 * (w * (t * w_before - wt_before)).sum(-1)
+    intra = (w ** 2 * delta).sum(-1) / 3.0
+    return (inter + intra).mean()
+
+
+class _AddToLoss(torch.autograd.Function):
+    """Identity on ``x`` whose backward also sends ``weight`` to ``extra`` (a scalar): any loss
+    built from the output then optimises loss + weight * extra, without the caller knowing of
+    ``extra``.  Used to add the distortion prior to the trainer's loss from inside the
+    renderer; the trainer can add ``out.distortion`` explicitly instead (then set
+    ``distortion_weight`` 0 here)."""
+
+    @staticmethod
+    def forward(ctx, x, extra, weight):
+        ctx.weight = weight
+        ctx.extra_shape = extra.shape
+        return x.clone()
+
+    @staticmethod
+    def backward(ctx, grad):
+        return grad, grad.new_full(ctx.extra_shape, ctx.weight), None
 
 
 def render_rays_auto(
