@@ -382,3 +382,78 @@ def test_colmap_conventions():
     u8 = sift_descriptors_to_colmap(d)
     ref = np.sqrt(d / d.sum(1, keepdims=True))  # L1-root: unit L2 norm
     np.testing.assert_allclose(u8 / 512.0, np.minimum(ref, 255 / 512), atol=1 / 1024 + 1e-12)
+
+
+def _look_at(centre, target):
+    """c2w (OpenCV axes) at ``centre`` looking at ``target``, world y down."""
+    z = np.asarray(target, float) - centre
+    z /= np.linalg.norm(z)
+    x = np.cross([0.0, 1.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    c2w = np.eye(4)
+    c2w[:3, :3] = np.stack([x, np.cross(z, x), z], 1)
+    c2w[:3, 3] = centre
+    return c2w
+
+
+def _project(K, c2w, X):
+    cam = (X - c2w[:3, 3]) @ c2w[:3, :3]
+    uv = cam @ K.T
+    return uv[:, :2] / uv[:, 2:]
+
+
+def _anchored_case(wrong_scale_copy: bool = False):
+    """Main-model frames (world), a sub-model = the world through a known similarity, sharing
+    the anchor frame; evidence = exact matches of the sub-model's new frames with main frames."""
+    from wscloc.sfm import _sim3_pose
+
+    rng = np.random.default_rng(0)
+    K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
+    X = rng.uniform([-2, -1, 4], [2, 1, 7], size=(150, 3))
+    world = {n: _look_at(np.array([x, 0.1 * i, 0.0]), [0.0, 0.0, 5.5])
+             for i, (n, x) in enumerate([("anchor", 0.0), ("m1", 1.0), ("m2", -1.2), ("n1", 0.5), ("n2", -0.6)])}
+    s_true, R_true, t_true = 0.4, _rot([1, 2, 3], 35.0), np.array([3.0, -1.0, 2.0])  # source -> main
+    src = {n: _sim3_pose(c, 1 / s_true, R_true.T, -R_true.T @ t_true / s_true) for n, c in world.items()
+           if n in ("anchor", "n1", "n2")}
+    evidence = []
+    for n in ("n1", "n2"):
+        for m in ("m1", "m2"):
+            evidence.append((K, src[n], _project(K, world[n], X), K, world[m], _project(K, world[m], X)))
+            if wrong_scale_copy:
+                # Repeated texture: a second, self-consistent set of matches that fits twice the scale.
+                wrong = world[n].copy()
+                wrong[:3, 3] = world["anchor"][:3, 3] + 2.0 * (world[n][:3, 3] - world["anchor"][:3, 3])
+                evidence.append((K, src[n], _project(K, wrong, X), K, world[m], _project(K, world[m], X)))
+    return world, src, evidence, s_true, K
+
+
+def test_anchored_merge_recovers_a_known_similarity_from_one_shared_frame():
+    from wscloc.sfm import _sim3_pose, anchored_scale, anchored_sim3
+
+    world, src, evidence, s_true, _ = _anchored_case()
+    s, support, rival = anchored_scale(src["anchor"], world["anchor"], evidence, max_px=1.0, s0=1.0)
+    assert abs(s / s_true - 1) < 2e-3
+    assert support == 4 * 150 and rival < 0.2 * support  # one clear peak
+    sim = anchored_sim3(src["anchor"], world["anchor"], s)
+    np.testing.assert_allclose(_sim3_pose(src["anchor"], *sim), world["anchor"], atol=1e-9)  # the anchor exactly
+    for n in ("n1", "n2"):
+        moved = _sim3_pose(src[n], *sim)
+        np.testing.assert_allclose(moved[:3, :3], world[n][:3, :3], atol=1e-9)
+        assert np.linalg.norm(moved[:3, 3] - world[n][:3, 3]) < 2e-3
+
+
+def test_anchored_merge_scale_is_not_fixed_by_the_anchor_nor_by_two_peaks():
+    from wscloc.sfm import SfmOptions, anchored_scale
+
+    world, src, evidence, _, K = _anchored_case()
+    margin = SfmOptions().merge_min_inliers
+    # Matches with the anchor itself fit every scale (the epipolar geometry ignores scale).
+    X = np.random.default_rng(1).uniform([-2, -1, 4], [2, 1, 7], size=(100, 3))
+    only_anchor = [(K, src["n1"], _project(K, world["n1"], X), K, world["anchor"], _project(K, world["anchor"], X))]
+    _, support, rival = anchored_scale(src["anchor"], world["anchor"], only_anchor, max_px=1.0)
+    assert support == 100 and support - rival < margin
+    # Two self-consistent geometries (repeated texture) at scales 2x apart: no unique scale.
+    _, _, evidence2, _, _ = _anchored_case(wrong_scale_copy=True)
+    _, support, rival = anchored_scale(src["anchor"], world["anchor"], evidence2, max_px=1.0)
+    assert support >= 4 * 150 and support - rival < margin
+    assert anchored_scale(src["anchor"], world["anchor"], [], max_px=1.0)[1:] == (0, 0)

@@ -22,7 +22,9 @@ Two presets (`SfmOptions.from_preset`), the second a switch per step so each can
   4. leftovers: a second mapping pass continues from the largest model with more relaxed
      registration thresholds, so frames left out or put in other models are registered;
   5. merging: a smaller model is aligned to the largest with one Sim(3) (LO-RANSAC on 3D-3D
-     correspondences from shared frames and verified matches), accepted only if its moved
+     correspondences from shared frames and verified matches) or, where they share too few
+     3D points, anchored on a frame both registered with the scale from a 1-D search over the
+     epipolar fit of its frames' matches with other main frames; accepted only if its moved
      frames then fit their verified matches with the main model's frames;
   6. pose check: a registered frame whose verified matches with the other registered
      frames mostly contradict its pose (epipolar check), or whose centre lies far outside
@@ -117,6 +119,11 @@ class SfmOptions:
     pose_max_spread: float = 10.0  # camera centres farther from the median than this x median distance
     merge_min_inliers: int = 20  # 3D-3D correspondences consistent with one Sim(3)
     merge_max_error: float = 0.05  # inlier distance, relative to the main model's point spread
+    # Where the 3D-3D merge fails: anchor on a frame both models registered, the scale from the
+    # epipolar fit of the moved frames' matches with other main frames (`anchored_scale`), which
+    # must beat any scale this factor away by `merge_min_inliers` matches.
+    merge_anchored: bool = True
+    merge_scale_band: float = 1.25
     refine_intrinsics: bool = False
     num_threads: int = -1
     seed: int = 0
@@ -617,26 +624,32 @@ def _verified_matches(db_path: Path) -> dict[tuple[str, str], np.ndarray]:
     return out
 
 
-def _merge(main_rec, others: list, verified: dict[tuple[str, str], np.ndarray], opt: SfmOptions
-           ) -> tuple[dict[str, np.ndarray], np.ndarray]:
+def _merge(main_rec, others: list, verified: dict[tuple[str, str], np.ndarray], opt: SfmOptions,
+           display: dict[str, str] | None = None) -> tuple[dict[str, np.ndarray], np.ndarray, list[str], dict[str, str]]:
     """Bring smaller models into the main model's frame and take their extra poses.
 
-    3D-3D correspondences between a smaller model and the main one come from frames both
-    registered (same keypoint, a 3D point in each) and from verified matches between a frame
-    of one and a frame of the other; one Sim(3) is fitted to them with LO-RANSAC and accepted
-    only with enough inliers.  Returns (image name -> c2w in the main frame, points (Q, 3))."""
+    First one Sim(3) from 3D-3D correspondences (frames both registered: same keypoint, a 3D
+    point in each; verified matches between a frame of one and a frame of the other), fitted
+    with LO-RANSAC and accepted only with enough inliers.  Where the models share too few 3D
+    points, a merge anchored on a frame both registered (`_merge_anchored`).  Either way the
+    moved frames must then fit their verified matches with the main model's frames.
+    Returns (image name -> c2w in the main frame, points (Q, 3), one note per smaller model
+    with new frames, {image name: why its model was not merged}); ``display`` maps image names
+    to the names used in those messages."""
     import pycolmap
 
     target = _point_lookup(main_rec)
     main_xyz = np.array([p.xyz for p in main_rec.points3D.values()], dtype=np.float64).reshape(-1, 3)
     if len(main_xyz) < 4:
-        return {}, np.zeros((0, 3))
+        return {}, np.zeros((0, 3)), [], {}
     # Inlier threshold relative to the scene's size in the main model's units.
     spread = float(np.median(np.linalg.norm(main_xyz - np.median(main_xyz, 0), axis=1)))
     max_error = opt.merge_max_error * spread
     known = set(target)
     added: dict[str, np.ndarray] = {}
     merged_pts: list[np.ndarray] = []
+    notes: list[str] = []
+    not_merged: dict[str, str] = {}
     for rec in others:
         source = _point_lookup(rec)
         new = sorted(set(source) - known)
@@ -655,38 +668,172 @@ def _merge(main_rec, others: list, verified: dict[tuple[str, str], np.ndarray], 
                 for ks, kt in kk:
                     ps, pt = table_src[ks], table_tgt[kt]
                     pairs[(ps[0], pt[0])] = (ps[1], pt[1])
-        if len(pairs) < opt.merge_min_inliers:
+        sim = None
+        why_3d = f"{len(pairs)} 3D-3D correspondence(s), need {opt.merge_min_inliers}"
+        if len(pairs) >= opt.merge_min_inliers:
+            src = np.array([v[0] for v in pairs.values()])
+            tgt = np.array([v[1] for v in pairs.values()])
+            ro = pycolmap.RANSACOptions()
+            ro.max_error = max_error
+            ro.random_seed = opt.seed
+            found = pycolmap.estimate_sim3d_robust(src, tgt, ro)
+            if found is not None:
+                M = np.asarray(found["tgt_from_src"].matrix(), dtype=np.float64)  # (3, 4) = [sR | t]
+                resid = np.linalg.norm(src @ M[:, :3].T + M[:, 3] - tgt, axis=1)
+                inliers = int((resid < max_error).sum())
+                why_3d = f"{inliers} of {len(src)} 3D-3D correspondences fit one Sim(3), need {opt.merge_min_inliers}"
+                if inliers >= opt.merge_min_inliers and inliers >= 0.3 * len(src):
+                    scale = float(np.cbrt(np.linalg.det(M[:, :3])))
+                    sim = (scale, M[:, :3] / scale, M[:, 3])
+                    how = f"3D-3D Sim(3), {inliers} inliers"
+        src_c2w = _c2w_by_image_name(rec)
+        if sim is not None:
+            moved = {n: _sim3_pose(c2w, *sim) for n, c2w in src_c2w.items()}
+            # Repeated texture can make a consistent but wrong set of 3D-3D correspondences: the
+            # moved frames must also agree epipolarly with the main model's frames they match.
+            if not _merge_agrees(rec, moved, new, main_rec, verified, opt):
+                sim, why_3d = None, why_3d + ", but its moved frames contradict their verified matches"
+        if sim is None and opt.merge_anchored:
+            sim, how, why_anchor = _merge_anchored(rec, new, main_rec, verified, opt, spread, display)
+            if sim is not None:
+                moved = {n: _sim3_pose(c2w, *sim) for n, c2w in src_c2w.items()}
+                if not _merge_agrees(rec, moved, new, main_rec, verified, opt):
+                    sim, why_anchor = None, how + ", but its moved frames contradict their verified matches"
+            why_3d += f"; anchored merge: {why_anchor}"
+        if sim is None:
+            notes.append(f"a model of {len(src_c2w)} frames not merged ({why_3d})")
+            for n in new:
+                not_merged.setdefault(n, f"it is in {notes[-1]}")
             continue
-        src = np.array([v[0] for v in pairs.values()])
-        tgt = np.array([v[1] for v in pairs.values()])
-        ro = pycolmap.RANSACOptions()
-        ro.max_error = max_error
-        ro.random_seed = opt.seed
-        found = pycolmap.estimate_sim3d_robust(src, tgt, ro)
-        if found is None:
-            continue
-        M = np.asarray(found["tgt_from_src"].matrix(), dtype=np.float64)  # (3, 4) = [sR | t]
-        resid = np.linalg.norm(src @ M[:, :3].T + M[:, 3] - tgt, axis=1)
-        inliers = int((resid < max_error).sum())
-        if inliers < opt.merge_min_inliers or inliers < 0.3 * len(src):
-            continue
-        scale = float(np.cbrt(np.linalg.det(M[:, :3])))
-        R = M[:, :3] / scale
-        moved = {}
-        for n, c2w_src in _c2w_by_image_name(rec).items():
-            c2w = np.eye(4)
-            c2w[:3, :3] = R @ c2w_src[:3, :3]
-            c2w[:3, 3] = M[:, :3] @ c2w_src[:3, 3] + M[:, 3]
-            moved[n] = c2w
-        # Repeated texture can make a consistent but wrong set of 3D-3D correspondences: the
-        # moved frames must also agree epipolarly with the main model's frames they match.
-        if not _merge_agrees(rec, moved, new, main_rec, verified, opt):
-            continue
+        notes.append(f"a model of {len(src_c2w)} frames merged ({how}): {len(new)} poses")
         added.update({n: moved[n] for n in new})
+        for n in new:
+            not_merged.pop(n, None)
         known |= set(new)
+        s_, R_, t_ = sim
         xyz = np.array([p.xyz for p in rec.points3D.values()], dtype=np.float64).reshape(-1, 3)
-        merged_pts.append(xyz @ M[:, :3].T + M[:, 3])
-    return added, (np.concatenate(merged_pts) if merged_pts else np.zeros((0, 3)))
+        merged_pts.append(s_ * xyz @ R_.T + t_)
+    return added, (np.concatenate(merged_pts) if merged_pts else np.zeros((0, 3))), notes, not_merged
+
+
+def _sim3_pose(c2w: np.ndarray, s: float, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """A c2w pose moved through the similarity x -> s R x + t (numpy, float64)."""
+    from .geometry.align import align_poses_sim3
+
+    return np.asarray(align_poses_sim3(np.asarray(c2w, np.float64), np.float64(s), np.asarray(R, np.float64),
+                                       np.asarray(t, np.float64)), dtype=np.float64)
+
+
+def anchored_sim3(src_anchor: np.ndarray, main_anchor: np.ndarray, s: float) -> tuple[float, np.ndarray, np.ndarray]:
+    """The similarity x_main = s R x_src + t that puts a frame registered in both models (its
+    c2w ``src_anchor`` in the source model, ``main_anchor`` in the main one) exactly onto its
+    main pose, for the scale s: the shared frame fixes rotation and translation, not scale."""
+    R = main_anchor[:3, :3] @ src_anchor[:3, :3].T
+    return float(s), R, main_anchor[:3, 3] - s * R @ src_anchor[:3, 3]
+
+
+def anchored_scale(src_anchor: np.ndarray, main_anchor: np.ndarray, evidence: list, max_px: float, s0: float = 1.0,
+                   span: float = 100.0, band: float = 1.25) -> tuple[float, int, int]:
+    """1-D search for the scale of a merge anchored on one shared frame.
+
+    evidence: (K_src, c2w_src, xy_src, K_main, c2w_main, xy_main) per verified pair between a
+    frame of the source model (its c2w in that model) and a main-model frame that is not the
+    anchor (a pair with the anchor itself fits at every scale), xy (M, 2) matched pixels.
+    For each scale on a log grid over [s0 / span, s0 * span] the source frame is moved with
+    `anchored_sim3` and its matches are scored against the epipolar geometry of the two poses
+    (Sampson distance below ``max_px``); the best scale is refined on a finer grid.
+    Returns (scale, support: matches that fit at it, rival: the most that fit at any scale
+    more than a factor ``band`` away).  Support well above rival is what fixes the scale;
+    a flat profile (scale unobservable) or a second peak (repeated texture) does not."""
+    from .features import fundamental_from_poses, sampson_distances
+
+    ev = [e for e in evidence if len(e[2])]
+
+    def profile(scales: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        count = np.zeros(len(scales))
+        score = np.zeros(len(scales))
+        for i, s in enumerate(scales):
+            sim = anchored_sim3(src_anchor, main_anchor, s)
+            for K_s, c2w_s, xy_s, K_m, c2w_m, xy_m in ev:
+                d = sampson_distances(fundamental_from_poses(K_s, _sim3_pose(c2w_s, *sim), K_m, c2w_m), xy_s, xy_m)
+                count[i] += np.sum(d < max_px)
+                score[i] += np.sum(np.clip(1.0 - (d / max_px) ** 2, 0.0, None))  # peaks where residuals are least
+        return count, score
+
+    step = math.log(1.02)
+    coarse = s0 * np.exp(np.arange(-math.log(span), math.log(span) + step, step))
+    count, score = profile(coarse)
+    if not ev or count.max() == 0:
+        return float(s0), 0, 0
+    k = int(np.argmax(score))
+    fine = coarse[k] * np.exp(np.linspace(-step, step, 21))
+    f_count, f_score = profile(fine)
+    j = int(np.argmax(f_score))
+    best = float(fine[j])
+    far = np.abs(np.log(coarse / best)) > math.log(band)
+    rival = int(count[far].max()) if far.any() else 0
+    return best, int(f_count[j]), rival
+
+
+def _merge_anchored(rec, new: list[str], main_rec, verified: dict, opt: SfmOptions, spread: float,
+                    display: dict[str, str] | None = None):
+    """Merge ``rec`` on a frame registered in both models (`anchored_sim3`), the scale from
+    `anchored_scale` over the verified matches of its new frames with the other main frames.
+
+    Accepted only if the scale is supported by at least ``merge_min_inliers`` matches more
+    than any scale a factor ``merge_scale_band`` away, and every other shared frame lands
+    within ``merge_max_error`` (relative to the scene's spread) of its main pose.  Returns
+    (s, R, t) or None, what was done, and why not (empty when accepted)."""
+    def show(n: str) -> str:
+        return (display or {}).get(n, n)
+
+    main_imgs = {img.name: img for img in main_rec.images.values() if img.has_pose}
+    src_imgs = {img.name: img for img in rec.images.values() if img.has_pose}
+    main_c2w, src_c2w = _c2w_by_image_name(main_rec), _c2w_by_image_name(rec)
+    shared = sorted(set(src_c2w) & set(main_c2w))
+    if not shared:
+        return None, "", "it shares no frame with the main model"
+    main_xyz = np.array([p.xyz for p in main_rec.points3D.values()], dtype=np.float64).reshape(-1, 3)
+    src_xyz = np.array([p.xyz for p in rec.points3D.values()], dtype=np.float64).reshape(-1, 3)
+    src_spread = float(np.median(np.linalg.norm(src_xyz - np.median(src_xyz, 0), axis=1))) if len(src_xyz) else 0.0
+    s0 = spread / src_spread if src_spread > 0 else 1.0  # a starting guess; the search spans 1e4 around it
+    best = None
+    for anchor in shared:
+        evidence = []
+        for n in new + [x for x in shared if x != anchor]:
+            for m_name, m_img in main_imgs.items():
+                m = verified.get((n, m_name))
+                if m_name == anchor or m is None or (n == m_name):
+                    continue
+                s_img = src_imgs[n]
+                xy_s = np.array([s_img.points2D[int(k)].xy for k in m[:, 0]], dtype=np.float64).reshape(-1, 2)
+                xy_m = np.array([m_img.points2D[int(k)].xy for k in m[:, 1]], dtype=np.float64).reshape(-1, 2)
+                evidence.append((np.asarray(s_img.camera.calibration_matrix()), src_c2w[n], xy_s,
+                                 np.asarray(m_img.camera.calibration_matrix()), main_c2w[m_name], xy_m))
+        s, support, rival = anchored_scale(src_c2w[anchor], main_c2w[anchor], evidence, opt.loop_max_epipolar_px,
+                                           s0=s0, band=opt.merge_scale_band)
+        n_matches = sum(len(e[2]) for e in evidence)
+        if best is None or support - rival > best[2] - best[3]:
+            best = (anchor, s, support, rival, n_matches, len(evidence))
+    anchor, s, support, rival, n_matches, n_pairs = best
+    what = f"anchored on shared frame {show(anchor)}, scale fixed by {support} of {n_matches} matches"
+    if support - rival < opt.merge_min_inliers:
+        listed = ", ".join(show(n) for n in shared)
+        if n_pairs == 0:
+            why = (f"it shares {listed} with the main model, but none of its frames has a verified match with "
+                   f"another main-model frame, so nothing fixes its scale")
+        else:
+            why = (f"it shares {listed} with the main model, but its scale is not fixed: the best scale fits "
+                   f"{support} of the {n_matches} verified matches with other main-model frames, a scale "
+                   f"{opt.merge_scale_band:g}x away or more {rival} (need a margin of {opt.merge_min_inliers})")
+        return None, what, why
+    sim = anchored_sim3(src_c2w[anchor], main_c2w[anchor], s)
+    for n in shared:
+        off = float(np.linalg.norm(_sim3_pose(src_c2w[n], *sim)[:3, 3] - main_c2w[n][:3, 3]))
+        if off > opt.merge_max_error * spread:
+            return None, what, (f"anchored on {show(anchor)}, shared frame {show(n)} lands {off / spread:.2f} "
+                                f"scene spreads from its main pose")
+    return sim, what, ""
 
 
 def _epipolar_agreement(cam_a, c2w_a, xy_a, cam_b, c2w_b, xy_b, max_px: float) -> float:
@@ -783,8 +930,11 @@ def _contradicted_poses(db_path: Path, poses: dict[str, np.ndarray], rec, opt: S
 
 # -- why a frame did not register -----------------------------------------------------------
 
-def explain_unregistered(db_path: Path, rec, names: list[str], opt: SfmOptions) -> dict[str, str]:
-    """For COLMAP image names not in ``rec``: the reason, from the database and the model."""
+def explain_unregistered(db_path: Path, rec, names: list[str], opt: SfmOptions,
+                         merged: list[str] | tuple[str, ...] = ()) -> dict[str, str]:
+    """For COLMAP image names not in ``rec``: the reason, from the database and the model.
+    ``merged``: frames posed by merging a smaller model (they have a pose but no 3D points
+    in ``rec``)."""
     import pycolmap
 
     po = _pipeline_options(opt, leftovers=opt.register_leftovers)
@@ -795,6 +945,7 @@ def explain_unregistered(db_path: Path, rec, names: list[str], opt: SfmOptions) 
     db = pycolmap.Database.open(str(db_path))
     try:
         id_of = {n: db.read_image_with_name(n).image_id for n in names}
+        merged_ids = {db.read_image_with_name(n).image_id for n in merged}
         pair_ids, geoms = db.read_two_view_geometries()
         raw_ids, raw = db.read_all_matches()
         raw_count = dict(zip(raw_ids, (len(m) for m in raw)))
@@ -805,6 +956,7 @@ def explain_unregistered(db_path: Path, rec, names: list[str], opt: SfmOptions) 
             verified = 0
             best_inliers = 0
             to_model = 0  # verified matches with registered frames
+            to_merged = 0  # verified matches with frames posed by a merge (no 3D points here)
             corr_3d = set()  # own keypoints whose match in a registered frame has a 3D point
             for pid, g in zip(pair_ids, geoms):
                 a, b = pycolmap.pair_id_to_image_pair(pid)
@@ -817,6 +969,8 @@ def explain_unregistered(db_path: Path, rec, names: list[str], opt: SfmOptions) 
                 best_inliers = max(best_inliers, len(inl))
                 other = b if a == iid else a
                 mine, theirs = (inl[:, 0], inl[:, 1]) if a == iid else (inl[:, 1], inl[:, 0])
+                if other in merged_ids:
+                    to_merged += len(inl)
                 if other in registered:
                     to_model += len(inl)
                     img = registered[other]
@@ -828,6 +982,10 @@ def explain_unregistered(db_path: Path, rec, names: list[str], opt: SfmOptions) 
             elif verified == 0:
                 reasons[n] = (f"no geometrically verified match with any other kept frame (best pair: {best_raw} "
                               f"raw matches, fewer than {min_two_view} inliers); frames too far apart or too degraded")
+            elif to_model == 0 and to_merged:
+                reasons[n] = (f"verified matches ({verified} pairs, best {best_inliers} inliers) only with frames "
+                              f"outside the reconstructed model or posed by merging a smaller model (no 3D points "
+                              f"of the main model to register against)")
             elif to_model == 0:
                 reasons[n] = (f"verified matches ({verified} pairs, best {best_inliers} inliers) only with frames "
                               f"outside the reconstructed model")
@@ -953,14 +1111,17 @@ def run_sfm(
     poses_by_image = _c2w_by_image_name(main)
     merged_names: list[str] = []
     merged_points = np.zeros((0, 3))
+    not_merged: dict[str, str] = {}
     if opt.merge_models and len(models) > 1 and len(poses_by_image) < len(images):
         t0 = time.perf_counter()
-        added, merged_points = _merge(main, models[1:], verified_all, opt)
+        added, merged_points, merge_notes, not_merged = _merge(main, models[1:], verified_all, opt, name_of)
         merged_names = sorted(added)
         poses_by_image.update(added)
-        steps.append(SfmStep("merge", len(poses_by_image), time.perf_counter() - t0,
-                             f"{len(added)} poses from smaller models"))
+        detail = f"{len(added)} poses from smaller models" + "".join(f"; {n}" for n in merge_notes)
+        steps.append(SfmStep("merge", len(poses_by_image), time.perf_counter() - t0, detail))
         log(f"sfm: merging models: {len(added)} more poses")
+        for n in merge_notes:
+            log(f"sfm:   {n}")
 
     contradicted: dict[str, str] = {}
     if opt.check_poses and len(poses_by_image) > 2:
@@ -984,7 +1145,10 @@ def run_sfm(
         intrinsics[n] = template[n]
 
     missing = [im.image for im in images if im.image not in poses_by_image and im.image not in contradicted]
-    reasons = explain_unregistered(db_path, main, missing, opt) if missing else {}
+    reasons = explain_unregistered(db_path, main, missing, opt, merged=merged_names) if missing else {}
+    for n in missing:
+        if n in not_merged:
+            reasons[n] += f"; {not_merged[n]}"
     reasons.update(contradicted)
     pts = list(main.points3D.values())
     xyz = np.array([p.xyz for p in pts], dtype=np.float64).reshape(-1, 3)
