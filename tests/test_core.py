@@ -1,6 +1,7 @@
 """Shared building blocks: atomic I/O, intrinsics, the scene model, the run directory, the CLI."""
 
 import json
+import sys
 
 import numpy as np
 import pytest
@@ -140,3 +141,29 @@ def test_cli_does_not_import_torch():
     code = "import sys, wscloc.cli; wscloc.cli.build_parser(); print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "False"
+
+
+def test_pycolmap_import_keeps_sigterm_and_wscloc_turns_it_into_an_interrupt(tmp_path):
+    """pycolmap's import installs glog's SIGTERM handler (a stack dump, then a hang);
+    wscloc's import keeps Python's handler, and the CLI makes SIGTERM a KeyboardInterrupt."""
+    import subprocess
+
+    code = (
+        "import os, signal\n"
+        "from wscloc.cli import _sigterm_as_interrupt\n"
+        "_sigterm_as_interrupt()\n"
+        "from wscloc._pycolmap import import_pycolmap\n"
+        "import_pycolmap()\n"
+        "try:\n"
+        "    os.kill(os.getpid(), signal.SIGTERM)\n"
+        "    import time; time.sleep(5)\n"
+        "except KeyboardInterrupt:\n"
+        "    print('interrupted cleanly')\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "interrupted cleanly" in r.stdout, r.stderr
+    assert "SIGTERM" not in r.stderr  # no glog stack dump
+    # the check above can fail: a plain `import pycolmap` after the handler loses it
+    plain = code.replace("from wscloc._pycolmap import import_pycolmap\nimport_pycolmap()\n", "import pycolmap\n")
+    r = subprocess.run([sys.executable, "-c", plain], capture_output=True, text=True, timeout=60)
+    assert "interrupted cleanly" not in r.stdout

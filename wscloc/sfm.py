@@ -51,6 +51,7 @@ from typing import Callable
 
 import numpy as np
 
+from ._pycolmap import import_pycolmap
 from .errors import WsclocError
 from .geometry.camera import Intrinsics
 
@@ -229,14 +230,14 @@ def sift_descriptors_to_colmap(desc: np.ndarray) -> np.ndarray:
 # -- options -------------------------------------------------------------------------------
 
 def _quiet_colmap() -> None:
-    import pycolmap
+    pycolmap = import_pycolmap()
 
     # COLMAP logs every step at INFO through glog; keep warnings and errors only.
     pycolmap.logging.minloglevel = 1
 
 
 def _matching_options(opt: SfmOptions):
-    import pycolmap
+    pycolmap = import_pycolmap()
 
     mo = pycolmap.FeatureMatchingOptions()
     mo.num_threads = opt.num_threads
@@ -246,7 +247,7 @@ def _matching_options(opt: SfmOptions):
 
 
 def _verification_options(opt: SfmOptions):
-    import pycolmap
+    pycolmap = import_pycolmap()
 
     vo = pycolmap.TwoViewGeometryOptions()
     vo.ransac.random_seed = opt.seed
@@ -259,7 +260,7 @@ def _pipeline_options(opt: SfmOptions, leftovers: bool = False, relaxed_init: bo
     """COLMAP's incremental-mapping options for our settings.  ``relaxed_init`` False keeps
     COLMAP's initial-pair thresholds (a wide, well-matched first pair gives a better model;
     the relaxed ones are the fallback when that finds no pair or a small model)."""
-    import pycolmap
+    pycolmap = import_pycolmap()
 
     po = pycolmap.IncrementalPipelineOptions()
     po.num_threads = opt.num_threads
@@ -323,7 +324,7 @@ def _check_images(images: list[SfmImage], image_dir: Path) -> None:
 def _create_database(db_path: Path, images: list[SfmImage], image_dir: Path, opt: SfmOptions,
                      features: dict | None) -> None:
     """Cameras (one per distinct intrinsics), images, and their features."""
-    import pycolmap
+    pycolmap = import_pycolmap()
 
     pycolmap.Database.open(str(db_path)).close()
     for K, group in _group_by_camera(images):
@@ -359,7 +360,7 @@ def _create_database(db_path: Path, images: list[SfmImage], image_dir: Path, opt
 
 def _import_features(db_path: Path, images: list[SfmImage], features: dict | None) -> None:
     """Write prepare's keypoints (N, 2) and SIFT descriptors (N, 128) into the database."""
-    import pycolmap
+    pycolmap = import_pycolmap()
 
     if features is None:
         raise WsclocError("features='prepare' needs prepare's features (RUN/prepare/features.npz)")
@@ -419,7 +420,7 @@ def _pairs(images: list[SfmImage], opt: SfmOptions) -> list[tuple[str, str]]:
 
 
 def _match(db_path: Path, work: Path, pairs: list[tuple[str, str]], opt: SfmOptions) -> None:
-    import pycolmap
+    pycolmap = import_pycolmap()
 
     pairs_txt = work / "pairs.txt"
     pairs_txt.write_text("".join(f"{a} {b}\n" for a, b in pairs))
@@ -448,7 +449,7 @@ def _hold_out_far_pairs(db_path: Path, images: list[SfmImage], opt: SfmOptions) 
     unless it is a calibrated (essential-matrix) geometry with at least ``loop_min_inliers``
     inliers.  Returns {(name_a, name_b): TwoViewGeometry} of the pairs held out, for
     `_restore_far_pairs` to check against the model and put back."""
-    import pycolmap
+    pycolmap = import_pycolmap()
 
     order = _capture_order(images)
     calibrated = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
@@ -482,7 +483,7 @@ def _restore_far_pairs(db_path: Path, held: dict, rec, opt: SfmOptions) -> tuple
     distance) of the epipolar geometry of the model's two poses; a pair with a frame outside
     the model stays out unless ``loop_restore_untested`` (weak far-apart pairs are what
     repeated texture fakes).  Returns (restored, rejected)."""
-    import pycolmap
+    pycolmap = import_pycolmap()
 
     from .features import fundamental_from_poses, sampson_distances
 
@@ -526,7 +527,7 @@ def _import_prepare_matches(db_path: Path, images: list[SfmImage], matches: dict
     missed: a pair whose COLMAP verification has fewer inliers than prepare's gets
     prepare's matches as its inliers (re-verified by COLMAP's two-view estimator).
     Returns how many pairs were replaced."""
-    import pycolmap
+    pycolmap = import_pycolmap()
 
     if not matches:
         return 0
@@ -571,7 +572,7 @@ def _import_prepare_matches(db_path: Path, images: list[SfmImage], matches: dict
 
 def _map(db_path: Path, image_dir: Path, out: Path, po, input_path: Path | None = None) -> list:
     """Run incremental mapping; models sorted by registered images, largest first."""
-    import pycolmap
+    pycolmap = import_pycolmap()
 
     out.mkdir(parents=True, exist_ok=True)
     recs = pycolmap.incremental_mapping(
@@ -606,7 +607,7 @@ def _point_lookup(rec) -> dict[str, dict[int, tuple[int, np.ndarray]]]:
 
 def _verified_matches(db_path: Path) -> dict[tuple[str, str], np.ndarray]:
     """(image name a, image name b) -> (M, 2) inlier keypoint pairs, both orders present."""
-    import pycolmap
+    pycolmap = import_pycolmap()
 
     db = pycolmap.Database.open(str(db_path))
     try:
@@ -636,7 +637,7 @@ def _merge(main_rec, others: list, verified: dict[tuple[str, str], np.ndarray], 
     Returns (image name -> c2w in the main frame, points (Q, 3), one note per smaller model
     with new frames, {image name: why its model was not merged}); ``display`` maps image names
     to the names used in those messages."""
-    import pycolmap
+    pycolmap = import_pycolmap()
 
     target = _point_lookup(main_rec)
     main_xyz = np.array([p.xyz for p in main_rec.points3D.values()], dtype=np.float64).reshape(-1, 3)
@@ -879,7 +880,7 @@ def _contradicted_poses(db_path: Path, poses: dict[str, np.ndarray], rec, opt: S
     the match-weighted mean of that over its pairs.  A frame below ``pose_min_agreement`` is
     contradicted.  The worst frame is removed first and the others re-scored without it, so
     a good frame is not condemned by its pairs with a wrong one.  Returns {image name: reason}."""
-    import pycolmap
+    pycolmap = import_pycolmap()
 
     db = pycolmap.Database.open(str(db_path))
     try:
@@ -935,7 +936,7 @@ def explain_unregistered(db_path: Path, rec, names: list[str], opt: SfmOptions,
     """For COLMAP image names not in ``rec``: the reason, from the database and the model.
     ``merged``: frames posed by merging a smaller model (they have a pose but no 3D points
     in ``rec``)."""
-    import pycolmap
+    pycolmap = import_pycolmap()
 
     po = _pipeline_options(opt, leftovers=opt.register_leftovers)
     min_two_view = _verification_options(opt).min_num_inliers
@@ -1019,7 +1020,7 @@ def run_sfm(
     database and the intermediate models (delete it afterwards if not needed).
     Raises WsclocError when COLMAP builds no model at all.
     """
-    import pycolmap
+    pycolmap = import_pycolmap()
 
     opt = options or SfmOptions()
     log = log or (lambda s: None)

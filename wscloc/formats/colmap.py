@@ -24,6 +24,7 @@ from typing import Iterable
 
 import numpy as np
 
+from .._pycolmap import import_pycolmap
 from ..errors import WsclocError
 from ..geometry.camera import Intrinsics
 from ..io import atomic_directory, atomic_write_text
@@ -65,7 +66,7 @@ def _find_images(path: Path, model_dir: Path) -> Path | None:
 
 
 def _read_reconstruction(model_dir: Path):
-    import pycolmap
+    pycolmap = import_pycolmap()
 
     try:
         return pycolmap.Reconstruction(str(model_dir))

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .._pycolmap import import_pycolmap
 from ..errors import WsclocError
 from ..io import atomic_write_json, read_image, read_json
 from ..run_dir import RunDir
@@ -99,7 +100,7 @@ def _label_points(model_dir: Path | None) -> np.ndarray | None:
     if model_dir is None:
         return None
     try:
-        import pycolmap
+        pycolmap = import_pycolmap()
 
         rec = pycolmap.Reconstruction(str(model_dir))
     except Exception as e:  # pycolmap raises plain exceptions for unreadable models
