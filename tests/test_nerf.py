@@ -625,3 +625,28 @@ def test_nerf_stage_and_render(labelled_run, tmp_path, capsys):
     assert read_image(out_dir / "novel.png").shape == (24, 32, 3)
     (tmp_path / "bad.txt").write_text("novel 1 0 0\n")
     assert main(["render", str(run), "--pose", str(tmp_path / "bad.txt")]) == 2
+
+
+def test_label_errors_fit_leaves_out_flagged_frames():
+    """One far-off frame must not tilt the alignment of all the others when it is left out of
+    the fit (the trainer leaves out interpolated labels): the others come out exact."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(3)
+    gt = np.tile(np.eye(4), (12, 1, 1))
+    gt[:, :3, :3] = Rotation.random(12, random_state=4).as_matrix()
+    gt[:, :3, 3] = rng.normal(size=(12, 3))
+    # labels: ground truth in another frame (scale 2.5, rotated, shifted); frame 0 far off
+    s, R, t = 2.5, Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix(), np.array([1.0, -2.0, 0.5])
+    est = gt.copy()
+    est[:, :3, :3] = R @ gt[:, :3, :3]
+    est[:, :3, 3] = s * gt[:, :3, 3] @ R.T + t
+    est[0, :3, 3] += 10.0
+    fit = np.ones(12, bool)
+    fit[0] = False
+    e = label_errors(est, gt, fit)
+    assert max(e["translation"][1:]) < 1e-9 and max(e["rotation_deg"][1:]) < 1e-6
+    assert e["translation"][0] == pytest.approx(10.0 * np.sqrt(3) / s, rel=1e-6)
+    assert math.isclose(e["sim3_scale"], 1 / s, rel_tol=1e-9)
+    skewed = label_errors(est, gt)  # fitted on all: the outlier moves every frame
+    assert np.median(skewed["translation"][1:]) > 0.1

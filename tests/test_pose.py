@@ -602,11 +602,24 @@ def test_interpolated_labels_are_left_out_of_the_baseline_and_of_the_alignment(s
     assert frames[2].name not in base["train_frames"] and len(base["train_frames"]) == 5
     assert any("1 frames with interpolated initial labels left out" in m for m in logs)
     ref = train_pose(run, PoseTrainConfig(labels="refined", **cfg), name="w", progress=False, log=lambda m: None)
+    assert frames[2].name not in ref["train_frames"]  # left out with refined labels too, by default
+    ref = train_pose(run, PoseTrainConfig(labels="refined", use_interpolated=True, **cfg), name="w2", progress=False,
+                     log=lambda m: None)
     assert frames[2].name in ref["train_frames"]
     # the Sim(3) to ground truth ignores the interpolated label: exactly the identity here
     sim3 = ref["label_to_gt"]
     assert sim3["frames"] == 5 and sim3["scale"] == pytest.approx(1.0, abs=1e-9)
     assert np.allclose(sim3["translation"], 0, atol=1e-9)
+    # ... and so does eval's (from the model's training frames, interpolated ones left out)
+    from wscloc.stages.eval import PoseModel, label_to_gt_sim3
+
+    model = PoseModel("pose/w2", run.pose_dir("w2"), {"labels": "refined"}, ref)
+    by_name = {f.name: f for f in frames}
+    labels = {f.name: p for f, p in zip(frames, bad)}
+    s_, R_, t_, fit = label_to_gt_sim3(model, labels, by_name, {frames[2].name})
+    assert frames[2].name not in fit and s_ == pytest.approx(1.0, abs=1e-9) and np.allclose(t_, 0, atol=1e-9)
+    s_, _, t_, fit = label_to_gt_sim3(model, labels, by_name)
+    assert frames[2].name in fit and not np.allclose(t_, 0, atol=1e-3)  # the far-off guess tilts it
     forced = train_pose(run, PoseTrainConfig(labels="initial", use_interpolated=True, **cfg), name="c",
                         progress=False, log=lambda m: None)
     assert len(forced["train_frames"]) == 6

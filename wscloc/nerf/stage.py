@@ -132,7 +132,8 @@ def training_view_psnr(renderer: NerfRenderer, data: TrainingData, max_frames: i
 def test_view_psnr(renderer: NerfRenderer, data: TrainingData, max_views: int, pose_steps: int = 0,
                    read=None) -> dict | None:
     """PSNR of test views rendered at their ground-truth poses mapped into the label frame by
-    ONE Sim(3) (Umeyama, ground-truth centres -> refined centres of the TRAINING frames);
+    ONE Sim(3) (Umeyama, ground-truth centres -> refined centres of the TRAINING frames whose
+    labels were not interpolated);
     appearance from the test image's histogram, time code of the nearest training frame; with
     ``pose_steps`` > 0 also after a test-time pose optimisation."""
     from ..geometry import align_poses_sim3, umeyama
@@ -140,7 +141,9 @@ def test_view_psnr(renderer: NerfRenderer, data: TrainingData, max_views: int, p
     if data.gt_c2w is None or not data.test:
         return None
     refined = renderer.refined_c2w()
-    s, R, t = umeyama(data.gt_c2w[:, :3, 3], refined[:, :3, 3], with_scale=True)
+    fit = np.array([data.flags.get(n, "given") != "interpolated" for n in data.names])
+    fit = fit if fit.sum() >= 3 else np.ones(len(fit), bool)  # interpolated guesses must not tilt it
+    s, R, t = umeyama(data.gt_c2w[fit, :3, 3], refined[fit, :3, 3], with_scale=True)
     views = data.test
     if 0 < max_views < len(views):
         views = [views[i] for i in np.unique(np.linspace(0, len(views) - 1, max_views).round().astype(int))]

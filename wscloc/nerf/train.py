@@ -240,12 +240,16 @@ def _align_sim3(src: np.ndarray, dst: np.ndarray):
     return umeyama(src, dst, with_scale=True)
 
 
-def label_errors(est_c2w: np.ndarray, gt_c2w: np.ndarray) -> dict:
+def label_errors(est_c2w: np.ndarray, gt_c2w: np.ndarray, fit: np.ndarray | None = None) -> dict:
     """Error of labels (F, 4, 4) after one Sim(3) (Umeyama on camera centres) to ground truth:
-    translation (units of gt) and rotation (deg) per frame, medians and means."""
+    translation (units of gt) and rotation (deg) per frame, medians and means.  ``fit`` (F,)
+    bool: the frames the Sim(3) is fitted to (default all; the stage leaves out frames whose
+    initial label was interpolated, as the label report does, so a few far-off frames do not
+    tilt the alignment of all)."""
     from ..geometry import align_poses_sim3, pose_errors
 
-    s, R, t = _align_sim3(est_c2w[:, :3, 3], gt_c2w[:, :3, 3])
+    fit = np.ones(len(est_c2w), bool) if fit is None or np.sum(fit) < 3 else np.asarray(fit, bool)
+    s, R, t = _align_sim3(est_c2w[fit, :3, 3], gt_c2w[fit, :3, 3])
     aligned = align_poses_sim3(est_c2w, s, R, t)
     te, re = pose_errors(aligned, gt_c2w)
     return {"median_translation": float(np.median(te)), "median_rotation_deg": float(np.median(re)),
@@ -445,7 +449,7 @@ class Trainer:
                     rec.update({"pose_" + k: v for k, v in self.poses.update_size().items()})
                     rec["seconds"] = _time.perf_counter() - t0
                     if self.data.gt_c2w is not None:
-                        err = label_errors(self.refined_c2w(), self.data.gt_c2w)
+                        err = label_errors(self.refined_c2w(), self.data.gt_c2w, self._fit_frames())
                         rec["label_median_translation"] = err["median_translation"]
                         rec["label_median_rotation_deg"] = err["median_rotation_deg"]
                     self.history.append(rec)
@@ -481,6 +485,11 @@ class Trainer:
             self._writer = None
 
     # -- poses out ----------------------------------------------------------------------------
+    def _fit_frames(self) -> np.ndarray:
+        """Frames whose labels did not come from interpolation (the label-error alignment)."""
+        flags = self.data.flags or {}
+        return np.array([flags.get(n, "given") != "interpolated" for n in self.data.names])
+
     def refined_c2w(self) -> np.ndarray:
         """(F, 4, 4) rigid refined labels in the label frame (world units)."""
         return self.norm.c2w_from_normalised(self.poses.rigid_c2w())

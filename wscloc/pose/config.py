@@ -46,9 +46,9 @@ class PoseTrainConfig:
     input_width: int | None = None  # None: the working resolution, at most 160 pixels wide
     input_height: int | None = None  # None: from input_width and the frames' aspect ratio
     labels: str = "refined"  # initial (weak SfM labels) or refined (WFT-NeRF)
-    # frames the label stage interpolated (SfM did not register them): None drops them with
-    # initial labels (the baseline learns what SfM registered) and keeps them with refined
-    # labels (WFT-NeRF refined them against the images); True / False force it
+    # frames the label stage interpolated (SfM did not register them) are left out unless True:
+    # their guesses can be far off, and WFT-NeRF does not always pull them in (on the built-in
+    # room at 10 % four such frames stay 0.2-1.3 m off after refinement)
     use_interpolated: bool | None = None
     rvs: bool = True  # TE-based random view synthesis
     interframe: bool = True  # inter-frame geometric loss

@@ -216,7 +216,7 @@ class PoseTrainer:
         frames = self.run.frames("train")
         labels = data.load_labels(self.run, cfg.labels)
         flags = data.load_label_flags(self.run, cfg.labels)
-        use_interp = cfg.use_interpolated if cfg.use_interpolated is not None else cfg.labels == "refined"
+        use_interp = bool(cfg.use_interpolated)
         kept, poses, solid, missing, dropped = [], [], [], [], []
         for f in frames:
             c2w = data.frame_label(labels, f)

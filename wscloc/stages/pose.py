@@ -19,7 +19,7 @@ def _pose(args) -> int:
     )
     config = PoseTrainConfig(
         model=args.model, backbone=args.backbone, pretrained=args.pretrained, norm=args.norm, input_width=args.width,
-        use_interpolated={"auto": None, "use": True, "drop": False}[args.interpolated],
+        use_interpolated=args.interpolated == "use",
         input_height=args.height, labels=args.labels, rvs=not args.no_rvs, interframe=not args.no_if,
         steps=args.steps, batch_size=args.batch_size, lr=args.lr, rotation_weight=args.rotation_weight,
         if_pairs=args.if_pairs, if_matches=args.if_matches, if_point_weight=args.if_point_weight,
@@ -82,9 +82,9 @@ def register(sub) -> None:
                         "BatchNorm statistics are unreliable on a few dozen small images)")
     p.add_argument("--labels", default=c.labels, choices=["initial", "refined"],
                    help="train on the weak SfM labels or the WFT-NeRF refined ones (default %(default)s)")
-    p.add_argument("--interpolated", choices=["auto", "use", "drop"], default="auto",
-                   help="frames whose label the label stage interpolated (SfM did not register them): auto drops them "
-                        "with --labels initial and uses them with refined labels (default %(default)s)")
+    p.add_argument("--interpolated", choices=["use", "drop"], default="drop",
+                   help="frames whose label the label stage interpolated (SfM did not register them): drop them "
+                        "(default; their guesses can be far off even after WFT-NeRF) or use them")
     p.add_argument("--no-rvs", action="store_true", help="no random view synthesis")
     p.add_argument("--no-if", action="store_true", help="no inter-frame geometric loss")
     p.add_argument("--width", type=int, default=None, help="input width of the regressor (default: working width, at most 160)")
