@@ -198,8 +198,14 @@ def test_pose_models_are_found_generically_and_can_be_chosen(complete_run, tmp_p
     from wscloc.cli import main
 
     # NAME of RUN/pose/NAME/ (as given to `wscloc pose --name`) works too
-    assert main(["eval", str(copy), "--pose", "wscloc", "--no-report"]) == 0
-    assert list(json.loads((copy / "eval" / "metrics.json").read_text())["models"]) == ["pose/wscloc"]
+    assert main(["eval", str(copy), "--pose", "wscloc", "--no-report", "--thresholds", "0.1/3, 1/20"]) == 0
+    m = json.loads((copy / "eval" / "metrics.json").read_text())
+    assert list(m["models"]) == ["pose/wscloc"] and m["thresholds"] == [[0.1, 3.0], [1.0, 20.0]]
+    per = m["models"]["pose/wscloc"]["per_frame"]
+    fr = [t["fraction"] for t in m["models"]["pose/wscloc"]["thresholds"]]
+    assert fr == pytest.approx([np.mean([(p["translation"] < t) & (p["rotation_deg"] < r) for p in per])
+                                for t, r in ((0.1, 3), (1, 20))])
+    assert main(["eval", str(copy), "--no-report", "--thresholds", "0.1"]) == 2  # not T/R: a clear error
 
 
 def test_a_failed_evaluation_leaves_the_previous_one(complete_run, tmp_path, monkeypatch):

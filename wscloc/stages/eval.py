@@ -243,16 +243,20 @@ def check_stages(run: RunDir, partial: bool = False) -> dict:
 # -- errors -------------------------------------------------------------------------------------
 
 
-def label_to_gt_sim3(model: PoseModel, labels: dict[str, np.ndarray], train: dict[str, RunFrame]):
+def label_to_gt_sim3(model: PoseModel, labels: dict[str, np.ndarray], train: dict[str, RunFrame],
+                     interpolated: set[str] = frozenset()):
     """Sim(3) (s, R, t) with x_gt = s R x_label + t: Umeyama on the camera centres of the
     model's training labels (its train + validation frames, else every labelled training
-    frame) vs their ground truth.  Returns (s, R, t, fit frame names)."""
+    frame; frames in ``interpolated`` left out, as in the label report) vs their ground
+    truth.  Returns (s, R, t, fit frame names)."""
     from ..geometry import umeyama
 
     names = list(model.meta.get("train_frames") or []) + list(model.meta.get("val_frames") or [])
     if not names:
         names = [n for n in train if n in labels]
     names = [n for n in names if n in labels and n in train and train[n].gt_c2w is not None]
+    solid = [n for n in names if n not in interpolated]
+    names = solid if len(solid) >= 3 else names  # interpolated guesses must not tilt the alignment
     if len(names) < 3:
         raise WsclocError(f"only {len(names)} training frames of {model.name} have labels and ground truth; "
                           f"a Sim(3) needs 3")
@@ -410,7 +414,8 @@ def evaluate(run_path: str | Path, config: EvalConfig | None = None, log: Callab
         predictions[m.name] = loc.c2w
         entry = {**m.summary(), "predictions": "predictions.txt" if m is main else f"predictions_{stem_of[m.name]}.txt"}
         if gt_train and test_gt:
-            s, R, t, fit = label_to_gt_sim3(m, label_sets[m.labels], train_by_name)
+            interp = {n for n, st in _label_flags(run.labels_dir(m.labels)).items() if st == "interpolated"}
+            s, R, t, fit = label_to_gt_sim3(m, label_sets[m.labels], train_by_name, interp)
             entry.update(_errors(loc.c2w, test, s, R, t, cfg.thresholds))
             entry["alignment"] = {"scale": s, "rotation": R.tolist(), "translation": t.tolist(), "fit_frames": len(fit),
                                   "from": f"Umeyama on the {m.labels} labels of {len(fit)} training frames"}
@@ -739,12 +744,27 @@ def format_summary(metrics: dict) -> str:
 # -- the command ----------------------------------------------------------------------------------
 
 
+def parse_thresholds(text: str) -> tuple[tuple[float, float], ...]:
+    """'0.05/5,0.25/2' -> ((0.05, 5.0), (0.25, 2.0)): translation (ground-truth units) / degrees."""
+    out = []
+    for item in text.split(","):
+        parts = item.strip().split("/")
+        try:
+            if len(parts) != 2:
+                raise ValueError
+            out.append((float(parts[0]), float(parts[1])))
+        except ValueError:
+            raise WsclocError(f"--thresholds: {item.strip()!r} is not TRANSLATION/DEGREES (e.g. 0.25/2)") from None
+    return tuple(out)
+
+
 def _command(args) -> int:
     if args.threads:
         import torch
 
         torch.set_num_threads(args.threads)
-    cfg = EvalConfig(pose=args.pose, main=args.main, device=args.device, batch_size=args.batch_size,
+    extra = {} if args.thresholds is None else {"thresholds": parse_thresholds(args.thresholds)}
+    cfg = EvalConfig(pose=args.pose, main=args.main, device=args.device, batch_size=args.batch_size, **extra,
                      partial=args.partial, report=not args.no_report, render_frames=args.render_frames,
                      synthetic_views=args.synthetic_views, render_width=args.render_width)
     metrics = evaluate(args.run, cfg)
@@ -776,6 +796,9 @@ def register(sub) -> None:
                    help="synthetic views shown in the report (default %(default)s; 0: none)")
     p.add_argument("--render-width", type=int, default=160, metavar="PX",
                    help="report renders at most this wide (default %(default)s)")
+    p.add_argument("--thresholds", default=None, metavar="T/R,...",
+                   help="accuracy thresholds, translation (ground-truth units) / degrees, comma-separated "
+                        "(default: " + ",".join(f"{t:g}/{r:g}" for t, r in DEFAULT_THRESHOLDS) + ")")
     p.add_argument("--batch-size", type=int, default=32, help="regressor inference batch (default %(default)s)")
     p.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch's default)")
