@@ -46,12 +46,18 @@ PRESETS: dict[str, dict] = {
 
 BUILTIN = "builtin"  # DATA naming the built-in synthetic scene
 
-# The two pose models every run trains: the paper's baseline (the regressor on raw SfM
-# labels, no synthesis, no inter-frame loss) and WSCLoc.
+# The two pose models every run trains per regressor: the paper's baseline (the regressor on
+# raw SfM labels, no synthesis, no inter-frame loss) and WSCLoc.
 POSE_RUNS = {
     "baseline": dict(labels="initial", rvs=False, interframe=False),
     "wscloc": dict(labels="refined", rvs=True, interframe=True),
 }
+
+
+def pose_run_name(model: str, run: str) -> str:
+    """RUN/pose/NAME of one pose model: "baseline" / "wscloc" for PoseNet (the default model),
+    "MODEL-baseline" / "MODEL-wscloc" for any other, so several regressors share a run."""
+    return run if model == "posenet" else f"{model}-{run}"
 
 
 @dataclass
@@ -61,7 +67,8 @@ class RunOptions:
     preset: str = "standard"
     every: int | None = None
     init: str = "sfm"
-    model: str = "posenet"
+    models: tuple[str, ...] = ("posenet",)
+    backbone: str | None = None  # None: the preset's (PoseNet) or the model's default
     seed: int = 0
     device: str | None = None
     progress: bool = True
@@ -107,6 +114,10 @@ def run_all(opts: RunOptions) -> dict:
     if opts.preset not in PRESETS:
         raise WsclocError(f"unknown preset {opts.preset!r}; choose one of {', '.join(PRESETS)}")
     preset = PRESETS[opts.preset]
+    from ..pose.models import model_class
+
+    for model in opts.models:  # an unknown model name stops here, before any work
+        model_class(model)
     run_path = Path(opts.run)
     run = RunDir(run_path)
     every = opts.every or preset["every"]
@@ -133,10 +144,12 @@ def run_all(opts: RunOptions) -> dict:
     _stage("label", (run.labels_dir("initial") / "labels.json").is_file(), lambda: _label(run_path, opts), timings)
     _stage("nerf", (run.labels_dir("refined") / "labels.json").is_file(),
            lambda: _nerf(run_path, preset, opts), timings)
-    for name, switches in POSE_RUNS.items():
-        out = run.pose_dir(name)
-        _stage(f"pose ({name})", (out / "model.json").is_file(),
-               lambda name=name, switches=switches: _pose(run_path, name, switches, preset, opts), timings)
+    for model in opts.models:
+        for kind, switches in POSE_RUNS.items():
+            name = pose_run_name(model, kind)
+            _stage(f"pose ({name})", (run.pose_dir(name) / "model.json").is_file(),
+                   lambda model=model, name=name, switches=switches: _pose(run_path, model, name, switches, preset, opts),
+                   timings)
     result: dict = {}
     _stage("eval", False, lambda: result.update(metrics=_eval(run_path)), timings)
     metrics = result["metrics"]
@@ -148,7 +161,7 @@ def run_all(opts: RunOptions) -> dict:
 def _synth(out: Path, opts: RunOptions, preset: dict) -> None:
     from ..synth import preset_config, synthesize
 
-    cfg = preset_config("room", opts.seed)
+    cfg = preset_config(preset.get("scene", "room"), opts.seed)
     if preset["synth"]:
         cfg = cfg.with_overrides(preset["synth"])
     synthesize(out, cfg, progress=opts.progress)
@@ -178,13 +191,23 @@ def _nerf(run_path: Path, preset: dict, opts: RunOptions) -> None:
     run_nerf(run_path, make_config(p["preset"], **overrides), progress_bar=opts.progress, log=_log)
 
 
-def _pose(run_path: Path, name: str, switches: dict, preset: dict, opts: RunOptions) -> None:
+def pose_config(model: str, preset: str, switches: dict, backbone: str | None = None, **kw):
+    """PoseTrainConfig of one pose model of a run preset: the preset's pose settings, a
+    preset's backbone being PoseNet's (other models keep their own unless ``backbone``)."""
     from ..pose.config import PoseTrainConfig
+
+    cfg = PoseTrainConfig(model=model, **PRESETS[preset]["pose"], **switches, **kw)
+    if model != "posenet":
+        cfg.backbone = None
+    if backbone:
+        cfg.backbone = backbone
+    return cfg
+
+
+def _pose(run_path: Path, model: str, name: str, switches: dict, preset: dict, opts: RunOptions) -> None:
     from ..pose.train import train_pose
 
-    cfg = PoseTrainConfig(model=opts.model, seed=opts.seed, device=opts.device, **preset["pose"], **switches)
-    if opts.model != "posenet":
-        cfg.backbone = None  # a preset's backbone is PoseNet's; other models keep their own
+    cfg = pose_config(model, opts.preset, switches, opts.backbone, seed=opts.seed, device=opts.device)
     train_pose(run_path, cfg, name=name, log=_log, progress=opts.progress)
 
 
@@ -204,7 +227,8 @@ def summary_table(metrics: dict, timings: dict) -> str:
 
 def _command(args) -> int:
     opts = RunOptions(
-        data=args.data, run=args.run, preset=args.preset, every=args.every, init=args.init, model=args.model,
+        data=args.data, run=args.run, preset=args.preset, every=args.every, init=args.init,
+        models=tuple(args.model), backbone=args.backbone,
         seed=args.seed, device=args.device, progress=not args.quiet,
     )
     run_all(opts)
@@ -230,7 +254,11 @@ def register(sub) -> None:
     p.add_argument("--every", type=int, default=None, metavar="K", help="keep every K-th training frame (default 10)")
     p.add_argument("--init", choices=("sfm", "input", "gt", "noisy"), default="sfm",
                    help="initial labels (default: sfm, COLMAP on the kept frames)")
-    p.add_argument("--model", default="posenet", help="pose regressor: posenet or dfnet (default posenet)")
+    p.add_argument("--model", nargs="+", default=["posenet"], metavar="MODEL",
+                   help="pose regressor(s): posenet, dfnet or both (default posenet); models other than PoseNet "
+                        "train as RUN/pose/MODEL-baseline and RUN/pose/MODEL-wscloc")
+    p.add_argument("--backbone", default=None,
+                   help="backbone of the pose regressor(s) (default: the preset's for PoseNet, the model's own otherwise)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
