@@ -78,11 +78,11 @@ def mlp_config(steps: int | None):
 
 
 def fast_config(steps: int | None):
-    """The fast backend with the settings of ``wscloc.nerf.grid_field.FAST_PRESET``."""
-    from wscloc.nerf.grid_field import fast_nerf_config
+    """The fast backend with the trainer's ``fast`` preset (what `wscloc run` uses)."""
+    from wscloc.nerf.train import make_config
 
     over = {} if steps is None else {"steps": steps}
-    return fast_nerf_config(**over)
+    return make_config("fast", **over)
 
 
 # -- worker: one training run in this process ------------------------------------------------------

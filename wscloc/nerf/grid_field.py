@@ -474,22 +474,6 @@ def _grid_factory(spec: FieldSpec, options: dict) -> GridField:
 register_backend("grid", _grid_factory)
 
 
-# The trainer settings of the fast backend (overrides of the trainer's "small" preset): the
-# field's defaults above, 1000 steps of 1024 rays.  With the grid field's learning-rate scales
-# the trainer's lr_field (1e-3 -> 1e-4) needs no change.  ``wscloc.nerf.train`` may expose it
-# as a preset; ``fast_nerf_config`` builds the NerfConfig directly.
-FAST_PRESET: dict = dict(backend="grid", field_options={}, steps=1000, rays_per_step=1024, log_every=50,
-                         checkpoint_every=250)
-
-
-def fast_nerf_config(**overrides):
-    """NerfConfig of the fast backend: the trainer's "small" preset with :data:`FAST_PRESET`
-    and ``overrides`` on top."""
-    from .train import make_config
-
-    return make_config("small", **{**FAST_PRESET, **overrides})
-
-
 def describe(field: GridField) -> str:
     """One line: levels, parameter counts."""
     e = field.encoding
@@ -499,6 +483,5 @@ def describe(field: GridField) -> str:
            f"{n_mlp / 1e3:.1f} k MLP parameters"
 
 
-__all__ = ["GridField", "GridFieldConfig", "GridEncoding", "ScaledLinear", "dense_lookup", "plane_lookup", "describe",
-           "FAST_PRESET", "fast_nerf_config"]
+__all__ = ["GridField", "GridFieldConfig", "GridEncoding", "ScaledLinear", "dense_lookup", "plane_lookup", "describe"]
 

@@ -129,6 +129,10 @@ PRESETS: dict[str, dict] = {
     "small": dict(field_options=dict(depth=4, width=64, skip=2, xyz_freqs=8, dir_freqs=4, colour_width=32,
                                      transient_depth=2),
                   n_coarse=32, n_fine=32, rays_per_step=1024, frames_per_step=0, steps=2000),
+    # The fast grid backend (wscloc.nerf.grid_field) at the "small" settings: 1000 steps of
+    # 1024 rays, minutes on a 2-core CPU; what `wscloc run` uses.
+    "fast": dict(backend="grid", field_options={}, n_coarse=32, n_fine=32, rays_per_step=1024, frames_per_step=0,
+                 steps=1000, log_every=50, checkpoint_every=250, eval_max_frames=4),
     # For tests: seconds.
     "tiny": dict(field_options=dict(depth=3, width=32, skip=0, xyz_freqs=6, dir_freqs=2, colour_width=16,
                                     transient_depth=1),

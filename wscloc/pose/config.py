@@ -57,15 +57,24 @@ class PoseTrainConfig:
     lr: float = 3e-4
     lr_final: float = 0.05  # cosine decay to lr * lr_final
     weight_decay: float = 1e-5
+    # global gradient-norm limit (0: none): the inter-frame loss differentiates rendered depth at
+    # the predicted poses, and while those are still far off one step's gradient can be orders
+    # of magnitude above the pose loss's; unclipped, it wrecked Adam's moments and the run
+    grad_clip: float = 1.0
     rotation_weight: float = 1.0  # posenet beta (normalised translations)
     hidden_dim: int = 1024
     dropout: float = 0.3
     if_pairs: int = 2  # frame pairs per step
     if_matches: int = 256  # matches sampled per pair per step
     if_min_matches: int = 8  # pairs with fewer verified matches are not used
-    if_point_weight: float = 1.0
-    if_kl_weight: float = 0.1
-    if_start: float = 0.2  # fraction of the steps before the inter-frame loss starts
+    # The inter-frame loss is a regulariser of the relative pose of consecutive predictions:
+    # started once the pose loss has brought the predictions near the labels (before that the
+    # depth rendered at far-off predicted poses says little), and weighted well below the pose
+    # loss.  On the room at 10 % (300 steps) weights 1 / 0.1 from 20 % of the steps kept the
+    # pose loss from falling at all (1.2 vs 0.37 without the loss).
+    if_point_weight: float = 0.1
+    if_kl_weight: float = 0.01
+    if_start: float = 0.5  # fraction of the steps before the inter-frame loss starts
     val_fraction: float = 0.1  # of the kept, labelled training frames (0: no validation)
     val_every: int = 250
     checkpoint_every: int = 250
@@ -86,6 +95,8 @@ class PoseTrainConfig:
             raise WsclocError(f"validation fraction must be in [0, 1), got {self.val_fraction}")
         if not 0 <= self.if_start <= 1:
             raise WsclocError(f"if_start must be in [0, 1], got {self.if_start}")
+        if self.grad_clip < 0:
+            raise WsclocError(f"grad_clip must be >= 0, got {self.grad_clip}")
         if not self.lr > 0:
             raise WsclocError(f"learning rate must be > 0, got {self.lr}")
 

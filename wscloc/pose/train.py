@@ -429,6 +429,8 @@ class PoseTrainer:
             loss = loss + terms.total.to(loss.dtype)
         st.optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        if cfg.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(st.model.parameters(), cfg.grad_clip)
         st.optimizer.step()
         value = float(loss.detach())
         if not math.isfinite(value):

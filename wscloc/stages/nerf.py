@@ -180,7 +180,8 @@ def register(sub) -> None:
                     "refined labels (COLMAP text) to RUN/labels/refined with quality.json when ground truth is known, "
                     "and RUN/nerf/metrics.json (training / test-view PSNR).  TensorBoard logs: RUN/nerf/tb.")
     p.add_argument("run", metavar="RUN")
-    p.add_argument("--preset", default="small", help="paper (DFNet NeRF-H scale, GPU), small (CPU, default), tiny (tests)")
+    p.add_argument("--preset", default="small", help="paper (DFNet NeRF-H scale, GPU), small (MLP at CPU size, default), fast (grid backend, "
+                        "what `wscloc run` uses), tiny (tests)")
     p.add_argument("--backend", default=None, help="field backend: mlp (paper-faithful) or grid (fast)")
     p.add_argument("--steps", type=int, default=None, help="training steps (preset's by default)")
     p.add_argument("--near", type=float, default=None, help="near z-depth in normalised scene units (default: derived)")

@@ -27,19 +27,20 @@ PRESETS: dict[str, dict] = {
     "quick": dict(
         synth=dict(),
         every=10,
-        nerf=dict(preset="small", backend="grid", steps=600),
-        pose=dict(backbone="resnet18", steps=300, batch_size=8),
+        nerf=dict(preset="fast", steps=500, test_views=4),
+        pose=dict(backbone="resnet18", steps=250, batch_size=16, input_width=80),
     ),
+    # The CPU sizes: the fast grid field; the regressor on 80 x 60 inputs.
     "standard": dict(
         synth=dict(),
         every=10,
-        nerf=dict(preset="small", backend="grid", steps=2000),
-        pose=dict(backbone="resnet18", steps=1500, batch_size=16),
+        nerf=dict(preset="fast", test_views=8),
+        pose=dict(backbone="resnet18", steps=500, batch_size=16, input_width=80),
     ),
     "paper": dict(
         synth=dict(),
         every=10,
-        nerf=dict(preset="paper", backend="mlp"),
+        nerf=dict(preset="paper", backend="mlp", test_views=20),
         pose=dict(),
     ),
 }
@@ -184,11 +185,13 @@ def _nerf(run_path: Path, preset: dict, opts: RunOptions) -> None:
     from ..nerf.train import make_config
 
     p = dict(preset["nerf"])
+    test_views = p.pop("test_views", 20)
     overrides = {k: v for k, v in p.items() if k != "preset"}
     overrides["seed"] = opts.seed
     if opts.device:
         overrides["device"] = opts.device
-    run_nerf(run_path, make_config(p["preset"], **overrides), progress_bar=opts.progress, log=_log)
+    run_nerf(run_path, make_config(p["preset"], **overrides), progress_bar=opts.progress, log=_log,
+             max_test_views=test_views)
 
 
 def pose_config(model: str, preset: str, switches: dict, backbone: str | None = None, **kw):
