@@ -26,7 +26,6 @@ import argparse
 import json
 import os
 import platform
-import re
 import shutil
 import subprocess
 import sys
@@ -34,11 +33,10 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _docs import update_section
 
 REPO = Path(__file__).resolve().parents[1]
 DINO = REPO.parent / "shared" / "data" / "middlebury_dino_ring"
-DOC = REPO / "docs" / "BENCHMARKS.md"
-BEGIN, END = "<!-- labels:begin -->", "<!-- labels:end -->"
 
 # The ladder: each entry adds one step to the previous one (SfmOptions overrides on top of
 # the colmap-defaults preset).  The last rung equals the `sparse` preset.
@@ -201,14 +199,7 @@ def table(results: list[dict]) -> str:
 
 
 def update_docs(section: str) -> None:
-    text = DOC.read_text() if DOC.is_file() else (
-        "# Benchmarks\n\nMeasured numbers, each with the command that produced it and the machine it ran on.\n")
-    block = f"{BEGIN}\n{section}\n{END}"
-    if BEGIN in text and END in text:
-        text = re.sub(re.escape(BEGIN) + ".*?" + re.escape(END), lambda m: block, text, flags=re.S)
-    else:
-        text = text.rstrip("\n") + "\n\n" + block + "\n"
-    DOC.write_text(text)
+    update_section("labels", section)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -10,14 +10,15 @@ Every stage runs through the `wscloc` command line; the exact commands, their ru
 the results are printed and saved to WORK/results.json (and a Markdown table to
 WORK/results.md).  Outputs are reused when present (delete WORK/run* to recompute).
 
-    python benchmarks/nerf.py [--work /tmp/wscloc-bench-nerf] [--preset small] [--backend mlp]
-                              [--steps N] [--width 160] [--threads 2] [--ablations]
+    python benchmarks/nerf.py [--work /tmp/wscloc-bench-nerf] [--preset fast] [--backend mlp]
+                              [--steps N] [--width 160] [--threads 2] [--ablations] [--update-docs]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import shlex
 import shutil
 import subprocess
@@ -58,7 +59,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", default="/tmp/wscloc-bench-nerf")
     ap.add_argument("--every", type=int, default=10)
-    ap.add_argument("--preset", default="small")
+    ap.add_argument("--preset", default="fast", help="trainer preset (default fast: the grid field, as `wscloc run`)")
     ap.add_argument("--backend", default=None)
     ap.add_argument("--steps", type=int, default=None)
     ap.add_argument("--width", type=int, default=160, help="working width of prepare (default 160 = 7-Scenes / 4)")
@@ -66,6 +67,7 @@ def main(argv=None) -> int:
     ap.add_argument("--max-test-views", type=int, default=10)
     ap.add_argument("--ablations", action="store_true")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="passed to wscloc nerf")
+    ap.add_argument("--update-docs", action="store_true", help="write the results into docs/BENCHMARKS.md (section nerf)")
     args = ap.parse_args(argv)
 
     work = Path(args.work)
@@ -122,6 +124,29 @@ def main(argv=None) -> int:
     (work / "results.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     print("goal:", goal)
+    if args.update_docs:
+        import platform
+
+        from _docs import update_section
+
+        shown = "\n".join("    " + c["command"].replace(sys.executable + " -m wscloc.cli", "wscloc").replace(str(work), "WORK")
+                          for c in log)
+        update_section("nerf", "\n".join([
+            "## Stage 3: WFT-NeRF pose refinement (`benchmarks/nerf.py`)", "",
+            f"Command: `python benchmarks/nerf.py --work WORK --preset {args.preset}"
+            + (f" --backend {args.backend}" if args.backend else "") + (f" --steps {args.steps}" if args.steps else "")
+            + (" --ablations" if args.ablations else "") + " --update-docs`; the stage commands it ran "
+            "(outputs already in WORK are reused and not listed):", "", shown or "    (all reused)", "",
+            f"Machine: {platform.machine()}, {os.cpu_count()} cores, device {full['device']}, Python "
+            f"{platform.python_version()}. Built-in `room` scene, every {args.every}th training frame, initial labels "
+            "= ground truth + noise (0.1 m, 5 deg; `wscloc label --init noisy`). Label errors: median over the kept "
+            "frames after one Sim(3) to ground truth (metres / degrees); training-view PSNR on 4 full training images; "
+            f"test PSNR on {args.max_test_views} test views at aligned ground-truth poses; time = training only.", "",
+            *lines, "",
+            f"Target (full model): refined errors at most 1/3 of the initial ones in translation "
+            f"({'met' if goal['translation_third'] else 'NOT met'}) and rotation "
+            f"({'met' if goal['rotation_third'] else 'NOT met'}), training-view PSNR at least 20 dB "
+            f"({'met' if goal['psnr_20'] else 'NOT met'})."]))
     return 0
 
 

@@ -1,144 +1,74 @@
-"""Benchmark of stage 4 (WFT-Pose) on the built-in synthetic `room` scene.
+"""Benchmark of stage 4 (WFT-Pose) on the built-in synthetic `room` scene (issue 5).
 
-For each sparse setting (every 10th training frame = 10 %, every 5th = 20 %):
+For each sparse setting (every 10th training frame = 10 %, every 5th = 20 %), PoseNet as the
+paper's baseline (raw SfM labels, no view synthesis, no inter-frame loss) vs WSCLoc (refined
+labels, TE-based view synthesis, inter-frame loss), median test-split errors after the one
+Sim(3) from the label frame to ground truth fitted on the kept training frames.  Target:
+WSCLoc at most 0.7 times the baseline's median translation and rotation errors at 10 %.
 
-* baseline: PoseNet trained on the raw SfM labels (`--labels initial --no-rvs --no-if`);
-* WSCLoc:   PoseNet trained on the WFT-NeRF refined labels with TE-based view synthesis and
-            the inter-frame loss (`wscloc nerf`, then `wscloc pose` with its defaults).
+The runs are those of benchmarks/paper.py (one `wscloc run` per setting at the `standard`
+preset), so with the same WORK both scripts share them:
 
-Both are evaluated on the full test split (two held-out sequences): predictions in the label
-frame are mapped to ground truth with the one Sim(3) estimated from the kept training frames'
-labels (Umeyama on camera centres, stored in RUN/pose/model.json), never from test
-predictions; median / mean translation (m) and rotation (deg) errors.
+    python benchmarks/pose.py [--work /tmp/wscloc-paper] [--every 10 5] [--preset standard]
+                              [--update-docs]
 
-Every stage runs through the `wscloc` command line; the exact commands and their run times are
-printed and saved to WORK/results.json.  Both models live in one run directory per setting
-(RUN/pose/baseline/, RUN/pose/wscloc/); outputs are reused when present (delete WORK/runK to
-recompute).  Usage:
-
-    python benchmarks/pose.py [--work /tmp/wscloc-bench-pose] [--every 10 5] [--steps 3000]
-                              [--backbone mobilenet_v3_small] [--threads 2]
+Results: WORK/pose.json and, with --update-docs, the "pose" section of docs/BENCHMARKS.md.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import shlex
-import shutil
-import subprocess
 import sys
-import time
 from pathlib import Path
 
-import numpy as np
+import paper
+from _docs import update_section
 
 
-def sh(cmd: list[str], log: list[dict], what: str) -> float:
-    print("$ " + shlex.join(cmd), flush=True)
-    t = time.time()
-    subprocess.run(cmd, check=True)
-    dt = time.time() - t
-    log.append({"what": what, "command": shlex.join(cmd), "seconds": round(dt, 1)})
-    print(f"  ({dt:.1f} s)", flush=True)
-    return dt
-
-
-def evaluate(run_dir: Path, name: str) -> dict:
-    """Test-split errors of the pose model RUN/pose/NAME, in metres and degrees after the
-    training-frame Sim(3)."""
-    from wscloc.geometry import align_poses_sim3, pose_errors, summarize_errors
-    from wscloc.pose.localize import Localizer
-    from wscloc.run_dir import RunDir
-
-    run = RunDir(run_dir)
-    test = run.frames("test")
-    loc = Localizer.from_run(run, name=name)
-    t0 = time.time()
-    res = loc.localize([run.image_path(f) for f in test], batch_size=64)
-    infer_s = time.time() - t0
-    sim3 = loc.meta["label_to_gt"]
-    if sim3 is None:
-        raise SystemExit(f"{run.pose_dir(name)}: no Sim(3) from labels to ground truth in model.json")
-    est = align_poses_sim3(res.c2w, sim3["scale"], np.asarray(sim3["rotation"]), np.asarray(sim3["translation"]))
-    gt = np.stack([f.gt_c2w for f in test])
-    t, r = pose_errors(est, gt)
-    out = summarize_errors(t, r)
-    out.update({"test_frames": len(test), "inference_seconds": round(infer_s, 2),
-                "train_fit_label_units": loc.meta["train_fit"], "val_label_units": loc.meta["val"]})
-    return out
-
-
-def label_quality(run_dir: Path, kind: str) -> dict | None:
-    """Errors of the training labels of ``kind`` after their Sim(3) to ground truth."""
-    from wscloc.geometry import align_poses_sim3, pose_errors, summarize_errors, umeyama
-    from wscloc.pose.data import frame_label, load_labels
-    from wscloc.run_dir import RunDir
-
-    run = RunDir(run_dir)
-    try:
-        labels = load_labels(run, kind)
-    except Exception:
-        return None
-    frames = [f for f in run.frames("train") if frame_label(labels, f) is not None]
-    est = np.stack([frame_label(labels, f) for f in frames])
-    gt = np.stack([f.gt_c2w for f in frames])
-    s, R, t = umeyama(est[:, :3, 3], gt[:, :3, 3])
-    te, re = pose_errors(align_poses_sim3(est, s, R, t), gt)
-    return summarize_errors(te, re)
-
-
-def main() -> int:
+def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--work", default="/tmp/wscloc-bench-pose")
-    ap.add_argument("--scene", default="room", help="synthetic preset (tiny: a smoke run of the whole script)")
+    ap.add_argument("data", nargs="?", default=None, help="dataset (default: the built-in synthetic room scene)")
+    ap.add_argument("--work", default="/tmp/wscloc-paper")
     ap.add_argument("--every", type=int, nargs="+", default=[10, 5])
-    ap.add_argument("--steps", type=int, default=3000)
-    ap.add_argument("--backbone", default="mobilenet_v3_small",
-                    help="PoseNet backbone (the paper's resnet34 is ~8x slower on 2 CPU cores)")
-    ap.add_argument("--width", type=int, default=160, help="regressor input width")
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--nerf-args", default="", help="extra arguments for `wscloc nerf`")
-    ap.add_argument("--pose-args", default="", help="extra arguments for both `wscloc pose` runs")
-    args = ap.parse_args()
+    ap.add_argument("--preset", default="standard")
+    ap.add_argument("--update-docs", action="store_true")
+    args = ap.parse_args(argv)
 
-    work = Path(args.work)
-    work.mkdir(parents=True, exist_ok=True)
-    log: list[dict] = []
-    data = work / args.scene
-    wscloc = [sys.executable, "-m", "wscloc.cli"]
-    if not (data / "synth.json").is_file():
-        sh(wscloc + ["synth", str(data), "--preset", args.scene], log, f"synth {args.scene}")
-    common = ["--model", "posenet", "--backbone", args.backbone, "--width", str(args.width), "--steps", str(args.steps),
-              "--threads", str(args.threads), "--quiet", *shlex.split(args.pose_args)]
-    results = {}
-    for every in args.every:
-        run = work / f"run{every}"
-        if not (run / "labels" / "initial").is_dir():
-            shutil.rmtree(run, ignore_errors=True)
-            sh(wscloc + ["prepare", str(data), str(run), "--every", str(every)], log, f"prepare every {every}")
-            sh(wscloc + ["label", str(run)], log, f"label every {every}")
-        if not (run / "pose" / "baseline" / "model.json").is_file():
-            sh(wscloc + ["pose", str(run), "--name", "baseline", "--labels", "initial", "--no-rvs", "--no-if", *common],
-               log, f"pose baseline every {every}")
-        if not (run / "labels" / "refined").is_dir():
-            sh(wscloc + ["nerf", str(run), *shlex.split(args.nerf_args)], log, f"nerf every {every}")
-        if not (run / "pose" / "wscloc" / "model.json").is_file():
-            sh(wscloc + ["pose", str(run), "--name", "wscloc", *common], log, f"pose wscloc every {every}")
-        res = {
-            "baseline": evaluate(run, "baseline"), "wscloc": evaluate(run, "wscloc"),
-            "labels_initial": label_quality(run, "initial"), "labels_refined": label_quality(run, "refined"),
-        }
-        b, w = res["baseline"], res["wscloc"]
-        res["ratio_median_translation"] = w["trans_median"] / b["trans_median"]
-        res["ratio_median_rotation"] = w["rot_median_deg"] / b["rot_median_deg"]
-        results[f"every_{every}"] = res
-        print(f"every {every}: baseline {b['trans_median']:.3f} m / {b['rot_median_deg']:.2f} deg, "
-              f"WSCLoc {w['trans_median']:.3f} m / {w['rot_median_deg']:.2f} deg "
-              f"(ratios {res['ratio_median_translation']:.2f} / {res['ratio_median_rotation']:.2f})", flush=True)
-    out = {"settings": vars(args), "commands": log, "results": results}
-    (work / "results.json").write_text(json.dumps(out, indent=2) + "\n")
-    print(f"results in {work / 'results.json'}")
+    work = Path(args.work).resolve()
+    paper.main(([args.data] if args.data else []) + [
+        "--work", str(work), "--every", *map(str, args.every), "--models", "posenet", "--preset", args.preset,
+        "--no-ablations", "--docs", ""])
+    commands = {c["what"]: c for c in json.loads((work / "paper.json").read_text())["commands"]}
+    rows, results = [], {}
+    for every in sorted(args.every, reverse=True):
+        m = json.loads((work / f"run{every}" / "eval" / "metrics.json").read_text())
+        b, w = m["models"]["pose/baseline"], m["models"]["pose/wscloc"]
+        eb, ew = b["errors"], w["errors"]
+        rt, rr = ew["trans_median"] / eb["trans_median"], ew["rot_median_deg"] / eb["rot_median_deg"]
+        results[f"every_{every}"] = {"baseline": eb, "wscloc": ew, "ratio_translation": rt, "ratio_rotation": rr,
+                                     "goal_0.7": rt <= 0.7 and rr <= 0.7}
+        run_cmd = commands.get(f"run {paper.percent(every)} posenet", {})
+        rows.append(f"| {paper.percent(every)} | {len(b.get('per_frame', []))} | {eb['trans_median']:.3f} / "
+                    f"{eb['rot_median_deg']:.2f} | {ew['trans_median']:.3f} / {ew['rot_median_deg']:.2f} | "
+                    f"{rt:.2f} / {rr:.2f} | {b.get('train_seconds') or 0:.0f} / {w.get('train_seconds') or 0:.0f} | "
+                    f"{run_cmd.get('seconds', float('nan')):.0f} |")
+        print(f"{paper.percent(every)}: baseline {eb['trans_median']:.3f} m / {eb['rot_median_deg']:.2f} deg, WSCLoc "
+              f"{ew['trans_median']:.3f} m / {ew['rot_median_deg']:.2f} deg (ratios {rt:.2f} / {rr:.2f})")
+    (work / "pose.json").write_text(json.dumps(results, indent=2) + "\n")
+    if args.update_docs:
+        cmds = "\n".join(f"    {commands[k]['command'].replace(str(work), 'WORK')}" for k in commands
+                         if k.startswith("run ") and k.endswith("posenet"))
+        update_section("pose", "\n".join([
+            "## Stage 4: PoseNet baseline vs WSCLoc (`benchmarks/pose.py`)", "",
+            f"Command: `python benchmarks/pose.py --work WORK --every {' '.join(map(str, args.every))} --preset "
+            f"{args.preset} --update-docs`, which runs (stages already in WORK are reused):", "", cmds, "",
+            f"Machine: {paper.machine()}. Built-in `room` scene; errors are medians over the full test split "
+            "(metres / degrees) after the one Sim(3) from the label frame to ground truth fitted on the kept "
+            "training frames. Ratio = WSCLoc / baseline (target at 10 %: at most 0.7 in both).", "",
+            "| kept | test frames | PoseNet, raw SfM labels | WSCLoc (PoseNet) | ratio t / r | training s "
+            "(baseline / WSCLoc) | whole `wscloc run` s |",
+            "| --- | --- | --- | --- | --- | --- | --- |", *rows]))
     return 0
 
 
