@@ -463,6 +463,7 @@ def main(argv=None) -> int:
     ap.add_argument("--skip-wins", action="store_true")
     ap.add_argument("--skip-stage", action="store_true")
     ap.add_argument("--out", default=None, help="results JSON (default: WORKDIR/nerf_speed.json)")
+    ap.add_argument("--update-docs", action="store_true", help="write the results into docs/BENCHMARKS.md (nerf_speed)")
     # internal: one worker run
     ap.add_argument("--worker", choices=("mlp", "fast", "wins", "stage"), help=argparse.SUPPRESS)
     ap.add_argument("--steps", type=int, default=None, help=argparse.SUPPRESS)
@@ -504,7 +505,34 @@ def main(argv=None) -> int:
     out.write_text(json.dumps(res, indent=1))
     print(summary(res))
     print(f"nerf_speed: results in {out}")
+    if args.update_docs:
+        from _docs import update_section
+
+        update_section("nerf_speed", docs_section(res))
     return 0
+
+
+def _flat(v, digits=4) -> str:
+    if isinstance(v, float):
+        return f"{v:.{digits}g}"
+    if isinstance(v, dict):
+        return ", ".join(f"{k} {_flat(x, digits)}" for k, x in v.items() if not isinstance(x, (list, dict)))
+    return str(v)
+
+
+def docs_section(res: dict) -> str:
+    """The nerf_speed section of docs/BENCHMARKS.md: command, machine, the side-by-side summary
+    and every cheap-win measurement as recorded in the JSON."""
+    m = res["machine"]
+    lines = ["## Stage 3 speed: fast grid backend vs the paper-faithful MLP (`benchmarks/nerf_speed.py`)", "",
+             f"Command: `{res['command'].replace(res['run'], 'RUN')} --update-docs` (RUN: the built-in `room` scene, "
+             "`prepare --every 10`, `label --init noisy --noise-t 0.1 --noise-r 5`), commit "
+             f"{res.get('commit', '?')}, {res['wall_seconds'] / 60:.0f} min in all.", "",
+             f"Machine: {_flat(m)}.", "", "```", summary(res), "```"]
+    if "wins" in res:
+        lines += ["", "Cheap wins, each timed on the same trained state of the fast backend (from the JSON):", ""]
+        lines += [f"* {k}: {_flat(v)}" for k, v in res["wins"].items()]
+    return "\n".join(lines) + "\n"
 
 
 def _git_commit() -> str:
