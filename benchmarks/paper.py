@@ -267,7 +267,7 @@ def results_markdown(args, work: Path, everies, metrics, nerf_metrics, nerf_abla
     sources = []
     for every in everies:
         m = metrics[every]
-        for model in args.models:
+        for model in TITLES:  # every regressor this WORK has results for (earlier invocations included)
             for kind in ("baseline", "wscloc"):
                 name = kind if model == "posenet" else f"{model}-{kind}"
                 e = m["models"].get(f"pose/{name}")
@@ -284,7 +284,7 @@ def results_markdown(args, work: Path, everies, metrics, nerf_metrics, nerf_abla
                 L.append(f"| {percent(every)} | {title} | {fmt(e.get('errors'))} | "
                          f"{fmt(e.get('errors'), 'trans_mean', 'rot_mean_deg')} | {under} | "
                          f"{'-' if secs is None else f'{secs:.0f}'} |")
-        sources.append(f"{percent(every)}: `{rel(work / f'run{every}' / 'eval' / 'metrics.json')}` (models["pose/NAME"].errors)")
+        sources.append(f"{percent(every)}: `{rel(work / f'run{every}' / 'eval' / 'metrics.json')}` (models[pose/NAME].errors)")
     L += ["", "Sources: " + "; ".join(sources) + ".", ""]
 
     # Table 3: labels
@@ -333,7 +333,7 @@ def results_markdown(args, work: Path, everies, metrics, nerf_metrics, nerf_abla
                      f"{fmt((pm or {}).get('errors'))} |")
         L += ["", f"Sources: `run{sparse}-nerf-VARIANT/nerf/metrics.json` and `run{sparse}/nerf/metrics.json` "
               f"(test_views.psnr_mean, train_views.psnr_mean, label_quality.refined); "
-              f"`run{sparse}/eval/metrics.json` (models["pose/posenet-refined"], "pose/posenet-rvs", "pose/posenet-if", "pose/wscloc").", ""]
+              f"`run{sparse}/eval/metrics.json` (models[pose/posenet-refined], pose/posenet-rvs, pose/posenet-if, pose/wscloc).", ""]
 
     # run times
     L += ["## Run times", "", "| what | command | seconds |", "| --- | --- | --- |"]
