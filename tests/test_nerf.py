@@ -650,3 +650,19 @@ def test_label_errors_fit_leaves_out_flagged_frames():
     assert math.isclose(e["sim3_scale"], 1 / s, rel_tol=1e-9)
     skewed = label_errors(est, gt)  # fitted on all: the outlier moves every frame
     assert np.median(skewed["translation"][1:]) > 0.1
+
+
+def test_evaluation_width_downsamples_image_and_camera_together():
+    from wscloc.geometry.camera import Intrinsics
+    from wscloc.nerf.stage import _at_width
+
+    img = np.zeros((240, 320, 3), np.uint8)
+    img[:, 160:] = 200  # right half bright: area averaging keeps the split at the same place
+    K = Intrinsics(width=320, height=240, fx=300.0, fy=300.0, cx=159.5, cy=119.5)
+    small, k2 = _at_width(img, K, 160)
+    assert small.shape == (120, 160, 3) and (k2.width, k2.height) == (160, 120)
+    assert k2.fx == pytest.approx(150.0) and k2.cx == pytest.approx(79.5)  # pixel-centre convention
+    assert small[:, :80].max() == 0 and small[:, 80:].min() == 200
+    same, k3 = _at_width(img, K, 0)
+    assert same is img and k3 is K
+    assert _at_width(img, K, 640)[0] is img  # never upsampled

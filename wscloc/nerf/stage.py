@@ -112,25 +112,37 @@ def _label_points(model_dir: Path | None) -> np.ndarray | None:
 # -- evaluation -------------------------------------------------------------------------------
 
 
-def training_view_psnr(renderer: NerfRenderer, data: TrainingData, max_frames: int) -> dict:
-    """PSNR of full training images at the refined poses with their own codes (static +
-    transient composite, as trained) on up to ``max_frames`` evenly spaced frames."""
+def _at_width(img: np.ndarray, intr, width: int):
+    """(image, intrinsics) area-downsampled to ``width`` when it is smaller than the image's."""
+    if not 0 < width < img.shape[1]:
+        return img, intr
+    import cv2
+
+    height = max(1, round(img.shape[0] * width / img.shape[1]))
+    return cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA), intr.scaled(width, height)
+
+
+def training_view_psnr(renderer: NerfRenderer, data: TrainingData, max_frames: int, width: int = 0) -> dict:
+    """PSNR of whole training images at the refined poses with their own codes (static +
+    transient composite, as trained) on up to ``max_frames`` evenly spaced frames, rendered at
+    most ``width`` wide (0: full size)."""
     n = len(data.names)
     pick = np.unique(np.linspace(0, n - 1, min(max_frames, n)).round().astype(int)) if max_frames > 0 else np.arange(n)
     vals, vals_static = [], []
     for i in pick:
         name = data.names[i]
         c = renderer.codes_for_frame(name)
-        gt = data.images[i].astype(np.float64) / 255.0
+        img, intr = _at_width(data.images[i], data.intrinsics[i], width)
+        gt = img.astype(np.float64) / 255.0
         P = renderer.refined_c2w(name)
-        vals.append(psnr_np(renderer.render(P, data.intrinsics[i], c, with_transient=True).rgb[0], gt))
-        vals_static.append(psnr_np(renderer.render(P, data.intrinsics[i], c).rgb[0], gt))
+        vals.append(psnr_np(renderer.render(P, intr, c, with_transient=True).rgb[0], gt))
+        vals_static.append(psnr_np(renderer.render(P, intr, c).rgb[0], gt))
     return {"frames": [data.names[i] for i in pick], "psnr": vals, "psnr_mean": float(np.mean(vals)),
             "psnr_static_mean": float(np.mean(vals_static))}
 
 
 def test_view_psnr(renderer: NerfRenderer, data: TrainingData, max_views: int, pose_steps: int = 0,
-                   read=None) -> dict | None:
+                   read=None, width: int = 0) -> dict | None:
     """PSNR of test views rendered at their ground-truth poses mapped into the label frame by
     ONE Sim(3) (Umeyama, ground-truth centres -> refined centres of the TRAINING frames whose
     labels were not interpolated);
@@ -153,6 +165,7 @@ def test_view_psnr(renderer: NerfRenderer, data: TrainingData, max_views: int, p
         intr = v.intrinsics
         if (intr.width, intr.height) != (img.shape[1], img.shape[0]):
             intr = intr.scaled(img.shape[1], img.shape[0])
+        img, intr = _at_width(img, intr, width)
         P = align_poses_sim3(v.gt_c2w[None], s, R, t)[0]
         codes = renderer.codes_from_histogram(v.histogram, like_frame=renderer.nearest_frame(P))
         gt = img.astype(np.float64) / 255.0
@@ -211,11 +224,12 @@ def run_nerf(run_path, cfg: NerfConfig, restart: bool = False, progress_bar: boo
     metrics["peak_memory_mb"] = _peak_memory_mb(device)
     write_refined_labels(run, tr, metrics, log)
     r = trainer_renderer(tr)
-    tv = training_view_psnr(r, data, cfg.eval_max_frames)
+    tv = training_view_psnr(r, data, cfg.eval_max_frames, cfg.eval_width)
     metrics["train_views"] = tv
     log(f"nerf: training-view PSNR {tv['psnr_mean']:.2f} dB (static only {tv['psnr_static_mean']:.2f} dB) "
         f"on {len(tv['frames'])} frames")
-    tests = test_view_psnr(r, data, max_test_views, cfg.test_pose_steps, read=lambda v: _read_test(run, v))
+    tests = test_view_psnr(r, data, max_test_views, cfg.test_pose_steps, read=lambda v: _read_test(run, v),
+                           width=cfg.eval_width)
     if tests is not None:
         metrics["test_views"] = tests
         msg = f"nerf: test-view PSNR {tests['psnr_mean']:.2f} dB on {len(tests['views'])} views at aligned GT poses"

@@ -94,13 +94,14 @@ class NerfConfig:
     checkpoint_every: int = 500
     eval_every: int = 0  # 0 = only at the end
     eval_max_frames: int = 8
+    eval_width: int = 0  # PSNR evaluations render at most this wide (images area-downsampled; 0: full size)
     keep_checkpoints: int = 2
     test_pose_steps: int = 0  # test-time pose optimisation steps per test view (BARF)
     render_chunk: int = 4096
     device: str = "auto"
 
     # keys that may change between a checkpoint and its resume
-    BOOKKEEPING = ("log_every", "checkpoint_every", "eval_every", "eval_max_frames", "keep_checkpoints",
+    BOOKKEEPING = ("log_every", "checkpoint_every", "eval_every", "eval_max_frames", "eval_width", "keep_checkpoints",
                    "test_pose_steps", "render_chunk", "device")
 
     def to_dict(self) -> dict:
@@ -132,7 +133,7 @@ PRESETS: dict[str, dict] = {
     # The fast grid backend (wscloc.nerf.grid_field) at the "small" settings: 1000 steps of
     # 1024 rays, minutes on a 2-core CPU; what `wscloc run` uses.
     "fast": dict(backend="grid", field_options={}, n_coarse=32, n_fine=32, rays_per_step=1024, frames_per_step=0,
-                 steps=1000, log_every=50, checkpoint_every=250, eval_max_frames=4),
+                 steps=1000, log_every=50, checkpoint_every=250, eval_max_frames=4, eval_width=160),
     # For tests: seconds.
     "tiny": dict(field_options=dict(depth=3, width=32, skip=0, xyz_freqs=6, dir_freqs=2, colour_width=16,
                                     transient_depth=1),
