@@ -516,7 +516,8 @@ def _flat(v, digits=4) -> str:
     if isinstance(v, float):
         return f"{v:.{digits}g}"
     if isinstance(v, dict):
-        return ", ".join(f"{k} {_flat(x, digits)}" for k, x in v.items() if not isinstance(x, (list, dict)))
+        return ", ".join(f"{k} ({_flat(x, digits)})" if isinstance(x, dict) else f"{k} {_flat(x, digits)}"
+                         for k, x in v.items() if not isinstance(x, list))
     return str(v)
 
 
