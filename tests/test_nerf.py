@@ -666,3 +666,14 @@ def test_evaluation_width_downsamples_image_and_camera_together():
     same, k3 = _at_width(img, K, 0)
     assert same is img and k3 is K
     assert _at_width(img, K, 640)[0] is img  # never upsampled
+
+
+def test_all_finite_fused_check():
+    from wscloc.nerf.train import _all_finite
+
+    ok = [torch.ones(3, 4), torch.full((1000,), 3e38)]  # the fp32 sum would overflow; float64 does not
+    assert _all_finite(ok) and _all_finite([])
+    for bad in (float("nan"), float("inf"), -float("inf")):
+        t = torch.zeros(5)
+        t[3] = bad
+        assert not _all_finite(ok + [t])

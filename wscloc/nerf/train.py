@@ -265,6 +265,17 @@ def label_errors(est_c2w: np.ndarray, gt_c2w: np.ndarray, fit: np.ndarray | None
 # -- the trainer --------------------------------------------------------------------------------
 
 
+def _all_finite(tensors: list[torch.Tensor]) -> bool:
+    """True when every element of every tensor is finite, with one device sync: a sum is
+    NaN / inf exactly when an element is (short of a float overflow of the sum, which would
+    only stop training early with a clear message).  nerf_speed measured 2.6 vs 23.5 ms per
+    step against one check per tensor on the fast field."""
+    if not tensors:
+        return True
+    with torch.no_grad():
+        return bool(torch.isfinite(torch.stack([t.detach().sum(dtype=torch.float64) for t in tensors])).all())
+
+
 def _lr(progress: float, start: float, end: float) -> float:
     """Exponential decay from ``start`` at progress 0 to ``end`` at progress 1."""
     if start <= 0:
@@ -375,9 +386,8 @@ class Trainer:
         loss.backward()
         for what, params in (("radiance-field", list(self.model.parameters())),
                              ("pose-correction", [self.poses.rho, self.poses.phi, self.poses.sigma])):
-            for prm in params:
-                if prm.grad is not None and not torch.all(torch.isfinite(prm.grad)):
-                    self._diverged(f"the {what} gradients are not finite")
+            if not _all_finite([prm.grad for prm in params if prm.grad is not None]):
+                self._diverged(f"the {what} gradients are not finite")
         self.field_opt.step()
         pose_active = p >= c.pose_start
         if pose_active:
@@ -392,9 +402,8 @@ class Trainer:
                     for prm, old in zip((self.poses.rho, self.poses.phi, self.poses.sigma), saved):
                         prm[keep] = old[keep]
             self.poses.apply_gauge()
-        for prm in self.model.parameters():
-            if not torch.all(torch.isfinite(prm)):
-                self._diverged("a radiance-field parameter became non-finite after the update")
+        if not _all_finite(list(self.model.parameters())):
+            self._diverged("a radiance-field parameter became non-finite after the update")
         self.poses.check_bounds(c.max_shift, c.max_rotation_deg, c.max_log_scale, self.data.names)
         self.step += 1
         rec = {"step": self.step, "loss": float(loss.detach()), "psnr": psnr(out.rgb, target)}
