@@ -65,7 +65,8 @@ def main(argv=None) -> int:
     ap.add_argument("--width", type=int, default=160, help="working width of prepare (default 160 = 7-Scenes / 4)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--max-test-views", type=int, default=10)
-    ap.add_argument("--ablations", action="store_true")
+    ap.add_argument("--ablations", action="store_true", help="every ablation switch once")
+    ap.add_argument("--variants", nargs="+", default=None, metavar="NAME", help=f"only these ablations (of {ABLATIONS})")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="passed to wscloc nerf")
     ap.add_argument("--update-docs", action="store_true", help="write the results into docs/BENCHMARKS.md (section nerf)")
     args = ap.parse_args(argv)
@@ -92,7 +93,12 @@ def main(argv=None) -> int:
         nerf_args += ["--set", s]
 
     results = {}
-    variants = [("full", [])] + ([(a, ["--" + a]) for a in ABLATIONS] if args.ablations else [])
+    chosen = args.variants if args.variants else (ABLATIONS if args.ablations else [])
+    unknown = sorted(set(chosen) - set(ABLATIONS))
+    if unknown:
+        raise SystemExit(f"nerf.py: unknown variants {unknown}; choose from {ABLATIONS}")
+    variants = [("full", [])] + [(a, ["--" + a]) for a in chosen]
+    planned = []  # the command of every variant in the table, run now or earlier
     for name, extra in variants:
         run = base if name == "full" else work / f"run{args.every}-{name}"
         if name != "full" and not (run / "labels" / "initial").is_dir():
@@ -102,6 +108,7 @@ def main(argv=None) -> int:
                 src, dst = base / part, run / part
                 dst.parent.mkdir(parents=True, exist_ok=True)
                 (shutil.copytree if src.is_dir() else shutil.copy2)(src, dst)
+        planned.append(" ".join(["wscloc", "nerf", str(run), *nerf_args, *extra]))
         if not (run / "nerf" / "metrics.json").is_file():
             sh(wscloc("nerf", str(run), *nerf_args, *extra), log)
         results[name] = read_metrics(run)
@@ -129,14 +136,16 @@ def main(argv=None) -> int:
 
         from _docs import update_section
 
-        shown = "\n".join("    " + c["command"].replace(sys.executable + " -m wscloc.cli", "wscloc").replace(str(work), "WORK")
-                          for c in log)
+        prep = [c["command"] for c in log if " nerf " not in c["command"]]
+        shown = "\n".join("    " + c.replace(sys.executable + " -m wscloc.cli", "wscloc").replace(str(work), "WORK")
+                          for c in prep + planned)
         update_section("nerf", "\n".join([
             "## Stage 3: WFT-NeRF pose refinement (`benchmarks/nerf.py`)", "",
             f"Command: `python benchmarks/nerf.py --work WORK --preset {args.preset}"
             + (f" --backend {args.backend}" if args.backend else "") + (f" --steps {args.steps}" if args.steps else "")
-            + (" --ablations" if args.ablations else "") + " --update-docs`; the stage commands it ran "
-            "(outputs already in WORK are reused and not listed):", "", shown or "    (all reused)", "",
+            + (" --ablations" if args.ablations else "") + (" --variants " + " ".join(chosen) if args.variants else "") + " --update-docs`; the commands behind each row "
+            "(outputs already in WORK are reused; `synth`, `prepare --width 160` and `label --init noisy --noise-t 0.1 "
+            "--noise-r 5` made WORK/run10 first):", "", shown or "    (all reused)", "",
             f"Machine: {platform.machine()}, {os.cpu_count()} cores, device {full['device']}, Python "
             f"{platform.python_version()}. Built-in `room` scene, every {args.every}th training frame, initial labels "
             "= ground truth + noise (0.1 m, 5 deg; `wscloc label --init noisy`). Label errors: median over the kept "
