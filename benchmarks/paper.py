@@ -258,7 +258,8 @@ def results_markdown(args, work: Path, everies, metrics, nerf_metrics, nerf_abla
              + (["--no-ablations"] if args.no_ablations else [])), "",
          "Errors are medians over the full test split, translation in metres / rotation in degrees, after the "
          "one Sim(3) from the label frame to ground truth estimated on the kept training frames (never on test "
-         "frames). Every number comes from the metrics.json named under its table (paths relative to WORK).", ""]
+         "frames). Every number comes from the metrics.json named under its table (paths relative to WORK). "
+         "How to read these numbers, and what limits them: docs/BENCHMARKS.md.", ""]
 
     # Tables 1, 2, 4: baseline vs WSCLoc per regressor and sparsity
     L += [f"## Tables 1, 2 and 4: relocalization, regressor on raw SfM labels vs WSCLoc", "",
