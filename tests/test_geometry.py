@@ -487,3 +487,18 @@ def test_geometry_runs_on_cuda():
     assert float(te.max()) < 1e-12 and float(re.max()) < 1e-6
     s, R, t = G.umeyama(xi[:5, :3].detach() * 0 + torch.randn(5, 3, device="cuda", dtype=torch.float64), torch.randn(5, 3, device="cuda", dtype=torch.float64))
     assert R.device.type == "cuda"
+
+
+def test_look_at_points_the_optical_axis_at_the_target_with_image_up_towards_up():
+    from wscloc.geometry import Intrinsics, look_at, project
+
+    centre, target, up = np.array([1.0, -2.0, 0.5]), np.array([4.0, 1.0, 1.5]), np.array([0.0, 0.0, 1.0])
+    c2w = look_at(centre, target, up)
+    R = c2w[:3, :3]
+    assert np.allclose(R.T @ R, np.eye(3)) and np.isclose(np.linalg.det(R), 1.0)
+    K = Intrinsics(width=64, height=48, fx=50.0, fy=50.0, cx=31.5, cy=23.5)
+    uv, z = project(target[None], K.K, c2w)
+    assert np.allclose(uv[0], [31.5, 23.5]) and z[0] > 0  # the target lands on the principal point
+    above, _ = project((target + 0.1 * up)[None], K.K, c2w)
+    assert above[0, 1] < 23.5 and np.isclose(above[0, 0], 31.5)  # a point above it is higher in the image
+    assert abs(R[:, 0] @ up) < 1e-12  # no roll: the image x axis is horizontal

@@ -11,7 +11,7 @@ import pytest
 
 from wscloc.cli import main
 from wscloc.errors import WsclocError
-from wscloc.geometry.camera import Intrinsics
+from wscloc.geometry.camera import Intrinsics, look_at
 from wscloc.io import atomic_write_json, write_image
 from wscloc.run_dir import RunDir, RunFrame
 from wscloc.stages.label import (
@@ -386,14 +386,7 @@ def test_colmap_conventions():
 
 def _look_at(centre, target):
     """c2w (OpenCV axes) at ``centre`` looking at ``target``, world y down."""
-    z = np.asarray(target, float) - centre
-    z /= np.linalg.norm(z)
-    x = np.cross([0.0, 1.0, 0.0], z)
-    x /= np.linalg.norm(x)
-    c2w = np.eye(4)
-    c2w[:3, :3] = np.stack([x, np.cross(z, x), z], 1)
-    c2w[:3, 3] = centre
-    return c2w
+    return look_at(centre, target, up=[0.0, -1.0, 0.0])
 
 
 def _project(K, c2w, X):

@@ -10,7 +10,7 @@ import pytest
 
 from wscloc.cli import main
 from wscloc.errors import WsclocError
-from wscloc.geometry.camera import Intrinsics, pixel_grid, pixel_to_ray, project
+from wscloc.geometry.camera import Intrinsics, look_at, pixel_grid, pixel_to_ray, project
 from wscloc.io import read_depth_png, read_image
 from wscloc.synth import (
     Degradations, capture_frame, capture_schedule, make_paths, make_scene, path_stats, preset_config,
@@ -33,14 +33,7 @@ def tiny_dataset(tmp_path_factory):
 
 
 def _look_at(centre, target):
-    f = np.asarray(target, float) - centre
-    f /= np.linalg.norm(f)
-    x = np.cross(f, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
-    c2w = np.eye(4)
-    c2w[:3, :3] = np.stack([x, np.cross(f, x), f], 1)
-    c2w[:3, 3] = centre
-    return c2w
+    return look_at(centre, target, up=[0.0, 0.0, 1.0])
 
 
 def _brute_force_hits(scene, o, d):

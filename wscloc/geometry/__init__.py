@@ -4,7 +4,7 @@ All functions accept numpy arrays or torch tensors, batched over leading dimensi
 Poses are camera-to-world 4x4 float64 matrices; Sim(3) elements are [[s R, t], [0, 1]].
 """
 
-from .camera import Intrinsics, pixel_grid, pixel_to_ray, project
+from .camera import Intrinsics, look_at, pixel_grid, pixel_to_ray, project, rotation_looking
 from .rotations import (
     axis_angle_to_matrix,
     axis_angle_to_quat_wxyz,

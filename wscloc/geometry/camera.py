@@ -113,3 +113,22 @@ def pixel_grid(width: int, height: int) -> np.ndarray:
     """(H, W, 2) float64 array of pixel centres (u, v)."""
     u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
     return np.stack([u, v], -1)
+
+
+def rotation_looking(forward, up) -> np.ndarray:
+    """Camera-to-world rotations (..., 3, 3) in the OpenCV convention (x right, y down, z
+    forward) for viewing directions ``forward`` (..., 3) with the image's "up" towards ``up``
+    (3,) (no roll).  ``forward`` must not be parallel to ``up``."""
+    f = np.asarray(forward, dtype=np.float64)
+    f = f / np.linalg.norm(f, axis=-1, keepdims=True)
+    right = np.cross(f, np.asarray(up, dtype=np.float64))
+    right = right / np.linalg.norm(right, axis=-1, keepdims=True)
+    return np.stack([right, np.cross(f, right), f], -1)
+
+
+def look_at(centre, target, up) -> np.ndarray:
+    """Camera-to-world (4, 4) at ``centre`` looking at ``target``, image up towards ``up``."""
+    c2w = np.eye(4)
+    c2w[:3, :3] = rotation_looking(np.asarray(target, dtype=np.float64) - centre, up)
+    c2w[:3, 3] = centre
+    return c2w

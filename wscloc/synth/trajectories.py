@@ -25,7 +25,7 @@ from ..errors import WsclocError
 
 if TYPE_CHECKING:  # scipy.interpolate costs a second to import; only path making needs it
     from scipy.interpolate import CubicSpline
-from ..geometry import axis_angle_to_matrix
+from ..geometry import axis_angle_to_matrix, rotation_looking
 from .scene import SynthScene
 
 WORLD_UP = np.array([0.0, 0.0, 1.0])
@@ -74,11 +74,7 @@ class Trajectory:
         vel /= np.maximum(np.linalg.norm(vel, axis=-1, keepdims=True), 1e-9)
         w = np.clip(self.inward(t), 0.0, 1.0)[..., None]
         forward = w * look + (1 - w) * vel
-        forward /= np.linalg.norm(forward, axis=-1, keepdims=True)
-        right = np.cross(forward, WORLD_UP)
-        right /= np.linalg.norm(right, axis=-1, keepdims=True)
-        down = np.cross(forward, right)
-        R_look = np.stack([right, down, forward], -1)  # columns: camera x, y, z in the world
+        R_look = rotation_looking(forward, WORLD_UP)  # columns: camera x, y, z in the world
         rv = self.shake(t)
         rv[..., 2] += self.roll(t)
         R = R_look @ axis_angle_to_matrix(rv)  # roll and shake in the camera frame
