@@ -231,6 +231,10 @@ def summary_table(metrics: dict, timings: dict) -> str:
 
 
 def _command(args) -> int:
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
     opts = RunOptions(
         data=args.data, run=args.run, preset=args.preset, every=args.every, init=args.init,
         models=tuple(args.model), backbone=args.backbone,
@@ -266,5 +270,7 @@ def register(sub) -> None:
                    help="backbone of the pose regressor(s) (default: the preset's for PoseNet, the model's own otherwise)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
+    p.add_argument("--threads", type=int, default=0,
+                   help="torch CPU threads (0 = torch's default; use 1 when other jobs share the cores)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_command)
