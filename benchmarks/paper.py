@@ -66,9 +66,9 @@ class Log:
         self.earlier: list[dict] = []
 
     def all_commands(self) -> list[dict]:
-        """This invocation's commands, and earlier ones on the same WORK that were not re-run."""
-        now = {c["what"] for c in self.commands}
-        return [c for c in self.earlier if c["what"] not in now] + self.commands
+        """Earlier invocations' commands on the same WORK, then this one's (a command run again
+        mostly reuses finished stages, so both times stay listed)."""
+        return self.earlier + self.commands
 
     def sh(self, cmd: list[str], what: str) -> float:
         shown = shlex.join(["wscloc", *cmd[3:]] if cmd[:3] == wscloc() else cmd)

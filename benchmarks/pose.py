@@ -26,6 +26,11 @@ import paper
 from _docs import update_section
 
 
+def _secs(model: dict) -> str:
+    s = model.get("train_seconds")
+    return "-" if not s else f"{s:.0f}"
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("data", nargs="?", default=None, help="dataset (default: the built-in synthetic room scene)")
@@ -48,11 +53,9 @@ def main(argv=None) -> int:
         rt, rr = ew["trans_median"] / eb["trans_median"], ew["rot_median_deg"] / eb["rot_median_deg"]
         results[f"every_{every}"] = {"baseline": eb, "wscloc": ew, "ratio_translation": rt, "ratio_rotation": rr,
                                      "goal_0.7": rt <= 0.7 and rr <= 0.7}
-        run_cmd = commands.get(f"run {paper.percent(every)} posenet", {})
         rows.append(f"| {paper.percent(every)} | {len(b.get('per_frame', []))} | {eb['trans_median']:.3f} / "
                     f"{eb['rot_median_deg']:.2f} | {ew['trans_median']:.3f} / {ew['rot_median_deg']:.2f} | "
-                    f"{rt:.2f} / {rr:.2f} | {b.get('train_seconds') or 0:.0f} / {w.get('train_seconds') or 0:.0f} | "
-                    f"{run_cmd.get('seconds', float('nan')):.0f} |")
+                    f"{rt:.2f} / {rr:.2f} | {_secs(b)} / {_secs(w)} |")
         print(f"{paper.percent(every)}: baseline {eb['trans_median']:.3f} m / {eb['rot_median_deg']:.2f} deg, WSCLoc "
               f"{ew['trans_median']:.3f} m / {ew['rot_median_deg']:.2f} deg (ratios {rt:.2f} / {rr:.2f})")
     (work / "pose.json").write_text(json.dumps(results, indent=2) + "\n")
@@ -67,8 +70,8 @@ def main(argv=None) -> int:
             "(metres / degrees) after the one Sim(3) from the label frame to ground truth fitted on the kept "
             "training frames. Ratio = WSCLoc / baseline (target at 10 %: at most 0.7 in both).", "",
             "| kept | test frames | PoseNet, raw SfM labels | WSCLoc (PoseNet) | ratio t / r | training s "
-            "(baseline / WSCLoc) | whole `wscloc run` s |",
-            "| --- | --- | --- | --- | --- | --- | --- |", *rows]))
+            "(baseline / WSCLoc; - = resumed) |",
+            "| --- | --- | --- | --- | --- | --- |", *rows]))
     return 0
 
 
