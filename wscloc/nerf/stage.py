@@ -153,7 +153,7 @@ def test_view_psnr(renderer: NerfRenderer, data: TrainingData, max_views: int, p
     if data.gt_c2w is None or not data.test:
         return None
     refined = renderer.refined_c2w()
-    fit = np.array([data.flags.get(n, "given") != "interpolated" for n in data.names])
+    fit = data.not_interpolated()
     fit = fit if fit.sum() >= 3 else np.ones(len(fit), bool)  # interpolated guesses must not tilt it
     s, R, t = umeyama(data.gt_c2w[fit, :3, 3], refined[fit, :3, 3], with_scale=True)
     views = data.test

@@ -213,6 +213,11 @@ class TrainingData:
     flags: dict = field(default_factory=dict)  # name -> label flags (passed to the refined labels)
     test: list[TestView] = field(default_factory=list)
 
+    def not_interpolated(self) -> np.ndarray:
+        """(F,) bool: frames whose initial label did not come from interpolation, the frames
+        every Sim(3) to ground truth is fitted to."""
+        return np.array([self.flags.get(n, "given") != "interpolated" for n in self.names])
+
     def __post_init__(self) -> None:
         n = len(self.names)
         if n < 2:
@@ -463,7 +468,7 @@ class Trainer:
                     rec.update({"pose_" + k: v for k, v in self.poses.update_size().items()})
                     rec["seconds"] = _time.perf_counter() - t0
                     if self.data.gt_c2w is not None:
-                        err = label_errors(self.refined_c2w(), self.data.gt_c2w, self._fit_frames())
+                        err = label_errors(self.refined_c2w(), self.data.gt_c2w, self.data.not_interpolated())
                         rec["label_median_translation"] = err["median_translation"]
                         rec["label_median_rotation_deg"] = err["median_rotation_deg"]
                     self.history.append(rec)
@@ -499,11 +504,6 @@ class Trainer:
             self._writer = None
 
     # -- poses out ----------------------------------------------------------------------------
-    def _fit_frames(self) -> np.ndarray:
-        """Frames whose labels did not come from interpolation (the label-error alignment)."""
-        flags = self.data.flags or {}
-        return np.array([flags.get(n, "given") != "interpolated" for n in self.data.names])
-
     def refined_c2w(self) -> np.ndarray:
         """(F, 4, 4) rigid refined labels in the label frame (world units)."""
         return self.norm.c2w_from_normalised(self.poses.rigid_c2w())

@@ -151,7 +151,7 @@ def run_all(opts: RunOptions) -> dict:
         for kind, switches in POSE_RUNS.items():
             name = pose_run_name(model, kind)
             _stage(f"pose ({name})", (run.pose_dir(name) / "model.json").is_file(),
-                   lambda model=model, name=name, switches=switches: _pose(run_path, model, name, switches, preset, opts),
+                   lambda model=model, name=name, switches=switches: _pose(run_path, model, name, switches, opts),
                    timings)
     result: dict = {}
     _stage("eval", False, lambda: result.update(metrics=_eval(run_path)), timings)
@@ -209,7 +209,7 @@ def pose_config(model: str, preset: str, switches: dict, backbone: str | None = 
     return cfg
 
 
-def _pose(run_path: Path, model: str, name: str, switches: dict, preset: dict, opts: RunOptions) -> None:
+def _pose(run_path: Path, model: str, name: str, switches: dict, opts: RunOptions) -> None:
     from ..pose.train import train_pose
 
     cfg = pose_config(model, opts.preset, switches, opts.backbone, seed=opts.seed, device=opts.device)
