@@ -173,7 +173,7 @@ def test_consecutive_frames_agree_in_depth_and_colour(tiny_dataset):
     root, cfg = tiny_dataset
     scene = make_scene(cfg.preset, cfg.seed)
     K = cfg.intrinsics
-    for seq, i in ((1, 0), (2, 4), (3, 7)):
+    for seq, i in ((1, 0), (2, 4), (3, 1)):  # (3, 1): a test (revisit) frame whose walls show both negative controls
         rgb_a, depth_a, pose_a = _read_frame(root, seq, i)
         rgb_b, depth_b, pose_b = _read_frame(root, seq, i + 1)
         assert np.all(np.isfinite(depth_a))  # inside a closed room every pixel has depth
@@ -237,11 +237,28 @@ def test_paths_are_handheld_like_and_test_runs_near_train():
         assert 0.5 < st["turn_deg_median"] < 6.0, st
         # Looking roughly level: the optical axis stays within 50 degrees of horizontal.
         assert np.all(np.abs(P[:, 2, 2]) < np.sin(np.radians(50.001)))
-    train = np.concatenate([poses[i - 1][:, :3, 3] for i in cfg.train_sequences])
+    train = np.concatenate([poses[i - 1] for i in cfg.train_sequences])
     for i in cfg.test_sequences:
-        gaps = np.linalg.norm(poses[i - 1][:, None, :3, 3] - train[None], axis=-1).min(1)
-        assert np.median(gaps) < 0.6  # near the training paths ...
-        assert np.median(gaps) > 0.01  # ... but not on them
+        test = poses[i - 1]
+        gaps = np.linalg.norm(test[:, None, :3, 3] - train[None, :, :3, 3], axis=-1).min(1)
+        cos = (np.einsum("nij,mij->nm", test[:, :3, :3], train[:, :3, :3]) - 1) / 2
+        turns = np.degrees(np.arccos(np.clip(cos, -1, 1))).min(1)
+        # A test path revisits a training path: each view near one training view in place and
+        # direction (as in 7-Scenes), but not a copy of it.
+        assert np.median(gaps) < 0.3 and np.median(turns) < 8.0, (np.median(gaps), np.median(turns))
+        assert np.median(gaps) > 0.02 and np.median(turns) > 0.5, (np.median(gaps), np.median(turns))
+        assert np.percentile(gaps, 90) < 0.5 and np.percentile(turns, 90) < 15.0
+
+
+def test_training_paths_are_those_of_earlier_versions():
+    # Test paths draw from their own random stream, so a seed's training frames (and every
+    # label / NeRF benchmark measured on them) stay those of earlier versions: the last frame
+    # of room's last training sequence, as version 0.1.0 wrote it before test paths revisited.
+    cfg = preset_config("room", 0)
+    paths = make_paths(make_scene("room", 0, textures=False), cfg)
+    np.testing.assert_allclose(paths[5].frame_poses()[79][:3, 3],
+                               [-0.9023023287697551, -1.0003285390606242, 1.0438689280990852], atol=1e-9)
+    assert [type(p).__name__ for p in paths] == ["Trajectory"] * 2 + ["Revisit", "Trajectory", "Revisit", "Trajectory"]
 
 
 def test_synthesis_is_deterministic_and_seed_dependent(tmp_path):

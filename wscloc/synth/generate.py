@@ -27,7 +27,7 @@ from ..geometry.camera import Intrinsics
 from ..io import atomic_directory, atomic_write_json, atomic_write_text, write_depth_png, write_image
 from .degrade import Degradations, capture_frame, capture_schedule
 from .scene import SCENE_PRESETS, SynthScene, make_scene
-from .trajectories import PathStyle, Trajectory, make_trajectory, path_stats
+from .trajectories import PathStyle, Revisit, Trajectory, make_revisit, make_trajectory, path_stats
 
 SYNTH_FORMAT_VERSION = 1
 # 7-Scenes' Kinect colour camera: fx = fy = 585 at 640 x 480 (57.5 deg horizontal field of view).
@@ -131,18 +131,28 @@ def preset_config(preset: str, seed: int = 0) -> SynthConfig:
     return replace(PRESETS[preset], seed=int(seed))
 
 
-def make_paths(scene: SynthScene, cfg: SynthConfig) -> list[Trajectory]:
+def make_paths(scene: SynthScene, cfg: SynthConfig) -> list[Trajectory | Revisit]:
     """One camera path per sequence.  Training paths start at evenly spaced angles round the
-    room so together they cover it; test paths start anywhere, so they run near training
-    paths without repeating them."""
+    room so together they cover it.  Each test path revisits a stretch of a training path
+    (training paths taken in turn, in an order drawn from the seed), some centimetres off and
+    a few degrees turned, as 7-Scenes' test sequences go over the places the training
+    sequences saw: a regressor is asked about the region it was trained on, not about views
+    no training frame came near."""
     rng = np.random.default_rng([cfg.seed, 0x7A7E])
     style = PathStyle(step_m=cfg.step_m)
     train = cfg.train_sequences
     offset = rng.uniform(-np.pi, np.pi)
-    paths = []
+    paths: list = []
     for i in range(1, cfg.sequences + 1):
         start = offset + 2 * np.pi * train.index(i) / len(train) if i in train else None
+        # A test sequence's free path is still drawn (and dropped below) so that the training
+        # paths, and so every training frame, stay those earlier versions made from the seed.
         paths.append(make_trajectory(scene, rng, cfg.frames, style, start_angle=start))
+    revisit_rng = np.random.default_rng([cfg.seed, 0x7E57])
+    bases = [train[k] for k in revisit_rng.permutation(len(train))]
+    for n, i in enumerate(cfg.test_sequences):
+        base = paths[bases[n % len(bases)] - 1]
+        paths[i - 1] = make_revisit(scene, revisit_rng, base, cfg.frames, path_style=style)
     return paths
 
 

@@ -10,6 +10,10 @@ blur and rolling shutter can ask for the pose at any instant between frames:
 * a slow random roll, a fast small hand shake (rotation) and a few millimetres of positional
   jitter are smooth random splines on top.
 
+A test path is a later capture of a place the training paths saw (as 7-Scenes' test sequences
+are): ``make_revisit`` goes over a stretch of a training path again at another speed, a smooth
+offset of some centimetres away and a few degrees turned (``RevisitStyle``).
+
 All random choices come from one ``numpy.random.Generator``; the same seed gives the same
 path.  Poses are camera-to-world 4x4 in OpenCV axes (x right, y down, z forward).
 """
@@ -47,8 +51,19 @@ class PathStyle:
     max_pitch_deg: float = 50.0  # steepest view up or down
 
 
+class _Path:
+    n_frames: int
+
+    def pose_at(self, times) -> np.ndarray:
+        raise NotImplementedError
+
+    def frame_poses(self) -> np.ndarray:
+        """(n_frames, 4, 4) poses of the frames (times 0, 1, ...)."""
+        return self.pose_at(np.arange(self.n_frames, dtype=np.float64))
+
+
 @dataclass
-class Trajectory:
+class Trajectory(_Path):
     """A smooth camera path; ``pose_at(times)`` gives camera-to-world poses (..., 4, 4)."""
 
     n_frames: int
@@ -84,12 +99,8 @@ class Trajectory:
         pose[..., 3, 3] = 1.0
         return pose
 
-    def frame_poses(self) -> np.ndarray:
-        """(n_frames, 4, 4) poses of the frames (times 0, 1, ...)."""
-        return self.pose_at(np.arange(self.n_frames, dtype=np.float64))
 
-
-def _noise_spline(rng: np.random.Generator, t0: float, t1: float, every: float, amplitude: float, dims: int) -> "CubicSpline":
+def _noise_spline(rng: np.random.Generator, t0: float, t1: float, every: float, amplitude, dims: int) -> "CubicSpline":
     from scipy.interpolate import CubicSpline
 
     knots = np.arange(t0 - 2 * every, t1 + 2 * every + 1e-9, every)
@@ -154,6 +165,65 @@ def make_trajectory(scene: SynthScene, rng: np.random.Generator, n_frames: int, 
         f"could not fit a {n_frames}-frame camera path into the synthetic room after {max_tries} tries "
         "(use fewer frames or a smaller step)"
     )
+
+
+@dataclass(frozen=True)
+class RevisitStyle:
+    """How far a revisit strays from the path it follows.  Metres, degrees, frames."""
+
+    offset_m: float = 0.12  # horizontal offset of the centre (per axis, standard deviation)
+    offset_up_m: float = 0.06  # vertical offset
+    turn_deg: float = 4.0  # turn of the view (per camera axis)
+    every: float = 16.0  # frames between offset / turn knots
+    rate: tuple[float, float] = (0.8, 1.0)  # base-path frames per frame
+
+
+@dataclass
+class Revisit(_Path):
+    """A stretch of ``base`` gone over again: frame time t is base time start + rate t, the
+    centre moved by ``offset(t)`` (world) and the view turned by ``turn(t)`` (camera frame)."""
+
+    n_frames: int
+    base: Trajectory
+    start: float
+    rate: float
+    offset: CubicSpline  # time -> (3,) world offset of the centre
+    turn: CubicSpline  # time -> (3,) rotation vector in the camera frame
+
+    def centre_at(self, times) -> np.ndarray:
+        t = np.asarray(times, dtype=np.float64)
+        return self.base.centre_at(self.start + self.rate * t) + self.offset(t)
+
+    def pose_at(self, times) -> np.ndarray:
+        t = np.asarray(times, dtype=np.float64)
+        pose = self.base.pose_at(self.start + self.rate * t)
+        pose[..., :3, :3] = pose[..., :3, :3] @ axis_angle_to_matrix(self.turn(t))
+        pose[..., :3, 3] += self.offset(t)
+        return pose
+
+
+def make_revisit(scene: SynthScene, rng: np.random.Generator, base: Trajectory, n_frames: int,
+                 style: RevisitStyle = RevisitStyle(), path_style: PathStyle = PathStyle(),
+                 max_tries: int = 200) -> Revisit:
+    """A ``n_frames``-frame path over part of ``base`` (a training path), kept in free space
+    (0.4 m from every surface) and roughly level like ``make_trajectory``'s."""
+    t_end = n_frames - 1
+    check_t = np.linspace(-1.0, t_end + 1.0, 8 * (n_frames + 2))
+    scale = np.array([style.offset_m, style.offset_m, style.offset_up_m])
+    for _try in range(max_tries):
+        rate = rng.uniform(*style.rate)
+        span = rate * t_end
+        start = rng.uniform(1.0, max(base.n_frames - 2 - span, 1.0))  # 1 frame of margin for blur
+        offset = _noise_spline(rng, 0, t_end, style.every, scale, 3)
+        turn = _noise_spline(rng, 0, t_end, style.every, np.radians(style.turn_deg), 3)
+        path = Revisit(n_frames, base, start, rate, offset, turn)
+        if not np.all(scene.is_free(path.centre_at(check_t), margin=0.4)):
+            continue
+        if np.max(np.abs(path.pose_at(check_t)[:, 2, 2])) > np.sin(np.radians(path_style.max_pitch_deg)):
+            continue
+        return path
+    raise WsclocError(f"could not fit a {n_frames}-frame revisit of a {base.n_frames}-frame path into the "
+                      f"synthetic room after {max_tries} tries (use fewer test frames)")
 
 
 def path_stats(poses: np.ndarray) -> dict:
