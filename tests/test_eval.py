@@ -170,8 +170,14 @@ def test_metrics_match_an_independent_computation(complete_run):
     assert metrics["psnr"]["test_views"]["psnr_mean"] == pytest.approx(nerf_metrics["test_views"]["psnr_mean"])
     assert metrics["psnr"]["test_views"]["views"] == 2
 
+    # coverage of the test split by the kept frames, from the ground truth directly
+    t = np.linalg.norm(np.stack(list(test_gt.values()))[:, None, :3, 3] - np.stack(list(train_gt.values()))[None, :, :3, 3], axis=-1)
+    assert metrics["test_coverage"]["nearest_m"] == pytest.approx(np.median(t.min(1)), rel=1e-9)
+    assert 0 < metrics["test_coverage"]["nearest_deg"] <= metrics["test_coverage"]["retrieval_deg"]
+
     text = format_summary(metrics)
     assert "WSCLoc (PoseNet)" in text and "PoseNet on initial labels" in text and "report:" in text
+    assert "nearest kept frame" in text
 
 
 def test_pose_models_are_found_generically_and_can_be_chosen(complete_run, tmp_path):
@@ -284,6 +290,7 @@ def test_without_ground_truth_it_reports_what_it_can(complete_run, tmp_path):
     m = evaluate(copy, EvalConfig(pose=["baseline"], **FAST), log=lambda s: None)
     assert m["ground_truth"] is False and "errors" not in m["models"]["pose/baseline"]
     assert m["labels"].get("initial") is None and "test_views" not in (m["psnr"] or {})
+    assert m["test_coverage"] is None
     assert any("no ground-truth poses" in n for n in m["notes"])
     assert len(read_hloc_ref(copy / "eval" / "predictions.txt")) == 3
     # no cached synthetic views for the baseline: views rendered at perturbed poses instead

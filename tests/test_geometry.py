@@ -502,3 +502,23 @@ def test_look_at_points_the_optical_axis_at_the_target_with_image_up_towards_up(
     above, _ = project((target + 0.1 * up)[None], K.K, c2w)
     assert above[0, 1] < 23.5 and np.isclose(above[0, 0], 31.5)  # a point above it is higher in the image
     assert abs(R[:, 0] @ up) < 1e-12  # no roll: the image x axis is horizontal
+
+
+def test_split_coverage_nearest_and_retrieval():
+    def pose(deg_z, x):
+        P = np.eye(4)
+        P[:3, :3] = SciRot.from_euler("z", deg_z, degrees=True).as_matrix()
+        P[0, 3] = x
+        return P
+
+    refs = np.stack([pose(0, 0.0), pose(40, 0.3)])
+    # The nearest centre (ref 0, 0.05 m) and the nearest rotation (ref 1, 5 deg) differ; the
+    # retrieval oracle weighs both (1 m ~ 20 deg) and picks ref 1: 0.25 m / 5 deg.
+    cov = G.split_coverage(pose(35, 0.05)[None], refs)
+    assert cov["nearest_m"] == pytest.approx(0.05) and cov["nearest_deg"] == pytest.approx(5.0)
+    assert cov["retrieval_m"] == pytest.approx(0.25) and cov["retrieval_deg"] == pytest.approx(5.0)
+    # Medians over queries: a query on a reference pose scores zero everywhere.
+    cov = G.split_coverage(np.stack([refs[0], refs[0], pose(35, 0.05)]), refs)
+    assert cov == pytest.approx({"nearest_m": 0.0, "nearest_deg": 0.0, "retrieval_m": 0.0, "retrieval_deg": 0.0}, abs=1e-7)
+    with pytest.raises(ValueError):
+        G.split_coverage(np.zeros((0, 4, 4)), refs)

@@ -259,6 +259,14 @@ def _yes(v) -> str:
     return "yes" if v else "no"
 
 
+def _coverage_note(cov: dict | None) -> str:
+    if not cov:
+        return ""
+    return (f" Test views are a median {cov['nearest_m']:.3g} m / {cov['nearest_deg']:.3g}° from the nearest kept "
+            f"training frame; the best kept pose as the answer scores {cov['retrieval_m']:.3g} m / "
+            f"{cov['retrieval_deg']:.3g}° (ground truth).")
+
+
 def tables(m: dict) -> list[tuple[str, list[str], list[list[str]], str]]:
     """(heading, header, rows, footnote) of every table in the report."""
     out = []
@@ -278,7 +286,7 @@ def tables(m: dict) -> list[tuple[str, list[str], list[list[str]], str]]:
                     f"{m.get('test_frames_with_gt')} of {m.get('test_frames')} test frames with ground truth. Translation "
                     f"in ground-truth units (metres for 7-Scenes, Cambridge and the built-in scene). Each model's label "
                     f"frame is mapped to ground truth by one Sim(3) fitted to its training labels only. Threshold "
-                    f"columns: fraction of test frames under both limits."))
+                    f"columns: fraction of test frames under both limits." + _coverage_note(m.get("test_coverage"))))
     lab = m.get("labels", {})
     if lab.get("initial") or lab.get("refined"):
         rows = []

@@ -47,4 +47,4 @@ from .lie import (
     transform_points,
 )
 from .align import align_poses_sim3, umeyama
-from .metrics import aligned_pose_errors, pose_errors, summarize_errors
+from .metrics import aligned_pose_errors, pose_errors, split_coverage, summarize_errors

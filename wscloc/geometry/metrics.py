@@ -89,3 +89,30 @@ def aligned_pose_errors(est_c2w, gt_c2w, fit_mask=None, eval_mask=None, with_sca
         "aligned_c2w": aligned,
     }
 
+
+_RETRIEVAL_DEG_PER_M = 20.0  # retrieval oracle: 1 m of translation error weighs as 20 deg of rotation
+
+
+def split_coverage(query_c2w, ref_c2w) -> dict:
+    """How far query poses (e.g. the test split) are from reference poses (e.g. the kept
+    training frames), in one frame (ground truth): what decides whether a pose regressor,
+    which interpolates between the poses it was trained on, can reach them.
+
+    Returns medians over the queries (Python floats): "nearest_m", the distance to the
+    nearest reference centre; "nearest_deg", the angle to the nearest reference rotation
+    (each minimised on its own); and "retrieval_m" / "retrieval_deg", the errors of the
+    best guess by retrieval, the reference pose with the least translation error plus rotation
+    error at 1 m per 20 degrees (an oracle retrieval: what the closest training pose
+    would score as an answer).  Uses pose_errors for all pairs."""
+    q = np.asarray(B.to_numpy(query_c2w), dtype=np.float64)
+    r = np.asarray(B.to_numpy(ref_c2w), dtype=np.float64)
+    if q.ndim != 3 or r.ndim != 3 or q.shape[1:] != (4, 4) or r.shape[1:] != (4, 4) or not len(q) or not len(r):
+        raise ValueError(f"expected two non-empty (N, 4, 4) pose arrays, got {q.shape} and {r.shape}")
+    t, a = pose_errors(q[:, None], r[None])  # (Q, R)
+    best = np.argmin(t + a / _RETRIEVAL_DEG_PER_M, axis=1)
+    rows = np.arange(len(q))
+    return {
+        "nearest_m": float(np.median(t.min(1))), "nearest_deg": float(np.median(a.min(1))),
+        "retrieval_m": float(np.median(t[rows, best])), "retrieval_deg": float(np.median(a[rows, best])),
+    }
+

@@ -12,7 +12,11 @@ What it measures (METHOD.md, "Evaluation protocol"):
 * label quality of the initial and the refined labels (``wscloc.stages.label.label_quality``,
   the function the label and nerf stages use);
 * test-view PSNR of WFT-NeRF: RUN/nerf/metrics.json when the nerf stage computed it, else
-  computed with the same function (``wscloc.nerf.stage.test_view_psnr``).
+  computed with the same function (``wscloc.nerf.stage.test_view_psnr``);
+* the test split's coverage (``wscloc.geometry.split_coverage``, ground truth only): median
+  distance and angle from each test view to the nearest kept training frame, and the errors of
+  the best kept pose given as the answer.  A regressor interpolates between its training
+  poses, so this says how far the test split is within its reach.
 
 Pose models are found generically: every directory RUN/X/ or RUN/X/Y/ that holds a finished
 model of the pose stage (model.json + model.safetensors + config.json).  Its name is that
@@ -327,6 +331,7 @@ def evaluate(run_path: str | Path, config: EvalConfig | None = None, log: Callab
 
     import torch
 
+    from ..geometry import split_coverage
     from ..io import atomic_directory, atomic_write_json, read_image, read_json
     from ..pose.data import load_labels
     from ..pose.localize import localization_note, write_hloc
@@ -382,6 +387,10 @@ def evaluate(run_path: str | Path, config: EvalConfig | None = None, log: Callab
         "ground_truth": gt_train and bool(test_gt), "thresholds": [list(t) for t in cfg.thresholds],
         "main": main.name, "models": {}, "labels": {}, "psnr": None, "test_psnr": None, "notes": notes,
         "device": str(device),
+        # how far the test views are from the kept training frames (ground truth): what an
+        # absolute pose regressor, which interpolates its training poses, can reach
+        "test_coverage": split_coverage(np.stack([f.gt_c2w for f in test_gt]), np.stack([f.gt_c2w for f in train]))
+        if gt_train and test_gt else None,
     }
 
     # -- label quality -------------------------------------------------------------------
@@ -731,6 +740,10 @@ def format_summary(metrics: dict) -> str:
                      f"ground truth; translation in ground-truth units):")
         for r in [head, *rows]:
             lines.append("  " + "  ".join(str(c).ljust(w) for c, w in zip(r, widths)))
+    cov = metrics.get("test_coverage")
+    if cov:
+        lines.append(f"test views to the nearest kept frame (median): {cov['nearest_m']:.3g} / {cov['nearest_deg']:.3g} deg; "
+                     f"best kept pose as the answer: {cov['retrieval_m']:.3g} / {cov['retrieval_deg']:.3g} deg")
     p = metrics.get("psnr") or {}
     if p.get("test_views", {}).get("psnr_mean") is not None:
         lines.append(f"test-view PSNR of WFT-NeRF: {p['test_views']['psnr_mean']:.2f} dB on {p['test_views']['views']} views")
