@@ -286,6 +286,12 @@ def results_markdown(args, work: Path, everies, metrics, nerf_metrics, nerf_abla
                          f"{fmt(e.get('errors'), 'trans_mean', 'rot_mean_deg')} | {under} | "
                          f"{'-' if secs is None else f'{secs:.0f}'} |")
         sources.append(f"{percent(every)}: `{rel(work / f'run{every}' / 'eval' / 'metrics.json')}` (models[pose/NAME].errors)")
+    reach = [f"{percent(every)}: {c['nearest_m']:.2f} m / {c['nearest_deg']:.1f} deg from the nearest kept frame, "
+             f"the best kept pose as the answer {c['retrieval_m']:.2f} m / {c['retrieval_deg']:.1f} deg"
+             for every in everies if (c := metrics[every].get("test_coverage"))]
+    if reach:
+        L += ["", "Reach of the test split (median over test views, ground truth; eval's test_coverage): "
+              + "; ".join(reach) + "."]
     L += ["", "Sources: " + "; ".join(sources) + ".", ""]
 
     # Table 3: labels

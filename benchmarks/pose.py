@@ -53,7 +53,11 @@ def main(argv=None) -> int:
         rt, rr = ew["trans_median"] / eb["trans_median"], ew["rot_median_deg"] / eb["rot_median_deg"]
         results[f"every_{every}"] = {"baseline": eb, "wscloc": ew, "ratio_translation": rt, "ratio_rotation": rr,
                                      "goal_0.7": rt <= 0.7 and rr <= 0.7}
-        rows.append(f"| {paper.percent(every)} | {len(b.get('per_frame', []))} | {eb['trans_median']:.3f} / "
+        cov = m.get("test_coverage") or {}
+        results[f"every_{every}"]["test_coverage"] = cov
+        reach = (f"{cov['nearest_m']:.2f} / {cov['nearest_deg']:.1f} | {cov['retrieval_m']:.2f} / {cov['retrieval_deg']:.1f}"
+                 if cov else "- | -")
+        rows.append(f"| {paper.percent(every)} | {len(b.get('per_frame', []))} | {reach} | {eb['trans_median']:.3f} / "
                     f"{eb['rot_median_deg']:.2f} | {ew['trans_median']:.3f} / {ew['rot_median_deg']:.2f} | "
                     f"{rt:.2f} / {rr:.2f} | {_secs(b)} / {_secs(w)} |")
         print(f"{paper.percent(every)}: baseline {eb['trans_median']:.3f} m / {eb['rot_median_deg']:.2f} deg, WSCLoc "
@@ -68,10 +72,12 @@ def main(argv=None) -> int:
             f"{args.preset} --update-docs`, which runs (stages already in WORK are reused):", "", cmds, "",
             f"Machine: {paper.machine()}. Built-in `room` scene; errors are medians over the full test split "
             "(metres / degrees) after the one Sim(3) from the label frame to ground truth fitted on the kept "
-            "training frames. Ratio = WSCLoc / baseline (target at 10 %: at most 0.7 in both).", "",
-            "| kept | test frames | PoseNet, raw SfM labels | WSCLoc (PoseNet) | ratio t / r | training s "
-            "(baseline / WSCLoc; - = resumed) |",
-            "| --- | --- | --- | --- | --- | --- |", *rows]))
+            "training frames. Ratio = WSCLoc / baseline (target at 10 %: at most 0.7 in both). Reach: how far "
+            "the test views are from the kept frames (ground truth, eval's `test_coverage`): median distance / "
+            "angle to the nearest kept frame, and the error of the best kept pose given as the answer.", "",
+            "| kept | test frames | reach: nearest kept | reach: best kept pose | PoseNet, raw SfM labels | "
+            "WSCLoc (PoseNet) | ratio t / r | training s (baseline / WSCLoc; - = resumed) |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- |", *rows]))
     return 0
 
 

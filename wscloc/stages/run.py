@@ -22,9 +22,9 @@ from pathlib import Path
 from ..errors import WsclocError
 
 # Each preset: the synthetic scene it generates when no DATA is given, and per-stage options.
-# `standard` is the default: about 12 minutes on 2 quiet CPU cores for the built-in scene at
-# 10 % (measured stage by stage: synth 96 s, prepare + label 20 s, NeRF about 250 s, baseline
-# regressor 95 s, WSCLoc regressor 274 s of which most renders the synthetic views, eval 15 s).
+# `standard` is the default: about 10 minutes on 2 quiet CPU cores for the built-in scene at
+# 10 % (measured 618 s: synth 83 s, prepare + label 9 s, NeRF 169 s, baseline regressor 91 s,
+# WSCLoc regressor 250 s of which most renders the synthetic views, eval 13 s).
 PRESETS: dict[str, dict] = {
     "quick": dict(
         synth=dict(),
@@ -252,7 +252,7 @@ def register(sub) -> None:
             "an interrupted one. With no DATA, the built-in synthetic room scene (exact ground truth) is generated "
             "as RUN.scene/. Trains two pose regressors: 'baseline' (raw SfM labels, no view synthesis, no "
             "inter-frame loss) and 'wscloc' (refined labels, view synthesis, inter-frame loss), and ends with a "
-            "table and the report's path. Presets: quick (a few minutes), standard (default, about 12 minutes on "
+            "table and the report's path. Presets: quick (a few minutes), standard (default, about 10 minutes on "
             "2 CPU cores for the built-in scene), paper (the paper's sizes; GPU)."
         ),
     )
