@@ -112,7 +112,9 @@ def read_json(path: Path) -> dict:
 def dense_label_errors(run: Path, dense: Path, kind: str) -> dict | None:
     """The paper's Table 3 measure: errors of the ``kind`` labels of ``run``'s kept frames
     against the labels SfM gives with every training frame (``dense``'s initial labels), after
-    one Sim(3) (Umeyama on camera centres) over the frames both have."""
+    one Sim(3) (Umeyama on camera centres) fitted on the frames both have that SfM registered in
+    both (an interpolated guess can be a metre off and would tilt the fit, as in label quality),
+    errors over every frame both have."""
     from wscloc.geometry import align_poses_sim3, pose_errors, summarize_errors, umeyama
     from wscloc.pose.data import load_label_flags, load_labels
     from wscloc.run_dir import RunDir
@@ -121,15 +123,20 @@ def dense_label_errors(run: Path, dense: Path, kind: str) -> dict | None:
         est = load_labels(RunDir(run), kind)
         ref = load_labels(RunDir(dense), "initial")
         ref_flags = load_label_flags(RunDir(dense), "initial")
+        own_flags = load_label_flags(RunDir(run), "initial")  # the refined labels keep these frames' status
     except Exception:
         return None
     names = sorted(n for n in est if n in ref and "interpolated" not in ref_flags.get(n, ()))
-    if len(names) < 3:
+    fit = np.array(["interpolated" not in own_flags.get(n, ()) for n in names], dtype=bool)
+    if fit.sum() < 3:
         return None
     a, b = np.stack([est[n] for n in names]), np.stack([ref[n] for n in names])
-    s, R, t = umeyama(a[:, :3, 3], b[:, :3, 3])
+    s, R, t = umeyama(a[fit, :3, 3], b[fit, :3, 3])
     te, re = pose_errors(align_poses_sim3(a, s, R, t), b)
-    return summarize_errors(te, re)
+    # In metres when the dense model's own Sim(3) to ground truth is known, else in its units.
+    quality = RunDir(dense).labels_dir("initial") / "quality.json"
+    to_m = ((read_json(quality).get("alignment") or {}).get("scale") if quality.is_file() else None) or 1.0
+    return {**summarize_errors(te * to_m, re), "metres": to_m != 1.0}
 
 
 def fmt(e: dict | None, t_key="trans_median", r_key="rot_median_deg", digits=3) -> str:
@@ -299,7 +306,8 @@ def results_markdown(args, work: Path, everies, metrics, nerf_metrics, nerf_abla
     L += ["## Table 3: pose labels of the kept frames, SfM vs WFT-NeRF", "",
           "Median translation (m) / rotation (deg) of the labels after one Sim(3): against ground truth, and (the "
           "paper's measure) against the labels SfM gives with every training frame (100 %), when that run is in "
-          "the plan.", "",
+          "the plan (fitted on the frames SfM registered in both; in metres through the dense model's Sim(3) to "
+          "ground truth).", "",
           "| % imgs | labelled / kept | SfM vs GT | WFT-NeRF vs GT | SfM vs dense SfM | WFT-NeRF vs dense SfM |",
           "| --- | --- | --- | --- | --- | --- |"]
     for every in everies:

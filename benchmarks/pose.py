@@ -65,7 +65,7 @@ def main(argv=None) -> int:
     (work / "pose.json").write_text(json.dumps(results, indent=2) + "\n")
     if args.update_docs:
         cmds = "\n".join(f"    {commands[k]['command'].replace(str(work), 'WORK')}" for k in commands
-                         if k.startswith("run ") and k.endswith("posenet"))
+                         if k in {f"run {paper.percent(e)} posenet" for e in args.every})
         update_section("pose", "\n".join([
             "## Stage 4: PoseNet baseline vs WSCLoc (`benchmarks/pose.py`)", "",
             f"Command: `python benchmarks/pose.py --work WORK --every {' '.join(map(str, args.every))} --preset "
