@@ -136,7 +136,7 @@ def dense_label_errors(run: Path, dense: Path, kind: str) -> dict | None:
     # In metres when the dense model's own Sim(3) to ground truth is known, else in its units.
     quality = RunDir(dense).labels_dir("initial") / "quality.json"
     to_m = ((read_json(quality).get("alignment") or {}).get("scale") if quality.is_file() else None) or 1.0
-    return {**summarize_errors(te * to_m, re), "metres": to_m != 1.0}
+    return summarize_errors(te * to_m, re)
 
 
 def fmt(e: dict | None, t_key="trans_median", r_key="rot_median_deg", digits=3) -> str:
@@ -307,7 +307,7 @@ def results_markdown(args, work: Path, everies, metrics, nerf_metrics, nerf_abla
           "Median translation (m) / rotation (deg) of the labels after one Sim(3): against ground truth, and (the "
           "paper's measure) against the labels SfM gives with every training frame (100 %), when that run is in "
           "the plan (fitted on the frames SfM registered in both; in metres through the dense model's Sim(3) to "
-          "ground truth).", "",
+          "ground truth when it has one, else in its units).", "",
           "| % imgs | labelled / kept | SfM vs GT | WFT-NeRF vs GT | SfM vs dense SfM | WFT-NeRF vs dense SfM |",
           "| --- | --- | --- | --- | --- | --- |"]
     for every in everies:

@@ -115,4 +115,3 @@ def split_coverage(query_c2w, ref_c2w) -> dict:
         "nearest_m": float(np.median(t.min(1))), "nearest_deg": float(np.median(a.min(1))),
         "retrieval_m": float(np.median(t[rows, best])), "retrieval_deg": float(np.median(a[rows, best])),
     }
-
