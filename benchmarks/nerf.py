@@ -11,7 +11,7 @@ the results are printed and saved to WORK/results.json (and a Markdown table to
 WORK/results.md).  Outputs are reused when present (delete WORK/run* to recompute).
 
     python benchmarks/nerf.py [--work /tmp/wscloc-bench-nerf] [--preset fast] [--backend mlp]
-                              [--steps N] [--width 160] [--threads 2] [--ablations] [--update-docs]
+                              [--steps N] [--width W] [--threads 2] [--ablations] [--update-docs]
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ import sys
 import time
 from pathlib import Path
 
-ABLATIONS = ["no-scale", "no-time", "no-c2f", "no-transient", "uniform-rays", "no-match"]
+ABLATIONS = ["no-scale", "no-time", "no-c2f", "no-transient", "uniform-rays", "no-match", "no-epipolar"]
 
 
 def sh(cmd: list[str], log: list) -> float:
@@ -62,7 +62,8 @@ def main(argv=None) -> int:
     ap.add_argument("--preset", default="fast", help="trainer preset (default fast: the grid field, as `wscloc run`)")
     ap.add_argument("--backend", default=None)
     ap.add_argument("--steps", type=int, default=None)
-    ap.add_argument("--width", type=int, default=160, help="working width of prepare (default 160 = 7-Scenes / 4)")
+    ap.add_argument("--width", type=int, default=None,
+                    help="working width of prepare (default: prepare's own, 320 for the room scene, as `wscloc run`)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--max-test-views", type=int, default=10)
     ap.add_argument("--ablations", action="store_true", help="every ablation switch once")
@@ -80,7 +81,8 @@ def main(argv=None) -> int:
     base = work / f"run{args.every}"
     if not (base / "labels" / "initial" / "images.txt").is_file():
         shutil.rmtree(base, ignore_errors=True)
-        sh(wscloc("prepare", str(data), str(base), "--every", str(args.every), "--width", str(args.width), "--quiet"), log)
+        width = ["--width", str(args.width)] if args.width else []
+        sh(wscloc("prepare", str(data), str(base), "--every", str(args.every), *width, "--quiet"), log)
         sh(wscloc("label", str(base), "--init", "noisy", "--noise-t", "0.1", "--noise-r", "5"), log)
 
     nerf_args = ["--preset", args.preset, "--threads", str(args.threads), "--no-progress",
@@ -144,8 +146,8 @@ def main(argv=None) -> int:
             f"Command: `python benchmarks/nerf.py --work WORK --preset {args.preset}"
             + (f" --backend {args.backend}" if args.backend else "") + (f" --steps {args.steps}" if args.steps else "")
             + (" --ablations" if args.ablations else "") + (" --variants " + " ".join(chosen) if args.variants else "") + " --update-docs`; the commands behind each row "
-            "(outputs already in WORK are reused; `synth`, `prepare --width 160` and `label --init noisy --noise-t 0.1 "
-            "--noise-r 5` made WORK/run10 first):", "", shown or "    (all reused)", "",
+            "(outputs already in WORK are reused; `synth`, `prepare" + (f" --width {args.width}" if args.width else "")
+            + "` and `label --init noisy --noise-t 0.1 --noise-r 5` made WORK/run10 first):", "", shown or "    (all reused)", "",
             f"Machine: {platform.machine()}, {os.cpu_count()} cores, device {full['device']}, Python "
             f"{platform.python_version()}. Built-in `room` scene, every {args.every}th training frame, initial labels "
             "= ground truth + noise (0.1 m, 5 deg; `wscloc label --init noisy`). Label errors: median over the kept "

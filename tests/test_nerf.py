@@ -4,6 +4,7 @@ resume, bad input, the run-directory stage and the rendering API."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import numpy as np
@@ -155,13 +156,23 @@ def box_matches(K: Intrinsics, P: np.ndarray, step: int = 3):
     return keypoints, partners
 
 
+def pairs_of(keypoints, partners):
+    """TrainingData.match_pairs from (keypoints, partners) rows: each match once, i < j."""
+    out = []
+    for i, (kp, (fr, uv)) in enumerate(zip(keypoints, partners)):
+        for j in np.unique(fr[fr > i]):
+            out.append((i, int(j), kp[fr == j], uv[fr == j]))
+    return out
+
+
 def box_data(n=6, noise=(0.0, 0.0), seed=1, matches: bool = False) -> TrainingData:
     K, P, images, points = box_scene(n)
     P0 = perturb(P, *noise, seed=seed) if noise[0] or noise[1] else P
     kp, partners = box_matches(K, P) if matches else (None, None)
     return TrainingData(names=[f"f{i}" for i in range(n)], images=images, intrinsics=[K] * n, init_c2w=P0,
                         histograms=np.tile([5, 10, 15, 20, 20, 15, 10, 5, 0, 0], (n, 1)), sequences=["s"] * n,
-                        time_indices=list(range(n)), points=points, gt_c2w=P, keypoints=kp, partners=partners)
+                        time_indices=list(range(n)), points=points, gt_c2w=P, keypoints=kp, partners=partners,
+                        match_pairs=pairs_of(kp, partners) if matches else None)
 
 
 @pytest.fixture(scope="module")
@@ -445,6 +456,69 @@ def test_ray_batches_keypoints_and_colours(scene6):
 
 
 # -- training ------------------------------------------------------------------------------------
+
+def _relative_rotation_errors(c2w: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """Rotation error (deg) of the motion between frames i and i + 1, against ground truth."""
+    from wscloc.geometry import rotation_distance
+
+    return np.array([rotation_distance(c2w[i, :3, :3].T @ c2w[i + 1, :3, :3], gt[i, :3, :3].T @ gt[i + 1, :3, :3],
+                                       degrees=True) for i in range(len(c2w) - 1)])
+
+
+def test_epipolar_loss_zero_at_true_poses_with_finite_difference_gradients():
+    """Exact matches: the Sampson loss vanishes at the true poses (any scale of the scene),
+    is well above that at 3 deg of rotation noise (about 2 px here), and its pose gradients are the finite
+    differences'."""
+    data = box_data(5, matches=True)
+    tr = Trainer(data, make_config("tiny", epipolar_weight=1.0, gauge="none"), tensorboard=False)
+    with torch.no_grad():
+        assert float(tr._epipolar_loss(tr.poses.c2w())) < 1e-10
+        tr.poses.sigma.fill_(0.3)  # one scale for every frame: epipolar geometry unchanged
+        assert float(tr._epipolar_loss(tr.poses.c2w())) < 1e-10
+        tr.poses.sigma.zero_()
+    noisy = Trainer(dataclasses.replace(data, init_c2w=perturb(data.gt_c2w, 0.0, 3.0)),
+                    make_config("tiny", epipolar_weight=1.0, gauge="none"), tensorboard=False)
+    with torch.no_grad():
+        assert float(noisy._epipolar_loss(noisy.poses.c2w())) > 0.05
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for prm in (noisy.poses.rho, noisy.poses.phi):
+            prm.copy_(torch.randn(prm.shape, generator=g, dtype=torch.float64) * 0.01)
+
+    def f():
+        return noisy._epipolar_loss(noisy.poses.c2w())
+
+    f().backward()
+    for name in ("rho", "phi"):
+        prm = getattr(noisy.poses, name)
+        num = torch.zeros_like(prm)
+        with torch.no_grad():
+            for idx in np.ndindex(*prm.shape):
+                old = prm[idx].item()
+                prm[idx] = old + 1e-7
+                fp = f().item()
+                prm[idx] = old - 1e-7
+                fm = f().item()
+                prm[idx] = old
+                num[idx] = (fp - fm) / 2e-7
+        assert torch.allclose(prm.grad, num, atol=1e-5, rtol=1e-4), (name, prm.grad, num)
+        assert num.abs().max() > 1e-2
+
+
+def test_epipolar_loss_alone_recovers_relative_rotations():
+    """From 6 deg of rotation noise, the epipolar loss of exact matches alone (no field) brings
+    the frame-to-frame rotation errors down to a small fraction."""
+    data = box_data(6, noise=(0.03, 6.0), matches=True)
+    tr = Trainer(data, make_config("tiny", epipolar_weight=1.0), tensorboard=False)
+    opt = torch.optim.Adam([tr.poses.rho, tr.poses.phi], lr=1e-2)
+    for _ in range(1000):
+        opt.zero_grad()
+        tr._epipolar_loss(tr.poses.c2w()).backward()
+        opt.step()
+    before = _relative_rotation_errors(data.init_c2w, data.gt_c2w)
+    after = _relative_rotation_errors(tr.refined_c2w(), data.gt_c2w)
+    assert np.median(after) < 0.15 * np.median(before), (before, after)
+
 
 def _fit_cfg(**kw) -> NerfConfig:
     base = dict(steps=150, log_every=50, transient=False, time_encoding="none")

@@ -227,6 +227,23 @@ def test_interframe_loss_is_zero_at_ground_truth_and_grows_with_relative_pose_er
     assert points[0] > 1e-3 and kls[-1] > 0
 
 
+def test_interframe_pairs_are_the_adjacent_pairs_only(scene, tmp_path):
+    """prepare also writes other verified pairs (for the NeRF's epipolar loss); the inter-frame
+    loss keeps the paper's consecutive kept frames."""
+    from wscloc.features import load_matches, save_matches
+    from wscloc.pose.train import load_pairs
+
+    run, _ = make_run(tmp_path / "run", scene, n=5)
+    names = [f.name for f in run.frames("train")]
+    m = load_matches(run)
+    n_adjacent = len(m["pairs"])
+    pairs = np.concatenate([m["pairs"], [[0, 2]]])
+    save_matches(run.matches_npz, pairs, m["matches"] + [m["matches"][0]], np.concatenate([m["putative"], [3]]),
+                 np.concatenate([m["adjacent"], [False]]))
+    got = load_pairs(run, names, min_matches=1)
+    assert [(p.i, p.j) for p in got] == [(k, k + 1) for k in range(n_adjacent)]
+
+
 def test_interframe_loss_gradient_reaches_the_poses(scene):
     r = SynthRenderer(scene)
     P_i, P_j, uv_i, uv_j = _pair_inputs(scene)

@@ -20,6 +20,7 @@ from wscloc.features import (
     luminance_histogram,
     match_descriptors,
     match_pair,
+    save_matches,
     sampson_distances,
 )
 from wscloc.geometry.camera import Intrinsics, pixel_to_ray
@@ -237,14 +238,33 @@ def test_prepare_keeps_every_kth_frame_and_all_test_frames(small_scene, tmp_path
     feats = load_features(run)
     assert feats["names"] == [f["name"] for f in train]
     matches = load_matches(run, feats)
-    # Pairs: consecutive kept frames of the same sequence, nothing across sequences.
+    # Adjacent pairs: consecutive kept frames of the same sequence, first, whether or not they
+    # verify; then (auto: few frames, so all pairs) the other pairs that verify, across
+    # sequences too (these planes are seen by both sequences).
     expected_pairs = []
     offset = 0
     for seq in ("seq-01", "seq-02"):
         n = len(kept[seq])
         expected_pairs += [[offset + i, offset + i + 1] for i in range(n - 1)]
         offset += n
-    assert matches["pairs"].tolist() == expected_pairs
+    adjacent = matches["adjacent"]
+    assert matches["pairs"][adjacent].tolist() == expected_pairs
+    assert adjacent[: len(expected_pairs)].all() and not adjacent[len(expected_pairs):].any()
+    others = matches["pairs"][~adjacent].tolist()
+    assert all(i < j and [i, j] not in expected_pairs for i, j in others)
+    assert all(len(m) >= PrepareConfig().other_pairs_min_inliers for m, a in zip(matches["matches"], adjacent) if not a)
+    seq_of = [f["sequence"] for f in train]
+    cross = [(i, j) for i, j in others if seq_of[i] != seq_of[j]]
+    if every < 5:
+        assert cross
+    summary = json.loads((run / "prepare" / "summary.json").read_text())
+    assert summary["pairs"] == len(expected_pairs) and summary["other_pairs_matched"] == len(others)
+    assert summary["cross_sequence_pairs_matched"] == len(cross)
+    # --pairs adjacent: exactly the adjacent pairs
+    run_adj = tmp_path / "run-adjacent"
+    prepare_scene(small_scene, run_adj, PrepareConfig(every=every, pairs="adjacent"), progress=False, verbose=False)
+    m_adj = load_matches(run_adj, load_features(run_adj))
+    assert m_adj["pairs"].tolist() == expected_pairs and m_adj["adjacent"].all()
     summary = json.loads((run / "prepare" / "summary.json").read_text())
     assert any("seq-02" in w for w in summary["warnings"]) == (every == 5)  # one kept frame: warned
     cfg = json.loads((run / "prepare" / "config.json").read_text())
@@ -392,6 +412,24 @@ def test_load_features_rejects_missing_and_bad_files(tmp_path):
         load_matches(tmp_path)
 
 
+def test_matches_without_adjacency_flags_read_as_adjacent(tmp_path):
+    """matches.npz from before other pairs were matched has no 'adjacent' array: all its pairs
+    are adjacent ones; a written file keeps the flags."""
+    from wscloc.io import atomic_save_npz
+
+    (tmp_path / "prepare").mkdir()
+    path = tmp_path / "prepare" / "matches.npz"
+    pairs = np.array([[0, 1], [1, 2]], np.int32)
+    atomic_save_npz(path, pairs=pairs, putative=np.array([3, 4], np.int32),
+                    match_0=np.zeros((3, 2), np.int32), match_1=np.zeros((4, 2), np.int32))
+    assert load_matches(tmp_path)["adjacent"].tolist() == [True, True]
+    save_matches(path, np.array([[0, 1], [0, 2]]), [np.zeros((3, 2)), np.zeros((5, 2))], np.array([3, 5]),
+                 np.array([True, False]))
+    assert load_matches(tmp_path)["adjacent"].tolist() == [True, False]
+    with pytest.raises(ValueError, match="adjacency flags"):
+        save_matches(path, pairs, [np.zeros((3, 2))] * 2, np.array([3, 3]), np.array([True]))
+
+
 # -- real and synthetic datasets through load_scene ----------------------------------------
 
 @pytest.mark.skipif(not STAIRS.is_dir(), reason=f"7-Scenes sample not found at {STAIRS}")
@@ -406,9 +444,20 @@ def test_prepare_on_7scenes_sample(tmp_path):
     assert abs(train[0].intrinsics.fx - 292.5) < 1e-9
     feats = load_features(rd)
     matches = load_matches(rd, feats)
-    assert len(matches["pairs"]) == 4
-    assert min(len(m) for m in matches["matches"]) >= 30
+    adjacent = matches["adjacent"]
+    assert adjacent.sum() == 4
+    assert min(len(m) for m, a in zip(matches["matches"], adjacent) if a) >= 30
     assert all(len(k) >= 200 for k in feats["keypoints"])
+    # the other pairs (within and across the two sequences) that verified agree with the
+    # dataset's ground-truth epipolar geometry, as the adjacent ones do
+    by_name = {f.name: f for f in train}
+    assert (~adjacent).sum() >= 1
+    for p, (i, j) in enumerate(matches["pairs"]):
+        a, b = by_name[feats["names"][i]], by_name[feats["names"][j]]
+        m = matches["matches"][p]
+        F = fundamental_from_poses(a.intrinsics.K, a.gt_c2w, b.intrinsics.K, b.gt_c2w)
+        err = epipolar_distances(F, feats["keypoints"][i][m[:, 0]], feats["keypoints"][j][m[:, 1]])
+        assert np.median(err) < 2.0, (a.name, b.name, np.median(err))
 
 
 def test_usac_failure_falls_back_to_ransac(monkeypatch):

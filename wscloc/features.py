@@ -16,8 +16,11 @@ Files (written by ``wscloc prepare``, read by the label and NeRF stages)::
                                                               has distortion coefficients)
                                desc_{i} (Ni, 128) float32     SIFT descriptors (integer-valued)
                                scale_{i}, angle_{i} (Ni,)     keypoint size (px) and angle (deg)
-    RUN/prepare/matches.npz    pairs (P, 2) int32             indices into names, adjacent kept
-                                                              frames of one sequence, earlier first
+    RUN/prepare/matches.npz    pairs (P, 2) int32             indices into names, earlier first:
+                                                              adjacent kept frames of one sequence,
+                                                              then (``--pairs``) other pairs
+                               adjacent (P,) bool             pair p is two adjacent kept frames of
+                                                              one sequence (absent: all are)
                                match_{p} (Mp, 2) int32        keypoint indices (into kp_{i}, kp_{j})
                                                               of the verified matches of pair p
                                putative (P,) int32            matches before verification
@@ -390,14 +393,18 @@ def save_features(path: str | Path, names: list[str], keypoints: list[Keypoints]
     atomic_save_npz(path, **arrays)
 
 
-def save_matches(path: str | Path, pairs: np.ndarray, matches: list[np.ndarray], putative: np.ndarray) -> None:
-    """Write matches.npz (see the module docstring) atomically."""
+def save_matches(path: str | Path, pairs: np.ndarray, matches: list[np.ndarray], putative: np.ndarray,
+                 adjacent: np.ndarray | None = None) -> None:
+    """Write matches.npz (see the module docstring) atomically.  ``adjacent`` (P,) bool
+    marks the pairs of adjacent kept frames (default: all)."""
     from .io import atomic_save_npz
 
     pairs = np.asarray(pairs, np.int32).reshape(-1, 2)
-    if len(matches) != len(pairs) or len(putative) != len(pairs):
-        raise ValueError(f"{len(pairs)} pairs but {len(matches)} match arrays and {len(putative)} counts")
-    arrays = {"pairs": pairs, "putative": np.asarray(putative, np.int32).reshape(-1)}
+    adjacent = np.ones(len(pairs), bool) if adjacent is None else np.asarray(adjacent, bool).reshape(-1)
+    if len(matches) != len(pairs) or len(putative) != len(pairs) or len(adjacent) != len(pairs):
+        raise ValueError(f"{len(pairs)} pairs but {len(matches)} match arrays, {len(putative)} counts and "
+                         f"{len(adjacent)} adjacency flags")
+    arrays = {"pairs": pairs, "putative": np.asarray(putative, np.int32).reshape(-1), "adjacent": adjacent}
     for p, m in enumerate(matches):
         arrays[f"match_{p}"] = np.asarray(m, np.int32).reshape(-1, 2)
     atomic_save_npz(path, **arrays)
@@ -458,7 +465,8 @@ def load_matches(run, features: dict | None = None) -> dict:
     """Read RUN/prepare/matches.npz.  ``run``: a RunDir, a run directory or the file.
 
     Returns {"pairs": (P, 2) int32, "matches": list of (Mp, 2) int32, "putative": (P,) int32
-    or None}.  With ``features`` (from `load_features`) the indices are checked against it.
+    or None, "adjacent": (P,) bool}.  With ``features`` (from `load_features`) the indices are
+    checked against it.
     """
     path = _npz_path(run, "matches_npz", "matches.npz")
     with _open_npz(path) as z:
@@ -471,6 +479,10 @@ def load_matches(run, features: dict | None = None) -> dict:
                 raise WsclocError(f"{path}: missing array match_{p} for pair {p} {tuple(pairs[p])}")
             matches.append(z[f"match_{p}"].astype(np.int32).reshape(-1, 2))
         putative = z["putative"].astype(np.int32) if "putative" in z.files else None
+        # files written before other pairs were matched hold adjacent pairs only
+        adjacent = z["adjacent"].astype(bool).reshape(-1) if "adjacent" in z.files else np.ones(len(pairs), bool)
+        if len(adjacent) != len(pairs):
+            raise WsclocError(f"{path}: {len(adjacent)} adjacency flags for {len(pairs)} pairs")
     if features is not None:
         n = len(features["names"])
         for p, (i, j) in enumerate(pairs):
@@ -480,4 +492,4 @@ def load_matches(run, features: dict | None = None) -> dict:
             if len(m) and (m[:, 0].max() >= len(features["keypoints"][i]) or m[:, 1].max() >= len(features["keypoints"][j])
                            or m.min() < 0):
                 raise WsclocError(f"{path}: pair {p} has keypoint indices outside frames {i} / {j}")
-    return {"pairs": pairs, "matches": matches, "putative": putative}
+    return {"pairs": pairs, "matches": matches, "putative": putative, "adjacent": adjacent}

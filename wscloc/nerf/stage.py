@@ -24,7 +24,7 @@ from ..errors import WsclocError
 from ..io import atomic_write_json, read_image, read_json
 from ..run_dir import RunDir
 from .api import NerfRenderer, psnr_np
-from .sampling import match_table, triangulate_matches
+from .sampling import match_pairs, match_table, triangulate_matches
 from .train import NerfConfig, TestView, Trainer, TrainingData, pick_device
 
 
@@ -63,7 +63,7 @@ def load_training_data(run: RunDir, log=print) -> TrainingData:
     names = [f.name for f in kept]
     # scene points: the SfM points of the labels, else matches triangulated with the labels
     points, source = _label_points(find_model(labels_dir)), "SfM points of the initial labels"
-    keypoints = partners = None
+    keypoints = partners = pairs = None
     feats = matches = None
     if run.features_npz.is_file() and run.matches_npz.is_file():
         from ..features import load_features, load_matches
@@ -71,6 +71,7 @@ def load_training_data(run: RunDir, log=print) -> TrainingData:
         feats = load_features(run)
         matches = load_matches(run, feats)
         keypoints, partners = match_table(names, feats, matches)
+        pairs = match_pairs(names, feats, matches)
     else:
         log("nerf: no prepare/features.npz or matches.npz: uniform rays only")
     if (points is None or len(points) < 20) and feats is not None:
@@ -92,7 +93,7 @@ def load_training_data(run: RunDir, log=print) -> TrainingData:
     data = TrainingData(
         names=names, images=images, intrinsics=intr, init_c2w=init, histograms=np.stack([f.histogram for f in kept]),
         sequences=[f.sequence for f in kept], time_indices=[f.time_index for f in kept], keypoints=keypoints, partners=partners,
-        points=points, points_source=source, gt_c2w=gt, flags={n: status.get(n, "given") for n in names}, test=tests)
+        match_pairs=pairs, points=points, points_source=source, gt_c2w=gt, flags={n: status.get(n, "given") for n in names}, test=tests)
     return data
 
 
@@ -208,6 +209,11 @@ def run_nerf(run_path, cfg: NerfConfig, restart: bool = False, progress_bar: boo
     log(f"nerf: {len(data.names)} frames, backend {cfg.backend}, preset {cfg.preset}, device {device}; "
         f"scene centre {np.round(n.centre, 3).tolist()}, scale {n.scale:.4g}, near {n.near:.3g}, far {n.far:.3g} "
         f"(normalised; from {n.source})")
+    if tr.epipolar_matches:
+        pairs = data.match_pairs or []
+        cross = sum(1 for i, j, _, _ in pairs if data.sequences[i] != data.sequences[j])
+        log(f"nerf: epipolar loss on {tr.epipolar_matches} verified matches of {len(pairs)} frame pairs "
+            f"({cross} across sequences)")
     if tr.step >= cfg.steps:
         log(f"nerf: already trained ({tr.step} steps); re-evaluating")
     t0 = time.perf_counter()

@@ -103,17 +103,18 @@ class InterFramePair:
 
 
 def load_pairs(run: RunDir, names: list[str], min_matches: int) -> list[InterFramePair]:
-    """Verified matches between consecutive kept frames, for pairs whose two frames are both in
-    ``names`` (the frames being trained on)."""
+    """Verified matches between consecutive kept frames (the paper's inter-frame pairs; prepare's
+    other pairs are left out), for pairs whose two frames are both in ``names`` (the frames
+    being trained on)."""
     from ..features import load_features, load_matches
 
     feats = load_features(run)
     matches = load_matches(run, feats)
     where = {n: k for k, n in enumerate(names)}
     out = []
-    for (a, b), m in zip(matches["pairs"], matches["matches"]):
+    for (a, b), m, adjacent in zip(matches["pairs"], matches["matches"], matches["adjacent"]):
         na, nb = feats["names"][a], feats["names"][b]
-        if na not in where or nb not in where or len(m) < min_matches:
+        if not adjacent or na not in where or nb not in where or len(m) < min_matches:
             continue
         out.append(InterFramePair(
             where[na], where[nb], feats["keypoints"][a][m[:, 0]].astype(np.float64),

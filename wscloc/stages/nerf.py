@@ -10,8 +10,10 @@ ABLATIONS = {
     "no_time": ("time_encoding", "none", "no explicit time encoding"),
     "no_c2f": ("coarse_to_fine", False, "full positional encoding from the first step (no coarse-to-fine)"),
     "no_transient": ("transient", False, "no transient head (plain MSE loss)"),
-    "uniform_rays": ("uniform_rays", True, "uniform rays only (no SIFT-keypoint rays; implies no match loss)"),
+    "uniform_rays": ("uniform_rays", True, "uniform rays only (no SIFT-keypoint rays; implies no reprojection loss)"),
     "no_match": ("match_weight", 0.0, "no keypoint reprojection loss (beyond the paper; the paper preset has none)"),
+    "no_epipolar": ("epipolar_weight", 0.0, "no epipolar loss of the verified matches (beyond the paper; the paper "
+                                            "preset has none)"),
 }
 
 

@@ -11,7 +11,12 @@ directory (layout in `wscloc.run_dir`):
   original time index within its sequence (so time codes are comparable across K) and its
   10-bin luminance histogram (`wscloc.features.luminance_histogram` on the working image);
 * RUN/prepare/features.npz and matches.npz: SIFT on every kept training frame, matched between
-  adjacent kept frames of the same sequence and verified epipolarly (`wscloc.features`);
+  adjacent kept frames of the same sequence and verified epipolarly (`wscloc.features`); with
+  ``--pairs all`` (the default ``auto`` when at most 80 frames are kept) also every other pair
+  of kept frames, within and across sequences, keeping those with at least 30 verified matches
+  (repeated texture verifies false pairs below that): these tie separate
+  sequences together for the NeRF stage's match losses (the pose stage's inter-frame loss
+  uses the adjacent pairs only, as the paper does);
 * RUN/prepare/config.json (the `PrepareConfig` it ran with), summary.json (counts, timings,
   warnings) and RUN/run.json.
 
@@ -39,6 +44,7 @@ from ..features import MatchConfig, SiftConfig
 from ..run_dir import RunDir, RunFrame
 from ..scene import Frame, Scene
 
+PAIR_MODES = ("auto", "adjacent", "all")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".ppm", ".pgm", ".webp")
 
 
@@ -53,6 +59,12 @@ class PrepareConfig:
     max_width: int = 320  # default rule: downscale only images wider than this
     format: str | None = None  # dataset format for load_scene; None detects it
     threads: int = 0  # OpenCV threads; 0 = every CPU core of this process
+    pairs: str = "auto"  # adjacent | all | auto (all when at most all_pairs_max_frames are kept)
+    all_pairs_max_frames: int = 80
+    # Other pairs have no temporal prior, and repeated texture verifies false ones: on the room
+    # scene 21 of 189 verified other pairs at 10 % had the wrong geometry, all with 15-29 matches;
+    # on the 7-Scenes stairs sample 3 of 5, with 16-18.  None at 30 or more.
+    other_pairs_min_inliers: int = 30
     sift: SiftConfig = field(default_factory=SiftConfig)
     match: MatchConfig = field(default_factory=MatchConfig)
 
@@ -76,6 +88,14 @@ class PrepareConfig:
             raise WsclocError(f"--max-width must be a positive integer, got {self.max_width!r}")
         if self.threads < 0:
             raise WsclocError(f"--threads must be >= 0 (0 = all cores), got {self.threads}")
+        if self.other_pairs_min_inliers < 0:
+            raise WsclocError(f"other_pairs_min_inliers must be >= 0, got {self.other_pairs_min_inliers}")
+        if self.pairs not in PAIR_MODES:
+            raise WsclocError(f"--pairs must be one of {', '.join(PAIR_MODES)}, got {self.pairs!r}")
+
+    def match_all_pairs(self, n_kept: int) -> bool:
+        """Whether every pair of the ``n_kept`` kept frames is matched, not only adjacent ones."""
+        return self.pairs == "all" or (self.pairs == "auto" and n_kept <= self.all_pairs_max_frames)
 
     def working_size(self, width: int, height: int) -> tuple[int, int]:
         """Working (width, height) for a dataset image of ``width`` x ``height``."""
@@ -300,24 +320,37 @@ def _build(tmp: Path, frames, train, sizes, stems, config: PrepareConfig, use_e:
             keypoints.append(extract_sift(rgb, detector=detector))
             t_sift += time.perf_counter() - t1
 
-    # Adjacent kept frames of one sequence; `train` is grouped by sequence and time-sorted.
-    pairs = [(i, i + 1) for i in range(len(train) - 1) if train[i].sequence == train[i + 1].sequence]
-    matches, putative = [], []
+    # Adjacent kept frames of one sequence (`train` is grouped by sequence and time-sorted), kept
+    # even without matches; then every other pair when asked, kept only when it verifies.
+    n = len(train)
+    adjacent = [(i, i + 1) for i in range(n - 1) if train[i].sequence == train[i + 1].sequence]
+    others = []
+    if config.match_all_pairs(n):
+        adj = set(adjacent)
+        others = [(i, j) for i in range(n) for j in range(i + 1, n) if (i, j) not in adj]
+    pairs, matches, putative, is_adjacent = [], [], [], []
     t0 = time.perf_counter()
-    for i, j in tqdm(pairs, desc="prepare: pairs", unit="pair", disable=not progress):
+    for k, (i, j) in enumerate(tqdm(adjacent + others, desc="prepare: pairs", unit="pair", disable=not progress)):
         a, b = run_frames[i].intrinsics, run_frames[j].intrinsics
         kw = dict(K1=a.K, K2=b.K, dist1=a.dist, dist2=b.dist) if use_e else {}
         res = match_pair(keypoints[i], keypoints[j], config.match, **kw)
+        if k >= len(adjacent) and len(res.matches) < max(config.other_pairs_min_inliers, 1):
+            continue
+        pairs.append((i, j))
         matches.append(res.matches)
         putative.append(len(res.putative))
+        is_adjacent.append(k < len(adjacent))
     t_match = time.perf_counter() - t0
 
     save_features(rd.features_npz, [f.name for f in train], keypoints)
-    save_matches(rd.matches_npz, np.array(pairs, np.int32).reshape(-1, 2), matches, np.array(putative, np.int32))
+    save_matches(rd.matches_npz, np.array(pairs, np.int32).reshape(-1, 2), matches, np.array(putative, np.int32),
+                 np.array(is_adjacent, bool))
     atomic_write_json(rd.frames_json, {"frames": [fr.to_dict() for fr in run_frames]})
 
     n_kp = [len(k) for k in keypoints]
-    n_m = [len(m) for m in matches]
+    n_m = [len(m) for m, a in zip(matches, is_adjacent) if a]
+    n_other = [len(m) for m, a in zip(matches, is_adjacent) if not a]
+    cross = sum(1 for (i, j), a in zip(pairs, is_adjacent) if not a and train[i].sequence != train[j].sequence)
     sizes_out = sorted({(fr.intrinsics.width, fr.intrinsics.height) for fr in run_frames})
     return {
         "train_frames": len(train),
@@ -325,10 +358,15 @@ def _build(tmp: Path, frames, train, sizes, stems, config: PrepareConfig, use_e:
         "geometry": "essential" if use_e else "fundamental",
         "robust_method": config.match.robust_method,
         "keypoints_per_frame": _stats(n_kp),
-        "pairs": len(pairs),
-        "putative_per_pair": _stats(putative),
+        "pairs": len(adjacent),
+        "putative_per_pair": _stats([p for p, a in zip(putative, is_adjacent) if a]),
         "matches_per_pair": _stats(n_m),
         "unmatched_pairs": int(sum(1 for m in n_m if m == 0)),
+        "other_pairs_tried": len(others),
+        "other_pairs_matched": len(n_other),
+        "other_pairs_min_inliers": config.other_pairs_min_inliers,
+        "cross_sequence_pairs_matched": int(cross),
+        "matches_per_other_pair": _stats(n_other),
         "seconds": {"images": round(t_io, 3), "sift": round(t_sift, 3), "matching": round(t_match, 3)},
     }
 
@@ -369,6 +407,12 @@ def format_summary(s: dict) -> str:
         )
     else:
         lines.append("no adjacent pairs to match")
+    if s.get("other_pairs_tried"):
+        mo = s["matches_per_other_pair"]
+        extra = f", median {mo['median']:.0f}" if mo.get("n") else ""
+        lines.append(f"other pairs: {s['other_pairs_matched']} of {s['other_pairs_tried']} kept (at least "
+                     f"{s.get('other_pairs_min_inliers', 30)} verified matches{extra}), "
+                     f"{s['cross_sequence_pairs_matched']} of them across sequences")
     sec = s["seconds"]
     lines.append(f"time: images {sec['images']:.1f} s, SIFT {sec['sift']:.1f} s, matching {sec['matching']:.1f} s")
     return "\n".join(lines)
@@ -385,7 +429,7 @@ def register(sub) -> None:
         description=(
             "Keep every K-th training frame of each sequence and the whole test split, resize them to the "
             "working resolution, compute luminance histograms, SIFT features and verified matches between "
-            "adjacent kept frames, and write them to a new run directory RUN."
+            "adjacent kept frames (and, for small sets, all other pairs), and write them to a new run directory RUN."
         ),
     )
     p.add_argument("data", metavar="DATA", help="dataset: 7-Scenes, Cambridge, COLMAP model, transforms.json, image folder")
@@ -398,6 +442,10 @@ def register(sub) -> None:
     p.add_argument("--downscale", type=float, default=None, metavar="F", help="working size = dataset size / F")
     p.add_argument("--max-width", type=int, default=PrepareConfig.max_width,
                    help="without --width/--height/--downscale: downscale images wider than this (default %(default)s)")
+    p.add_argument("--pairs", choices=PAIR_MODES, default=PrepareConfig.pairs,
+                   help="frame pairs to match: adjacent kept frames of a sequence, or all pairs (within and "
+                        f"across sequences); auto = all when at most {PrepareConfig.all_pairs_max_frames} frames "
+                        "are kept (default %(default)s)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing run directory (when done)")
     p.add_argument("--threads", type=int, default=0, help="OpenCV threads (default: all cores)")
     p.add_argument("--max-keypoints", type=int, default=sd.max_keypoints,
@@ -421,7 +469,7 @@ def register(sub) -> None:
 def _main(args) -> int:
     config = PrepareConfig(
         every=args.every, width=args.width, height=args.height, downscale=args.downscale,
-        max_width=args.max_width, format=args.format, threads=args.threads,
+        max_width=args.max_width, format=args.format, threads=args.threads, pairs=args.pairs,
         sift=SiftConfig(max_keypoints=args.max_keypoints, contrast_threshold=args.contrast_threshold),
         match=MatchConfig(ratio=args.ratio, mutual=not args.no_mutual, ransac_threshold_px=args.ransac_threshold,
                           min_inliers=args.min_inliers, geometry=args.geometry,
