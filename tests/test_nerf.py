@@ -346,6 +346,21 @@ def test_nerfw_loss_terms():
 # -- pose corrections: gradients against finite differences --------------------------------------
 
 
+def central_differences(f, prm: torch.Tensor, h: float) -> torch.Tensor:
+    """d f() / d prm by central differences, one element at a time."""
+    num = torch.zeros_like(prm)
+    with torch.no_grad():
+        for idx in np.ndindex(*prm.shape):
+            old = prm[idx].item()
+            prm[idx] = old + h
+            fp = f().item()
+            prm[idx] = old - h
+            fm = f().item()
+            prm[idx] = old
+            num[idx] = (fp - fm) / (2 * h)
+    return num
+
+
 @pytest.mark.parametrize("side", ["left", "right"])
 def test_pose_gradients_match_finite_differences(side, scene6):
     K, P, images, points = scene6
@@ -367,16 +382,7 @@ def test_pose_gradients_match_finite_differences(side, scene6):
     f().backward()
     for name in ("rho", "phi", "sigma"):
         prm = getattr(tr.poses, name)
-        num = torch.zeros_like(prm)
-        with torch.no_grad():
-            for idx in np.ndindex(*prm.shape):
-                old = prm[idx].item()
-                prm[idx] = old + 1e-6
-                fp = f().item()
-                prm[idx] = old - 1e-6
-                fm = f().item()
-                prm[idx] = old
-                num[idx] = (fp - fm) / 2e-6
+        num = central_differences(f, prm, 1e-6)
         assert torch.allclose(prm.grad, num, atol=1e-6, rtol=1e-5), (name, prm.grad, num)
         assert num.abs().max() > 1e-4  # the check is not vacuous
 
@@ -491,16 +497,7 @@ def test_epipolar_loss_zero_at_true_poses_with_finite_difference_gradients():
     f().backward()
     for name in ("rho", "phi"):
         prm = getattr(noisy.poses, name)
-        num = torch.zeros_like(prm)
-        with torch.no_grad():
-            for idx in np.ndindex(*prm.shape):
-                old = prm[idx].item()
-                prm[idx] = old + 1e-7
-                fp = f().item()
-                prm[idx] = old - 1e-7
-                fm = f().item()
-                prm[idx] = old
-                num[idx] = (fp - fm) / 2e-7
+        num = central_differences(f, prm, 1e-7)
         assert torch.allclose(prm.grad, num, atol=1e-5, rtol=1e-4), (name, prm.grad, num)
         assert num.abs().max() > 1e-2
 
