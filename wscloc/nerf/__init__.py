@@ -28,7 +28,6 @@ Choices where the paper is silent or ambiguous (METHOD.md asks to document them)
   test scenes' labels little or made them worse; with it the labels improve (tests).
 * Beyond the paper (switch ``--no-epipolar``, off in the ``paper`` preset): the Sampson
   epipolar error of every verified match prepare wrote (adjacent frames, other pairs within
-  and across sequences) under the current poses.  It needs no depth, so it acts from the
-  first step and ties sequences together; the reprojection loss, which trusts the rendered
-  depth, stays on adjacent pairs.
+  and across sequences) under the current poses.  It needs no depth and ties sequences
+  together; the reprojection loss, which trusts the rendered depth, stays on adjacent pairs.
 """

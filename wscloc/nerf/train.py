@@ -86,12 +86,12 @@ class NerfConfig:
     match_huber_px: float = 2.0
     # Beyond the paper: the epipolar (Sampson) error of every verified match of prepare (adjacent
     # frames, other pairs, across sequences) under the current poses, in pixels (Huber).  It needs
-    # no rendered depth, so it fixes relative rotations and translation directions from the first
-    # step, before the field has geometry (room 10 %, noisy labels: frame-to-frame rotation error
-    # 1.45 -> 0.50 deg).  The paper preset sets 0 (ablation flag --no-epipolar).
+    # no rendered depth, and it ties sequences together (room 10 %, noisy labels: frame-to-frame
+    # rotation error 1.45 -> 0.5-1.0 deg).  It starts with the pose updates: from step 0 it moved
+    # the translations before anything constrained their lengths (0.036 m vs 0.029 / 0.031 m for
+    # two seeds at pose_start).  The paper preset sets 0 (ablation flag --no-epipolar).
     epipolar_weight: float = 0.05
     epipolar_huber_px: float = 1.0
-    epipolar_start: float = 0.0  # progress at which it starts moving the poses (may precede pose_start)
     regularization_weight: float = 0.0  # weight of the field's own prior (grid backend: total variation)
     max_shift: float = 0.5  # limits on the corrections (normalised units / deg / log scale)
     max_rotation_deg: float = 30.0
@@ -361,15 +361,12 @@ class Trainer:
         for g in self.pose_opt.param_groups:
             g["lr"] = lrs[g["name"]]
 
-    def make_rays(self, frame: torch.Tensor, xy: torch.Tensor, c2w_all: torch.Tensor | None = None,
-                  detach_poses: bool = False) -> Rays:
+    def make_rays(self, frame: torch.Tensor, xy: torch.Tensor, c2w_all: torch.Tensor | None = None) -> Rays:
         """Rays of training frames ``frame`` (R,) at normalised camera coordinates xy (R, 2)
-        with the current (differentiable unless ``detach_poses``) poses and the frames' codes."""
+        with the current (differentiable) poses and the frames' codes."""
         frame = frame.to(self.device)
         c2w_all = self.poses.c2w() if c2w_all is None else c2w_all
         scale_all = torch.exp(self.poses.xi()[:, 6])
-        if detach_poses:
-            c2w_all, scale_all = c2w_all.detach(), scale_all.detach()
         o, d = camera_rays(c2w_all[frame], xy.to(self.device))
         app, trn, tim = self.model.frame_codes()
         r = frame.shape[0]
@@ -387,10 +384,8 @@ class Trainer:
             frames = torch.arange(n)
         per_frame = max(1, c.rays_per_step // len(frames))
         batch = self.rays.sample(self.generator, frames, per_frame, 0.0 if c.uniform_rays else c.keypoint_fraction)
-        photo_poses = p >= c.pose_start  # the rendering losses move the poses from here on
-        epipolar = self._epi is not None and p >= c.epipolar_start
         c2w_all = self.poses.c2w()
-        rays = self.make_rays(batch.frame, batch.xy, c2w_all, detach_poses=not photo_poses)
+        rays = self.make_rays(batch.frame, batch.xy, c2w_all)
         out = render_any(self.model.field, rays, c.n_coarse, c.n_fine, progress=p, perturb=True,
                          generator=self.generator, with_transient=c.transient, beta_min=c.beta_min)
         target = batch.rgb.to(self.device)
@@ -401,7 +396,7 @@ class Trainer:
             if m is not None:
                 terms["match"] = c.match_weight * m
                 loss = loss + terms["match"].to(loss.dtype)
-        if epipolar:
+        if self._epi is not None and p >= c.pose_start:
             terms["epipolar"] = c.epipolar_weight * self._epipolar_loss(c2w_all)
             loss = loss + terms["epipolar"].to(loss.dtype)
         if c.regularization_weight > 0 and hasattr(self.model.field, "regularization"):
@@ -420,7 +415,7 @@ class Trainer:
             if not _all_finite([prm.grad for prm in params if prm.grad is not None]):
                 self._diverged(f"the {what} gradients are not finite")
         self.field_opt.step()
-        if photo_poses or epipolar:
+        if p >= c.pose_start:
             if len(frames) < n:  # frames outside the batch keep their corrections (no Adam drift)
                 keep = torch.ones(n, dtype=torch.bool)
                 keep[frames] = False
