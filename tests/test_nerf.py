@@ -19,7 +19,7 @@ from wscloc.nerf.encodings import (HistogramEmbedding, PositionalEncoding, TimeE
 from wscloc.nerf.field import CoarseOutput, FieldOutput, FieldSpec, MLPField, MLPFieldConfig, RadianceField, build_field
 from wscloc.nerf.poses import PoseCorrections
 from wscloc.nerf.render import Rays, camera_rays, nerfw_loss, render_rays, sample_pdf
-from wscloc.nerf.sampling import TrainingRays, bilinear, compute_normalization, triangulate_matches
+from wscloc.nerf.sampling import TrainingRays, bilinear, compute_normalization, match_table, triangulate_matches
 from wscloc.nerf.train import (NerfConfig, Trainer, TrainingData, TrainingDiverged, label_errors, make_config,
                                read_checkpoint)
 
@@ -129,15 +129,13 @@ def perturb(poses: np.ndarray, t_sigma: float, r_deg: float, seed: int = 1) -> n
 def box_matches(K: Intrinsics, P: np.ndarray, step: int = 3):
     """Exact correspondences between adjacent frames (i, i + 1), as prepare's SIFT matches
     would be: pixels of frame i on a grid, traced to the scene and projected into frame
-    i + 1 where visible there.  Returns TrainingData's (keypoints, partners)."""
+    i + 1 where visible there.  Returns TrainingData's match_pairs (i, j, pixels in i,
+    pixels in j)."""
     from wscloc.geometry.camera import project
 
-    n = len(P)
-    kp = [[] for _ in range(n)]
-    part = [[] for _ in range(n)]
-    puv = [[] for _ in range(n)]
+    pairs = []
     uv = pixel_grid(K.width, K.height)[1::step, 1::step].reshape(-1, 2) + 0.3
-    for i in range(n - 1):
+    for i in range(len(P) - 1):
         j = i + 1
         o, d = pixel_to_ray(uv, K.K, P[i])
         _, t = trace_box(np.broadcast_to(o, d.shape), d)
@@ -147,32 +145,19 @@ def box_matches(K: Intrinsics, P: np.ndarray, step: int = 3):
         oj, dj = pixel_to_ray(uvj, K.K, P[j])
         _, tj = trace_box(np.broadcast_to(oj, dj.shape), dj)
         ok = inside & (np.abs(tj - zj) < 1e-6 * np.maximum(1, zj))  # not occluded in frame j
-        for a, b, ua, ub in ((i, j, uv[ok], uvj[ok]), (j, i, uvj[ok], uv[ok])):
-            kp[a].append(ua)
-            part[a].append(np.full(len(ua), b))
-            puv[a].append(ub)
-    keypoints = [np.concatenate(k) for k in kp]
-    partners = [(np.concatenate(a), np.concatenate(b)) for a, b in zip(part, puv)]
-    return keypoints, partners
-
-
-def pairs_of(keypoints, partners):
-    """TrainingData.match_pairs from (keypoints, partners) rows: each match once, i < j."""
-    out = []
-    for i, (kp, (fr, uv)) in enumerate(zip(keypoints, partners)):
-        for j in np.unique(fr[fr > i]):
-            out.append((i, int(j), kp[fr == j], uv[fr == j]))
-    return out
+        pairs.append((i, j, uv[ok], uvj[ok]))
+    return pairs
 
 
 def box_data(n=6, noise=(0.0, 0.0), seed=1, matches: bool = False) -> TrainingData:
     K, P, images, points = box_scene(n)
     P0 = perturb(P, *noise, seed=seed) if noise[0] or noise[1] else P
-    kp, partners = box_matches(K, P) if matches else (None, None)
+    pairs = box_matches(K, P) if matches else None
+    kp, partners = match_table(n, pairs) if matches else (None, None)
     return TrainingData(names=[f"f{i}" for i in range(n)], images=images, intrinsics=[K] * n, init_c2w=P0,
                         histograms=np.tile([5, 10, 15, 20, 20, 15, 10, 5, 0, 0], (n, 1)), sequences=["s"] * n,
                         time_indices=list(range(n)), points=points, gt_c2w=P, keypoints=kp, partners=partners,
-                        match_pairs=pairs_of(kp, partners) if matches else None)
+                        match_pairs=pairs)
 
 
 @pytest.fixture(scope="module")

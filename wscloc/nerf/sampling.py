@@ -292,30 +292,20 @@ def bilinear(img: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
     return (img[v0, u0] * (1 - a) * (1 - b) + img[v0, u1] * a * (1 - b) + img[v1, u0] * (1 - a) * b + img[v1, u1] * a * b)
 
 
-def match_table(names: list[str], features: dict, matches: dict, adjacent_only: bool = True):
-    """Keypoint rows of each training frame (in ``names`` order) from the verified matches
-    with its adjacent kept frames (or, ``adjacent_only=False``, with every frame prepare
-    matched it to), one row per match and direction.  Returns (keypoints: list of (Ni, 2)
-    pixels, partners: list of (frame index (Ni,), partner pixel (Ni, 2))).  Frames that are not
-    training frames here are skipped."""
-    idx = {n: i for i, n in enumerate(names)}
-    kp_rows: list[list] = [[] for _ in names]
-    pr_rows: list[list] = [[] for _ in names]
-    pu_rows: list[list] = [[] for _ in names]
-    fnames = features["names"]
-    adjacent = matches.get("adjacent")
-    for p, ((a, b), m) in enumerate(zip(matches["pairs"], matches["matches"])):
-        ia, ib = idx.get(fnames[a]), idx.get(fnames[b])
-        if ia is None or ib is None or len(m) == 0 or (adjacent_only and adjacent is not None and not adjacent[p]):
-            continue
-        ka = np.asarray(features["keypoints"][a], dtype=np.float64)[m[:, 0]]
-        kb = np.asarray(features["keypoints"][b], dtype=np.float64)[m[:, 1]]
+def match_table(n_frames: int, pairs: list[tuple[int, int, np.ndarray, np.ndarray]]):
+    """Keypoint rows of each of ``n_frames`` training frames from verified pairs (as
+    `match_pairs` gives them), one row per match and direction.  Returns (keypoints: list of
+    (Ni, 2) pixels, partners: list of (frame index (Ni,), partner pixel (Ni, 2)))."""
+    kp_rows: list[list] = [[] for _ in range(n_frames)]
+    pr_rows: list[list] = [[] for _ in range(n_frames)]
+    pu_rows: list[list] = [[] for _ in range(n_frames)]
+    for ia, ib, ka, kb in pairs:
         for i, j, ki, kj in ((ia, ib, ka, kb), (ib, ia, kb, ka)):
             kp_rows[i].append(ki)
             pr_rows[i].append(np.full(len(ki), j))
             pu_rows[i].append(kj)
     keypoints, partners = [], []
-    for i in range(len(names)):
+    for i in range(n_frames):
         if kp_rows[i]:
             keypoints.append(np.concatenate(kp_rows[i]))
             partners.append((np.concatenate(pr_rows[i]), np.concatenate(pu_rows[i])))
@@ -325,15 +315,17 @@ def match_table(names: list[str], features: dict, matches: dict, adjacent_only: 
     return keypoints, partners
 
 
-def match_pairs(names: list[str], features: dict, matches: dict) -> list[tuple[int, int, np.ndarray, np.ndarray]]:
-    """Every verified pair prepare wrote whose frames are both training frames here, as
-    (i, j, pixels in i (M, 2), pixels in j (M, 2)) with i, j indices into ``names``."""
+def match_pairs(names: list[str], features: dict, matches: dict,
+                adjacent_only: bool = False) -> list[tuple[int, int, np.ndarray, np.ndarray]]:
+    """The verified pairs prepare wrote (only those of adjacent kept frames with
+    ``adjacent_only``) whose frames are both training frames here, as (i, j, pixels in i
+    (M, 2), pixels in j (M, 2)) with i, j indices into ``names``."""
     idx = {n: i for i, n in enumerate(names)}
     fnames = features["names"]
     out = []
-    for (a, b), m in zip(matches["pairs"], matches["matches"]):
+    for (a, b), m, adjacent in zip(matches["pairs"], matches["matches"], matches["adjacent"]):
         ia, ib = idx.get(fnames[a]), idx.get(fnames[b])
-        if ia is None or ib is None or len(m) == 0:
+        if ia is None or ib is None or len(m) == 0 or (adjacent_only and not adjacent):
             continue
         out.append((ia, ib, np.asarray(features["keypoints"][a], dtype=np.float64)[m[:, 0]],
                     np.asarray(features["keypoints"][b], dtype=np.float64)[m[:, 1]]))

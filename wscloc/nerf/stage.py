@@ -70,7 +70,8 @@ def load_training_data(run: RunDir, log=print) -> TrainingData:
 
         feats = load_features(run)
         matches = load_matches(run, feats)
-        keypoints, partners = match_table(names, feats, matches)
+        # keypoint rays and the reprojection loss: adjacent pairs; the epipolar loss: all pairs
+        keypoints, partners = match_table(len(names), match_pairs(names, feats, matches, adjacent_only=True))
         pairs = match_pairs(names, feats, matches)
     else:
         log("nerf: no prepare/features.npz or matches.npz: uniform rays only")

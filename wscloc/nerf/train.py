@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from ..errors import WsclocError
+from ..geometry import hat
 from ..geometry.camera import Intrinsics
 from ..io import atomic_write_bytes
 from .encodings import time_coordinates
@@ -478,9 +479,7 @@ class Trainer:
         R = Rj.transpose(-1, -2) @ Ri
         t = (Rj.transpose(-1, -2) @ (Pi[:, :3, 3] - Pj[:, :3, 3])[..., None])[..., 0]
         t = t / t.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-        zero = torch.zeros_like(t[:, 0])
-        tx = torch.stack([zero, -t[:, 2], t[:, 1], t[:, 2], zero, -t[:, 0], -t[:, 1], t[:, 0], zero], -1).view(-1, 3, 3)
-        E = tx @ R
+        E = hat(t) @ R
         one = torch.ones_like(xi[:, :1])
         x1, x2 = torch.cat([xi, one], -1), torch.cat([xj, one], -1)
         Ex1 = (E @ x1[..., None])[..., 0]
