@@ -320,6 +320,12 @@ def test_default_working_size_rule():
         PrepareConfig(downscale=2, width=100)
     with pytest.raises(WsclocError, match="--every"):
         PrepareConfig(every=0)
+    with pytest.raises(WsclocError, match="--pairs must be one of auto, adjacent, all, got 'some'"):
+        PrepareConfig(pairs="some")
+    with pytest.raises(WsclocError, match="other_pairs_min_inliers"):
+        PrepareConfig(other_pairs_min_inliers=-1)
+    assert PrepareConfig(pairs="auto").match_all_pairs(80) and not PrepareConfig(pairs="auto").match_all_pairs(81)
+    assert PrepareConfig(pairs="all").match_all_pairs(500) and not PrepareConfig(pairs="adjacent").match_all_pairs(2)
 
 
 def test_safe_image_names_are_unique_and_plain():
@@ -428,6 +434,11 @@ def test_matches_without_adjacency_flags_read_as_adjacent(tmp_path):
     assert load_matches(tmp_path)["adjacent"].tolist() == [True, False]
     with pytest.raises(ValueError, match="adjacency flags"):
         save_matches(path, pairs, [np.zeros((3, 2))] * 2, np.array([3, 3]), np.array([True]))
+    # a file whose flags do not cover its pairs is named, not misread
+    atomic_save_npz(path, pairs=pairs, putative=np.array([3, 4], np.int32), adjacent=np.array([True]),
+                    match_0=np.zeros((3, 2), np.int32), match_1=np.zeros((4, 2), np.int32))
+    with pytest.raises(WsclocError, match=r"matches.npz: 1 adjacency flags for 2 pairs"):
+        load_matches(tmp_path)
 
 
 # -- real and synthetic datasets through load_scene ----------------------------------------
