@@ -47,7 +47,8 @@ LADDER = [
     ("+ relaxed thresholds", {"relaxed": True}),
     ("+ register leftovers", {"register_leftovers": True}),
     ("+ merge models", {"merge_models": True}),
-    ("+ pose check (= ours)", {"check_poses": True}),
+    ("+ pose check", {"check_poses": True}),
+    ("+ relative poses (= ours)", {"link_leftovers": True}),
 ]
 # What runs by default: dataset -> keep rates (every K).  The clean room at 100 % is left out
 # to keep the whole benchmark within about a quarter of an hour on 2 cores.

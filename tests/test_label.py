@@ -450,3 +450,84 @@ def test_anchored_merge_scale_is_not_fixed_by_the_anchor_nor_by_two_peaks():
     _, support, rival = anchored_scale(src["anchor"], world["anchor"], evidence2, max_px=1.0)
     assert support >= 4 * 150 and support - rival < margin
     assert anchored_scale(src["anchor"], world["anchor"], [], max_px=1.0)[1:] == (0, 0)
+
+
+# -- leftover frames posed from relative poses ------------------------------------------------
+
+def _normalised(c2w, X):
+    cam = (X - c2w[:3, 3]) @ c2w[:3, :3]
+    return cam[:, :2] / cam[:, 2:]
+
+
+def test_translation_given_rotation_recovers_direction_and_sign_among_outliers():
+    from wscloc.sfm import translation_given_rotation
+
+    rng = np.random.default_rng(3)
+    X = rng.uniform([-3, -2, 2], [3, 2, 12], size=(60, 3))  # depth varies: the direction is well fixed
+    a = _look_at(np.array([0.0, 0.0, 0.0]), [0.0, 0.0, 5.5])
+    b = _look_at(np.array([0.8, -0.2, 0.3]), [0.3, 0.0, 5.5])
+    R = b[:3, :3].T @ a[:3, :3]  # x_b = R x_a + t
+    t_true = b[:3, :3].T @ (a[:3, 3] - b[:3, 3])
+    t_true /= np.linalg.norm(t_true)
+    y_a, y_b = _normalised(a, X), _normalised(b, X)
+    y_b[:40] = rng.uniform(-0.5, 0.5, size=(40, 2))  # two thirds outliers
+    t, inl, std = translation_given_rotation(R, y_a, y_b, max_err=1.0 / 300)
+    # Within a fraction of a degree (an outlier may fall within the threshold), the sign too
+    # (in front of both cameras).
+    assert np.degrees(np.arccos(np.clip(t @ t_true, -1, 1))) < 0.2
+    assert inl[40:].all() and inl[:40].sum() <= 3
+    t_clean, inl_clean, std_clean = translation_given_rotation(R, y_a[40:], y_b[40:], max_err=1.0 / 300)
+    np.testing.assert_allclose(t_clean, t_true, atol=1e-9)
+    # The same matches under a rotation 10 degrees off fit no direction well.
+    _, inl_wrong, _ = translation_given_rotation(_rot([0, 1, 0], 10.0) @ R, y_a, y_b, max_err=1.0 / 300)
+    assert inl_wrong.sum() < 10
+    assert translation_given_rotation(R, y_a[:1], y_b[:1], 1.0)[0] is None
+
+
+def test_closest_point_to_rays_meets_crossing_rays_and_measures_skew_ones():
+    from wscloc.sfm import closest_point_to_rays
+
+    p = np.array([1.0, 2.0, 3.0])
+    o = np.array([[0.0, 0.0, 0.0], [4.0, 0.0, 1.0]])
+    x, along, gap = closest_point_to_rays(o, (p - o) * [[2.0], [0.5]])  # lengths do not matter
+    np.testing.assert_allclose(x, p, atol=1e-12)
+    np.testing.assert_allclose(along, np.linalg.norm(p - o, axis=1), atol=1e-12)
+    np.testing.assert_allclose(gap, 0.0, atol=1e-12)
+    # Two skew lines 2 apart: x axis at z = 0, y axis at z = 2; the point is midway.
+    x, along, gap = closest_point_to_rays([[-5.0, 0.0, 0.0], [0.0, -3.0, 2.0]], [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    np.testing.assert_allclose(x, [0.0, 0.0, 1.0], atol=1e-12)
+    np.testing.assert_allclose(along, [5.0, 3.0], atol=1e-12)
+    np.testing.assert_allclose(gap, [1.0, 1.0], atol=1e-12)
+
+
+def test_link_poses_refuse_cameras_on_a_line_and_a_dropped_frame_goes_back_into_the_model(tiny_run, tmp_path):
+    """On COLMAP's model of the tiny scene (one nearly straight path): a registered frame taken
+    out of the model is not re-posed from relative poses, because rays from cameras on one line
+    leave its position along the line free, and the reasons say so.  Put back at its pose, the
+    frame is registered again and COLMAP triangulates its matches."""
+    import pycolmap
+
+    from wscloc.sfm import (SfmImage, SfmOptions, _add_posed_images, _c2w_by_image_name, _link_poses,
+                            _verified_matches, run_sfm)
+
+    run = RunDir(tiny_run)
+    frames = run.frames("train")
+    images = [SfmImage(f.name, f.image, f.sequence, f.time_index, f.intrinsics) for f in frames]
+    work = tmp_path / "sfm"
+    res = run_sfm(images, run.images_dir, work, SfmOptions())
+    assert len(res.poses) == len(frames) and not res.linked  # nothing left to link
+    model = max((pycolmap.Reconstruction(str(p.parent)) for p in work.rglob("images.bin")),
+                key=lambda r: r.num_reg_images())
+    before = _c2w_by_image_name(model)
+    db = work / "database.db"
+    for victim in (frames[3].image, frames[6].image):
+        model.deregister_frame(model.find_image_with_name(victim).frame_id)
+        linked, why = _link_poses(db, run.images_dir, model, images, [victim], _verified_matches(db), SfmOptions(), {})
+        assert victim not in linked
+        assert "parallax" in why[victim] or "fix the position to" in why[victim], why[victim]
+        _add_posed_images(model, db, {victim: before[victim]})
+        np.testing.assert_allclose(_c2w_by_image_name(model)[victim], before[victim], atol=1e-9)
+    out = tmp_path / "tri"
+    out.mkdir()
+    model = pycolmap.triangulate_points(model, str(db), str(run.images_dir), str(out), clear_points=False)
+    assert model.find_image_with_name(frames[6].image).num_points3D > 50

@@ -29,7 +29,13 @@ Two presets (`SfmOptions.from_preset`), the second a switch per step so each can
   6. pose check: a registered frame whose verified matches with the other registered
      frames mostly contradict its pose (epipolar check), or whose centre lies far outside
      all others, is a wrong registration and is dropped (reported with the reason);
-  7. optional (``features="prepare"``): import prepare's own SIFT features and its verified
+  7. relative poses: a frame still without a pose (or dropped by the pose check) gets the
+     rotation of its essential matrix with its best-matched registered frame and the position
+     where the rays towards it from that frame and from a second one meet (the second
+     direction fitted under the known rotation to a denser SIFT pass), if those rays fix it
+     well enough given their uncertainties; COLMAP then triangulates its matches, registers
+     what follows from them and bundle-adjusts, and the pose check runs again on them;
+  8. optional (``features="prepare"``): import prepare's own SIFT features and its verified
      adjacent-frame matches instead of extracting COLMAP's.
 
 Frames left without a pose are reported with the reason as far as COLMAP's database and
@@ -125,6 +131,28 @@ class SfmOptions:
     # must beat any scale this factor away by `merge_min_inliers` matches.
     merge_anchored: bool = True
     merge_scale_band: float = 1.25
+    # Frames still left out (or dropped by the pose check): a pose from relative poses
+    # (`_link_poses`).  The rotation comes from the registered frame with the most verified
+    # matches (at least `link_rotation_min_inliers`, median parallax `link_min_parallax` deg);
+    # the position is where the rays towards the frame from that one and from a second
+    # registered frame meet, the second direction fitted under the known rotation to matches
+    # of a denser SIFT pass (OpenCV, contrast `link_contrast_threshold`, ratio `link_ratio`)
+    # with at least `link_min_inliers` inliers within `link_max_px`.  The rays must meet in
+    # front of both frames, within `link_max_gap` of their length, and fix the position (given
+    # their directions' uncertainties) to `link_max_uncertainty` of its distance.  Then COLMAP
+    # triangulates the frame's matches and registers the frames that follow from them.
+    link_leftovers: bool = True
+    link_rotation_min_inliers: int = 30
+    link_min_inliers: int = 20
+    link_contrast_threshold: float = 0.01
+    link_ratio: float = 0.9
+    link_max_px: float = 1.5
+    link_max_uncertainty: float = 0.1  # position uncertainty (1 sigma) / distance from the rotation's frame
+    # The rotation's own error (0.3-1.2 deg on the degraded room), carried into each ray's
+    # direction uncertainty (`direction_rotation_sensitivity`).
+    link_rotation_std: float = 0.5
+    link_min_parallax: float = 2.0  # median angle between a match's two viewing rays, degrees
+    link_max_gap: float = 0.05
     refine_intrinsics: bool = False
     num_threads: int = -1
     seed: int = 0
@@ -143,7 +171,7 @@ class SfmOptions:
             base = dict(preset=preset, exhaustive_max_images=10**9, sequence_pairs=False, guided_matching=False,
                         loop_filter=False,
                         relaxed=False, two_view_tracks=False, register_leftovers=False, merge_models=False,
-                        check_poses=False,
+                        link_leftovers=False, check_poses=False,
                         refine_intrinsics=True)
         elif preset == "sparse":
             base = dict(preset=preset)
@@ -175,6 +203,7 @@ class SfmResult:
     points_error: np.ndarray  # (P,) mean reprojection error in pixels
     unregistered: dict[str, str]  # frame name -> reason
     merged: list[str] = field(default_factory=list)  # names whose pose came from a merged model
+    linked: list[str] = field(default_factory=list)  # names first posed from relative poses (`_link_poses`)
     steps: list[SfmStep] = field(default_factory=list)
     model_sizes: list[int] = field(default_factory=list)  # images per model of the first pass
 
@@ -837,6 +866,300 @@ def _merge_anchored(rec, new: list[str], main_rec, verified: dict, opt: SfmOptio
     return sim, what, ""
 
 
+# -- leftover frames posed from relative poses ---------------------------------------------
+
+def translation_given_rotation(R: np.ndarray, y_a: np.ndarray, y_b: np.ndarray, max_err: float,
+                               iterations: int = 500, seed: int = 0) -> tuple[np.ndarray | None, np.ndarray, float]:
+    """Unit direction t of x_b = R x_a + t (camera a to camera b) when the rotation R is known.
+
+    y_a, y_b: (M, 2) matched undistorted normalised image points.  Each match constrains t
+    linearly, t . ((R y_a) x y_b) = 0, so two matches give a hypothesis: 2-point RANSAC on
+    the Sampson error of E = [t]x R (normalised units, ``max_err`` = pixels / focal), the
+    inliers refined by least squares, the sign chosen to put them in front of both cameras.
+    Returns (t (3,) or None, inlier mask (M,), the standard deviation of t's direction in
+    radians, from the inliers' residuals (first order; inf when they leave it free))."""
+    from .features import _skew
+
+    M = len(y_a)
+    none = (None, np.zeros(M, dtype=bool), math.inf)
+    if M < 2:
+        return none
+    ya = np.concatenate([np.asarray(y_a, np.float64), np.ones((M, 1))], 1)
+    yb = np.concatenate([np.asarray(y_b, np.float64), np.ones((M, 1))], 1)
+    ra = ya @ np.asarray(R, np.float64).T  # R y_a
+    W = np.cross(ra, yb)  # row i . t = 0 for match i
+
+    def sampson_scale(t: np.ndarray) -> np.ndarray:  # Sampson error = |W t| / this
+        E = _skew(t) @ R
+        Ea, Eb = ya @ E.T, yb @ E
+        return np.sqrt(np.maximum(Ea[:, 0] ** 2 + Ea[:, 1] ** 2 + Eb[:, 0] ** 2 + Eb[:, 1] ** 2, 1e-300))
+
+    def errors(t: np.ndarray) -> np.ndarray:
+        return np.abs(W @ t) / sampson_scale(t)
+
+    rng = np.random.default_rng(seed)
+    best = None
+    for _ in range(iterations):
+        i, j = rng.choice(M, 2, replace=False)
+        t = np.cross(W[i], W[j])
+        norm = np.linalg.norm(t)
+        if norm < 1e-12:
+            continue
+        inl = errors(t / norm) < max_err
+        if best is None or inl.sum() > best.sum():
+            best, t_best = inl, t / norm
+    if best is None or best.sum() < 2:
+        return none
+    t = t_best
+    for _ in range(4):  # least squares on the inliers' Sampson errors (reweighted), then their set again
+        t = np.linalg.svd(W[best] / sampson_scale(t)[best, None])[2][-1]
+        inl = errors(t) < max_err
+        if inl.sum() < 2:
+            break
+        best = inl
+    # Depths (s_a, s_b) with s_b y_b = s_a R y_a + t: most inliers must have both positive.
+    A = np.stack([ra[best], -yb[best]], 2)  # (K, 3, 2)
+    depth = np.array([np.linalg.lstsq(a, -t, rcond=None)[0] for a in A])
+    front = np.sum((depth[:, 0] > 0) & (depth[:, 1] > 0))
+    behind = np.sum((depth[:, 0] < 0) & (depth[:, 1] < 0))
+    # Covariance of t on its unit sphere: Sampson residuals r = W t / scale, noise from their spread.
+    J = W[best] / sampson_scale(t)[best, None]
+    k = int(best.sum())
+    sigma2 = float(np.sum((J @ t) ** 2)) / max(k - 2, 1)
+    basis = np.linalg.svd(np.eye(3) - np.outer(t, t))[0][:, :2]  # the tangent plane at t
+    info = basis.T @ J.T @ J @ basis
+    ev = np.linalg.eigvalsh(info)
+    std = math.sqrt(sigma2 / ev[0]) if ev[0] > 0 else math.inf
+    return (-t if behind > front else t), best, std
+
+
+def direction_rotation_sensitivity(R: np.ndarray, y_a: np.ndarray, y_b: np.ndarray, t: np.ndarray,
+                                   rotation_std_deg: float) -> float:
+    """How far (radians, root sum of squares over the three axes) the direction t fitted under a
+    fixed rotation R (`translation_given_rotation`, on its inliers y_a, y_b) turns when R is
+    off by ``rotation_std_deg`` about each axis: at low parallax a small rotation error moves
+    the fitted translation a lot."""
+    from .geometry.lie import so3_exp
+
+    ya = np.concatenate([np.asarray(y_a, np.float64), np.ones((len(y_a), 1))], 1)
+    yb = np.concatenate([np.asarray(y_b, np.float64), np.ones((len(y_b), 1))], 1)
+    total = 0.0
+    for axis in np.eye(3):
+        R2 = np.asarray(so3_exp(math.radians(rotation_std_deg) * axis), np.float64) @ R
+        W = np.cross(ya @ R2.T, yb)
+        W = W / np.maximum(np.linalg.norm(W, axis=1, keepdims=True), 1e-300)
+        t2 = np.linalg.svd(W)[2][-1]
+        total += math.acos(min(1.0, abs(float(np.dot(t2, t))))) ** 2
+    return math.sqrt(total)
+
+
+def parallax_deg(R: np.ndarray, y_a: np.ndarray, y_b: np.ndarray) -> float:
+    """Median angle (degrees) between the two viewing rays of matched normalised points
+    y_a, y_b (M, 2) of cameras related by x_b = R x_a + t; 0 for none."""
+    if len(y_a) == 0:
+        return 0.0
+    ra = np.concatenate([np.asarray(y_a, np.float64), np.ones((len(y_a), 1))], 1) @ np.asarray(R, np.float64).T
+    rb = np.concatenate([np.asarray(y_b, np.float64), np.ones((len(y_b), 1))], 1)
+    cos = np.sum(ra * rb, 1) / np.linalg.norm(ra, axis=1) / np.linalg.norm(rb, axis=1)
+    return float(np.degrees(np.median(np.arccos(np.clip(cos, -1.0, 1.0)))))
+
+
+def closest_point_to_rays(origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The point nearest (least squares) to the rays o_i + s d_i, (K >= 2, not all parallel).
+    Returns (point (3,), s_i of the foot of the point on each ray (K,), distance of the point
+    from each ray (K,))."""
+    o = np.asarray(origins, np.float64)
+    d = np.asarray(directions, np.float64)
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    P = np.eye(3)[None] - d[:, :, None] * d[:, None, :]  # projectors onto each ray's normal plane
+    x = np.linalg.solve(P.sum(0), np.einsum("kij,kj->i", P, o))
+    along = np.sum((x - o) * d, 1)
+    gap = np.linalg.norm(x - (o + along[:, None] * d), axis=1)
+    return x, along, gap
+
+
+def _link_poses(db_path: Path, image_dir: Path, rec, images: list[SfmImage], missing: list[str],
+                verified: dict[tuple[str, str], np.ndarray], opt: SfmOptions, dense: dict,
+                display: dict[str, str] | None = None) -> tuple[dict[str, tuple[np.ndarray, str]], dict[str, str]]:
+    """Poses for frames COLMAP left out that share no 3D points with ``rec`` (see
+    ``SfmOptions.link_leftovers``), from relative poses to its registered frames.
+
+    A frame's rotation is the essential matrix's, fitted to its verified matches with the
+    registered frame it matches best; its position the point where the ray towards it from
+    that frame meets a ray from a second registered frame, that direction fitted under the
+    known rotation (`translation_given_rotation`) to matches of a denser SIFT pass.
+    ``dense`` caches that pass's keypoints per image name.  Returns ({image name: (c2w,
+    how)}, {image name: why not})."""
+    import cv2
+
+    from .features import SiftConfig, _normalise, create_sift, extract_sift, match_descriptors
+    from .io import read_image
+
+    pycolmap = import_pycolmap()
+
+    def show(n: str) -> str:
+        return (display or {}).get(n, n)
+
+    by_image = {im.image: im for im in images}
+    reg = _c2w_by_image_name(rec)
+    cams = {img.name: intrinsics_from_colmap(img.camera, by_image[img.name].intrinsics)
+            for img in rec.images.values() if img.has_pose and img.name in by_image}
+    # Plain OpenCV upscaling: the precise variant found about 40 % fewer of these matches here.
+    detector = create_sift(SiftConfig(max_keypoints=0, contrast_threshold=opt.link_contrast_threshold,
+                                      precise_upscale=False))
+
+    def keypoints(name: str):
+        if name not in dense:
+            dense[name] = extract_sift(read_image(image_dir / name), detector=detector)
+        return dense[name]
+
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        colmap_xy = {}
+        for n in set(missing) | set(reg):
+            img = db.read_image_with_name(n)
+            colmap_xy[n] = np.asarray(db.read_keypoints(img.image_id), np.float64)[:, :2] - COLMAP_PIXEL_OFFSET
+    finally:
+        db.close()
+    linked: dict[str, tuple[np.ndarray, str]] = {}
+    why: dict[str, str] = {}
+    for n in missing:
+        K_n = by_image[n].intrinsics
+        partners = sorted(((len(verified[(n, m)]), m) for m in reg if (n, m) in verified), reverse=True)
+        partners = [(c, m) for c, m in partners if c >= opt.link_rotation_min_inliers]
+        if not partners:
+            why[n] = (f"no registered frame to take its rotation from (none has {opt.link_rotation_min_inliers} "
+                      f"verified matches with it)")
+            continue
+        # The rotation from the best-matched partner whose matches have parallax: with almost
+        # none an essential matrix fixes the rotation poorly and the translation not at all.
+        rel, tried = None, []
+        for _, m in partners[:3]:
+            K_m = cams[m]
+            pair = verified[(n, m)]
+            y_n = _normalise(colmap_xy[n][pair[:, 0]], K_n.K, K_n.dist)
+            y_m = _normalise(colmap_xy[m][pair[:, 1]], K_m.K, K_m.dist)
+            focal = float(np.mean([K_n.fx, K_n.fy, K_m.fx, K_m.fy]))
+            cv2.setRNGSeed(int(opt.seed))
+            # USAC with local optimisation: plain RANSAC's rotations were 2-5 deg off here (0.3 deg).
+            E, mask = cv2.findEssentialMat(y_n, y_m, np.eye(3), method=cv2.USAC_ACCURATE, prob=0.999,
+                                           threshold=opt.link_max_px / focal)
+            if E is None or E.shape[0] < 3:
+                tried.append(f"{show(m)}: no essential matrix from {len(pair)} matches")
+                continue
+            # No distance cut in the cheirality test: with a short baseline most points are more than
+            # recoverPose's default 50 baselines away, and it would pick the decomposition from a few.
+            k, R_rel, t_rel, good, _ = cv2.recoverPose(E[:3], y_n, y_m, np.eye(3), distanceThresh=1e12, mask=mask)
+            par = parallax_deg(R_rel, y_n[good.ravel() > 0], y_m[good.ravel() > 0])
+            if k < opt.link_rotation_min_inliers:
+                tried.append(f"{show(m)}: the relative pose rests on {k} of {len(pair)} matches")
+            elif par < opt.link_min_parallax:
+                tried.append(f"{show(m)}: median parallax {par:.1f} deg (need {opt.link_min_parallax:g})")
+            else:
+                t0, inl0, std0 = translation_given_rotation(R_rel, y_n, y_m, opt.link_max_px / focal, seed=opt.seed)
+                if t0 is None or float(np.dot(t0, t_rel.ravel())) < 0.99:
+                    tried.append(f"{show(m)}: its translation is not determined")
+                    continue
+                std0 = math.hypot(std0, direction_rotation_sensitivity(R_rel, y_n[inl0], y_m[inl0], t0,
+                                                                       opt.link_rotation_std))
+                rel = (m, k, R_rel, t0, std0)
+                break
+        if rel is None:
+            why[n] = "no registered frame gives its rotation: " + "; ".join(tried)
+            continue
+        m0, k0, R_rel, t_rel, std0 = rel
+        R_n = reg[m0][:3, :3] @ R_rel  # camera-to-world rotation of n
+        ray0 = reg[m0][:3, :3] @ t_rel  # x_m0 = R_rel x_n + t_rel: n's centre lies along t_rel
+        kp_n = keypoints(n)
+        links, weak = [], []
+        for m in reg:
+            if m == m0:
+                continue
+            kp_m = keypoints(m)
+            put = match_descriptors(kp_n.descriptors, kp_m.descriptors, opt.link_ratio, mutual=True)
+            if len(put) < opt.link_min_inliers:
+                continue
+            K_m = cams[m]
+            R_nm = reg[m][:3, :3].T @ R_n
+            y_n = _normalise(kp_n.xy[put[:, 0]], K_n.K, K_n.dist)
+            y_m = _normalise(kp_m.xy[put[:, 1]], K_m.K, K_m.dist)
+            t, inl, std = translation_given_rotation(
+                R_nm, y_n, y_m, opt.link_max_px / float(np.mean([K_n.fx, K_n.fy, K_m.fx, K_m.fy])), seed=opt.seed)
+            if t is None:
+                continue
+            k = int(inl.sum())
+            if k >= opt.link_min_inliers and parallax_deg(R_nm, y_n[inl], y_m[inl]) >= opt.link_min_parallax:
+                std = math.hypot(std, direction_rotation_sensitivity(R_nm, y_n[inl], y_m[inl], t,
+                                                                     opt.link_rotation_std))
+                links.append((k, m, reg[m][:3, :3] @ t, std))
+            else:
+                weak.append((k, m))
+        links.sort(key=lambda x: (-x[0], x[1]))
+        if not links:
+            best = max(weak, default=None)
+            best = f"{best[0]} with {show(best[1])}" if best else "none"
+            why[n] = (f"rotation from {show(m0)} ({k0} matches), but no second registered frame fixes its "
+                      f"position (denser SIFT matches fitting the known rotation with parallax: best {best}, "
+                      f"need {opt.link_min_inliers})")
+            continue
+        refused = []
+        for k, m, ray, std in links:
+            x, along, gap = closest_point_to_rays(np.stack([reg[m0][:3, 3], reg[m][:3, 3]]), np.stack([ray0, ray]))
+            angle = math.degrees(math.acos(np.clip(np.dot(ray0, ray) / np.linalg.norm(ray0) / np.linalg.norm(ray),
+                                                   -1.0, 1.0)))
+            # How far the point may be off, given the two directions' uncertainties: nearly
+            # parallel rays (cameras on one line) leave it free along them.
+            info = np.zeros((3, 3))
+            for d, a, sd in ((ray0, along[0], std0), (ray, along[1], std)):
+                d = d / np.linalg.norm(d)
+                info += (np.eye(3) - np.outer(d, d)) / max(abs(a) * sd, 1e-300) ** 2
+            ev = np.linalg.eigvalsh(info)
+            uncertainty = math.sqrt(1.0 / ev[0]) if ev[0] > 0 else math.inf
+            if along.min() <= 0:
+                refused.append(f"{show(m)} ({k}): the rays meet behind a camera")
+            elif gap.max() > opt.link_max_gap * along.min():
+                refused.append(f"{show(m)} ({k}): the rays miss each other by {gap.max() / along.min():.2f} of "
+                               f"their length")
+            elif uncertainty > opt.link_max_uncertainty * along[0]:
+                refused.append(f"{show(m)} ({k}): rays {angle:.0f} deg apart fix the position to "
+                               f"{uncertainty / along[0]:.2f} of its distance from {show(m0)} (need "
+                               f"{opt.link_max_uncertainty:g})")
+            else:
+                c2w = np.eye(4)
+                c2w[:3, :3], c2w[:3, 3] = R_n, x
+                linked[n] = (c2w, f"rotation from {show(m0)} ({k0} matches), position where the rays from "
+                                  f"{show(m0)} and {show(m)} ({k} denser SIFT matches) meet, {angle:.0f} deg apart, "
+                                  f"to about {uncertainty / along[0]:.2f} of its distance from {show(m0)}")
+                break
+        if n not in linked:
+            why[n] = f"rotation from {show(m0)} ({k0} matches), but no ray pair fixes its position: " + "; ".join(refused)
+    return linked, why
+
+
+def _add_posed_images(rec, db_path: Path, poses: dict[str, np.ndarray]) -> None:
+    """Register database images in ``rec`` at the given c2w poses (no 3D points yet)."""
+    pycolmap = import_pycolmap()
+
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        for name, c2w in poses.items():
+            img_db = db.read_image_with_name(name)
+            w2c = np.linalg.inv(c2w)
+            pose = pycolmap.Rigid3d(pycolmap.Rotation3d(w2c[:3, :3]), w2c[:3, 3])
+            if rec.exists_image(img_db.image_id):  # in the model but not registered (dropped)
+                img = rec.image(img_db.image_id)
+                rec.frame(img.frame_id).set_cam_from_world(img.camera_id, pose)
+                rec.register_frame(img.frame_id)
+                continue
+            if not rec.exists_camera(img_db.camera_id):
+                rec.add_camera_with_trivial_rig(db.read_camera(img_db.camera_id))
+            kp = np.asarray(db.read_keypoints(img_db.image_id), np.float64)[:, :2]
+            image = pycolmap.Image(name=name, keypoints=kp, camera_id=img_db.camera_id, image_id=img_db.image_id)
+            rec.add_image_with_trivial_frame(image, pose)
+    finally:
+        db.close()
+
+
 def _epipolar_agreement(cam_a, c2w_a, xy_a, cam_b, c2w_b, xy_b, max_px: float) -> float:
     """Fraction of matches (xy_a[i], xy_b[i]) (COLMAP pixels) within ``max_px`` Sampson
     distance of the epipolar geometry of the two poses."""
@@ -1049,7 +1372,7 @@ def run_sfm(
     detail = f"{len(pairs)} pairs"
     held: dict = {}
     # Every verified pair, before any is held out: merging tests its Sim(3) against all of them.
-    verified_all = _verified_matches(db_path) if opt.merge_models else {}
+    verified_all = _verified_matches(db_path) if opt.merge_models or opt.link_leftovers else {}
     if opt.loop_filter:
         held = _hold_out_far_pairs(db_path, images, opt)
         detail += f", {len(held)} far-apart pairs held out"
@@ -1135,6 +1458,62 @@ def run_sfm(
                              f"{len(contradicted)} registered poses contradict their matches"))
         log(f"sfm: pose check: {len(contradicted)} registered poses contradict their verified matches, dropped")
 
+    linked_names: list[str] = []
+    not_linked: dict[str, str] = {}
+    if opt.link_leftovers and len(poses_by_image) < len(images):
+        t0 = time.perf_counter()
+        dense: dict = {}
+        before = len(poses_by_image)
+        previously = set(poses_by_image)
+        link_notes: list[str] = []
+        # Frames the pose check dropped leave the model, so they can be posed afresh.
+        for n in contradicted:
+            img = main.find_image_with_name(n)
+            if img is not None and img.has_pose:
+                main.deregister_frame(img.frame_id)
+        # Each round poses the frames it can, then COLMAP triangulates their matches and
+        # registers what follows from the new points (the rest of a chain of frames).
+        for round_ in range(opt.leftover_rounds):
+            missing = [im.image for im in images if im.image not in poses_by_image]
+            if not missing:
+                break
+            linked, not_linked = _link_poses(db_path, image_dir, main, images, missing, verified_all, opt, dense,
+                                             name_of)
+            if not linked:
+                break
+            _add_posed_images(main, db_path, {n: c2w for n, (c2w, _) in linked.items()})
+            tri = work / f"linked{round_}"
+            shutil.rmtree(tri, ignore_errors=True)
+            tri.mkdir()
+            po = _pipeline_options(opt, leftovers=True)
+            main = pycolmap.triangulate_points(main, str(db_path), str(image_dir), str(tri), clear_points=False,
+                                               options=po)
+            cont = _map(db_path, image_dir, work / f"linked-leftovers{round_}", po, input_path=tri)
+            if cont and cont[0].num_reg_images() >= main.num_reg_images():
+                main = cont[0]
+            registered = _registered_names(main)
+            for n, (_, how) in linked.items():
+                if n in registered:
+                    linked_names.append(n)
+                    link_notes.append(f"{name_of[n]}: {how}")
+            poses_by_image.update(_c2w_by_image_name(main))
+        merged_names = [n for n in merged_names if n not in _registered_names(main)]
+        detail = f"{len(linked_names)} frames posed from relative poses, {len(poses_by_image) - before} in all"
+        steps.append(SfmStep("link", len(poses_by_image), time.perf_counter() - t0,
+                             detail + "".join(f"; {n}" for n in link_notes)))
+        log(f"sfm: relative poses: {detail}")
+        for n in link_notes:
+            log(f"sfm:   {n}")
+        if opt.check_poses and len(poses_by_image) > before:
+            # The frames that are new here must fit their matches too.
+            again = _contradicted_poses(db_path, poses_by_image, main, opt)
+            new_here = {n: why for n, why in again.items() if n not in previously}
+            for n in new_here:
+                poses_by_image.pop(n)
+            linked_names = [n for n in linked_names if n not in new_here]
+            contradicted = {**{n: w for n, w in contradicted.items() if n not in poses_by_image}, **new_here}
+            log(f"sfm: pose check after them: {len(new_here)} contradict their verified matches, dropped")
+
     cams = {cid: cam for cid, cam in main.cameras.items()}
     intrinsics: dict[str, Intrinsics] = {}
     for img in main.images.values():
@@ -1150,7 +1529,12 @@ def run_sfm(
     for n in missing:
         if n in not_merged:
             reasons[n] += f"; {not_merged[n]}"
+        if n in not_linked:
+            reasons[n] += f"; relative poses: {not_linked[n]}"
     reasons.update(contradicted)
+    for n in contradicted:
+        if n in not_linked:
+            reasons[n] += f"; relative poses: {not_linked[n]}"
     pts = list(main.points3D.values())
     xyz = np.array([p.xyz for p in pts], dtype=np.float64).reshape(-1, 3)
     rgb = np.array([p.color for p in pts], dtype=np.uint8).reshape(-1, 3)
@@ -1165,5 +1549,6 @@ def run_sfm(
         points_xyz=xyz, points_rgb=rgb, points_error=err,
         unregistered={name_of[k]: v for k, v in reasons.items()},
         merged=[name_of[k] for k in merged_names],
+        linked=[name_of[k] for k in linked_names if k in poses_by_image],
         steps=steps, model_sizes=model_sizes,
     )

@@ -384,6 +384,7 @@ def _write_labels(run: RunDir, frames: list[RunFrame], cfg: LabelConfig, out_dir
                 "options": cfg.sfm_options().to_dict(),
                 "model_sizes": res.model_sizes,
                 "merged": res.merged,
+                "linked": res.linked,
                 "steps": [asdict(s) for s in res.steps],
                 "seconds": res.seconds,
             }
