@@ -20,7 +20,6 @@ from wscloc.stages.label import (
     interpolate_pose,
     label_quality,
     noisy_poses,
-    run_label,
 )
 
 K_SMALL = Intrinsics(64, 48, 60.0, 60.0, 31.5, 23.5)

@@ -823,7 +823,6 @@ def _merge_anchored(rec, new: list[str], main_rec, verified: dict, opt: SfmOptio
     shared = sorted(set(src_c2w) & set(main_c2w))
     if not shared:
         return None, "", "it shares no frame with the main model"
-    main_xyz = np.array([p.xyz for p in main_rec.points3D.values()], dtype=np.float64).reshape(-1, 3)
     src_xyz = np.array([p.xyz for p in rec.points3D.values()], dtype=np.float64).reshape(-1, 3)
     src_spread = float(np.median(np.linalg.norm(src_xyz - np.median(src_xyz, 0), axis=1))) if len(src_xyz) else 0.0
     s0 = spread / src_spread if src_spread > 0 else 1.0  # a starting guess; the search spans 1e4 around it
@@ -868,6 +867,12 @@ def _merge_anchored(rec, new: list[str], main_rec, verified: dict, opt: SfmOptio
 
 # -- leftover frames posed from relative poses ---------------------------------------------
 
+def _rays(y: np.ndarray) -> np.ndarray:
+    """(M, 3) viewing rays (x, y, 1) of normalised image points y (M, 2)."""
+    y = np.asarray(y, np.float64).reshape(-1, 2)
+    return np.concatenate([y, np.ones((len(y), 1))], 1)
+
+
 def translation_given_rotation(R: np.ndarray, y_a: np.ndarray, y_b: np.ndarray, max_err: float,
                                iterations: int = 500, seed: int = 0) -> tuple[np.ndarray | None, np.ndarray, float]:
     """Unit direction t of x_b = R x_a + t (camera a to camera b) when the rotation R is known.
@@ -884,8 +889,7 @@ def translation_given_rotation(R: np.ndarray, y_a: np.ndarray, y_b: np.ndarray, 
     none = (None, np.zeros(M, dtype=bool), math.inf)
     if M < 2:
         return none
-    ya = np.concatenate([np.asarray(y_a, np.float64), np.ones((M, 1))], 1)
-    yb = np.concatenate([np.asarray(y_b, np.float64), np.ones((M, 1))], 1)
+    ya, yb = _rays(y_a), _rays(y_b)
     ra = ya @ np.asarray(R, np.float64).T  # R y_a
     W = np.cross(ra, yb)  # row i . t = 0 for match i
 
@@ -941,8 +945,7 @@ def direction_rotation_sensitivity(R: np.ndarray, y_a: np.ndarray, y_b: np.ndarr
     the fitted translation a lot."""
     from .geometry.lie import so3_exp
 
-    ya = np.concatenate([np.asarray(y_a, np.float64), np.ones((len(y_a), 1))], 1)
-    yb = np.concatenate([np.asarray(y_b, np.float64), np.ones((len(y_b), 1))], 1)
+    ya, yb = _rays(y_a), _rays(y_b)
     total = 0.0
     for axis in np.eye(3):
         R2 = np.asarray(so3_exp(math.radians(rotation_std_deg) * axis), np.float64) @ R
@@ -958,8 +961,7 @@ def parallax_deg(R: np.ndarray, y_a: np.ndarray, y_b: np.ndarray) -> float:
     y_a, y_b (M, 2) of cameras related by x_b = R x_a + t; 0 for none."""
     if len(y_a) == 0:
         return 0.0
-    ra = np.concatenate([np.asarray(y_a, np.float64), np.ones((len(y_a), 1))], 1) @ np.asarray(R, np.float64).T
-    rb = np.concatenate([np.asarray(y_b, np.float64), np.ones((len(y_b), 1))], 1)
+    ra, rb = _rays(y_a) @ np.asarray(R, np.float64).T, _rays(y_b)
     cos = np.sum(ra * rb, 1) / np.linalg.norm(ra, axis=1) / np.linalg.norm(rb, axis=1)
     return float(np.degrees(np.median(np.arccos(np.clip(cos, -1.0, 1.0)))))
 
@@ -981,8 +983,8 @@ def closest_point_to_rays(origins: np.ndarray, directions: np.ndarray) -> tuple[
 def _link_poses(db_path: Path, image_dir: Path, rec, images: list[SfmImage], missing: list[str],
                 verified: dict[tuple[str, str], np.ndarray], opt: SfmOptions, dense: dict,
                 display: dict[str, str] | None = None) -> tuple[dict[str, tuple[np.ndarray, str]], dict[str, str]]:
-    """Poses for frames COLMAP left out that share no 3D points with ``rec`` (see
-    ``SfmOptions.link_leftovers``), from relative poses to its registered frames.
+    """Poses for frames ``missing`` from ``rec`` (left out by COLMAP, or dropped by the pose
+    check; see ``SfmOptions.link_leftovers``), from relative poses to its registered frames.
 
     A frame's rotation is the essential matrix's, fitted to its verified matches with the
     registered frame it matches best; its position the point where the ray towards it from
@@ -1371,7 +1373,8 @@ def run_sfm(
     _match(db_path, work, pairs, opt)
     detail = f"{len(pairs)} pairs"
     held: dict = {}
-    # Every verified pair, before any is held out: merging tests its Sim(3) against all of them.
+    # Every verified pair, before any is held out: merging tests its Sim(3) against all of them,
+    # and the relative-pose step picks a frame's rotation partner among them.
     verified_all = _verified_matches(db_path) if opt.merge_models or opt.link_leftovers else {}
     if opt.loop_filter:
         held = _hold_out_far_pairs(db_path, images, opt)
@@ -1463,7 +1466,6 @@ def run_sfm(
     if opt.link_leftovers and len(poses_by_image) < len(images):
         t0 = time.perf_counter()
         dense: dict = {}
-        before = len(poses_by_image)
         previously = set(poses_by_image)
         link_notes: list[str] = []
         # Frames the pose check dropped leave the model, so they can be posed afresh.
@@ -1498,13 +1500,13 @@ def run_sfm(
                     link_notes.append(f"{name_of[n]}: {how}")
             poses_by_image.update(_c2w_by_image_name(main))
         merged_names = [n for n in merged_names if n not in _registered_names(main)]
-        detail = f"{len(linked_names)} frames posed from relative poses, {len(poses_by_image) - before} in all"
+        detail = f"{len(linked_names)} frames posed from relative poses, {len(poses_by_image) - len(previously)} in all"
         steps.append(SfmStep("link", len(poses_by_image), time.perf_counter() - t0,
                              detail + "".join(f"; {n}" for n in link_notes)))
         log(f"sfm: relative poses: {detail}")
         for n in link_notes:
             log(f"sfm:   {n}")
-        if opt.check_poses and len(poses_by_image) > before:
+        if opt.check_poses and len(poses_by_image) > len(previously):
             # The frames that are new here must fit their matches too.
             again = _contradicted_poses(db_path, poses_by_image, main, opt)
             new_here = {n: why for n, why in again.items() if n not in previously}
@@ -1529,10 +1531,8 @@ def run_sfm(
     for n in missing:
         if n in not_merged:
             reasons[n] += f"; {not_merged[n]}"
-        if n in not_linked:
-            reasons[n] += f"; relative poses: {not_linked[n]}"
     reasons.update(contradicted)
-    for n in contradicted:
+    for n in reasons:
         if n in not_linked:
             reasons[n] += f"; relative poses: {not_linked[n]}"
     pts = list(main.points3D.values())
