@@ -23,9 +23,9 @@ from ..errors import WsclocError
 
 # Each preset: the synthetic scene it generates when no DATA is given, and per-stage options.
 # `standard` is the default: about 10 minutes on 2 quiet CPU cores for the built-in scene at
-# 10 % (measured 592 s: synth 88 s, prepare 28 s (all-pairs matching), label 6 s, NeRF 207 s,
-# baseline regressor 72 s, WSCLoc regressor 183 s of which most renders the synthetic views,
-# eval 8 s).
+# 10 % (measured 592 s at 78759ec: synth 88 s, prepare 28 s (all-pairs matching), label 6 s,
+# NeRF 207 s, baseline regressor 72 s, WSCLoc regressor 183 s of which most renders the
+# synthetic views, eval 8 s; label 31 s with the relative-pose step, on a slower machine).
 PRESETS: dict[str, dict] = {
     "quick": dict(
         synth=dict(),
