@@ -194,7 +194,8 @@ def test_rerun_replaces_labels_only_on_success(tmp_path):
     run = make_run(tmp_path)
     assert main(["label", str(run), "--init", "gt"]) == 0
     before = {p.name: p.read_bytes() for p in (run / "labels" / "initial").iterdir()}
-    assert main(["label", str(run), "--init", "input"]) == 2  # no input poses: fails
+    assert main(["label", str(run), "--init", "gt"]) == 2  # labelled already: refused without --overwrite
+    assert main(["label", str(run), "--init", "input", "--overwrite"]) == 2  # no input poses: fails
     after = {p.name: p.read_bytes() for p in (run / "labels" / "initial").iterdir()}
     assert before == after
 
@@ -326,12 +327,12 @@ def test_frame_without_sfm_pose_is_interpolated_and_flagged(tiny_run, tmp_path):
     q = json.loads((run / "labels" / "initial" / "quality.json").read_text())
     assert q["interpolated"] == 1 and q["registered"] == len(frames) - 1
 
-    assert main(["label", str(run), "--init", "sfm", "--drop-unregistered"]) == 0
+    assert main(["label", str(run), "--init", "sfm", "--drop-unregistered", "--overwrite"]) == 0
     poses, _, labels = _read_labels(run)
     assert victim.name not in poses and labels["dropped"][0]["name"] == victim.name
 
     before = (run / "labels" / "initial" / "labels.json").read_bytes()
-    assert main(["label", str(run), "--init", "sfm", "--require-all"]) == 2
+    assert main(["label", str(run), "--init", "sfm", "--require-all", "--overwrite"]) == 2
     assert (run / "labels" / "initial" / "labels.json").read_bytes() == before
 
 

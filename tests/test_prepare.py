@@ -26,7 +26,7 @@ from wscloc.features import (
 from wscloc.geometry.camera import Intrinsics, pixel_to_ray
 from wscloc.io import write_image
 from wscloc.scene import Frame, Scene
-from wscloc.stages.prepare import PrepareConfig, prepare, prepare_scene, safe_image_names
+from wscloc.stages.prepare import PrepareConfig, main as prepare_main, prepare_scene, safe_image_names
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 STAIRS = SHARED_DATA / "7scenes_stairs_mini"
@@ -446,7 +446,7 @@ def test_matches_without_adjacency_flags_read_as_adjacent(tmp_path):
 @pytest.mark.skipif(not STAIRS.is_dir(), reason=f"7-Scenes sample not found at {STAIRS}")
 def test_prepare_on_7scenes_sample(tmp_path):
     run = tmp_path / "run"
-    rd = prepare(STAIRS, run, PrepareConfig(every=1), progress=False, verbose=False)
+    rd = prepare_main(PrepareConfig(data=str(STAIRS), every=1), run, progress=False, verbose=False)
     assert json.loads(rd.run_json.read_text())["data"] == str(STAIRS.resolve())
     frames = rd.frames()
     train, test = [f for f in frames if f.split == "train"], [f for f in frames if f.split == "test"]
@@ -561,7 +561,7 @@ def test_prepare_on_the_tiny_synthetic_dataset(tmp_path):
 
     data = tmp_path / "tiny"
     synthesize(data, preset_config("tiny"), progress=False)
-    rd = prepare(data, tmp_path / "run", PrepareConfig(every=2), progress=False, verbose=False)
+    rd = prepare_main(PrepareConfig(data=str(data), every=2), tmp_path / "run", progress=False, verbose=False)
     frames = rd.frames()
     train = [f for f in frames if f.split == "train"]
     assert len(train) == 10 and len([f for f in frames if f.split == "test"]) == 10

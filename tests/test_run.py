@@ -9,16 +9,15 @@ import json
 import pytest
 import torch
 
+from wscloc import presets
 from wscloc.errors import WsclocError
-from wscloc.stages import run as run_stage
 from wscloc.stages.run import RunOptions, run_all
 
 # The smallest run that goes through every stage: the tiny synthetic scene, every 2nd frame,
 # a few WFT-NeRF and regressor steps.
 TEST_PRESET = dict(
-    scene="tiny",
-    synth=dict(),
-    every=2,
+    synth="tiny",
+    prepare=dict(every=2),
     nerf=dict(preset="tiny", backend="grid", steps=20, checkpoint_every=10, eval_max_frames=2),
     pose=dict(backbone="mobilenet_v3_small", hidden_dim=64, dropout=0.0, input_width=24, batch_size=4, steps=3,
               val_fraction=0.0, if_pairs=1, if_matches=16, if_start=0.0),
@@ -27,7 +26,7 @@ TEST_PRESET = dict(
 
 @pytest.fixture(autouse=True)
 def _test_preset(monkeypatch):
-    monkeypatch.setitem(run_stage.PRESETS, "test", TEST_PRESET)
+    monkeypatch.setitem(presets.PRESETS["run"], "test", TEST_PRESET)
     n = torch.get_num_threads()
     torch.set_num_threads(1)
     yield

@@ -29,6 +29,7 @@ from .geometry.camera import Intrinsics
 from .io import atomic_write_json, read_json
 
 RUN_FORMAT_VERSION = 1
+LABEL_KINDS = ("initial", "refined")
 
 
 @dataclass
@@ -102,13 +103,44 @@ class RunDir:
     def matches_npz(self) -> Path:
         return self.prepare_dir / "matches.npz"
 
+    @property
+    def prepare_config_json(self) -> Path:
+        return self.prepare_dir / "config.json"
+
+    @property
+    def prepare_summary_json(self) -> Path:
+        return self.prepare_dir / "summary.json"
+
     def labels_dir(self, kind: str) -> Path:
-        if kind not in ("initial", "refined"):
+        if kind not in LABEL_KINDS:
             raise ValueError(f"label kind must be 'initial' or 'refined', got {kind!r}")
         return self.path / "labels" / kind
 
+    def labels_json(self, kind: str) -> Path:
+        """Per-frame label status (the record every reader uses), written last by its stage."""
+        return self.labels_dir(kind) / "labels.json"
+
+    def label_quality_json(self, kind: str) -> Path:
+        return self.labels_dir(kind) / "quality.json"
+
     def stage_dir(self, stage: str) -> Path:
         return self.path / stage
+
+    @property
+    def nerf_dir(self) -> Path:
+        return self.path / "nerf"
+
+    @property
+    def nerf_checkpoints_dir(self) -> Path:
+        return self.nerf_dir / "checkpoints"
+
+    @property
+    def nerf_config_json(self) -> Path:
+        return self.nerf_dir / "config.json"
+
+    @property
+    def nerf_metrics_json(self) -> Path:
+        return self.nerf_dir / "metrics.json"
 
     def pose_dir(self, name: str | None = None) -> Path:
         """RUN/pose/ for the default pose model, RUN/pose/NAME/ for a named one (`wscloc run`
@@ -118,6 +150,24 @@ class RunDir:
         if not name or "/" in name or name.startswith("."):
             raise WsclocError(f"pose model name must be a plain folder name, got {name!r}")
         return self.stage_dir("pose") / name
+
+    @property
+    def eval_dir(self) -> Path:
+        return self.path / "eval"
+
+    def finished(self, stage: str, name: str | None = None) -> bool:
+        """Whether ``stage`` has finished: each stage writes its outputs atomically and this
+        file last (``name``: the pose model's folder name)."""
+        marker = {
+            "prepare": lambda: self.frames_json,
+            "label": lambda: self.labels_json("initial"),
+            "nerf": lambda: self.labels_json("refined"),
+            "pose": lambda: self.pose_dir(name) / "model.json",
+            "eval": lambda: self.eval_dir / "metrics.json",
+        }
+        if stage not in marker:
+            raise ValueError(f"unknown stage {stage!r}; stages: {', '.join(marker)}")
+        return marker[stage]().is_file()
 
     # -- metadata ------------------------------------------------------------------------
     @staticmethod

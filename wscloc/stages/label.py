@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..config import Option, StageCommand, config_from_dict, stage_config
 from ..errors import WsclocError
 from ..run_dir import RunDir, RunFrame
 
@@ -90,10 +91,7 @@ class LabelConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "LabelConfig":
-        unknown = set(d) - {f.name for f in fields(cls)}
-        if unknown:
-            raise WsclocError(f"label config: unknown keys {sorted(unknown)}")
-        return cls(**d)
+        return config_from_dict(cls, d, "label config")
 
 
 # -- label quality ---------------------------------------------------------------------------
@@ -317,15 +315,21 @@ def _sfm_labels(run: RunDir, frames: list[RunFrame], cfg: LabelConfig, work: Pat
     return res
 
 
-def run_label(run_path: str | Path, cfg: LabelConfig, log=None) -> dict:
-    """Run stage 2 on a prepared run directory; returns the labels.json content (plus quality
-    under "quality" when ground truth is known)."""
+def main(config: LabelConfig, run: str | Path | RunDir, *, overwrite: bool = False, progress: bool = True,
+         log=None) -> dict:
+    """Stage 2 on a prepared run directory; returns the labels.json content (plus quality under
+    "quality" when ground truth is known).  Finished labels are replaced only with
+    ``overwrite`` (the later stages were built on them)."""
     log = log or (lambda s: print(s, file=sys.stderr))
-    run = RunDir(run_path)
+    run = run if isinstance(run, RunDir) else RunDir(run)
     run.check()
     frames = run.frames("train")
     if not frames:
         raise WsclocError(f"{run.frames_json}: no kept training frames; rerun `wscloc prepare`")
+    if run.finished("label") and not overwrite:
+        raise WsclocError(f"{run.labels_json('initial')}: the run is labelled already; pass --overwrite to label "
+                          f"it again (the nerf and pose stages built on these labels must then be rerun)")
+    cfg = config
     out_dir = run.labels_dir("initial")
     t_start = time.perf_counter()
     labels_root_existed = out_dir.parent.exists()
@@ -439,48 +443,42 @@ def _write_labels(run: RunDir, frames: list[RunFrame], cfg: LabelConfig, out_dir
     return labels, quality, ordered, status
 
 
+OPTIONS = (
+    Option("--init", "init", "sfm: COLMAP on the kept frames; input: the dataset's own poses; gt: ground truth; "
+           "noisy: ground truth plus controlled noise", choices=INITS),
+    Option("--noise-t", "noise_t", "--init noisy: camera-centre error per frame", metavar="M"),
+    Option("--noise-r", "noise_r", "--init noisy: rotation error per frame", metavar="DEG"),
+    Option("--scale-drift", "scale_drift", "--init noisy: relative scale change from start to end of each sequence",
+           metavar="F"),
+    Option("--seed", "seed", "random seed (noise, COLMAP's RANSAC)"),
+    Option("--sfm-preset", "sfm_preset", "sparse: our settings for sparse degraded views; colmap-defaults: "
+           "COLMAP's own defaults (the baseline)", choices=("sparse", "colmap-defaults")),
+    Option("--sfm-features", "sfm_features", "colmap: COLMAP's SIFT; prepare: import prepare's SIFT features and "
+           "matches", choices=("colmap", "prepare")),
+    Option("--refine-intrinsics", "refine_intrinsics", "let bundle adjustment refine the intrinsics", const=True),
+    Option("--require-all", "require_all", "fail if any kept frame gets no SfM pose", const=True),
+    Option("--drop-unregistered", "drop_unregistered",
+           "drop kept frames without an SfM pose instead of interpolating their pose in time", const=True),
+    Option("--min-registered", "min_registered", "fail if fewer than this fraction of kept frames register",
+           metavar="FRACTION"),
+    Option("--keep-sfm", "keep_sfm", "keep COLMAP's database and models in labels/initial/sfm/", const=True),
+    Option("--threads", "threads", "COLMAP threads (-1: all cores); multi-threaded mapping differs slightly from "
+           "run to run, 1 is reproducible"),
+)
+
+
 def _command(args) -> int:
-    cfg = LabelConfig(
-        init=args.init, noise_t=args.noise_t, noise_r=args.noise_r, scale_drift=args.scale_drift, seed=args.seed,
-        sfm_preset=args.sfm_preset, sfm_features=args.sfm_features, refine_intrinsics=args.refine_intrinsics,
-        require_all=args.require_all, drop_unregistered=args.drop_unregistered,
-        min_registered=args.min_registered, keep_sfm=args.keep_sfm, threads=args.threads,
-    )
-    run_label(args.run, cfg)
+    main(stage_config(LabelConfig, args, stage="label"), args.run, overwrite=args.overwrite, progress=not args.quiet)
     return 0
 
 
-def register(sub) -> None:
-    p = sub.add_parser(
-        "label", help="stage 2: weak pose labels of the kept frames -> RUN/labels/initial/ (COLMAP text)",
-        description="Write the initial weak pose labels of a prepared run's kept training frames as a COLMAP "
-                    "text model in RUN/labels/initial/, with labels.json (per-frame status) and, when ground "
-                    "truth is known, quality.json (errors after one Sim(3) alignment).",
-    )
-    p.add_argument("run", metavar="RUN", help="run directory made by `wscloc prepare`")
-    p.add_argument("--init", choices=INITS, default="sfm",
-                   help="sfm: COLMAP on the kept frames (default); input: the dataset's own poses; gt: ground "
-                        "truth; noisy: ground truth plus controlled noise")
-    g = p.add_argument_group("--init noisy")
-    g.add_argument("--noise-t", type=float, default=0.1, metavar="M", help="camera-centre error per frame (default 0.1)")
-    g.add_argument("--noise-r", type=float, default=5.0, metavar="DEG", help="rotation error per frame (default 5)")
-    g.add_argument("--scale-drift", type=float, default=0.0, metavar="F",
-                   help="relative scale change from start to end of each sequence (default 0)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (noise, COLMAP's RANSAC)")
-    s = p.add_argument_group("--init sfm")
-    s.add_argument("--sfm-preset", choices=("sparse", "colmap-defaults"), default="sparse",
-                   help="sparse: our settings for sparse degraded views (default); colmap-defaults: COLMAP's own "
-                        "defaults (the baseline)")
-    s.add_argument("--sfm-features", choices=("colmap", "prepare"), default="colmap",
-                   help="colmap: COLMAP's SIFT (default); prepare: import prepare's SIFT features and matches")
-    s.add_argument("--refine-intrinsics", action="store_true", help="let bundle adjustment refine the intrinsics")
-    s.add_argument("--require-all", action="store_true", help="fail if any kept frame gets no SfM pose")
-    s.add_argument("--drop-unregistered", action="store_true",
-                   help="drop kept frames without an SfM pose instead of interpolating their pose in time")
-    s.add_argument("--min-registered", type=float, default=0.5, metavar="FRACTION",
-                   help="fail if fewer than this fraction of kept frames register (default 0.5)")
-    s.add_argument("--keep-sfm", action="store_true", help="keep COLMAP's database and models in labels/initial/sfm/")
-    s.add_argument("--threads", type=int, default=-1,
-                   help="COLMAP threads (default -1: all cores); multi-threaded mapping differs slightly from run "
-                        "to run, --threads 1 is reproducible")
-    p.set_defaults(func=_command)
+COMMAND = StageCommand(
+    name="label", help="stage 2: weak pose labels of the kept frames -> RUN/labels/initial/ (COLMAP text)",
+    description="Write the initial weak pose labels of a prepared run's kept training frames as a COLMAP text model "
+                "in RUN/labels/initial/, with labels.json (per-frame status) and, when ground truth is known, "
+                "quality.json (errors after one Sim(3) alignment).",
+    config=LabelConfig, options=OPTIONS, run=_command,
+    positionals=(("run", dict(metavar="RUN", help="run directory made by `wscloc prepare`")),),
+    overwrite_help="label a labelled run again (the later stages must then be rerun)",
+)
+register = COMMAND.register

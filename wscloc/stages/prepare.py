@@ -30,6 +30,7 @@ while staying CPU-friendly.
 
 from __future__ import annotations
 
+import hashlib
 import os
 import re
 import sys
@@ -37,12 +38,18 @@ import time
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
+import cv2
 import numpy as np
+from tqdm import tqdm
 
+from ..config import Option, StageCommand, config_from_dict, stage_config
 from ..errors import WsclocError
-from ..features import MatchConfig, SiftConfig
+from ..formats import load_scene
+from ..features import (MatchConfig, SiftConfig, create_sift, extract_sift, luminance_histogram, match_pair,
+                        save_features, save_matches)
+from ..io import atomic_directory, atomic_write_json, image_size, read_image
 from ..run_dir import RunDir, RunFrame
-from ..scene import Frame, Scene
+from ..scene import Frame, Scene, subsample
 
 PAIR_MODES = ("auto", "adjacent", "all")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".ppm", ".pgm", ".webp")
@@ -52,6 +59,7 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".ppm", ".pg
 class PrepareConfig:
     """Everything `prepare` needs besides the paths; saved to RUN/prepare/config.json."""
 
+    data: str | None = None  # the dataset (any format `wscloc.formats.load_scene` reads)
     every: int = 1  # keep every K-th training frame per sequence (1, 5, 10: the paper's 100/20/10 %)
     width: int | None = None  # working width in pixels (with or without height)
     height: int | None = None  # working height in pixels
@@ -116,11 +124,7 @@ class PrepareConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "PrepareConfig":
-        known = {f.name for f in fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise WsclocError(f"prepare config: unknown keys {sorted(unknown)}")
-        return cls(**d)
+        return config_from_dict(cls, d, "prepare config")
 
 
 def safe_image_names(names: list[str]) -> list[str]:
@@ -136,7 +140,6 @@ def safe_image_names(names: list[str]) -> list[str]:
         base = re.sub(r"[^A-Za-z0-9._-]", "_", base.replace("\\", "/").strip("/").replace("/", "_"))
         base = base.lstrip(".") or "frame"
         if len(base) > 150:  # keep well below common 255-byte limits
-            import hashlib
 
             base = base[:140] + "-" + hashlib.sha1(name.encode()).hexdigest()[:8]
         cand, k = base, 1
@@ -165,7 +168,6 @@ def _ordered(scene: Scene) -> tuple[list[Frame], list[Frame]]:
 def _check_sizes(frames: list[Frame]) -> dict[str, tuple[int, int]]:
     """Dataset (width, height) of every frame, from the file headers; one size per sequence
     and the intrinsics must describe that size."""
-    from ..io import image_size
 
     sizes: dict[str, tuple[int, int]] = {}
     first_of_seq: dict[str, Frame] = {}
@@ -202,20 +204,18 @@ def _check_run_path(run_path: Path, data_path: Path | None, overwrite: bool) -> 
             raise WsclocError(f"{run_path}: the run directory must not contain the dataset {data_path}")
 
 
-def prepare(
-    data_path: str | Path, run_path: str | Path, config: PrepareConfig | None = None, *,
-    overwrite: bool = False, progress: bool = True, verbose: bool = True,
-) -> RunDir:
-    """Load the dataset at ``data_path`` and write a new run directory at ``run_path``
-    (run.json records the dataset's absolute path).
+def main(config: PrepareConfig, run: str | Path | RunDir, *, overwrite: bool = False, progress: bool = True,
+         verbose: bool = True) -> RunDir:
+    """Load the dataset at ``config.data`` and write a new run directory at ``run`` (run.json
+    records the dataset's absolute path).
 
-    An existing non-empty ``run_path`` is an error unless ``overwrite`` (then it must be a run
+    An existing non-empty ``run`` is an error unless ``overwrite`` (then it must be a run
     directory; it is replaced only when the new one is complete).  Returns its `RunDir`.
     """
-    from ..formats import load_scene
-
-    config = config or PrepareConfig()
-    data_path, run_path = Path(data_path), Path(run_path)
+    if not config.data:
+        raise WsclocError("prepare: no dataset given (PrepareConfig.data)")
+    data_path = Path(config.data)
+    run_path = run.path if isinstance(run, RunDir) else Path(run)
     _check_run_path(run_path, data_path, overwrite)  # before loading: fail fast
     scene = load_scene(data_path, config.format)
     return prepare_scene(scene, run_path, config, data=str(data_path.resolve()), overwrite=overwrite,
@@ -227,13 +227,11 @@ def prepare_scene(
     overwrite: bool = False, progress: bool = True, verbose: bool = True,
 ) -> RunDir:
     """`prepare` for an already loaded scene; ``data`` is recorded in run.json."""
-    import cv2
 
     config = config or PrepareConfig()
     run_path = Path(run_path)
     _check_run_path(run_path, Path(data) if data else None, overwrite)
 
-    from ..scene import subsample
 
     kept_scene = subsample(scene, config.every)
     train, test = _ordered(kept_scene)
@@ -254,8 +252,6 @@ def prepare_scene(
     old_threads = cv2.getNumThreads()
     cv2.setNumThreads(config.threads or (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1))
     try:
-        from ..io import atomic_directory
-
         with atomic_directory(run_path, overwrite=overwrite) as tmp:
             summary = _build(tmp, frames, train, sizes, stems, config, use_e, progress)
             n_pairs, n_unmatched = summary["pairs"], summary["unmatched_pairs"]
@@ -271,8 +267,6 @@ def prepare_scene(
                 kept_per_sequence=kept_per_seq, test_frames=len(test),
                 test_per_sequence={s: len(fr) for s, fr in kept_scene.sequences("test").items()},
             )
-            from ..io import atomic_write_json
-
             atomic_write_json(tmp / "prepare" / "config.json", config.to_dict())
             atomic_write_json(tmp / "prepare" / "summary.json", summary)
             RunDir.write_run_json(tmp, data)
@@ -286,11 +280,7 @@ def prepare_scene(
 
 
 def _build(tmp: Path, frames, train, sizes, stems, config: PrepareConfig, use_e: bool, progress: bool) -> dict:
-    import cv2
-    from tqdm import tqdm
 
-    from ..features import create_sift, extract_sift, luminance_histogram, match_pair, save_features, save_matches
-    from ..io import atomic_write_json, read_image
 
     rd = RunDir(tmp)
     rd.images_dir.mkdir(parents=True)
@@ -375,7 +365,6 @@ def _write_png(path: Path, rgb: np.ndarray) -> None:
     """8-bit RGB PNG via OpenCV: about 3x faster than PIL at its default compression, which
     matters for thousands of frames.  The run directory is already a temporary one, renamed
     into place at the end, so a plain write is as safe as an atomic one here."""
-    import cv2
 
     ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]))
     if not ok:
@@ -420,61 +409,49 @@ def format_summary(s: dict) -> str:
 
 # -- command line ---------------------------------------------------------------------------
 
-
-def register(sub) -> None:
-    sd, md = SiftConfig(), MatchConfig()
-    p = sub.add_parser(
-        "prepare",
-        help="stage 1: sparse subset, time codes, histograms, matches",
-        description=(
-            "Keep every K-th training frame of each sequence and the whole test split, resize them to the "
-            "working resolution, compute luminance histograms, SIFT features and verified matches between "
-            "adjacent kept frames (and, for small sets, all other pairs), and write them to a new run directory RUN."
-        ),
-    )
-    p.add_argument("data", metavar="DATA", help="dataset: 7-Scenes, Cambridge, COLMAP model, transforms.json, image folder")
-    p.add_argument("run", metavar="RUN", help="run directory to create")
-    p.add_argument("--every", type=int, default=PrepareConfig.every, metavar="K",
-                   help="keep every K-th training frame of each sequence (default %(default)s; 5 / 10 = 20 / 10 %%)")
-    p.add_argument("--format", default=None, help="dataset format (default: detect)")
-    p.add_argument("--width", type=int, default=None, help="working width in pixels (alone: keep the aspect ratio)")
-    p.add_argument("--height", type=int, default=None, help="working height in pixels (alone: keep the aspect ratio)")
-    p.add_argument("--downscale", type=float, default=None, metavar="F", help="working size = dataset size / F")
-    p.add_argument("--max-width", type=int, default=PrepareConfig.max_width,
-                   help="without --width/--height/--downscale: downscale images wider than this (default %(default)s)")
-    p.add_argument("--pairs", choices=PAIR_MODES, default=PrepareConfig.pairs,
-                   help="frame pairs to match: adjacent kept frames of a sequence, or all pairs (within and "
-                        f"across sequences); auto = all when at most {PrepareConfig.all_pairs_max_frames} frames "
-                        "are kept (default %(default)s)")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing run directory (when done)")
-    p.add_argument("--threads", type=int, default=0, help="OpenCV threads (default: all cores)")
-    p.add_argument("--max-keypoints", type=int, default=sd.max_keypoints,
-                   help="SIFT keypoints kept per frame, strongest first; 0 = all (default %(default)s)")
-    p.add_argument("--contrast-threshold", type=float, default=sd.contrast_threshold,
-                   help="SIFT contrast threshold (OpenCV units, default %(default)s)")
-    p.add_argument("--ratio", type=float, default=md.ratio, help="Lowe ratio test threshold (default %(default)s)")
-    p.add_argument("--no-mutual", action="store_true", help="skip the mutual nearest-neighbour check")
-    p.add_argument("--ransac-threshold", type=float, default=md.ransac_threshold_px,
-                   help="epipolar RANSAC threshold in working-resolution pixels (default %(default)s)")
-    p.add_argument("--min-inliers", type=int, default=md.min_inliers,
-                   help="pairs with fewer verified matches count as unmatched (default %(default)s)")
-    p.add_argument("--geometry", choices=("auto", "essential", "fundamental"), default=md.geometry,
-                   help="verification model (default: essential matrix when intrinsics are known)")
-    p.add_argument("--robust-method", choices=("ransac", "usac_default", "usac_accurate", "usac_magsac"),
-                   default=md.robust_method, help="OpenCV robust estimator (default %(default)s)")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
-    p.set_defaults(func=_main)
+OPTIONS = (
+    Option("--every", "every", "keep every K-th training frame of each sequence (5 / 10 = 20 / 10 %)", metavar="K"),
+    Option("--format", "format", "dataset format (default: detect)"),
+    Option("--width", "width", "working width in pixels (alone: keep the aspect ratio)", type=int),
+    Option("--height", "height", "working height in pixels (alone: keep the aspect ratio)", type=int),
+    Option("--downscale", "downscale", "working size = dataset size / F", type=float, metavar="F"),
+    Option("--max-width", "max_width", "without --width/--height/--downscale: downscale images wider than this"),
+    Option("--pairs", "pairs", "frame pairs to match: adjacent kept frames of a sequence, or all pairs (within and "
+           f"across sequences); auto = all when at most {PrepareConfig.all_pairs_max_frames} frames are kept",
+           choices=PAIR_MODES),
+    Option("--threads", "threads", "OpenCV threads (0: all cores)"),
+    Option("--max-keypoints", "sift.max_keypoints", "SIFT keypoints kept per frame, strongest first; 0 = all"),
+    Option("--contrast-threshold", "sift.contrast_threshold", "SIFT contrast threshold (OpenCV units)"),
+    Option("--ratio", "match.ratio", "Lowe ratio test threshold"),
+    Option("--no-mutual", "match.mutual", "skip the mutual nearest-neighbour check", const=False),
+    Option("--ransac-threshold", "match.ransac_threshold_px", "epipolar RANSAC threshold in working-resolution pixels"),
+    Option("--min-inliers", "match.min_inliers", "pairs with fewer verified matches count as unmatched"),
+    Option("--geometry", "match.geometry", "verification model (auto: the essential matrix when intrinsics are known)",
+           choices=("auto", "essential", "fundamental")),
+    Option("--robust-method", "match.robust_method", "OpenCV robust estimator",
+           choices=("ransac", "usac_default", "usac_accurate", "usac_magsac")),
+)
 
 
-def _main(args) -> int:
-    config = PrepareConfig(
-        every=args.every, width=args.width, height=args.height, downscale=args.downscale,
-        max_width=args.max_width, format=args.format, threads=args.threads, pairs=args.pairs,
-        sift=SiftConfig(max_keypoints=args.max_keypoints, contrast_threshold=args.contrast_threshold),
-        match=MatchConfig(ratio=args.ratio, mutual=not args.no_mutual, ransac_threshold_px=args.ransac_threshold,
-                          min_inliers=args.min_inliers, geometry=args.geometry,
-                          robust_method=args.robust_method),
-    )
-    run = prepare(args.data, args.run, config, overwrite=args.overwrite, progress=not args.quiet)
+def _command(args) -> int:
+    config = stage_config(PrepareConfig, args, base={"data": args.data}, stage="prepare")
+    run = main(config, args.run, overwrite=args.overwrite, progress=not args.quiet)
     print(f"wrote {run.path}")
     return 0
+
+
+COMMAND = StageCommand(
+    name="prepare", help="stage 1: sparse subset, time codes, histograms, matches",
+    description=(
+        "Keep every K-th training frame of each sequence and the whole test split, resize them to the "
+        "working resolution, compute luminance histograms, SIFT features and verified matches between "
+        "adjacent kept frames (and, for small sets, all other pairs), and write them to a new run directory RUN."
+    ),
+    config=PrepareConfig, options=OPTIONS, run=_command,
+    positionals=(
+        ("data", dict(metavar="DATA", help="dataset: 7-Scenes, Cambridge, COLMAP model, transforms.json, image folder")),
+        ("run", dict(metavar="RUN", help="run directory to create")),
+    ),
+    overwrite_help="replace an existing run directory (when the new one is complete)",
+)
+register = COMMAND.register

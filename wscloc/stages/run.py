@@ -9,44 +9,29 @@ its last file marks it finished (prepare: ``prepare/frames.json``; label:
 ``model.json``).  An interrupted stage resumes from its own checkpoints when rerun (nerf and
 pose save them periodically).  Eval always runs again: it is cheap and reads the others.
 
-Presets set each stage's configuration; explicit flags (``--every``, ``--init``) win.
+Presets (``wscloc.presets``, kind ``run``) set each stage's configuration; explicit flags
+(``--every``, ``--init``) win.  Each stage runs with the config its own command would build
+for the same ``--preset``, so running the stages one by one gives the same run.
 """
 
 from __future__ import annotations
 
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
+from ..config import apply_torch_threads, with_overrides
 from ..errors import WsclocError
-
-# Each preset: the synthetic scene it generates when no DATA is given, and per-stage options.
-# `standard` is the default: about 10 minutes on 2 quiet CPU cores for the built-in scene at
-# 10 % (measured 592 s at 78759ec: synth 88 s, prepare 28 s (all-pairs matching), label 6 s,
-# NeRF 207 s, baseline regressor 72 s, WSCLoc regressor 183 s of which most renders the
-# synthetic views, eval 8 s; label 31 s with the relative-pose step, on a slower machine).
-PRESETS: dict[str, dict] = {
-    "quick": dict(
-        synth=dict(),
-        every=10,
-        nerf=dict(preset="fast", steps=500, test_views=4),
-        pose=dict(backbone="resnet18", steps=250, batch_size=16, input_width=80),
-    ),
-    # The CPU sizes: the fast grid field; the regressor on 80 x 60 inputs.
-    "standard": dict(
-        synth=dict(),
-        every=10,
-        nerf=dict(preset="fast", test_views=8),
-        pose=dict(backbone="resnet18", steps=500, batch_size=16, input_width=80),
-    ),
-    "paper": dict(
-        synth=dict(),
-        every=10,
-        nerf=dict(preset="paper", backend="mlp", test_views=20),
-        pose=dict(),
-    ),
-}
+from ..formats import load_scene
+from ..io import read_json
+from ..presets import names as preset_names
+from ..presets import preset, resolve, stage_preset
+from ..run_dir import RunDir
+from .label import LabelConfig
+from .label import main as label_main
+from .prepare import PrepareConfig
+from .prepare import main as prepare_main
 
 BUILTIN = "builtin"  # DATA naming the built-in synthetic scene
 
@@ -76,7 +61,6 @@ class RunOptions:
     seed: int = 0
     device: str | None = None
     progress: bool = True
-    extra: dict = field(default_factory=dict)
 
 
 def _log(msg: str) -> None:
@@ -101,8 +85,6 @@ def builtin_scene_path(run: Path) -> Path:
 
 def check_data(data: Path) -> None:
     """Fail before any work when DATA cannot be read (unknown format, missing files)."""
-    from ..formats import load_scene
-
     if not data.exists():
         raise WsclocError(f"{data}: dataset not found (for the built-in scene in a chosen run directory: "
                           f"`wscloc run builtin RUN`)")
@@ -112,97 +94,80 @@ def check_data(data: Path) -> None:
 
 
 def run_all(opts: RunOptions) -> dict:
-    from ..io import read_json
-    from ..run_dir import RunDir
-
-    if opts.preset not in PRESETS:
-        raise WsclocError(f"unknown preset {opts.preset!r}; choose one of {', '.join(PRESETS)}")
-    preset = PRESETS[opts.preset]
+    # torch comes in only when a run starts: this module also builds `wscloc run --help`
     from ..pose.models import model_class
 
-    for model in opts.models:  # an unknown model name stops here, before any work
+    preset("run", opts.preset)  # an unknown preset stops here, before any work
+    for model in opts.models:  # so does an unknown model name
         model_class(model)
     run_path = Path(opts.run)
     run = RunDir(run_path)
-    every = opts.every or preset["every"]
+    prepare_cfg = PrepareConfig(**stage_preset("prepare", opts.preset))
+    if opts.every:
+        prepare_cfg = with_overrides(prepare_cfg, {"every": opts.every})
     timings: dict[str, float] = {}
 
     if opts.data is None or opts.data == BUILTIN:
         data = builtin_scene_path(run_path)
-        _stage("synth", (data / "synth.json").is_file(), lambda: _synth(data, opts, preset), timings)
+        _stage("synth", (data / "synth.json").is_file(), lambda: _synth(data, opts), timings)
     else:
         data = Path(opts.data)
-    if not run.frames_json.is_file():
+    if not run.finished("prepare"):
         check_data(data)  # before any work: an unreadable DATA stops here
+    prepare_cfg = with_overrides(prepare_cfg, {"data": str(data)})
 
     def prepared() -> bool:
-        if not run.frames_json.is_file():
+        if not run.finished("prepare"):
             return False
         run.check()
-        had = read_json(run.prepare_dir / "config.json").get("every")
-        if had != every:
-            raise WsclocError(f"{run_path} was prepared with --every {had}, not {every}; use another RUN directory")
+        had = read_json(run.prepare_config_json).get("every")
+        if had != prepare_cfg.every:
+            raise WsclocError(f"{run_path} was prepared with --every {had}, not {prepare_cfg.every}; "
+                              f"use another RUN directory")
         return True
 
-    _stage("prepare", prepared(), lambda: _prepare(data, run_path, every, opts), timings)
-    _stage("label", (run.labels_dir("initial") / "labels.json").is_file(), lambda: _label(run_path, opts), timings)
-    _stage("nerf", (run.labels_dir("refined") / "labels.json").is_file(),
-           lambda: _nerf(run_path, preset, opts), timings)
+    _stage("prepare", prepared(), lambda: prepare_main(prepare_cfg, run, progress=opts.progress), timings)
+    label_cfg = LabelConfig(**{**stage_preset("label", opts.preset), "init": opts.init, "seed": opts.seed})
+    _stage("label", run.finished("label"), lambda: label_main(label_cfg, run, progress=opts.progress), timings)
+    _stage("nerf", run.finished("nerf"), lambda: _nerf(run, opts), timings)
     for model in opts.models:
         for kind, switches in POSE_RUNS.items():
             name = pose_run_name(model, kind)
-            _stage(f"pose ({name})", (run.pose_dir(name) / "model.json").is_file(),
-                   lambda model=model, name=name, switches=switches: _pose(run_path, model, name, switches, opts),
+            _stage(f"pose ({name})", run.finished("pose", name),
+                   lambda model=model, name=name, switches=switches: _pose(run, model, name, switches, opts),
                    timings)
     result: dict = {}
-    _stage("eval", False, lambda: result.update(metrics=_eval(run_path)), timings)
+    _stage("eval", False, lambda: result.update(metrics=_eval(run)), timings)
     metrics = result["metrics"]
     timings["total"] = sum(timings.values())
     print(summary_table(metrics, timings))
     return metrics
 
 
-def _synth(out: Path, opts: RunOptions, preset: dict) -> None:
+def _synth(out: Path, opts: RunOptions) -> None:
     from ..synth import preset_config, synthesize
 
-    cfg = preset_config(preset.get("scene", "room"), opts.seed)
-    if preset["synth"]:
-        cfg = cfg.with_overrides(preset["synth"])
-    synthesize(out, cfg, progress=opts.progress)
+    synthesize(out, preset_config(preset("run", opts.preset).get("synth", "room"), opts.seed), progress=opts.progress)
 
 
-def _prepare(data: Path, run_path: Path, every: int, opts: RunOptions) -> None:
-    from .prepare import PrepareConfig, prepare
-
-    prepare(data, run_path, PrepareConfig(every=every), progress=opts.progress)
-
-
-def _label(run_path: Path, opts: RunOptions) -> None:
-    from .label import LabelConfig, run_label
-
-    run_label(run_path, LabelConfig(init=opts.init, seed=opts.seed))
-
-
-def _nerf(run_path: Path, preset: dict, opts: RunOptions) -> None:
+def _nerf(run: RunDir, opts: RunOptions) -> None:
     from ..nerf.stage import run_nerf
     from ..nerf.train import make_config
 
-    p = dict(preset["nerf"])
-    test_views = p.pop("test_views", 20)
-    overrides = {k: v for k, v in p.items() if k != "preset"}
+    name, overrides = resolve("nerf", opts.preset)
+    test_views = overrides.pop("test_views", 20)
     overrides["seed"] = opts.seed
     if opts.device:
         overrides["device"] = opts.device
-    run_nerf(run_path, make_config(p["preset"], **overrides), progress_bar=opts.progress, log=_log,
-             max_test_views=test_views)
+    run_nerf(run.path, make_config(name, **overrides), progress_bar=opts.progress, log=_log, max_test_views=test_views)
 
 
-def pose_config(model: str, preset: str, switches: dict, backbone: str | None = None, **kw):
+def pose_config(model: str, preset_name: str, switches: dict, backbone: str | None = None, **kw):
     """PoseTrainConfig of one pose model of a run preset: the preset's pose settings, a
     preset's backbone being PoseNet's (other models keep their own unless ``backbone``)."""
     from ..pose.config import PoseTrainConfig
 
-    cfg = PoseTrainConfig(model=model, **PRESETS[preset]["pose"], **switches, **kw)
+    cfg = PoseTrainConfig(model=model, **stage_preset("pose", preset_name), **switches, **kw)
     if model != "posenet":
         cfg.backbone = None
     if backbone:
@@ -210,17 +175,17 @@ def pose_config(model: str, preset: str, switches: dict, backbone: str | None = 
     return cfg
 
 
-def _pose(run_path: Path, model: str, name: str, switches: dict, opts: RunOptions) -> None:
+def _pose(run: RunDir, model: str, name: str, switches: dict, opts: RunOptions) -> None:
     from ..pose.train import train_pose
 
     cfg = pose_config(model, opts.preset, switches, opts.backbone, seed=opts.seed, device=opts.device)
-    train_pose(run_path, cfg, name=name, log=_log, progress=opts.progress)
+    train_pose(run, cfg, name=name, log=_log, progress=opts.progress)
 
 
-def _eval(run_path: Path) -> dict:
+def _eval(run: RunDir) -> dict:
     from .eval import evaluate
 
-    return evaluate(run_path)
+    return evaluate(run.path)
 
 
 def summary_table(metrics: dict, timings: dict) -> str:
@@ -232,10 +197,7 @@ def summary_table(metrics: dict, timings: dict) -> str:
 
 
 def _command(args) -> int:
-    if args.threads:
-        import torch
-
-        torch.set_num_threads(args.threads)
+    apply_torch_threads(args)
     opts = RunOptions(
         data=args.data, run=args.run, preset=args.preset, every=args.every, init=args.init,
         models=tuple(args.model), backbone=args.backbone,
@@ -260,7 +222,7 @@ def register(sub) -> None:
     p.add_argument("data", metavar="DATA", nargs="?", default=None,
                    help=f"dataset, or '{BUILTIN}' for the built-in synthetic scene (the default)")
     p.add_argument("run", metavar="RUN", nargs="?", default="wscloc-run", help="run directory (default: wscloc-run)")
-    p.add_argument("--preset", choices=tuple(PRESETS), default="standard", help="stage settings (default: standard)")
+    p.add_argument("--preset", choices=preset_names("run"), default="standard", help="stage settings (default: standard)")
     p.add_argument("--every", type=int, default=None, metavar="K", help="keep every K-th training frame (default 10)")
     p.add_argument("--init", choices=("sfm", "input", "gt", "noisy"), default="sfm",
                    help="initial labels (default: sfm, COLMAP on the kept frames)")

@@ -10,13 +10,13 @@ Public API::
 """
 
 from .degrade import Degradations, FrameCapture, capture_frame, capture_schedule
-from .generate import PRESETS, SynthConfig, format_pose, make_paths, preset_config, synthesize
+from .generate import SynthConfig, format_pose, make_paths, preset_config, synthesize
 from .renderer import render, trace
 from .scene import SynthScene, make_scene
 from .trajectories import PathStyle, Trajectory, make_trajectory, path_stats
 
 __all__ = [
-    "Degradations", "FrameCapture", "capture_frame", "capture_schedule", "PRESETS", "SynthConfig",
+    "Degradations", "FrameCapture", "capture_frame", "capture_schedule", "SynthConfig",
     "format_pose", "make_paths", "preset_config", "synthesize", "render", "trace", "SynthScene",
     "make_scene", "PathStyle", "Trajectory", "make_trajectory", "path_stats",
 ]

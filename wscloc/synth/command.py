@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from .. import presets
 from ..errors import WsclocError
 
 HELP = """\
@@ -37,7 +38,7 @@ def register(sub) -> None:
         description=HELP, formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("out", metavar="OUT", help="output directory (must not exist or be empty, unless --overwrite)")
-    p.add_argument("--preset", choices=("tiny", "room"), default="room", help="scene and capture preset (default: room)")
+    p.add_argument("--preset", choices=presets.names("synth"), default="room", help="scene and capture preset (default: room)")
     p.add_argument("--seed", type=int, default=0, help="random seed of the scene, paths and captures (default: 0)")
     p.add_argument("--config", metavar="FILE",
                    help="JSON object overriding preset settings, with the keys of synth.json's \"config\" "

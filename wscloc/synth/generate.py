@@ -26,7 +26,8 @@ from ..errors import WsclocError
 from ..geometry.camera import Intrinsics
 from ..io import atomic_directory, atomic_write_json, atomic_write_text, write_depth_png, write_image
 from .degrade import Degradations, capture_frame, capture_schedule
-from .scene import SCENE_PRESETS, SynthScene, make_scene
+from .. import presets
+from .scene import SynthScene, make_scene
 from .trajectories import PathStyle, Revisit, Trajectory, make_revisit, make_trajectory, path_stats
 
 SYNTH_FORMAT_VERSION = 1
@@ -83,8 +84,8 @@ class SynthConfig:
                     raise WsclocError(f"{where}.test_sequences: expected a list of sequence numbers, got {v!r}")
                 v = tuple(int(x) for x in v)
             elif k == "preset":
-                if v not in SCENE_PRESETS:
-                    raise WsclocError(f"{where}.preset: expected one of {sorted(SCENE_PRESETS)}, got {v!r}")
+                if v not in presets.names("scene"):
+                    raise WsclocError(f"{where}.preset: expected one of {presets.names('scene')}, got {v!r}")
             elif k == "focal":
                 if v is not None and (not isinstance(v, (int, float)) or isinstance(v, bool) or v <= 0):
                     raise WsclocError(f"{where}.focal: expected a positive number of pixels or null, got {v!r}")
@@ -113,22 +114,10 @@ class SynthConfig:
             raise WsclocError(f"{where}.sequences: at most 99 (seq-01 .. seq-99), got {self.sequences}")
 
 
-PRESETS = {
-    # Seconds to render: the fixture of the tests.  Clean images.
-    "tiny": SynthConfig(
-        preset="tiny", width=64, height=48, sequences=3, frames=10, test_sequences=(3,), step_m=0.06,
-        degradations=Degradations(),
-    ),
-    # About 7-Scenes scale: a 5 m room, 4 training + 2 test sequences of 80 frames at 320 x 240,
-    # with every capture degradation on, as in real handheld captures.
-    "room": SynthConfig(preset="room"),
-}
-
-
 def preset_config(preset: str, seed: int = 0) -> SynthConfig:
-    if preset not in PRESETS:
-        raise WsclocError(f"unknown synthetic preset {preset!r} (expected one of {sorted(PRESETS)})")
-    return replace(PRESETS[preset], seed=int(seed))
+    """The synthetic dataset of preset ``preset`` (``wscloc.presets``, kind ``synth``)."""
+    return SynthConfig().with_overrides({**presets.preset("synth", preset), "seed": int(seed)},
+                                        where=f"synth preset {preset!r}")
 
 
 def make_paths(scene: SynthScene, cfg: SynthConfig) -> list[Trajectory | Revisit]:

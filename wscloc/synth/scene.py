@@ -18,6 +18,7 @@ from functools import cached_property
 
 import numpy as np
 
+from .. import presets
 from ..errors import WsclocError
 
 # Grey images used as surface materials (tinted and tiled at a physical scale).
@@ -42,11 +43,6 @@ class ScenePreset:
     texel_m: float  # texture resolution at level 0
     posters_per_wall: tuple[int, int]
 
-
-SCENE_PRESETS = {
-    "tiny": ScenePreset(((3.8, 4.2), (3.4, 3.8), (2.3, 2.5)), 2, 2, 0.02, (5, 8)),
-    "room": ScenePreset(((4.8, 5.4), (4.0, 4.6), (2.5, 2.8)), 3, 5, 0.005, (12, 18)),
-}
 
 
 @dataclass
@@ -477,9 +473,7 @@ def make_scene(preset: str = "room", seed: int = 0, textures: bool = True) -> Sy
     """Build the scene of ``preset`` ("tiny" or "room") for ``seed``: geometry, textures and
     light.  Deterministic: the same arguments give the same scene.  ``textures=False`` gives
     the same geometry and light with flat grey surfaces, fast (for geometry-only uses)."""
-    if preset not in SCENE_PRESETS:
-        raise WsclocError(f"unknown synthetic preset {preset!r} (expected one of {sorted(SCENE_PRESETS)})")
-    spec = SCENE_PRESETS[preset]
+    spec = ScenePreset(**presets.preset("scene", preset))
     rng = np.random.default_rng([int(seed), 0x5CE7E])
     size = np.array([rng.uniform(lo, hi) for lo, hi in spec.room_size])
     room_half = size / 2
