@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, fields
 
+from ..config import config_from_dict
 from ..errors import WsclocError
 
 LABEL_KINDS = ("initial", "refined")
@@ -32,7 +33,8 @@ class RVSConfig:
 
 
 # Configuration keys that do not change what is trained (a resume may change them).
-NON_SEMANTIC = {"device", "val_every", "checkpoint_every", "log_every"}
+# (``name`` is where the model goes, not what it is.)
+NON_SEMANTIC = {"device", "val_every", "checkpoint_every", "log_every", "name"}
 
 
 @dataclass
@@ -40,6 +42,7 @@ class PoseTrainConfig:
     """Configuration of `wscloc pose` (saved to RUN/pose/config.json)."""
 
     model: str = "posenet"
+    name: str | None = None  # RUN/pose/NAME/; None: RUN/pose/
     backbone: str | None = None  # None: the model's default (posenet resnet34, dfnet vgg16)
     pretrained: str | None = None  # local ImageNet weights file for the backbone
     norm: str | None = None  # backbone normalisation: batch | group; None: group from scratch, batch if pretrained
@@ -105,8 +108,7 @@ class PoseTrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "PoseTrainConfig":
-        known = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in d.items() if k in known})
+        return config_from_dict(cls, d, "pose configuration")
 
     def model_config(self, width: int, height: int):
         from .models import ModelConfig

@@ -166,8 +166,7 @@ class PoseTrainer:
     on)."""
 
     def __init__(self, run: str | Path | RunDir, config: PoseTrainConfig, renderer: Renderer | None = None,
-                 log: Callable[[str], None] = print, progress: bool = True, overwrite: bool = False,
-                 name: str | None = None):
+                 log: Callable[[str], None] = print, progress: bool = True, overwrite: bool = False):
         model_class(config.model)  # an unknown model name fails before any work
         self.run = run if isinstance(run, RunDir) else RunDir(run)
         self.config = config
@@ -175,6 +174,7 @@ class PoseTrainer:
         self.progress = progress
         self.overwrite = overwrite
         self.run.check()
+        name = config.name
         if name in RESERVED_NAMES:
             raise WsclocError(f"pose model name {name!r} is reserved (RUN/pose/{name}/ belongs to the default model)")
         self.out = self.run.pose_dir(name)
@@ -506,8 +506,3 @@ class PoseTrainer:
         torch.set_rng_state(state["torch_rng"].cpu())
         if "cuda_rng" in state and torch.cuda.is_available():
             torch.cuda.set_rng_state_all([t.cpu() for t in state["cuda_rng"]])
-
-
-def train_pose(run, config: PoseTrainConfig, renderer: Renderer | None = None, **kwargs) -> dict:
-    """Train and return the finished model's metadata (RUN/pose/model.json)."""
-    return PoseTrainer(run, config, renderer=renderer, **kwargs).train()

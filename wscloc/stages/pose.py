@@ -1,43 +1,126 @@
-"""`wscloc pose RUN` (stage 4, WFT-Pose) and `wscloc localize RUN IMAGES... --out FILE`.
+"""Stage 4, ``wscloc pose RUN`` (WFT-Pose), and ``wscloc localize RUN IMAGES... --out FILE``.
 
-The parsers only collect options into `PoseTrainConfig` / arguments of `localize_run`; the
-work is in wscloc.pose.  Heavy imports stay inside the command functions.
+``main(config, run)`` trains one pose regressor (`wscloc.pose.train.PoseTrainer`) on the run's
+labels with TE-based random view synthesis rendered by the frozen WFT-NeRF and the inter-frame
+geometric loss, into RUN/pose/ (or RUN/pose/NAME/ with ``config.name``).  The parser is
+generated from `PoseTrainConfig`; ``--preset`` takes the run presets' pose settings (default
+``standard``: what ``wscloc run`` trains).
+
+This module builds the command line, so torch is imported only when a command runs.
 """
 
 from __future__ import annotations
 
 import sys
+import warnings
+from pathlib import Path
+
+from ..config import Option, StageCommand, add_torch_threads, apply_torch_threads, config_from_args, overrides_from_args
+from ..presets import stage_preset
+from ..pose.config import PoseTrainConfig
+from ..run_dir import RunDir
 
 
-def _pose(args) -> int:
-    from ..pose.config import PoseTrainConfig, RVSConfig
-    from ..pose.train import train_pose
+def main(config: PoseTrainConfig, run: str | Path | RunDir, *, overwrite: bool = False, progress: bool = True,
+         log=None, renderer=None) -> dict:
+    """Train (or resume) the pose model ``config.name`` of ``run``; returns its model.json.
+    ``renderer``: the frozen radiance field (None: the run's WFT-NeRF, loaded when needed)."""
+    from ..pose.train import PoseTrainer  # torch: see the module docstring
 
-    rvs = RVSConfig(
-        translation_m=args.rvs_translation, rotation_deg=args.rvs_rotation, views_per_frame=args.rvs_views,
-        refresh_epochs=args.rvs_refresh, units_per_metre=args.units_per_metre, seed=args.seed,
-    )
-    config = PoseTrainConfig(
-        model=args.model, backbone=args.backbone, pretrained=args.pretrained, norm=args.norm, input_width=args.width,
-        use_interpolated=args.interpolated == "use",
-        input_height=args.height, labels=args.labels, rvs=not args.no_rvs, interframe=not args.no_if,
-        steps=args.steps, batch_size=args.batch_size, lr=args.lr, rotation_weight=args.rotation_weight,
-        if_pairs=args.if_pairs, if_matches=args.if_matches, if_point_weight=args.if_point_weight,
-        if_kl_weight=args.if_kl_weight, if_start=args.if_start, val_fraction=args.val_fraction, seed=args.seed,
-        device=args.device, rvs_config=rvs,
-    )
-    if args.threads:
-        import torch
+    log = log or (lambda m: print(m, file=sys.stderr))
+    return PoseTrainer(run, config, renderer=renderer, log=log, progress=progress, overwrite=overwrite).train()
 
-        torch.set_num_threads(args.threads)
-    train_pose(args.run, config, log=lambda m: print(m, file=sys.stderr), progress=not args.quiet,
-               overwrite=args.overwrite, name=args.name)
+
+def _interpolated(text: str) -> bool:
+    if text not in ("use", "drop"):
+        raise ValueError(text)
+    return text == "use"
+
+
+OPTIONS = (
+    Option("--model", "model", "regressor: posenet (ResNet-34) or dfnet (VGG-16)"),
+    Option("--name", "name", "train into RUN/pose/NAME/ (several models side by side; `wscloc run` trains "
+           "'baseline' and 'wscloc'); default RUN/pose/", type=str),
+    Option("--backbone", "backbone", "torchvision backbone instead of the model's default: resnet18, resnet34, "
+           "resnet50, vgg16, mobilenet_v2, mobilenet_v3_small (small ones suit CPUs)", type=str),
+    Option("--pretrained", "pretrained", "local file with ImageNet weights of the backbone (torchvision state dict, "
+           ".pth or .safetensors); default: train from scratch. Nothing is downloaded", type=str, metavar="FILE"),
+    Option("--norm", "norm", "backbone normalisation (default: group when training from scratch, batch with "
+           "--pretrained; BatchNorm statistics are unreliable on a few dozen small images)", type=str,
+           choices=("batch", "group")),
+    Option("--labels", "labels", "train on the weak SfM labels or the WFT-NeRF refined ones",
+           choices=("initial", "refined")),
+    Option("--interpolated", "use_interpolated", "frames whose label the label stage interpolated (SfM did not "
+           "register them): drop them (default; their guesses can be far off even after WFT-NeRF) or use them",
+           type=_interpolated, metavar="{use,drop}"),
+    Option("--no-rvs", "rvs", "no random view synthesis", const=False),
+    Option("--no-if", "interframe", "no inter-frame geometric loss", const=False),
+    Option("--width", "input_width", "input width of the regressor (default: working width, at most 160)", type=int),
+    Option("--height", "input_height", "input height (default: from the width and the aspect ratio)", type=int),
+    Option("--steps", "steps", "optimiser steps"),
+    Option("--batch-size", "batch_size", "images per step besides the inter-frame pairs"),
+    Option("--lr", "lr", "Adam learning rate, cosine-decayed"),
+    Option("--rotation-weight", "rotation_weight", "posenet: beta of ||t - t_hat|| + beta ||q - q_hat||, "
+           "translations normalised by the label spread"),
+    Option("--rvs-translation", "rvs_config.translation_m", "view synthesis: per-axis translation range in metres",
+           metavar="M"),
+    Option("--rvs-rotation", "rvs_config.rotation_deg", "view synthesis: per-axis rotation range in degrees",
+           metavar="DEG"),
+    Option("--rvs-views", "rvs_config.views_per_frame", "synthetic views per kept frame (default: the run's "
+           "--every, x5 at 20 %, x10 at 10 %)", type=int, metavar="N"),
+    Option("--rvs-refresh", "rvs_config.refresh_epochs", "redraw the synthetic views every this many epochs",
+           metavar="EPOCHS"),
+    Option("--units-per-metre", "rvs_config.units_per_metre", "label units per metre for the view-synthesis ranges "
+           "(default: the labels' Sim(3) to ground truth when known, else the camera spread taken as 2 m)",
+           type=float),
+    Option("--if-pairs", "if_pairs", "inter-frame pairs per step"),
+    Option("--if-matches", "if_matches", "matches sampled per pair"),
+    Option("--if-point-weight", "if_point_weight", "weight of the point loss"),
+    Option("--if-kl-weight", "if_kl_weight", "weight of the KL term"),
+    Option("--if-start", "if_start", "fraction of the steps before the inter-frame loss starts"),
+    Option("--val-fraction", "val_fraction", "kept training frames held out for validation (never the test split)"),
+    Option("--seed", "seed", "random seed (also of the view synthesis)"),
+    Option("--device", "device", "torch device (default: cuda when available, else cpu)", type=str),
+)
+
+
+def preset_overrides(preset_name: str, model: str) -> dict:
+    """The pose settings of a run preset for regressor ``model``: a preset's backbone is
+    PoseNet's; other models keep their own."""
+    overrides = stage_preset("pose", preset_name)
+    if model != "posenet":
+        overrides.pop("backbone", None)
+    return overrides
+
+
+def _pose_command(args) -> int:
+    apply_torch_threads(args)
+    given = overrides_from_args(args)
+    base = preset_overrides(args.preset, given.get("model", PoseTrainConfig.model))
+    if "seed" in given:  # one seed for the regressor and its synthetic views
+        base["rvs_config"] = {"seed": given["seed"]}
+    config = config_from_args(PoseTrainConfig, args, base, where="pose configuration")
+    main(config, args.run, overwrite=args.overwrite, progress=not args.quiet)
     return 0
 
 
-def _localize(args) -> int:
-    import warnings
+POSE = StageCommand(
+    name="pose", help="stage 4: WFT-Pose, train a pose regressor -> RUN/pose/",
+    description=(
+        "Train a pose regressor on the run's labels with TE-based random view synthesis (rendered by the frozen "
+        "WFT-NeRF) and the inter-frame geometric loss. `--labels initial --no-rvs --no-if` trains the paper's "
+        "baseline (the regressor on raw SfM labels). Resumes from RUN/pose/checkpoint.* when interrupted; logs to "
+        "RUN/pose/tensorboard/."
+    ),
+    config=PoseTrainConfig, options=OPTIONS, run=_pose_command,
+    positionals=(("run", dict(metavar="RUN", help="run directory")),),
+    preset_kind="pose", default_preset="standard",
+    overwrite_help="discard this model (RUN/pose/ or RUN/pose/NAME/) and train again",
+    extra=add_torch_threads,
+)
 
+
+def _localize(args) -> int:
     from ..pose.localize import localize_run, note_path
 
     with warnings.catch_warnings(record=True) as caught:
@@ -56,74 +139,7 @@ def _localize(args) -> int:
 
 
 def register(sub) -> None:
-    from ..pose.config import PoseTrainConfig, RVSConfig
-
-    d = RVSConfig()
-    c = PoseTrainConfig()
-    p = sub.add_parser(
-        "pose", help="stage 4: WFT-Pose, train a pose regressor -> RUN/pose/",
-        description=(
-            "Train a pose regressor on the run's labels with TE-based random view synthesis (rendered by the "
-            "frozen WFT-NeRF) and the inter-frame geometric loss. `--labels initial --no-rvs --no-if` trains the "
-            "paper's baseline (the regressor on raw SfM labels). Resumes from RUN/pose/checkpoint.* when "
-            "interrupted; logs to RUN/pose/tensorboard/."
-        ),
-    )
-    p.add_argument("run", metavar="RUN", help="run directory")
-    p.add_argument("--model", default=c.model, help="regressor: posenet (ResNet-34) or dfnet (VGG-16) (default %(default)s)")
-    p.add_argument("--backbone", default=None,
-                   help="torchvision backbone instead of the model's default: resnet18, resnet34, resnet50, vgg16, "
-                        "mobilenet_v2, mobilenet_v3_small (small ones suit CPUs)")
-    p.add_argument("--pretrained", default=None, metavar="FILE",
-                   help="local file with ImageNet weights of the backbone (torchvision state dict, .pth or "
-                        ".safetensors); default: train from scratch. Nothing is downloaded")
-    p.add_argument("--norm", default=None, choices=["batch", "group"],
-                   help="backbone normalisation (default: group when training from scratch, batch with --pretrained; "
-                        "BatchNorm statistics are unreliable on a few dozen small images)")
-    p.add_argument("--labels", default=c.labels, choices=["initial", "refined"],
-                   help="train on the weak SfM labels or the WFT-NeRF refined ones (default %(default)s)")
-    p.add_argument("--interpolated", choices=["use", "drop"], default="drop",
-                   help="frames whose label the label stage interpolated (SfM did not register them): drop them "
-                        "(default; their guesses can be far off even after WFT-NeRF) or use them")
-    p.add_argument("--no-rvs", action="store_true", help="no random view synthesis")
-    p.add_argument("--no-if", action="store_true", help="no inter-frame geometric loss")
-    p.add_argument("--width", type=int, default=None, help="input width of the regressor (default: working width, at most 160)")
-    p.add_argument("--height", type=int, default=None, help="input height (default: from the width and the aspect ratio)")
-    p.add_argument("--steps", type=int, default=c.steps, help="optimiser steps (default %(default)s)")
-    p.add_argument("--batch-size", type=int, default=c.batch_size, help="images per step besides the inter-frame pairs (default %(default)s)")
-    p.add_argument("--lr", type=float, default=c.lr, help="Adam learning rate, cosine-decayed (default %(default)s)")
-    p.add_argument("--rotation-weight", type=float, default=c.rotation_weight,
-                   help="posenet: beta of ||t - t_hat|| + beta ||q - q_hat||, translations normalised by the label "
-                        "spread (default %(default)s)")
-    p.add_argument("--rvs-translation", type=float, default=d.translation_m, metavar="M",
-                   help="view synthesis: per-axis translation range in metres (default %(default)s)")
-    p.add_argument("--rvs-rotation", type=float, default=d.rotation_deg, metavar="DEG",
-                   help="view synthesis: per-axis rotation range in degrees (default %(default)s)")
-    p.add_argument("--rvs-views", type=int, default=None, metavar="N",
-                   help="synthetic views per kept frame (default: the run's --every, x5 at 20%%, x10 at 10%%)")
-    p.add_argument("--rvs-refresh", type=int, default=d.refresh_epochs, metavar="EPOCHS",
-                   help="redraw the synthetic views every this many epochs (default %(default)s)")
-    p.add_argument("--units-per-metre", type=float, default=None,
-                   help="label units per metre for the view-synthesis ranges (default: the labels' Sim(3) to ground "
-                        "truth when known, else the camera spread taken as 2 m)")
-    p.add_argument("--if-pairs", type=int, default=c.if_pairs, help="inter-frame pairs per step (default %(default)s)")
-    p.add_argument("--if-matches", type=int, default=c.if_matches, help="matches sampled per pair (default %(default)s)")
-    p.add_argument("--if-point-weight", type=float, default=c.if_point_weight, help="weight of the point loss (default %(default)s)")
-    p.add_argument("--if-kl-weight", type=float, default=c.if_kl_weight, help="weight of the KL term (default %(default)s)")
-    p.add_argument("--if-start", type=float, default=c.if_start,
-                   help="fraction of the steps before the inter-frame loss starts (default %(default)s)")
-    p.add_argument("--val-fraction", type=float, default=c.val_fraction,
-                   help="kept training frames held out for validation (default %(default)s; never the test split)")
-    p.add_argument("--seed", type=int, default=c.seed)
-    p.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
-    p.add_argument("--threads", type=int, default=0, help="CPU threads for torch (default: torch's choice)")
-    p.add_argument("--overwrite", action="store_true", help="discard this model (RUN/pose/ or RUN/pose/NAME/) and train again")
-    p.add_argument("--name", default=None,
-                   help="train into RUN/pose/NAME/ (several models side by side; `wscloc run` trains 'baseline' "
-                        "and 'wscloc'); default RUN/pose/")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=_pose)
-
+    POSE.register(sub)
     q = sub.add_parser(
         "localize", help="poses of new images with the trained regressor, hloc format",
         description=(

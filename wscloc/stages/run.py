@@ -25,11 +25,14 @@ from ..config import apply_torch_threads, with_overrides
 from ..errors import WsclocError
 from ..formats import load_scene
 from ..io import read_json
+from ..pose.config import PoseTrainConfig
 from ..presets import names as preset_names
 from ..presets import preset, resolve, stage_preset
 from ..run_dir import RunDir
 from .label import LabelConfig
 from .label import main as label_main
+from .pose import main as pose_main
+from .pose import preset_overrides
 from .prepare import PrepareConfig
 from .prepare import main as prepare_main
 
@@ -162,24 +165,17 @@ def _nerf(run: RunDir, opts: RunOptions) -> None:
     run_nerf(run.path, make_config(name, **overrides), progress_bar=opts.progress, log=_log, max_test_views=test_views)
 
 
-def pose_config(model: str, preset_name: str, switches: dict, backbone: str | None = None, **kw):
-    """PoseTrainConfig of one pose model of a run preset: the preset's pose settings, a
-    preset's backbone being PoseNet's (other models keep their own unless ``backbone``)."""
-    from ..pose.config import PoseTrainConfig
-
-    cfg = PoseTrainConfig(model=model, **stage_preset("pose", preset_name), **switches, **kw)
-    if model != "posenet":
-        cfg.backbone = None
+def pose_config(model: str, preset_name: str, switches: dict, backbone: str | None = None, **kw) -> PoseTrainConfig:
+    """PoseTrainConfig of one pose model of a run preset (`wscloc pose --preset` gives the same)."""
+    cfg = PoseTrainConfig(model=model, **preset_overrides(preset_name, model), **switches, **kw)
     if backbone:
         cfg.backbone = backbone
     return cfg
 
 
 def _pose(run: RunDir, model: str, name: str, switches: dict, opts: RunOptions) -> None:
-    from ..pose.train import train_pose
-
-    cfg = pose_config(model, opts.preset, switches, opts.backbone, seed=opts.seed, device=opts.device)
-    train_pose(run, cfg, name=name, log=_log, progress=opts.progress)
+    cfg = pose_config(model, opts.preset, switches, opts.backbone, seed=opts.seed, device=opts.device, name=name)
+    pose_main(cfg, run, log=_log, progress=opts.progress)
 
 
 def _eval(run: RunDir) -> dict:
