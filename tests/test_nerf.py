@@ -733,3 +733,17 @@ def test_all_finite_fused_check():
         t = torch.zeros(5)
         t[3] = bad
         assert not _all_finite(ok + [t])
+
+
+def test_pick_device(monkeypatch):
+    from wscloc.device import pick_device
+
+    for name in (None, "", "auto"):
+        assert pick_device(name).type == ("cuda" if torch.cuda.is_available() else "cpu")
+    assert pick_device("cpu") == torch.device("cpu")
+    with pytest.raises(WsclocError, match="'gpu0'"):
+        pick_device("gpu0")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert pick_device().type == "cpu"
+    with pytest.raises(WsclocError, match="'cuda:1'.*CUDA is not available"):
+        pick_device("cuda:1")

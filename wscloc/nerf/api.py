@@ -126,7 +126,8 @@ class NerfRenderer:
     def load(cls, run, checkpoint: str | Path | None = None, device: str | torch.device | None = None) -> "NerfRenderer":
         """Load RUN/nerf (the latest checkpoint unless ``checkpoint`` is given)."""
         from ..run_dir import RunDir
-        from .train import NerfConfig, pick_device
+        from ..device import pick_device
+        from .train import NerfConfig
 
         run = run if isinstance(run, RunDir) else RunDir(run)
         nerf_dir = run.stage_dir("nerf")

@@ -25,7 +25,8 @@ from ..io import atomic_write_json, read_image, read_json
 from ..run_dir import RunDir
 from .api import NerfRenderer, psnr_np
 from .sampling import match_pairs, match_table, triangulate_matches
-from .train import NerfConfig, TestView, Trainer, TrainingData, pick_device
+from ..device import pick_device
+from .train import NerfConfig, TestView, Trainer, TrainingData
 
 
 def load_training_data(run: RunDir, log=print) -> TrainingData:

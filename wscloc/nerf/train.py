@@ -19,6 +19,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from ..device import pick_device
 from ..errors import WsclocError
 from ..geometry import hat
 from ..geometry.camera import Intrinsics
@@ -178,18 +179,6 @@ def render_any(field, rays, n_coarse, n_fine, **kw):
     from .render import render_rays
 
     return render_rays(field, rays, n_coarse, n_fine, **kw)
-
-
-def pick_device(name: str = "auto") -> torch.device:
-    if name in (None, "", "auto"):
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        dev = torch.device(name)
-    except RuntimeError as e:
-        raise WsclocError(f"--device {name!r}: {e}") from None
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise WsclocError(f"--device {name}: CUDA is not available on this machine")
-    return dev
 
 
 # -- training data --------------------------------------------------------------------------------

@@ -25,6 +25,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from ..device import pick_device
 from ..errors import WsclocError
 from ..geometry import matrix_to_quat_wxyz, quat_wxyz_to_matrix
 from ..io import atomic_write_json, atomic_write_text
@@ -73,8 +74,6 @@ class Localizer:
 
     @classmethod
     def from_run(cls, run: str | Path | RunDir, device: str | None = None, name: str | None = None) -> "Localizer":
-        from .train import pick_device
-
         run = run if isinstance(run, RunDir) else RunDir(run)
         run.check()
         dev = pick_device(device)

@@ -29,6 +29,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from ..device import pick_device
 from ..errors import WsclocError
 from ..geometry import pose_errors, umeyama
 from ..io import atomic_write_bytes, atomic_write_json, read_image, read_json
@@ -39,15 +40,6 @@ from .config import NON_SEMANTIC, PoseTrainConfig
 from .models import PoseRegressor, build_model, load_model, model_class, save_model
 from .renderer import Renderer, load_renderer
 from .rvs import ViewSynthesizer, default_views_per_frame, label_units_per_metre
-
-def pick_device(name: str | None) -> torch.device:
-    if name:
-        dev = torch.device(name)
-        if dev.type == "cuda" and not torch.cuda.is_available():
-            raise WsclocError(f"--device {name}: CUDA is not available on this machine")
-        return dev
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-
 
 def input_size(config: PoseTrainConfig, frames: list[RunFrame]) -> tuple[int, int]:
     w0, h0 = frames[0].intrinsics.width, frames[0].intrinsics.height

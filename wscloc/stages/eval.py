@@ -335,7 +335,7 @@ def evaluate(run_path: str | Path, config: EvalConfig | None = None, log: Callab
     from ..io import atomic_directory, atomic_write_json, read_image, read_json
     from ..pose.data import load_labels
     from ..pose.localize import localization_note, write_hloc
-    from ..pose.train import pick_device
+    from ..device import pick_device
 
     cfg = config or EvalConfig()
     log = log or (lambda s: print(s, file=sys.stderr))
