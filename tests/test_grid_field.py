@@ -451,13 +451,13 @@ def test_distortion_closed_form_and_its_gradient_joins_the_loss():
     out = render_rays_occupancy(field, rays, distortion_weight=lam, **kw)
     g_auto = torch.autograd.grad(out.rgb.square().sum(), field.c)[0]
     out2 = render_rays_occupancy(field, rays, distortion_weight=0.0, **kw)
-    from wscloc.nerf.occupancy import _composite  # recompute the prior explicitly
+    from wscloc.nerf.render import alpha_and_transmittance  # recompute the prior explicitly
     m = march(None, rays.origins, rays.dirs, rays.near, rays.far, 64, 64, False, None)
     x = rays.origins[m.ray] + m.z[:, None] * rays.dirs[m.ray]
     dn = rays.dirs.norm(dim=-1)
     pad = lambda v: torch.zeros(16, m.k, dtype=v.dtype).index_put((m.ray, m.col), v)
     delta = pad(m.dz * dn[m.ray])
-    a, tr = _composite(pad(field.density(x)), delta)
+    a, tr = alpha_and_transmittance(pad(field.density(x)), delta)
     explicit = out2.rgb.square().sum() + lam * distortion(a * tr, pad(m.z) * dn[:, None], delta)
     g_explicit = torch.autograd.grad(explicit, field.c)[0]
     assert torch.allclose(g_auto, g_explicit, rtol=1e-4, atol=1e-6) and g_auto.abs().sum() > 0

@@ -5,9 +5,10 @@ through :class:`RadianceField`.  Two backends implement it:
 
 * :class:`MLPField` (here): the paper-faithful WFT-NeRF field (DFNet NeRF-H scale MLPs with a
   coarse-to-fine positional encoding), section III-A of the paper;
-* a fast feature-grid backend (issue 7, another module), with the same inputs and outputs.
+* :class:`~wscloc.nerf.grid_field.GridField`: a fast feature-grid backend with the same inputs
+  and outputs.
 
-Structure (paper section III-A, METHOD.md "WFT-NeRF"):
+Structure (paper section III-A):
 
 * **base network** -- evaluated on the *coarse* samples of a ray.  It gives a density and a
   colour (``coarse``); its density alone (``density``) is the cheap query used for
@@ -77,13 +78,15 @@ how gradients reach the camera poses).
 from __future__ import annotations
 
 import abc
+import importlib
 from dataclasses import asdict, dataclass
 from typing import Optional
 
 import torch
 from torch import nn
 
-from .encodings import PositionalEncoding, coarse_to_fine_weights  # noqa: F401  (re-exported)
+from ..errors import WsclocError
+from .encodings import PositionalEncoding, c2f_alpha
 
 
 @dataclass
@@ -129,12 +132,18 @@ class FieldOutput:
 class RadianceField(nn.Module, abc.ABC):
     """Abstract WFT-NeRF field.  See the module docstring for the exact contract.
 
-    Subclasses set ``self.spec`` (a :class:`FieldSpec`) and ``backend_name`` (the string saved
-    in config.json and used by :func:`build_field`) and implement the three methods below.
+    Subclasses pass their :class:`FieldSpec` and options to ``__init__`` (or set ``self.spec``
+    after it), set ``backend_name`` (the string saved in config.json and used by
+    :func:`build_field`) and implement the three methods below.
     """
 
     backend_name: str = "abstract"
     spec: FieldSpec
+
+    def __init__(self, spec: FieldSpec | None = None, cfg=None):
+        super().__init__()
+        self.spec = spec or FieldSpec()
+        self.cfg = cfg  # the backend's constructor options (its own dataclass)
 
     def c2f_progress(self, progress: float | None) -> float | None:
         """The progress a backend should anneal with: ``None`` (full bandwidth) when the
@@ -142,6 +151,11 @@ class RadianceField(nn.Module, abc.ABC):
         if progress is None or not self.spec.coarse_to_fine:
             return None
         return float(progress)
+
+    def c2f_alpha(self, progress: float | None, num_levels: int) -> float | None:
+        """The coarse-to-fine annealing parameter in [0, num_levels] of an encoding with
+        ``num_levels`` bands or levels at training progress ``progress`` (None: full bandwidth)."""
+        return c2f_alpha(self.c2f_progress(progress), num_levels, *self.spec.c2f_range)
 
     @abc.abstractmethod
     def density(self, x: torch.Tensor, progress: float | None = None) -> torch.Tensor:
@@ -249,9 +263,7 @@ class MLPField(RadianceField):
     backend_name = "mlp"
 
     def __init__(self, spec: FieldSpec | None = None, cfg: MLPFieldConfig | None = None):
-        super().__init__()
-        self.spec = spec or FieldSpec()
-        self.cfg = cfg or MLPFieldConfig()
+        super().__init__(spec, cfg or MLPFieldConfig())
         c, s = self.cfg, self.spec
         self.pe_xyz = PositionalEncoding(3, c.xyz_freqs)
         self.pe_dir = PositionalEncoding(3, c.dir_freqs)
@@ -281,20 +293,12 @@ class MLPField(RadianceField):
 
     # -- helpers --
     def _encode_x(self, x: torch.Tensor, progress: float | None) -> torch.Tensor:
-        return self.pe_xyz(x, self._alpha(progress, self.pe_xyz.num_freqs))
+        return self.pe_xyz(x, self.c2f_alpha(progress, self.pe_xyz.num_freqs))
 
     def _encode_dir(self, d: torch.Tensor, progress: float | None) -> torch.Tensor:
         if not self.cfg.view_dependent:
             d = torch.zeros_like(d)
-        return self.pe_dir(d, self._alpha(progress, self.pe_dir.num_freqs))
-
-    def _alpha(self, progress: float | None, num_freqs: int) -> float | None:
-        p = self.c2f_progress(progress)
-        if p is None:
-            return None
-        start, end = self.spec.c2f_range
-        frac = (p - start) / max(end - start, 1e-12)
-        return float(min(max(frac, 0.0), 1.0) * num_freqs)
+        return self.pe_dir(d, self.c2f_alpha(progress, self.pe_dir.num_freqs))
 
     # -- interface --
     def density(self, x, progress=None):
@@ -351,9 +355,8 @@ def available_backends() -> list[str]:
 
 
 def _import_optional_backends() -> None:
-    # The grid backend lives in its own module and registers itself on import.
-    import importlib
-
+    # The grid backend lives in its own module (it imports this one) and registers itself on
+    # import, so it is imported by name here rather than at the top.
     for mod in ("wscloc.nerf.grid_field",):
         try:
             importlib.import_module(mod)
@@ -364,8 +367,6 @@ def _import_optional_backends() -> None:
 
 def build_field(backend: str, spec: FieldSpec, options: dict | None = None) -> RadianceField:
     """Build a field by backend name (``"mlp"`` or a registered one)."""
-    from ..errors import WsclocError
-
     if backend not in _BACKENDS:
         _import_optional_backends()
     if backend not in _BACKENDS:

@@ -1,4 +1,4 @@
-"""The fast WFT-NeRF field: multi-resolution feature grids with tiny MLPs (issue 7).
+"""The fast WFT-NeRF field: multi-resolution feature grids with tiny MLPs.
 
 Same interface as the paper-faithful :class:`wscloc.nerf.field.MLPField` (see the contract in
 ``wscloc.nerf.field``): the same inputs (normalised positions, view directions, appearance
@@ -15,7 +15,7 @@ Two kinds of levels, ordered from coarse to fine:
   layout of the scene.  On CPU the 3-D grid is read as a 2-D *atlas* (its R z-slices stacked
   along the image rows): one trilinear lookup is two bilinear lookups in adjacent slices
   plus a linear blend in z.  PyTorch's 2-D ``grid_sample`` is vectorised on CPU and its 3-D
-  version is not, so this is about twice as fast there (``benchmarks/nerf_speed.py``); on
+  version is not, so this is faster there (``benchmarks/nerf_speed.py``); on
   CUDA the native 3-D lookup is used.  The two give the same values (a test checks it).
 * **plane levels** -- three axis-aligned 2-D feature planes (xy, xz, yz) at a higher
   resolution; the level's feature is the Hadamard product f_xy * f_xz * f_yz minus 1 (planes
@@ -63,8 +63,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .encodings import PositionalEncoding, coarse_to_fine_weights
+from ..errors import WsclocError
+from .encodings import PositionalEncoding, c2f_alpha, coarse_to_fine_weights
 from .field import CoarseOutput, FieldOutput, FieldSpec, RadianceField, register_backend
+from .occupancy import OccupancyConfig, OccupancyGrid
 
 
 @dataclass
@@ -99,8 +101,6 @@ class GridFieldConfig:
     tv_weight: float = 0.0
 
     def __post_init__(self) -> None:
-        from ..errors import WsclocError
-
         self.dense_resolutions = tuple(int(r) for r in self.dense_resolutions)
         self.plane_resolutions = tuple(int(r) for r in self.plane_resolutions)
         if not self.dense_resolutions and not self.plane_resolutions:
@@ -128,8 +128,6 @@ class GridFieldConfig:
 
     @classmethod
     def from_options(cls, options: dict) -> "GridFieldConfig":
-        from ..errors import WsclocError
-
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(options) - known)
         if unknown:
@@ -266,8 +264,7 @@ class GridEncoding(nn.Module):
         annealed = self.num_levels - base
         if progress is None or annealed == 0:
             return torch.ones(self.num_levels)
-        start, end = c2f_range
-        alpha = min(max((float(progress) - start) / max(end - start, 1e-12), 0.0), 1.0) * annealed
+        alpha = c2f_alpha(progress, annealed, *c2f_range)
         return torch.cat([torch.ones(base), coarse_to_fine_weights(alpha, annealed)])
 
     def use_atlas(self, device: torch.device) -> bool:
@@ -338,9 +335,7 @@ class GridField(RadianceField):
     backend_name = "grid"
 
     def __init__(self, spec: FieldSpec | None = None, cfg: GridFieldConfig | None = None):
-        super().__init__()
-        self.spec = spec or FieldSpec()
-        self.cfg = cfg or GridFieldConfig()
+        super().__init__(spec, cfg or GridFieldConfig())
         c, s = self.cfg, self.spec
         self.encoding = GridEncoding(c)
         self.pe_dir = PositionalEncoding(3, c.dir_freqs)
@@ -368,8 +363,6 @@ class GridField(RadianceField):
                 if self.__dict__[key] is not None:
                     self.__dict__[key] = torch.compile(self.__dict__[key], dynamic=True)
         if c.occupancy_resolution > 0:
-            from .occupancy import OccupancyConfig, OccupancyGrid
-
             self.occupancy = OccupancyGrid(OccupancyConfig(resolution=c.occupancy_resolution,
                                                            **(c.occupancy_options or {})))
         else:
@@ -378,13 +371,6 @@ class GridField(RadianceField):
     # -- helpers --
     def _level_weights(self, progress: float | None) -> torch.Tensor:
         return self.encoding.level_weights(self.c2f_progress(progress), self.spec.c2f_range)
-
-    def _dir_alpha(self, progress: float | None) -> float | None:
-        p = self.c2f_progress(progress)
-        if p is None:
-            return None
-        start, end = self.spec.c2f_range
-        return min(max((p - start) / max(end - start, 1e-12), 0.0), 1.0) * self.pe_dir.num_freqs
 
     def _autocast(self, x: torch.Tensor):
         on = self.cfg.mlp_dtype == "bfloat16"
@@ -419,7 +405,7 @@ class GridField(RadianceField):
         colour and transient MLPs then apply their per-ray part once per ray (same result,
         fewer multiply-adds)."""
         sigma, feat = self._geometry(x, progress)
-        d = self.pe_dir(dirs, self._dir_alpha(progress))
+        d = self.pe_dir(dirs, self.c2f_alpha(progress, self.pe_dir.num_freqs))
         with self._autocast(x):
             h = _first_layer(self.colour[0], feat, [d, appearance, time_code], ray_index)
             rgb = torch.sigmoid(self._run_colour(h).to(x.dtype))

@@ -1,5 +1,5 @@
 """Fewer wasted samples: an occupancy grid for empty-space skipping, early ray termination and
-a renderer whose cost scales with the occupied volume, not the ray length (issue 7).
+a renderer whose cost scales with the occupied volume, not the ray length.
 
 Occupancy grid
 --------------
@@ -45,7 +45,8 @@ Wiring
 :func:`render_rays_auto` has ``render_rays``' signature: it uses the occupancy path when the
 field has an ``occupancy`` grid, else calls ``wscloc.nerf.render.render_rays``.  During
 training (``field.training`` and gradients enabled) it also advances the grid's update
-schedule, so a trainer needs no other change.
+schedule, so a trainer needs no other change.  It is the one place that picks a renderer: the
+trainer and the rendering API call it for every field.
 """
 
 from __future__ import annotations
@@ -56,7 +57,9 @@ from dataclasses import asdict, dataclass, fields
 import torch
 from torch import nn
 
-from .render import RenderOutput, Rays
+from ..errors import WsclocError
+from .render import (RenderOutput, Rays, alpha_and_transmittance, rays_for_field, render_rays, static_composite,
+                     transient_composite)
 
 
 @dataclass
@@ -78,8 +81,6 @@ class OccupancyConfig:
     # point per update, and the poses move during training: a margin keeps thin surfaces in)
 
     def __post_init__(self) -> None:
-        from ..errors import WsclocError
-
         if self.density_threshold < 0:
             raise WsclocError(f"occupancy: density_threshold must be >= 0, got {self.density_threshold}")
         if self.dilate < 0:
@@ -96,8 +97,6 @@ class OccupancyConfig:
 
     @classmethod
     def from_options(cls, options: dict) -> "OccupancyConfig":
-        from ..errors import WsclocError
-
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(options) - known)
         if unknown:
@@ -293,7 +292,7 @@ def refine_strided(field, m: Marched, o: torch.Tensor, d: torch.Tensor, progress
     k = m.k
     sigma = field.density(o[ray_p] + z_p[:, None] * d[ray_p], progress).to(dt)
     delta = _pad(dz_p * d.norm(dim=-1)[ray_p], ray_p, col_p, r, k)
-    alpha, trans = _composite(_pad(sigma, ray_p, col_p, r, k), delta)
+    alpha, trans = alpha_and_transmittance(_pad(sigma, ray_p, col_p, r, k), delta)
     valid = _pad(torch.ones_like(z_p), ray_p, col_p, r, k)
     w = alpha * trans
     # a surface seen by one proposal may begin in the bin before it: spread each weight to the
@@ -335,14 +334,6 @@ def refine_strided(field, m: Marched, o: torch.Tensor, d: torch.Tensor, progress
     return Marched(ray=ray, col=col, z=z, dz=dz, k=int(counts.max()), candidates=m.candidates, strided=None)
 
 
-def _composite(sigma: torch.Tensor, delta: torch.Tensor):
-    """alpha (R, K) and transmittance before each sample (R, K), as render.py's."""
-    tau = sigma * delta
-    alpha = 1.0 - torch.exp(-tau)
-    trans = torch.exp(-torch.cumsum(torch.cat([torch.zeros_like(tau[:, :1]), tau[:, :-1]], -1), -1))
-    return alpha, trans
-
-
 def _pad(values: torch.Tensor, ray: torch.Tensor, col: torch.Tensor, r: int, k: int) -> torch.Tensor:
     """Scatter per-sample values (M, ...) into a zero (R, K, ...) tensor (differentiable)."""
     out = values.new_zeros((r, k) + tuple(values.shape[1:]))
@@ -374,26 +365,45 @@ def render_rays_occupancy(
     fine_samples = cfg.fine_samples if fine_samples is None else fine_samples
     distortion_weight = cfg.distortion_weight if distortion_weight is None else distortion_weight
 
-    dtype = next(field.parameters()).dtype
-    o, d = rays.origins.to(dtype), rays.dirs.to(dtype)
-    scale = rays.scale.to(dtype)
-    near, far = rays.near.to(dtype), rays.far.to(dtype)
-    app, trn, tim = rays.appearance.to(dtype), rays.transient.to(dtype), rays.time_code.to(dtype)
-    r = o.shape[0]
-    dnorm = d.norm(dim=-1)
-    vdir = d / dnorm[:, None]
-
-    m = march(occ, o.detach(), d.detach(), near, far, candidates, max_samples, perturb, generator)
+    rays, dnorm, vdir = rays_for_field(field, rays)
+    o, d = rays.origins.detach(), rays.dirs.detach()
+    m = march(occ, o, d, rays.near, rays.far, candidates, max_samples, perturb, generator)
     n_proposals = int(m.strided.sum()) if fine_samples > 0 else 0
     if n_proposals:
-        m = refine_strided(field, m, o.detach(), d.detach(), progress, fine_samples, perturb, generator)
-    k = max(m.k, 1)
+        m = refine_strided(field, m, o, d, progress, fine_samples, perturb, generator)
+    idx, values = _evaluate_samples(field, rays, vdir, dnorm, m, progress, with_transient, coarse_only,
+                                    termination, chunk)
+    if stats is not None or occ is not None:
+        st = {"rays": len(rays), "samples": int(idx.numel()), "marched": int(m.ray.numel()),
+              "candidates": m.candidates, "proposals": n_proposals}
+        if stats is not None:
+            stats.update(st)
+        if occ is not None:
+            occ.last_stats = st
+    out, (w_s, z_pad, delta) = _composite_samples(m, idx, values, rays, dnorm, with_transient, beta_min, coarse_only)
+    if not coarse_only and distortion_weight > 0 and torch.is_grad_enabled() and out.rgb.requires_grad:
+        t_mid = (z_pad * dnorm[:, None]).detach()  # distance along the ray (normalised units)
+        dist = distortion(w_s, t_mid, delta.detach())
+        out.distortion = dist.detach()  # (an extra attribute, for logging)
+        out.rgb = _AddToLoss.apply(out.rgb, dist, float(distortion_weight))
+    return out
+
+
+def _evaluate_samples(field, rays: Rays, vdir: torch.Tensor, dnorm: torch.Tensor, m: Marched,
+                      progress: float | None, with_transient: bool, coarse_only: bool, termination: float,
+                      chunk: int) -> tuple[torch.Tensor, dict]:
+    """The field at the marched samples ``m``, ``chunk`` samples per ray at a time, front to
+    back; after each chunk a ray whose static optical depth so far exceeds -log(termination)
+    stops (early ray termination; ``termination`` 0: every sample).  Returns the indices into
+    ``m`` of the evaluated samples (M,) and their outputs: ``sigma`` (M,), and unless
+    ``coarse_only`` ``rgb`` (M, 3) and, from a transient head, ``ts`` / ``trgb`` / ``beta``."""
+    o, d = rays.origins, rays.dirs
+    app, trn, tim = rays.appearance, rays.transient, rays.time_code
     delta_all = m.dz * dnorm.detach()[m.ray]  # world length of each sample's interval (no grad)
     max_tau = -math.log(termination) if termination > 0 else math.inf
-    tau_acc = torch.zeros(r, dtype=dtype, device=o.device)  # static optical depth so far (no grad)
+    tau_acc = torch.zeros(len(rays), dtype=o.dtype, device=o.device)  # static optical depth so far (no grad)
     parts: list[dict] = []
     k0 = 0
-    n_eval = 0
     while k0 < m.k:
         k1 = k0 + chunk if math.isfinite(max_tau) else m.k
         sel = (m.col >= k0) & (m.col < k1)
@@ -406,8 +416,7 @@ def render_rays_occupancy(
                 break
             continue
         ray = m.ray[idx]
-        z = m.z[idx]
-        x = o[ray] + z[:, None] * d[ray]  # differentiable in the poses
+        x = o[ray] + m.z[idx][:, None] * d[ray]  # differentiable in the poses
         if coarse_only:
             part = {"sigma": field.density(x, progress)}
         else:
@@ -420,55 +429,42 @@ def render_rays_occupancy(
                 part.update(ts=fo.transient_sigma, trgb=fo.transient_rgb, beta=fo.transient_beta)
         part["idx"] = idx
         parts.append(part)
-        n_eval += idx.numel()
         if math.isfinite(max_tau):
             tau_acc = tau_acc.index_add(0, ray, part["sigma"].detach() * delta_all[idx])
-
     if parts:
-        idx = torch.cat([p["idx"] for p in parts])
-        cat = {key: torch.cat([p[key] for p in parts]) for key in parts[0] if key != "idx"}
-    else:
-        idx = torch.zeros(0, dtype=torch.long, device=o.device)
-        cat = {"sigma": torch.zeros(0, dtype=dtype, device=o.device)}
-        if not coarse_only:
-            cat["rgb"] = torch.zeros(0, 3, dtype=dtype, device=o.device)
+        return torch.cat([p["idx"] for p in parts]), {key: torch.cat([p[key] for p in parts])
+                                                      for key in parts[0] if key != "idx"}
+    values = {"sigma": torch.zeros(0, dtype=o.dtype, device=o.device)}
+    if not coarse_only:
+        values["rgb"] = torch.zeros(0, 3, dtype=o.dtype, device=o.device)
+    return torch.zeros(0, dtype=torch.long, device=o.device), values
+
+
+def _composite_samples(m: Marched, idx: torch.Tensor, values: dict, rays: Rays, dnorm: torch.Tensor,
+                       with_transient: bool, beta_min: float, coarse_only: bool):
+    """NeRF-W compositing of the evaluated samples ``idx`` of ``m`` (outputs ``values``), each
+    with its interval as its step.  Returns the RenderOutput and, padded to (R, K), the static
+    weights, camera depths and interval lengths (for the distortion prior)."""
+    r, k = len(rays), max(m.k, 1)
     ray, col = m.ray[idx], m.col[idx]
     z_pad = _pad(m.z[idx], ray, col, r, k)
     delta = _pad(m.dz[idx] * dnorm[ray], ray, col, r, k)  # differentiable in the ray scale
-    sigma_s = _pad(cat["sigma"], ray, col, r, k)
-    alpha_s, trans_s = _composite(sigma_s, delta)
-    w_s = alpha_s * trans_s
-    acc = w_s.sum(-1)
-    depth = (w_s * z_pad).sum(-1) / acc.clamp_min(1e-6) * scale
-    if stats is not None or occ is not None:
-        st = {"rays": r, "samples": n_eval, "marched": int(m.ray.numel()), "candidates": m.candidates,
-              "proposals": n_proposals}
-        if stats is not None:
-            stats.update(st)
-        if occ is not None:
-            occ.last_stats = st
+    sigma_s = _pad(values["sigma"], ray, col, r, k)
+    alpha_s, w_s, acc, depth = static_composite(sigma_s, delta, z_pad, rays.scale)
+    padded = (w_s, z_pad, delta)
     if coarse_only:
-        zeros = torch.zeros(r, 3, dtype=dtype, device=o.device)
-        return RenderOutput(rgb=zeros, depth=depth, opacity=acc, depth_coarse=depth, opacity_coarse=acc)
-    rgb_s = _pad(cat["rgb"], ray, col, r, k)
+        zeros = torch.zeros(r, 3, dtype=rays.origins.dtype, device=rays.origins.device)
+        return RenderOutput(rgb=zeros, depth=depth, opacity=acc, depth_coarse=depth, opacity_coarse=acc), padded
+    rgb_s = _pad(values["rgb"], ray, col, r, k)
     rgb_static = (w_s[..., None] * rgb_s).sum(1)
     out = RenderOutput(rgb=rgb_static, depth=depth, opacity=acc, depth_coarse=depth, opacity_coarse=acc,
                        rgb_static=rgb_static)
-    if with_transient and "ts" in cat:
-        sigma_t = _pad(cat["ts"], ray, col, r, k)
-        alpha_t = 1.0 - torch.exp(-sigma_t * delta)
-        _, trans = _composite(sigma_s + sigma_t, delta)
-        trgb = _pad(cat["trgb"], ray, col, r, k)
-        beta = _pad(cat["beta"], ray, col, r, k)
-        out.rgb = (trans[..., None] * (alpha_s[..., None] * rgb_s + alpha_t[..., None] * trgb)).sum(1)
-        out.beta = beta_min + (trans * alpha_t * beta).sum(-1)
-        out.transient_sigma = cat["ts"]
-    if distortion_weight > 0 and torch.is_grad_enabled() and out.rgb.requires_grad:
-        t_mid = (z_pad * dnorm[:, None]).detach()  # distance along the ray (normalised units)
-        dist = distortion(w_s, t_mid, delta.detach())
-        out.distortion = dist.detach()  # (an extra attribute, for logging)
-        out.rgb = _AddToLoss.apply(out.rgb, dist, float(distortion_weight))
-    return out
+    if with_transient and "ts" in values:
+        out.rgb, out.beta = transient_composite(alpha_s, rgb_s, sigma_s, _pad(values["ts"], ray, col, r, k),
+                                                _pad(values["trgb"], ray, col, r, k),
+                                                _pad(values["beta"], ray, col, r, k), delta, beta_min)
+        out.transient_sigma = values["ts"]
+    return out, padded
 
 
 def distortion(w: torch.Tensor, t: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
@@ -514,8 +510,6 @@ def render_rays_auto(
     schedule advances first (``OccupancyGrid.step``)."""
     occ = getattr(field, "occupancy", None)
     if occ is None:
-        from .render import render_rays
-
         return render_rays(field, rays, n_coarse, n_fine, progress=progress, perturb=perturb, generator=generator,
                            with_transient=with_transient, beta_min=beta_min, coarse_only=coarse_only,
                            need_coarse_rgb=need_coarse_rgb)

@@ -51,6 +51,9 @@ class Rays:
     def subset(self, sl) -> "Rays":
         return Rays(*(getattr(self, k)[sl] for k in self.__dataclass_fields__))
 
+    def to(self, dtype: torch.dtype) -> "Rays":
+        return Rays(*(getattr(self, k).to(dtype) for k in self.__dataclass_fields__))
+
 
 def camera_rays(c2w: torch.Tensor, xy: torch.Tensor, scale: torch.Tensor | None = None):
     """World rays of camera-frame points.  c2w: (R, 4, 4) sim(3) (scale inside the rotation
@@ -102,12 +105,45 @@ def _intervals(z: torch.Tensor, far: torch.Tensor) -> torch.Tensor:
     return torch.cat([dz, last], -1)
 
 
-def _composite(sigma: torch.Tensor, delta: torch.Tensor):
-    """alpha (R, S) and transmittance before each sample (R, S)."""
+def rays_for_field(field: RadianceField, rays: Rays) -> tuple[Rays, torch.Tensor, torch.Tensor]:
+    """The rays in the field's compute dtype (ray geometry may arrive in float64 for pose
+    gradients, which flow through the cast), the length of each direction (R,) -- the world
+    length of one unit of camera depth -- and the unit view directions (R, 3)."""
+    rays = rays.to(next(field.parameters()).dtype)
+    dnorm = rays.dirs.norm(dim=-1)
+    return rays, dnorm, rays.dirs / dnorm[:, None]
+
+
+def alpha_and_transmittance(sigma: torch.Tensor, delta: torch.Tensor):
+    """alpha (R, S) and transmittance before each sample (R, S) from densities and interval
+    lengths (R, S)."""
     tau = sigma * delta
     alpha = 1.0 - torch.exp(-tau)
     trans = torch.exp(-torch.cumsum(torch.cat([torch.zeros_like(tau[:, :1]), tau[:, :-1]], -1), -1))
     return alpha, trans
+
+
+def static_composite(sigma: torch.Tensor, delta: torch.Tensor, z: torch.Tensor, scale: torch.Tensor):
+    """Compositing of static densities sigma (R, S) over intervals delta (R, S) at camera
+    depths z (R, S) of cameras with sim(3) scale (R,): alpha (R, S), weights (R, S), opacity
+    (R,) and world z-depth (R,) (see the module doc)."""
+    alpha, trans = alpha_and_transmittance(sigma, delta)
+    w = alpha * trans
+    acc = w.sum(-1)
+    depth = (w * z).sum(-1) / acc.clamp_min(1e-6) * scale
+    return alpha, w, acc, depth
+
+
+def transient_composite(alpha_s: torch.Tensor, rgb_s: torch.Tensor, sigma_s: torch.Tensor, sigma_t: torch.Tensor,
+                        rgb_t: torch.Tensor, beta_t: torch.Tensor, delta: torch.Tensor, beta_min: float):
+    """NeRF-W's static + transient composite (module doc): colour (R, 3) and uncertainty beta
+    (R,) from the static alpha (R, S) and colour (R, S, 3), the static and transient densities
+    (R, S), the transient colour (R, S, 3) and raw beta (R, S)."""
+    alpha_t = 1.0 - torch.exp(-sigma_t * delta)
+    _, trans = alpha_and_transmittance(sigma_s + sigma_t, delta)
+    rgb = (trans[..., None] * (alpha_s[..., None] * rgb_s + alpha_t[..., None] * rgb_t)).sum(1)
+    beta = beta_min + (trans * alpha_t * beta_t).sum(-1)
+    return rgb, beta
 
 
 @dataclass
@@ -142,14 +178,10 @@ def render_rays(
     cheap path for depth renders.  The field's dtype decides the compute dtype; ray geometry
     may arrive in float64 (pose gradients flow through the cast).
     """
-    dtype = next(field.parameters()).dtype
-    o, d = rays.origins.to(dtype), rays.dirs.to(dtype)
-    scale = rays.scale.to(dtype)
-    near, far = rays.near.to(dtype), rays.far.to(dtype)
-    app, trn, tim = rays.appearance.to(dtype), rays.transient.to(dtype), rays.time_code.to(dtype)
+    rays, dnorm, vdir = rays_for_field(field, rays)
+    o, d, scale, near, far = rays.origins, rays.dirs, rays.scale, rays.near, rays.far
+    app, trn, tim = rays.appearance, rays.transient, rays.time_code
     r = o.shape[0]
-    dnorm = d.norm(dim=-1)
-    vdir = d / dnorm[:, None]
 
     z_c = stratified_depths(near, far, n_coarse, perturb, generator)
     x_c = o[:, None, :] + z_c[..., None] * d[:, None, :]
@@ -162,13 +194,10 @@ def render_rays(
         co = field.coarse(x_c.reshape(-1, 3), vdir_c, _expand(app, n_coarse), _expand(tim, n_coarse), progress)
         sigma_c = co.sigma.reshape(r, n_coarse)
         rgb_c = None if co.rgb is None else co.rgb.reshape(r, n_coarse, 3)
-    alpha_c, trans_c = _composite(sigma_c, delta_c)
-    w_c = alpha_c * trans_c
-    acc_c = w_c.sum(-1)
-    depth_c = (w_c * z_c).sum(-1) / acc_c.clamp_min(1e-6) * scale
+    _, w_c, acc_c, depth_c = static_composite(sigma_c, delta_c, z_c, scale)
     out_rgb_c = None if rgb_c is None else (w_c[..., None] * rgb_c).sum(1)
     if coarse_only:
-        zeros = torch.zeros(r, 3, dtype=dtype, device=o.device)
+        zeros = torch.zeros(r, 3, dtype=o.dtype, device=o.device)
         return RenderOutput(rgb=zeros, depth=depth_c, opacity=acc_c, rgb_coarse=out_rgb_c,
                             depth_coarse=depth_c, opacity_coarse=acc_c)
 
@@ -188,19 +217,14 @@ def render_rays(
                with_transient=with_transient)
     sigma_s = fo.sigma.reshape(r, s)
     rgb_s = fo.rgb.reshape(r, s, 3)
-    alpha_s, trans_s = _composite(sigma_s, delta)
-    w_s = alpha_s * trans_s
-    acc = w_s.sum(-1)
-    depth = (w_s * z).sum(-1) / acc.clamp_min(1e-6) * scale
+    alpha_s, w_s, acc, depth = static_composite(sigma_s, delta, z, scale)
     rgb_static = (w_s[..., None] * rgb_s).sum(1)
     out = RenderOutput(rgb=rgb_static, depth=depth, opacity=acc, rgb_coarse=out_rgb_c, depth_coarse=depth_c,
                        opacity_coarse=acc_c, rgb_static=rgb_static)
     if with_transient and fo.transient_sigma is not None:
         sigma_t = fo.transient_sigma.reshape(r, s)
-        alpha_t = 1.0 - torch.exp(-sigma_t * delta)
-        _, trans = _composite(sigma_s + sigma_t, delta)
-        out.rgb = (trans[..., None] * (alpha_s[..., None] * rgb_s + alpha_t[..., None] * fo.transient_rgb.reshape(r, s, 3))).sum(1)
-        out.beta = beta_min + (trans * alpha_t * fo.transient_beta.reshape(r, s)).sum(-1)
+        out.rgb, out.beta = transient_composite(alpha_s, rgb_s, sigma_s, sigma_t, fo.transient_rgb.reshape(r, s, 3),
+                                                fo.transient_beta.reshape(r, s), delta, beta_min)
         out.transient_sigma = sigma_t
     return out
 
