@@ -71,7 +71,7 @@ def _check(rc: int, what: str) -> None:
 
 def mlp_config(steps: int | None):
     """The paper-faithful MLP field at the CPU ("small") preset of the trainer."""
-    from wscloc.nerf.train import make_config
+    from wscloc.nerf.config import make_config
 
     over = {} if steps is None else {"steps": steps}
     return make_config("small", backend="mlp", **over)
@@ -79,7 +79,7 @@ def mlp_config(steps: int | None):
 
 def fast_config(steps: int | None):
     """The fast backend with the trainer's ``fast`` preset (what `wscloc run` uses)."""
-    from wscloc.nerf.train import make_config
+    from wscloc.nerf.config import make_config
 
     over = {} if steps is None else {"steps": steps}
     return make_config("fast", **over)
@@ -110,7 +110,7 @@ def evaluate(tr, frames: int) -> dict:
     import torch
 
     from wscloc.nerf.stage import trainer_renderer, training_view_psnr
-    from wscloc.nerf.train import label_errors
+    from wscloc.nerf.trainer import label_errors
 
     with torch.no_grad():
         tv = training_view_psnr(trainer_renderer(tr), tr.data, frames)
@@ -127,7 +127,7 @@ def worker(args) -> dict:
 
     torch.set_num_threads(args.threads)
     from wscloc.nerf.stage import load_training_data
-    from wscloc.nerf.train import Trainer, label_errors
+    from wscloc.nerf.trainer import Trainer, label_errors
     from wscloc.run_dir import RunDir
 
     cfg = mlp_config(args.steps) if args.worker == "mlp" else fast_config(args.steps)
@@ -201,10 +201,11 @@ def wins(args) -> dict:
 
     import torch
 
+    from wscloc.nerf.checkpoint import strip_prefix, trainer_tensors
+    from wscloc.nerf.losses import psnr
     from wscloc.nerf.stage import load_training_data
-    from wscloc.nerf.train import Trainer
+    from wscloc.nerf.trainer import Trainer
     from wscloc.run_dir import RunDir
-    from wscloc.nerf.render import psnr
 
     torch.set_num_threads(1)
     data = load_training_data(RunDir(args.run), log=lambda s: None)
@@ -220,17 +221,15 @@ def wins(args) -> dict:
     tr = make(cfg)
     for _ in range(args.wins_warm):
         tr.train_step()
-    snap = {k: v.clone() for k, v in tr.state_tensors().items()}
+    snap = {k: v.clone() for k, v in trainer_tensors(tr).items()}
     step0 = tr.step
     field = tr.model.field
     occ = field.occupancy
     res["occupied_fraction"] = occ.occupied_fraction()
 
     def restore():
-        from wscloc.nerf.train import _strip
-
-        tr.model.load_state_dict(_strip(snap, "model."))
-        tr.poses.load_state_dict(_strip(snap, "poses."))
+        tr.model.load_state_dict(strip_prefix(snap, "model."))
+        tr.poses.load_state_dict(strip_prefix(snap, "poses."))
         tr.generator.set_state(snap["rng.sample"])
         tr.step = step0
 

@@ -43,7 +43,7 @@ def complete_run(tmp_path_factory):
     WSCLoc (RVS + inter-frame loss) in RUN/pose/baseline and RUN/pose/wscloc (the layout of
     `wscloc run`), 2 steps each."""
     from wscloc.nerf.stage import run_nerf
-    from wscloc.nerf.train import make_config
+    from wscloc.nerf.config import make_config
     from wscloc.pose.config import PoseTrainConfig, RVSConfig
     from wscloc.pose.train import train_pose
     from wscloc.synth.scene import make_scene

@@ -425,7 +425,7 @@ def test_regularization_sparsity_and_tv_are_deterministic_and_differentiable():
 
 
 def test_distortion_closed_form_and_its_gradient_joins_the_loss():
-    from wscloc.nerf.occupancy import distortion
+    from wscloc.nerf.losses import distortion
 
     w = torch.tensor([[0.5, 0.5, 0.0], [1.0, 0.0, 0.0]])
     t = torch.tensor([[0.0, 1.0, 5.0], [2.0, 3.0, 4.0]])

@@ -18,10 +18,13 @@ from wscloc.nerf.encodings import (HistogramEmbedding, PositionalEncoding, TimeE
                                    coarse_to_fine_weights, time_coordinates)
 from wscloc.nerf.field import CoarseOutput, FieldOutput, FieldSpec, MLPField, MLPFieldConfig, RadianceField, build_field
 from wscloc.nerf.poses import PoseCorrections
-from wscloc.nerf.render import Rays, camera_rays, nerfw_loss, render_rays, sample_pdf
+from wscloc.nerf.checkpoint import read_checkpoint
+from wscloc.nerf.config import NerfConfig, make_config
+from wscloc.nerf.data import TrainingData
+from wscloc.nerf.losses import nerfw_loss
+from wscloc.nerf.render import Rays, camera_rays, render_rays, sample_pdf
 from wscloc.nerf.sampling import TrainingRays, bilinear, compute_normalization, match_table, triangulate_matches
-from wscloc.nerf.train import (NerfConfig, Trainer, TrainingData, TrainingDiverged, label_errors, make_config,
-                               read_checkpoint)
+from wscloc.nerf.trainer import Trainer, TrainingDiverged, label_errors
 
 
 @pytest.fixture(autouse=True)
@@ -463,21 +466,21 @@ def test_epipolar_loss_zero_at_true_poses_with_finite_difference_gradients():
     data = box_data(5, matches=True)
     tr = Trainer(data, make_config("tiny", epipolar_weight=1.0, gauge="none"), tensorboard=False)
     with torch.no_grad():
-        assert float(tr._epipolar_loss(tr.poses.c2w())) < 1e-10
+        assert float(tr.epipolar_loss(tr.poses.c2w())) < 1e-10
         tr.poses.sigma.fill_(0.3)  # one scale for every frame: epipolar geometry unchanged
-        assert float(tr._epipolar_loss(tr.poses.c2w())) < 1e-10
+        assert float(tr.epipolar_loss(tr.poses.c2w())) < 1e-10
         tr.poses.sigma.zero_()
     noisy = Trainer(dataclasses.replace(data, init_c2w=perturb(data.gt_c2w, 0.0, 3.0)),
                     make_config("tiny", epipolar_weight=1.0, gauge="none"), tensorboard=False)
     with torch.no_grad():
-        assert float(noisy._epipolar_loss(noisy.poses.c2w())) > 0.05
+        assert float(noisy.epipolar_loss(noisy.poses.c2w())) > 0.05
     g = torch.Generator().manual_seed(0)
     with torch.no_grad():
         for prm in (noisy.poses.rho, noisy.poses.phi):
             prm.copy_(torch.randn(prm.shape, generator=g, dtype=torch.float64) * 0.01)
 
     def f():
-        return noisy._epipolar_loss(noisy.poses.c2w())
+        return noisy.epipolar_loss(noisy.poses.c2w())
 
     f().backward()
     for name in ("rho", "phi"):
@@ -495,7 +498,7 @@ def test_epipolar_loss_alone_recovers_relative_rotations():
     opt = torch.optim.Adam([tr.poses.rho, tr.poses.phi], lr=1e-2)
     for _ in range(1000):
         opt.zero_grad()
-        tr._epipolar_loss(tr.poses.c2w()).backward()
+        tr.epipolar_loss(tr.poses.c2w()).backward()
         opt.step()
     before = _relative_rotation_errors(data.init_c2w, data.gt_c2w)
     after = _relative_rotation_errors(tr.refined_c2w(), data.gt_c2w)
@@ -725,7 +728,7 @@ def test_evaluation_width_downsamples_image_and_camera_together():
 
 
 def test_all_finite_fused_check():
-    from wscloc.nerf.train import _all_finite
+    from wscloc.nerf.trainer import _all_finite
 
     ok = [torch.ones(3, 4), torch.full((1000,), 3e38)]  # the fp32 sum would overflow; float64 does not
     assert _all_finite(ok) and _all_finite([])

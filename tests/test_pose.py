@@ -579,7 +579,7 @@ def test_the_runs_radiance_field_plugs_in_through_the_protocol(scene, tmp_path):
     """The trained WFT-NeRF of a run (a few steps of the tiny preset) as the Renderer: colour
     images at any pose, depth differentiable in the pose, and a full WSCLoc training step."""
     from wscloc.nerf.stage import run_nerf
-    from wscloc.nerf.train import make_config
+    from wscloc.nerf.config import make_config
     from wscloc.pose.renderer import Renderer, load_renderer
 
     run, poses = make_run(tmp_path / "run", scene, n=6, labels=("initial",))

@@ -1,13 +1,16 @@
 """Stage 3: WFT-NeRF, a radiance field trained jointly with per-frame sim(3) pose corrections.
 
-Modules: ``field`` (the backend interface and the paper-faithful MLP field), ``encodings``
-(positional / histogram / time encodings), ``render`` (ray sampling and volume rendering),
-``poses`` (sim(3) corrections), ``sampling`` (ray batches, scene normalisation), ``model``
-(field + codes), ``train`` (the trainer, presets, checkpoints), ``stage`` (the run-directory
-stage behind ``wscloc nerf``) and ``api`` (rendering a trained run).  Heavy imports stay
-inside the modules.
+Modules: ``config`` (:class:`NerfConfig` and its presets; light, no torch), ``data`` (the
+training frames in memory), ``field`` (the backend interface and the paper-faithful MLP
+field), ``grid_field`` (the fast grid backend), ``encodings`` (positional / histogram / time
+encodings), ``render`` (ray sampling and volume rendering), ``occupancy`` (empty-space
+skipping for the grid backend, and the renderer a field wants), ``losses`` (the training
+losses), ``poses`` (sim(3) corrections), ``sampling`` (ray batches, scene normalisation),
+``model`` (field + codes), ``trainer`` (the joint optimisation), ``checkpoint`` (saving and
+resuming it), ``stage`` (the run-directory stage behind ``wscloc nerf``) and ``api``
+(rendering a trained run).  This package file imports none of them, so ``config`` stays light.
 
-Choices where the paper is silent or ambiguous (METHOD.md asks to document them):
+Choices where the paper is silent or ambiguous:
 
 * Time encoding: sinusoidal in a time coordinate tau in [0, 1] (frames ranked by sequence
   then time index), 2 x 8 dims; fixed, so it adds no per-frame free parameters that could

@@ -31,9 +31,17 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from ..device import pick_device
 from ..errors import WsclocError
+from ..features import luminance_histogram
 from ..geometry.camera import Intrinsics
+from ..geometry.lie import se3_exp
+from ..io import read_json
+from ..run_dir import RunDir
+from .checkpoint import latest_checkpoint, read_checkpoint, strip_prefix
+from .config import NerfConfig
 from .model import WFTNeRF, build_model
+from .occupancy import render_rays_auto
 from .poses import PoseCorrections
 from .render import RenderOutput, Rays, camera_rays
 from .sampling import SceneNormalization
@@ -71,8 +79,6 @@ def render_xy(model: WFTNeRF, cfg, c2w_n: torch.Tensor, xy: torch.Tensor, scale:
               generator: torch.Generator | None = None) -> RenderOutput:
     """Render rays of ONE camera: c2w_n (4, 4) sim(3) normalised, xy (M, 2), scale () sim(3)
     scale, codes app (A,), trn (T,), tim (E,).  Chunked; gradients flow when enabled."""
-    from .train import render_any
-
     dev = c2w_n.device
     outs = []
     m = xy.shape[0]
@@ -82,9 +88,9 @@ def render_xy(model: WFTNeRF, cfg, c2w_n: torch.Tensor, xy: torch.Tensor, scale:
         o, d = camera_rays(c2w_n.expand(r, 4, 4), sub)
         rays = Rays(o, d, scale.expand(r), torch.full((r,), near, device=dev), torch.full((r,), far, device=dev),
                     app.expand(r, -1), trn.expand(r, -1), tim.expand(r, -1))
-        outs.append(render_any(model.field, rays, cfg.n_coarse, cfg.n_fine, progress=None, perturb=perturb,
-                               generator=generator, with_transient=with_transient and cfg.transient,
-                               beta_min=cfg.beta_min, coarse_only=coarse_only, need_coarse_rgb=False))
+        outs.append(render_rays_auto(model.field, rays, cfg.n_coarse, cfg.n_fine, progress=None, perturb=perturb,
+                                     generator=generator, with_transient=with_transient and cfg.transient,
+                                     beta_min=cfg.beta_min, coarse_only=coarse_only, need_coarse_rgb=False))
     if len(outs) == 1:
         return outs[0]
     cat = {}
@@ -125,30 +131,21 @@ class NerfRenderer:
     @classmethod
     def load(cls, run, checkpoint: str | Path | None = None, device: str | torch.device | None = None) -> "NerfRenderer":
         """Load RUN/nerf (the latest checkpoint unless ``checkpoint`` is given)."""
-        from ..run_dir import RunDir
-        from ..device import pick_device
-        from .train import NerfConfig
-
         run = run if isinstance(run, RunDir) else RunDir(run)
         nerf_dir = run.stage_dir("nerf")
         cfg_path = nerf_dir / "config.json"
         if not cfg_path.is_file():
             raise WsclocError(f"{nerf_dir}: no trained radiance field (no config.json); run `wscloc nerf {run.path}` first")
-        from ..io import read_json
-
         cfg = NerfConfig.from_dict(read_json(cfg_path))
         if checkpoint is None:
-            found = sorted((nerf_dir / "checkpoints").glob("step_*.safetensors"))
-            if not found:
+            checkpoint = latest_checkpoint(nerf_dir)
+            if checkpoint is None:
                 raise WsclocError(f"{nerf_dir}: no checkpoint; run `wscloc nerf {run.path}` first")
-            checkpoint = found[-1]
         dev = pick_device(cfg.device if device is None else str(device))
         return cls.from_checkpoint(checkpoint, cfg, dev, run)
 
     @classmethod
     def from_checkpoint(cls, path, cfg, device, run=None) -> "NerfRenderer":
-        from .train import read_checkpoint, _strip
-
         meta, tensors = read_checkpoint(path)
         names = json.loads(meta["frames"])
         norm = SceneNormalization.from_dict(json.loads(meta["normalization"]))
@@ -159,8 +156,8 @@ class NerfRenderer:
         poses = PoseCorrections(tensors["poses.init_c2w"].numpy(), use_scale=cfg.use_scale, gauge=cfg.gauge,
                                 side=cfg.correction_side)
         try:
-            model.load_state_dict(_strip(tensors, "model."), strict=True)
-            poses.load_state_dict(_strip(tensors, "poses."), strict=True)
+            model.load_state_dict(strip_prefix(tensors, "model."), strict=True)
+            poses.load_state_dict(strip_prefix(tensors, "poses."), strict=True)
         except RuntimeError as e:
             raise WsclocError(f"{path}: checkpoint does not match its config.json ({str(e).splitlines()[0]})") from None
         seqs = tidx = None
@@ -208,8 +205,6 @@ class NerfRenderer:
         return Codes(h, float(tau), snap_to_seen=True)
 
     def codes_from_image(self, rgb: np.ndarray, tau: float | None = None, like_frame: str | None = None) -> Codes:
-        from ..features import luminance_histogram
-
         return self.codes_from_histogram(luminance_histogram(rgb), tau, like_frame)
 
     def nearest_frame(self, c2w: np.ndarray) -> str:
@@ -277,8 +272,6 @@ class NerfRenderer:
                       rays: int = 512, lr: float = 1e-3, seed: int = 0) -> np.ndarray:
         """Test-time pose optimisation (BARF): an se(3) correction in the camera frame,
         fitted to ``image`` by photometric loss with the field frozen.  Returns the rigid c2w."""
-        from ..geometry.lie import se3_exp
-
         if steps <= 0:
             return np.asarray(c2w, dtype=np.float64)
         g = torch.Generator().manual_seed(seed)

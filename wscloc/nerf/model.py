@@ -56,7 +56,7 @@ class WFTNeRF(nn.Module):
 
 
 def build_model(cfg, histograms: np.ndarray, tau: np.ndarray) -> WFTNeRF:
-    """WFTNeRF for a :class:`wscloc.nerf.train.NerfConfig` and the training frames' histograms
+    """WFTNeRF for a :class:`wscloc.nerf.config.NerfConfig` and the training frames' histograms
     (F, 10) and time coordinates (F,)."""
     n = len(tau)
     time = TimeEncoding(cfg.time_encoding, cfg.time_freqs, num_frames=n)

@@ -58,6 +58,7 @@ import torch
 from torch import nn
 
 from ..errors import WsclocError
+from .losses import distortion
 from .render import (RenderOutput, Rays, alpha_and_transmittance, rays_for_field, render_rays, static_composite,
                      transient_composite)
 
@@ -465,20 +466,6 @@ def _composite_samples(m: Marched, idx: torch.Tensor, values: dict, rays: Rays, 
                                                 _pad(values["beta"], ray, col, r, k), delta, beta_min)
         out.transient_sigma = values["ts"]
     return out, padded
-
-
-def distortion(w: torch.Tensor, t: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
-    """mip-NeRF 360's distortion loss, mean over rays: for each ray
-    sum_ij w_i w_j |t_i - t_j| + 1/3 sum_i w_i^2 delta_i, with the samples' weights w (R, K),
-    midpoints t (R, K) sorted along each ray, and intervals delta (R, K) (padding: w = 0).
-    Small when a ray's weight sits in one compact interval (a surface), large for fog.
-    O(K) per ray: sum_ij w_i w_j |t_i - t_j| = 2 sum_i w_i (t_i W_<i - (wt)_<i)."""
-    wt = w * t
-    w_before = torch.cumsum(w, -1) - w
-    wt_before = torch.cumsum(wt, -1) - wt
-    inter = 2.0 * (w * (t * w_before - wt_before)).sum(-1)
-    intra = (w ** 2 * delta).sum(-1) / 3.0
-    return (inter + intra).mean()
 
 
 class _AddToLoss(torch.autograd.Function):

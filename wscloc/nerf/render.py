@@ -227,32 +227,3 @@ def render_rays(
                                                 fo.transient_beta.reshape(r, s), delta, beta_min)
         out.transient_sigma = sigma_t
     return out
-
-
-def nerfw_loss(out: RenderOutput, target: torch.Tensor, coarse_weight: float = 1.0,
-               transient_weight: float = 0.01) -> dict:
-    """NeRF-W loss terms (each a scalar tensor) and their sum ``total``.
-
-    fine: mean((c_hat - c)^2 / (2 beta^2)) + 3 + mean(log beta) + 0.01 mean(sigma_t) when the
-    transient head is on, else mean((c_hat - c)^2) / 2 (beta = 1); coarse:
-    ``coarse_weight`` * mean((c_coarse - c)^2) / 2 when the base network renders colour.
-    (NeRF-W's 3 keeps the loss positive; it has no gradient.)
-    """
-    terms: dict[str, torch.Tensor] = {}
-    target = target.to(out.rgb.dtype)
-    if out.beta is not None:
-        beta = out.beta
-        terms["colour"] = (((out.rgb - target) ** 2).sum(-1) / (2 * beta ** 2)).mean() / 3.0
-        terms["log_beta"] = 3.0 + torch.log(beta).mean()
-        terms["transient_density"] = transient_weight * out.transient_sigma.mean()
-    else:
-        terms["colour"] = 0.5 * ((out.rgb - target) ** 2).mean()
-    if out.rgb_coarse is not None and coarse_weight > 0:
-        terms["coarse"] = coarse_weight * 0.5 * ((out.rgb_coarse - target) ** 2).mean()
-    terms["total"] = sum(terms.values())
-    return terms
-
-
-def psnr(rgb: torch.Tensor, target: torch.Tensor) -> float:
-    mse = float(((rgb.detach().float() - target.float()) ** 2).mean())
-    return float("inf") if mse <= 0 else -10.0 * torch.log10(torch.tensor(mse)).item()

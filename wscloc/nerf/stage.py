@@ -1,8 +1,8 @@
 """Stage 3 on a run directory: read the prepared frames and the initial labels, train, write
 RUN/nerf/ and the refined labels, evaluate.
 
-RUN/nerf/ holds config.json (the :class:`NerfConfig`), checkpoints/step_*.safetensors (the
-last ``keep_checkpoints``; resumed automatically), tb/ (TensorBoard), history.json (the
+RUN/nerf/ holds config.json (the :class:`NerfConfig`), checkpoints/ (the last
+``keep_checkpoints``, see ``wscloc.nerf.checkpoint``; resumed automatically), tb/ (TensorBoard), history.json (the
 logged training records) and metrics.json (final training / test PSNR, label quality, time,
 memory).  RUN/labels/refined/ is a COLMAP text model of the refined labels in the frame of
 the initial ones, with wscloc.json (per-frame sim(3) scales and flags), labels.json and, when
@@ -11,28 +11,35 @@ ground truth is known, quality.json (``wscloc.stages.label.label_quality``).
 
 from __future__ import annotations
 
+import resource
 import shutil
 import time
 import warnings
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
 from .._pycolmap import import_pycolmap
-from ..errors import WsclocError
-from ..io import atomic_write_json, read_image, read_json
-from ..run_dir import RunDir
-from .api import NerfRenderer, psnr_np
-from .sampling import match_pairs, match_table, triangulate_matches
 from ..device import pick_device
-from .train import NerfConfig, TestView, Trainer, TrainingData
+from ..errors import WsclocError
+from ..features import load_features, load_matches
+from ..formats.colmap import find_model, read_colmap_poses, write_colmap_text
+from ..geometry import align_poses_sim3, umeyama
+from ..io import atomic_directory, atomic_write_json, read_image, read_json
+from ..run_dir import RunDir
+from ..stages.label import format_quality, label_quality
+from .api import NerfRenderer, psnr_np
+from .checkpoint import checkpoints_dir
+from .config import NerfConfig
+from .data import TestView, TrainingData
+from .sampling import match_pairs, match_table, triangulate_matches
+from .trainer import Trainer
 
 
 def load_training_data(run: RunDir, log=print) -> TrainingData:
     """TrainingData from a prepared and labelled run (initial labels in the label frame)."""
-    from ..formats.colmap import find_model, read_colmap_poses
-
     frames = run.frames()
     train = [f for f in frames if f.split == "train"]
     labels_dir = run.labels_dir("initial")
@@ -67,8 +74,6 @@ def load_training_data(run: RunDir, log=print) -> TrainingData:
     keypoints = partners = pairs = None
     feats = matches = None
     if run.features_npz.is_file() and run.matches_npz.is_file():
-        from ..features import load_features, load_matches
-
         feats = load_features(run)
         matches = load_matches(run, feats)
         # keypoint rays and the reprojection loss: adjacent pairs; the epipolar loss: all pairs
@@ -119,8 +124,6 @@ def _at_width(img: np.ndarray, intr, width: int):
     """(image, intrinsics) area-downsampled to ``width`` when it is smaller than the image's."""
     if not 0 < width < img.shape[1]:
         return img, intr
-    import cv2
-
     height = max(1, round(img.shape[0] * width / img.shape[1]))
     return cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA), intr.scaled(width, height)
 
@@ -151,8 +154,6 @@ def test_view_psnr(renderer: NerfRenderer, data: TrainingData, max_views: int, p
     labels were not interpolated);
     appearance from the test image's histogram, time code of the nearest training frame; with
     ``pose_steps`` > 0 also after a test-time pose optimisation."""
-    from ..geometry import align_poses_sim3, umeyama
-
     if data.gt_c2w is None or not data.test:
         return None
     refined = renderer.refined_c2w()
@@ -199,8 +200,8 @@ def run_nerf(run_path, cfg: NerfConfig, restart: bool = False, progress_bar: boo
     data = load_training_data(run, log=log)
     out_dir = run.stage_dir("nerf")
     if restart and out_dir.exists():
-        for sub in ("checkpoints", "tb"):
-            shutil.rmtree(out_dir / sub, ignore_errors=True)
+        for sub in (checkpoints_dir(out_dir), out_dir / "tb"):
+            shutil.rmtree(sub, ignore_errors=True)
     device = pick_device(cfg.device)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
@@ -256,16 +257,11 @@ def _read_test(run: RunDir, view: TestView) -> np.ndarray:
 def _peak_memory_mb(device: torch.device) -> float:
     if device.type == "cuda":
         return torch.cuda.max_memory_allocated(device) / 2 ** 20
-    import resource
-
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: kB
 
 
 def write_refined_labels(run: RunDir, tr: Trainer, metrics: dict, log=print) -> None:
     """RUN/labels/refined: COLMAP text model + wscloc.json + labels.json (+ quality.json)."""
-    from ..formats.colmap import write_colmap_text
-    from ..io import atomic_directory
-
     data = tr.data
     refined = tr.refined_c2w()
     scales = tr.refined_scales()
@@ -280,8 +276,6 @@ def write_refined_labels(run: RunDir, tr: Trainer, metrics: dict, log=print) -> 
                         "sim3_scale": float(sc)}
                        for n, s, t, sc in zip(data.names, data.sequences, data.time_indices, scales)]})
         if data.gt_c2w is not None:
-            from ..stages.label import format_quality, label_quality
-
             gt = dict(zip(data.names, data.gt_c2w))
             q = label_quality(dict(zip(data.names, refined)), gt, flags=data.flags)
             q0 = label_quality(dict(zip(data.names, data.init_c2w)), gt, flags=data.flags)

@@ -21,6 +21,7 @@ import torch
 
 from ..errors import WsclocError
 from ..geometry.camera import Intrinsics
+from ..nerf.checkpoint import latest_checkpoint
 
 
 @runtime_checkable
@@ -63,8 +64,8 @@ def load_renderer(run, device: torch.device | str = "cpu") -> Renderer:
     if not getattr(renderer, "identity", ""):
         # which field rendered a cached view: the latest checkpoint's name, size and time, so
         # a retrained radiance field never reuses views rendered by the old one
-        found = sorted((Path(nerf_dir) / "checkpoints").glob("step_*.safetensors"))
-        if found:
-            st = found[-1].stat()
-            renderer.identity = f"{found[-1].name}:{st.st_size}:{st.st_mtime_ns}"
+        last = latest_checkpoint(nerf_dir)
+        if last is not None:
+            st = last.stat()
+            renderer.identity = f"{last.name}:{st.st_size}:{st.st_mtime_ns}"
     return renderer

@@ -217,6 +217,7 @@ def check_stages(run: RunDir, partial: bool = False) -> dict:
     """Which stages the run has; raises a WsclocError naming the stage(s) to run when one that
     eval needs is missing.  Returns {"frames", "nerf": bool, "refined": bool}."""
     from ..formats.colmap import find_model
+    from ..nerf.checkpoint import latest_checkpoint
 
     run.check()
     frames = run.frames()  # names `wscloc prepare` when it has not finished
@@ -225,7 +226,7 @@ def check_stages(run: RunDir, partial: bool = False) -> dict:
     if find_model(run.labels_dir("initial")) is None:
         missing.append(("label", f"`wscloc label {p}`"))
     nerf_dir = run.stage_dir("nerf")
-    has_ckpt = any((nerf_dir / "checkpoints").glob("step_*.safetensors")) if nerf_dir.is_dir() else False
+    has_ckpt = latest_checkpoint(nerf_dir) is not None
     refined = find_model(run.labels_dir("refined")) is not None
     nerf_ok = has_ckpt and (nerf_dir / "config.json").is_file() and refined
     if not nerf_ok and not partial:

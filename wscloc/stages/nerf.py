@@ -26,7 +26,7 @@ def _parse_value(text: str):
 
 def config_from_args(args):
     from ..errors import WsclocError
-    from ..nerf.train import make_config
+    from ..nerf.config import make_config
 
     overrides: dict = {}
     for item in args.set or []:
@@ -194,7 +194,7 @@ def register(sub) -> None:
         p.add_argument("--" + flag.replace("_", "-"), action="store_true", help=f"ablation: {text}")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override any NerfConfig key (JSON value), e.g. --set lr_phi=5e-4, --set field.width=128; "
-                        "keys: see wscloc/nerf/train.py NerfConfig")
+                        "keys: see wscloc/nerf/config.py NerfConfig")
     p.add_argument("--restart", action="store_true", help="discard existing checkpoints and start over")
     p.add_argument("--max-test-views", type=int, default=20, help="test views rendered for the test PSNR (0 = all)")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch's default)")

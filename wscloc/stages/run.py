@@ -185,7 +185,7 @@ def _label(run_path: Path, opts: RunOptions) -> None:
 
 def _nerf(run_path: Path, preset: dict, opts: RunOptions) -> None:
     from ..nerf.stage import run_nerf
-    from ..nerf.train import make_config
+    from ..nerf.config import make_config
 
     p = dict(preset["nerf"])
     test_views = p.pop("test_views", 20)

@@ -1,0 +1,144 @@
+"""The settings of a WFT-NeRF training run (:class:`NerfConfig`, saved as RUN/nerf/config.json)
+and its presets (:data:`PRESETS`, :func:`make_config`).
+
+Light on purpose: no torch or other heavy import, so the command line can build its options
+from these dataclasses without loading the trainer.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import asdict, dataclass, field
+
+from ..errors import WsclocError
+
+
+@dataclass
+class NerfConfig:
+    """Everything that defines a WFT-NeRF training run (saved as RUN/nerf/config.json)."""
+
+    preset: str = "small"
+    backend: str = "mlp"  # "mlp" (paper-faithful) or a registered fast backend
+    field_options: dict = field(default_factory=dict)  # backend constructor options
+    # conditioning
+    appearance_per_bin: int = 5  # 10 bins x 5 = 50-d appearance code (DFNet NeRF-H)
+    transient_per_bin: int = 2  # 10 bins x 2 = 20-d transient code
+    embedding_vocab: int = 1000
+    time_encoding: str = "sinusoidal"  # sinusoidal | learned | none (ablation: none)
+    time_freqs: int = 8
+    transient: bool = True  # ablation: False = no transient head
+    coarse_to_fine: bool = True  # ablation: False = full positional encoding from step 0
+    c2f_start: float = 0.1  # BARF: alpha rises 0 -> L over progress 0.1 -> 0.5
+    c2f_end: float = 0.5
+    # rays and samples
+    n_coarse: int = 64
+    n_fine: int = 64
+    rays_per_step: int = 1536
+    frames_per_step: int = 0  # 0 = every training frame in every step
+    keypoint_fraction: float = 0.5  # share of rays at matched SIFT keypoints
+    uniform_rays: bool = False  # ablation: uniform rays only
+    near: float | None = None  # normalised z-depth overrides (None = derived)
+    far: float | None = None
+    # optimisation
+    steps: int = 2000
+    lr_field: float = 1e-3  # paper: 1e-3
+    lr_field_end: float = 1e-4
+    # Pose rates decay 10x (BARF decays 100x over 2e5 steps; our runs are short).
+    lr_rho: float = 1e-3  # translation part of sim(3), normalised units per step (Adam)
+    lr_rho_end: float = 1e-4
+    lr_phi: float = 1e-3  # rotation part, radians
+    lr_phi_end: float = 1e-4
+    lr_sigma: float = 3e-4  # log scale
+    lr_sigma_end: float = 3e-5
+    pose_start: float = 0.1  # progress at which pose updates begin (when coarse-to-fine starts)
+    use_scale: bool = True  # ablation: False = SE(3) corrections only
+    gauge: str = "mean"  # mean | first | prior | none (see wscloc.nerf.poses)
+    prior_weight: float = 0.0
+    correction_side: str = "left"  # P = Exp(xi) P0 (paper) | "right": P = P0 Exp(xi)
+    beta_min: float = 0.1
+    transient_weight: float = 0.01
+    coarse_weight: float = 1.0
+    # Beyond the paper (off by default): reprojection loss of the matched keypoint rays -- the
+    # rendered depth at a keypoint, back-projected and projected into the matched frame, should
+    # land on the match (Huber, pixels).  Constrains the sparse-view poses geometrically.
+    match_weight: float = 0.01  # the paper preset sets 0 (ablation flag --no-match)
+    match_huber_px: float = 2.0
+    # Beyond the paper: the epipolar (Sampson) error of every verified match of prepare (adjacent
+    # frames, other pairs, across sequences) under the current poses, in pixels (Huber).  It needs
+    # no rendered depth, and it ties sequences together.  It starts with the pose updates: from
+    # step 0 it would move the translations before anything constrains their lengths.  The paper
+    # preset sets 0 (ablation flag --no-epipolar).
+    epipolar_weight: float = 0.05
+    epipolar_huber_px: float = 1.0
+    regularization_weight: float = 0.0  # weight of the field's own prior (grid backend: total variation)
+    max_shift: float = 0.5  # limits on the corrections (normalised units / deg / log scale)
+    max_rotation_deg: float = 30.0
+    max_log_scale: float = 0.7
+    seed: int = 0
+    # evaluation and bookkeeping (not part of the training trajectory)
+    log_every: int = 50
+    checkpoint_every: int = 500
+    eval_every: int = 0  # 0 = only at the end
+    eval_max_frames: int = 8
+    eval_width: int = 0  # PSNR evaluations render at most this wide (images area-downsampled; 0: full size)
+    keep_checkpoints: int = 2
+    test_pose_steps: int = 0  # test-time pose optimisation steps per test view (BARF)
+    render_chunk: int = 4096
+    device: str = "auto"
+
+    # keys that may change between a checkpoint and its resume
+    BOOKKEEPING = ("log_every", "checkpoint_every", "eval_every", "eval_max_frames", "eval_width", "keep_checkpoints",
+                   "test_pose_steps", "render_chunk", "device")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "NerfConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise WsclocError(f"unknown NeRF configuration keys: {', '.join(unknown)}")
+        return cls(**d)
+
+    def trajectory_dict(self) -> dict:
+        """The keys that determine the training trajectory (checked on resume)."""
+        return {k: v for k, v in self.to_dict().items() if k not in self.BOOKKEEPING}
+
+
+PRESETS: dict[str, dict] = {
+    # DFNet NeRF-H scale: 8 x 128, skip at 4, xyz 10 / dir 4 frequencies, 64 + 64 samples,
+    # 1536 rays per step from one image, 1e5 steps (GPU).
+    "paper": dict(field_options=dict(depth=8, width=128, skip=4, xyz_freqs=10, dir_freqs=4),
+                  n_coarse=64, n_fine=64, rays_per_step=1536, frames_per_step=1, steps=100_000, match_weight=0.0,
+                  epipolar_weight=0.0, checkpoint_every=5000, log_every=100, eval_every=10_000),
+    # The same structure at a size a CPU trains (tiny images): smaller everything.
+    "small": dict(field_options=dict(depth=4, width=64, skip=2, xyz_freqs=8, dir_freqs=4, colour_width=32,
+                                     transient_depth=2),
+                  n_coarse=32, n_fine=32, rays_per_step=1024, frames_per_step=0, steps=2000),
+    # The fast grid backend (wscloc.nerf.grid_field) at the "small" settings: 1000 steps of
+    # 1024 rays; what `wscloc run` uses.
+    "fast": dict(backend="grid", field_options={}, n_coarse=32, n_fine=32, rays_per_step=1024, frames_per_step=0,
+                 steps=1000, log_every=50, checkpoint_every=250, eval_max_frames=4, eval_width=160),
+    # For tests: the smallest field that still learns the tiny synthetic scene.
+    "tiny": dict(field_options=dict(depth=3, width=32, skip=0, xyz_freqs=6, dir_freqs=2, colour_width=16,
+                                    transient_depth=1),
+                 n_coarse=16, n_fine=16, rays_per_step=256, frames_per_step=0, steps=200, log_every=20,
+                 lr_field=1e-2, lr_field_end=1e-3, lr_rho=3e-3, lr_rho_end=3e-4, lr_phi=3e-3, lr_phi_end=3e-4,
+                 checkpoint_every=100, time_freqs=4, render_chunk=2048),
+}
+
+
+def make_config(preset: str = "small", **overrides) -> NerfConfig:
+    """A preset with keyword overrides (``field_options`` entries merge into the preset's)."""
+    if preset not in PRESETS:
+        raise WsclocError(f"unknown NeRF preset {preset!r}; choose one of {', '.join(PRESETS)}")
+    d = {k: (dict(v) if isinstance(v, dict) else v) for k, v in PRESETS[preset].items()}
+    # the preset's field options belong to its backend: another backend starts from its defaults
+    same_backend = overrides.get("backend", d.get("backend", "mlp")) == d.get("backend", "mlp")
+    fo = dict(d.get("field_options", {})) if same_backend else {}
+    fo.update(overrides.pop("field_options", {}) or {})
+    d.update(overrides)
+    d["field_options"] = fo
+    d["preset"] = preset
+    return NerfConfig.from_dict(d)

@@ -1,0 +1,318 @@
+"""The WFT-NeRF trainer: the field and the per-frame sim(3) corrections optimised jointly
+with the NeRF-W loss (plus the keypoint reprojection and epipolar losses); checkpoints,
+resume, divergence checks, TensorBoard.
+
+Use :class:`Trainer` with a :class:`~wscloc.nerf.data.TrainingData` (from a run directory with
+``wscloc.nerf.stage.load_training_data``, or built in memory by tests) and a
+:class:`~wscloc.nerf.config.NerfConfig` (``make_config`` gives the presets).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
+
+from ..device import pick_device
+from ..errors import WsclocError
+from ..geometry import align_poses_sim3, pose_errors, umeyama
+from . import checkpoint
+from .config import NerfConfig
+from .data import TrainingData
+from .encodings import time_coordinates
+from .losses import epipolar_loss, keypoint_reprojection_loss, nerfw_loss, psnr
+from .model import WFTNeRF, build_model
+from .occupancy import render_rays_auto
+from .poses import PoseCorrections
+from .render import Rays, camera_rays
+from .sampling import SceneNormalization, TrainingRays, compute_normalization
+
+
+class TrainingDiverged(WsclocError):
+    """Training produced non-finite values; the last good checkpoint is kept."""
+
+
+def label_errors(est_c2w: np.ndarray, gt_c2w: np.ndarray, fit: np.ndarray | None = None) -> dict:
+    """Error of labels (F, 4, 4) after one Sim(3) (Umeyama on camera centres) to ground truth:
+    translation (units of gt) and rotation (deg) per frame, medians and means.  ``fit`` (F,)
+    bool: the frames the Sim(3) is fitted to (default all; the stage leaves out frames whose
+    initial label was interpolated, as the label report does, so a few far-off frames do not
+    tilt the alignment of all).  The training log's label errors: the label report's figures,
+    under the log's own key names."""
+    fit = np.ones(len(est_c2w), bool) if fit is None or np.sum(fit) < 3 else np.asarray(fit, bool)
+    s, R, t = umeyama(est_c2w[fit, :3, 3], gt_c2w[fit, :3, 3], with_scale=True)
+    aligned = align_poses_sim3(est_c2w, s, R, t)
+    te, re = pose_errors(aligned, gt_c2w)
+    return {"median_translation": float(np.median(te)), "median_rotation_deg": float(np.median(re)),
+            "mean_translation": float(np.mean(te)), "mean_rotation_deg": float(np.mean(re)),
+            "translation": te.tolist(), "rotation_deg": re.tolist(), "sim3_scale": float(s)}
+
+
+def _all_finite(tensors: list[torch.Tensor]) -> bool:
+    """True when every element of every tensor is finite, with one device sync: a sum is
+    NaN / inf exactly when an element is (short of a float overflow of the sum, which would
+    only stop training early with a clear message).  One check per tensor would sync once
+    per tensor, which dominates a step of the fast field."""
+    if not tensors:
+        return True
+    with torch.no_grad():
+        return bool(torch.isfinite(torch.stack([t.detach().sum(dtype=torch.float64) for t in tensors])).all())
+
+
+def _lr(progress: float, start: float, end: float) -> float:
+    """Exponential decay from ``start`` at progress 0 to ``end`` at progress 1."""
+    if start <= 0:
+        return 0.0
+    return start * (end / start) ** min(max(progress, 0.0), 1.0) if end > 0 else start * (1 - progress)
+
+
+class Trainer:
+    """Joint optimisation of a WFT-NeRF and the training frames' sim(3) corrections.
+
+    out_dir: RUN/nerf (checkpoints in out_dir/checkpoints, TensorBoard logs in out_dir/tb), or
+    None to keep everything in memory (tests).
+    """
+
+    def __init__(self, data: TrainingData, cfg: NerfConfig, out_dir: str | Path | None = None,
+                 device: str | torch.device | None = None, normalization: SceneNormalization | None = None,
+                 log: Callable[[str], None] | None = None, tensorboard: bool = True):
+        self.data, self.cfg = data, cfg
+        self.device = pick_device(cfg.device) if device is None else torch.device(device)
+        self.out_dir = Path(out_dir) if out_dir is not None else None
+        self.log = log or (lambda s: None)
+        K = [k.K for k in data.intrinsics]
+        sizes = [(k.width, k.height) for k in data.intrinsics]
+        self.norm = normalization or compute_normalization(
+            data.init_c2w, K, sizes, data.points, source=data.points_source or "points", near=cfg.near, far=cfg.far)
+        tau = time_coordinates(data.sequences, data.time_indices)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(cfg.seed)
+            self.model: WFTNeRF = build_model(cfg, data.histograms, np.asarray(tau)).to(self.device)
+        self.poses = PoseCorrections(self.norm.c2w_to_normalised(data.init_c2w), use_scale=cfg.use_scale,
+                                     gauge=cfg.gauge, side=cfg.correction_side).to(self.device)
+        kps = None if cfg.uniform_rays else data.keypoints
+        parts = None if cfg.uniform_rays else data.partners
+        self.rays = TrainingRays(data.images, K, [k.dist for k in data.intrinsics], kps, parts)
+        self._epi = None
+        if cfg.epipolar_weight > 0 and data.match_pairs:
+            fi = np.concatenate([np.full(len(u), i) for i, j, u, v in data.match_pairs])
+            fj = np.concatenate([np.full(len(u), j) for i, j, u, v in data.match_pairs])
+            xi = np.concatenate([self.rays.undistort(i, u) for i, j, u, v in data.match_pairs])
+            xj = np.concatenate([self.rays.undistort(j, v) for i, j, u, v in data.match_pairs])
+            self._epi = tuple(torch.from_numpy(a).to(self.device) for a in (fi, fj, xi, xj))
+        self._focal = torch.tensor([math.sqrt(k.fx * k.fy) for k in data.intrinsics], dtype=torch.float64,
+                                   device=self.device)
+        self.generator = torch.Generator().manual_seed(cfg.seed)
+        self.field_opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr_field)
+        pose_groups = [{"params": [self.poses.rho], "lr": cfg.lr_rho, "name": "rho"},
+                       {"params": [self.poses.phi], "lr": cfg.lr_phi, "name": "phi"}]
+        if cfg.use_scale:
+            pose_groups.append({"params": [self.poses.sigma], "lr": cfg.lr_sigma, "name": "sigma"})
+        self.pose_opt = torch.optim.Adam(pose_groups)
+        self.step = 0
+        self.history: list[dict] = []
+        self._writer = None
+        self._tensorboard = tensorboard and self.out_dir is not None
+        self.last_checkpoint: Path | None = None
+
+    # -- one step ---------------------------------------------------------------------------
+    def progress(self, step: int | None = None) -> float:
+        return (self.step if step is None else step) / max(self.cfg.steps, 1)
+
+    def _set_lrs(self, p: float) -> None:
+        c = self.cfg
+        for g in self.field_opt.param_groups:
+            g["lr"] = _lr(p, c.lr_field, c.lr_field_end)
+        lrs = {"rho": _lr(p, c.lr_rho, c.lr_rho_end), "phi": _lr(p, c.lr_phi, c.lr_phi_end),
+               "sigma": _lr(p, c.lr_sigma, c.lr_sigma_end)}
+        for g in self.pose_opt.param_groups:
+            g["lr"] = lrs[g["name"]]
+
+    def make_rays(self, frame: torch.Tensor, xy: torch.Tensor, c2w_all: torch.Tensor | None = None) -> Rays:
+        """Rays of training frames ``frame`` (R,) at normalised camera coordinates xy (R, 2)
+        with the current (differentiable) poses and the frames' codes."""
+        frame = frame.to(self.device)
+        c2w_all = self.poses.c2w() if c2w_all is None else c2w_all
+        scale_all = torch.exp(self.poses.xi()[:, 6])
+        o, d = camera_rays(c2w_all[frame], xy.to(self.device))
+        app, trn, tim = self.model.frame_codes()
+        r = frame.shape[0]
+        near = torch.full((r,), self.norm.near, dtype=torch.float32, device=self.device)
+        far = torch.full((r,), self.norm.far, dtype=torch.float32, device=self.device)
+        return Rays(o, d, scale_all[frame], near, far, app[frame], trn[frame], tim[frame])
+
+    def train_step(self) -> dict:
+        c, p = self.cfg, self.progress()
+        self._set_lrs(p)
+        n = self.poses.num_frames
+        if 0 < c.frames_per_step < n:
+            frames = torch.randperm(n, generator=self.generator)[: c.frames_per_step]
+        else:
+            frames = torch.arange(n)
+        per_frame = max(1, c.rays_per_step // len(frames))
+        batch = self.rays.sample(self.generator, frames, per_frame, 0.0 if c.uniform_rays else c.keypoint_fraction)
+        c2w_all = self.poses.c2w()
+        rays = self.make_rays(batch.frame, batch.xy, c2w_all)
+        out = render_rays_auto(self.model.field, rays, c.n_coarse, c.n_fine, progress=p, perturb=True,
+                               generator=self.generator, with_transient=c.transient, beta_min=c.beta_min)
+        target = batch.rgb.to(self.device)
+        terms = nerfw_loss(out, target, coarse_weight=c.coarse_weight, transient_weight=c.transient_weight)
+        loss = terms["total"]
+        if c.match_weight > 0 and p >= c.pose_start and batch.partner is not None:
+            m = keypoint_reprojection_loss(rays, out, batch.partner.to(self.device), batch.partner_xy.to(self.device),
+                                           c2w_all, self._focal, c.match_huber_px)
+            if m is not None:
+                terms["match"] = c.match_weight * m
+                loss = loss + terms["match"].to(loss.dtype)
+        if self._epi is not None and p >= c.pose_start:
+            terms["epipolar"] = c.epipolar_weight * self.epipolar_loss(c2w_all)
+            loss = loss + terms["epipolar"].to(loss.dtype)
+        if c.regularization_weight > 0 and hasattr(self.model.field, "regularization"):
+            terms["regularization"] = c.regularization_weight * self.model.field.regularization()
+            loss = loss + terms["regularization"]
+        if c.prior_weight > 0:  # the "prior" gauge's regulariser; with "mean" a pull toward the labels
+            loss = loss + c.prior_weight * self.poses.prior().to(loss.dtype)
+        if not torch.isfinite(loss):
+            bad = [k for k, v in terms.items() if not torch.isfinite(v)]
+            self._diverged(f"the loss is {float(loss.detach())} (non-finite terms: {', '.join(bad)})")
+        self._update(loss, frames, p)
+        self.step += 1
+        rec = {"step": self.step, "loss": float(loss.detach()), "psnr": psnr(out.rgb, target)}
+        rec.update({k: float(v.detach()) for k, v in terms.items() if k != "total"})
+        if out.rgb_coarse is not None:
+            rec["psnr_coarse"] = psnr(out.rgb_coarse, target)
+        return rec
+
+    def _update(self, loss: torch.Tensor, frames: torch.Tensor, p: float) -> None:
+        """One optimiser step of the field and, once pose updates have begun, of the
+        corrections of the frames in the batch; the gauge and the bounds after it."""
+        c, n = self.cfg, self.poses.num_frames
+        self.field_opt.zero_grad(set_to_none=True)
+        self.pose_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        for what, params in (("radiance-field", list(self.model.parameters())),
+                             ("pose-correction", [self.poses.rho, self.poses.phi, self.poses.sigma])):
+            if not _all_finite([prm.grad for prm in params if prm.grad is not None]):
+                self._diverged(f"the {what} gradients are not finite")
+        self.field_opt.step()
+        if p >= c.pose_start:
+            if len(frames) < n:  # frames outside the batch keep their corrections (no Adam drift)
+                keep = torch.ones(n, dtype=torch.bool)
+                keep[frames] = False
+                keep = keep.to(self.device)
+                saved = [prm.detach().clone() for prm in (self.poses.rho, self.poses.phi, self.poses.sigma)]
+            self.pose_opt.step()
+            if len(frames) < n:
+                with torch.no_grad():
+                    for prm, old in zip((self.poses.rho, self.poses.phi, self.poses.sigma), saved):
+                        prm[keep] = old[keep]
+            self.poses.apply_gauge()
+        if not _all_finite(list(self.model.parameters())):
+            self._diverged("a radiance-field parameter became non-finite after the update")
+        self.poses.check_bounds(c.max_shift, c.max_rotation_deg, c.max_log_scale, self.data.names)
+
+    @property
+    def epipolar_matches(self) -> int:
+        """How many verified matches the epipolar loss uses (0: off)."""
+        return 0 if self._epi is None else int(self._epi[0].shape[0])
+
+    def epipolar_loss(self, c2w_all: torch.Tensor) -> torch.Tensor:
+        """The (unweighted) epipolar loss of the run's verified matches under poses c2w_all
+        (F, 4, 4); only when the loss is on (``epipolar_matches`` > 0)."""
+        return epipolar_loss(c2w_all, *self._epi, self._focal, self.cfg.epipolar_huber_px)
+
+    def _diverged(self, what: str) -> None:
+        where = f"the last good checkpoint {self.last_checkpoint} is kept" if self.last_checkpoint else \
+            "no checkpoint had been written yet"
+        raise TrainingDiverged(
+            f"training diverged at step {self.step + 1}: {what}; {where}. Lower the learning rates "
+            f"(lr_field={self.cfg.lr_field:g}, lr_rho={self.cfg.lr_rho:g}, lr_phi={self.cfg.lr_phi:g}) or check the inputs")
+
+    # -- the loop ---------------------------------------------------------------------------
+    def train(self, stop_at: int | None = None, progress_bar: bool = False) -> list[dict]:
+        """Train until ``stop_at`` (default: cfg.steps) steps are done; checkpoints every
+        ``checkpoint_every`` steps and at the end when out_dir is set."""
+        c = self.cfg
+        target = c.steps if stop_at is None else min(stop_at, c.steps)
+        bar = None
+        if progress_bar and self.step < target:
+            bar = tqdm(total=target, initial=self.step, desc="wscloc nerf", unit="step", dynamic_ncols=True)
+        t0 = time.perf_counter()
+        try:
+            while self.step < target:
+                rec = self.train_step()
+                if self.step % c.log_every == 0 or self.step == target:
+                    rec.update({"pose_" + k: v for k, v in self.poses.update_size().items()})
+                    rec["seconds"] = time.perf_counter() - t0
+                    if self.data.gt_c2w is not None:
+                        err = label_errors(self.refined_c2w(), self.data.gt_c2w, self.data.not_interpolated())
+                        rec["label_median_translation"] = err["median_translation"]
+                        rec["label_median_rotation_deg"] = err["median_rotation_deg"]
+                    self.history.append(rec)
+                    self._tb(rec)
+                    if bar is not None:
+                        bar.set_postfix(loss=f"{rec['loss']:.4f}", psnr=f"{rec['psnr']:.2f}",
+                                        dR=f"{rec['pose_rotation_deg_mean']:.2f}")
+                if bar is not None:
+                    bar.update(1)
+                if self.out_dir is not None and (self.step % c.checkpoint_every == 0 or self.step == target):
+                    self.save_checkpoint()
+        finally:
+            if bar is not None:
+                bar.close()
+            if self._writer is not None:
+                self._writer.flush()
+        return self.history
+
+    def _tb(self, rec: dict) -> None:
+        if not self._tensorboard:
+            return
+        if self._writer is None:
+            self._writer = SummaryWriter(str(self.out_dir / "tb"), purge_step=self.step)
+        for k, v in rec.items():
+            if k != "step" and isinstance(v, (int, float)) and math.isfinite(v):
+                self._writer.add_scalar(k.replace("pose_", "pose/").replace("label_", "label/"), v, self.step)
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+
+    # -- poses out ----------------------------------------------------------------------------
+    def refined_c2w(self) -> np.ndarray:
+        """(F, 4, 4) rigid refined labels in the label frame (world units)."""
+        return self.norm.c2w_from_normalised(self.poses.rigid_c2w())
+
+    def refined_scales(self) -> np.ndarray:
+        with torch.no_grad():
+            return self.poses.scale().cpu().numpy()
+
+    # -- checkpoints (the format: wscloc.nerf.checkpoint) -------------------------------------
+    def save_checkpoint(self) -> Path:
+        assert self.out_dir is not None
+        self.last_checkpoint = checkpoint.save_trainer(self, self.out_dir)
+        return self.last_checkpoint
+
+    def latest_checkpoint(self) -> Path | None:
+        return None if self.out_dir is None else checkpoint.latest_checkpoint(self.out_dir)
+
+    def load_checkpoint(self, path: str | Path) -> None:
+        """Restore model, poses, optimiser states, RNG and step.  A corrupt file, another
+        format, a different configuration or different frames is a WsclocError."""
+        checkpoint.load_trainer(self, path)
+        self.last_checkpoint = Path(path)
+
+    def resume(self) -> bool:
+        """Load the latest checkpoint in out_dir if there is one; True if resumed."""
+        last = self.latest_checkpoint()
+        if last is None:
+            return False
+        self.load_checkpoint(last)
+        self.log(f"resumed from {last} (step {self.step})")
+        return True
