@@ -738,6 +738,15 @@ def test_all_finite_fused_check():
         assert not _all_finite(ok + [t])
 
 
+def test_config_loads_a_config_json_with_the_retired_eval_every():
+    cfg = make_config("tiny")
+    d = cfg.to_dict()
+    assert "eval_every" not in d
+    old = dict(d, eval_every=10_000)  # a config.json written while the setting existed
+    assert NerfConfig.from_dict(old) == cfg
+    assert NerfConfig.from_dict(old).trajectory_dict() == cfg.trajectory_dict()
+
+
 def test_pick_device(monkeypatch):
     from wscloc.device import pick_device
 

@@ -78,7 +78,6 @@ class NerfConfig:
     # evaluation and bookkeeping (not part of the training trajectory)
     log_every: int = 50
     checkpoint_every: int = 500
-    eval_every: int = 0  # 0 = only at the end
     eval_max_frames: int = 8
     eval_width: int = 0  # PSNR evaluations render at most this wide (images area-downsampled; 0: full size)
     keep_checkpoints: int = 2
@@ -87,14 +86,18 @@ class NerfConfig:
     device: str = "auto"
 
     # keys that may change between a checkpoint and its resume
-    BOOKKEEPING = ("log_every", "checkpoint_every", "eval_every", "eval_max_frames", "eval_width", "keep_checkpoints",
+    BOOKKEEPING = ("log_every", "checkpoint_every", "eval_max_frames", "eval_width", "keep_checkpoints",
                    "test_pose_steps", "render_chunk", "device")
+    # Keys a config.json may hold that no setting reads any more.  They are bookkeeping (never
+    # in trajectory_dict, which a resume compares), so dropping them cannot change a run.
+    IGNORED = ("eval_every",)
 
     def to_dict(self) -> dict:
         return asdict(self)
 
     @classmethod
     def from_dict(cls, d: dict) -> "NerfConfig":
+        d = {k: v for k, v in d.items() if k not in cls.IGNORED}
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - names)
         if unknown:
@@ -111,7 +114,7 @@ PRESETS: dict[str, dict] = {
     # 1536 rays per step from one image, 1e5 steps (GPU).
     "paper": dict(field_options=dict(depth=8, width=128, skip=4, xyz_freqs=10, dir_freqs=4),
                   n_coarse=64, n_fine=64, rays_per_step=1536, frames_per_step=1, steps=100_000, match_weight=0.0,
-                  epipolar_weight=0.0, checkpoint_every=5000, log_every=100, eval_every=10_000),
+                  epipolar_weight=0.0, checkpoint_every=5000, log_every=100),
     # The same structure at a size a CPU trains (tiny images): smaller everything.
     "small": dict(field_options=dict(depth=4, width=64, skip=2, xyz_freqs=8, dir_freqs=4, colour_width=32,
                                      transient_depth=2),
