@@ -155,7 +155,7 @@ def _synth(out: Path, opts: RunOptions) -> None:
 
 def _nerf(run: RunDir, opts: RunOptions) -> None:
     from ..nerf.stage import run_nerf
-    from ..nerf.train import make_config
+    from ..nerf.config import make_config
 
     name, overrides = resolve("nerf", opts.preset)
     test_views = overrides.pop("test_views", 20)
