@@ -85,7 +85,7 @@ def main(argv=None) -> int:
         sh(wscloc("prepare", str(data), str(base), "--every", str(args.every), *width, "--quiet"), log)
         sh(wscloc("label", str(base), "--init", "noisy", "--noise-t", "0.1", "--noise-r", "5"), log)
 
-    nerf_args = ["--preset", args.preset, "--threads", str(args.threads), "--no-progress",
+    nerf_args = ["--preset", args.preset, "--threads", str(args.threads), "--quiet",
                  "--max-test-views", str(args.max_test_views)]
     if args.backend:
         nerf_args += ["--backend", args.backend]

@@ -5,7 +5,7 @@ one machine:
 
 1. **end to end** -- each backend trains with its preset in its own subprocess (so peak
    memory is its own): wall time, training throughput (rays and field samples per second per
-   training step), peak memory, final training-view PSNR (``wscloc.nerf.stage.
+   training step), peak memory, final training-view PSNR (``wscloc.nerf.evaluation.
    training_view_psnr``: full images, 4 frames, static + transient composite) and label
    error (median translation / rotation after one Sim(3) to ground truth).  The fast backend
    is evaluated every ``--eval-every`` steps (evaluation time excluded from its clock) to
@@ -15,7 +15,7 @@ one machine:
    the render difference it causes), ``torch.compile`` of the MLPs (compile time and step
    time), atlas vs native 3-D lookups, occupancy skipping / early termination / hierarchical
    refinement switched off, and vectorised ray batching (one batched render call vs chunks).
-3. **the NeRF stage** (``wscloc.nerf.stage.run_nerf``, training + refined labels +
+3. **the NeRF stage** (``wscloc.stages.nerf.main``, training + refined labels +
    evaluation) with the fast preset, timed as ``wscloc run`` runs it.
 
     python benchmarks/nerf_speed.py --workdir /tmp/nerf_speed          # everything
@@ -109,7 +109,7 @@ def _field_samples(tr, rays: int) -> tuple[int, int]:
 def evaluate(tr, frames: int) -> dict:
     import torch
 
-    from wscloc.nerf.stage import trainer_renderer, training_view_psnr
+    from wscloc.nerf.evaluation import trainer_renderer, training_view_psnr
     from wscloc.nerf.trainer import label_errors
 
     with torch.no_grad():
@@ -126,7 +126,7 @@ def worker(args) -> dict:
     import torch
 
     torch.set_num_threads(args.threads)
-    from wscloc.nerf.stage import load_training_data
+    from wscloc.nerf.data import load_training_data
     from wscloc.nerf.trainer import Trainer, label_errors
     from wscloc.run_dir import RunDir
 
@@ -203,7 +203,7 @@ def wins(args) -> dict:
 
     from wscloc.nerf.checkpoint import strip_prefix, trainer_tensors
     from wscloc.nerf.losses import psnr
-    from wscloc.nerf.stage import load_training_data
+    from wscloc.nerf.data import load_training_data
     from wscloc.nerf.trainer import Trainer
     from wscloc.run_dir import RunDir
 
@@ -292,7 +292,7 @@ def wins(args) -> dict:
 
     # bf16 accuracy: one training-view render with fp32 and with bf16 MLPs
     restore()
-    from wscloc.nerf.stage import trainer_renderer
+    from wscloc.nerf.evaluation import trainer_renderer
 
     r = trainer_renderer(tr)
     name = data.names[0]
@@ -369,7 +369,7 @@ def wins(args) -> dict:
 def nerf_stage(args) -> dict:
     import torch
 
-    from wscloc.nerf.stage import run_nerf
+    from wscloc.stages.nerf import main as nerf_main
 
     torch.set_num_threads(args.threads)
     tmp = Path(args.workdir) / "stage_run"
@@ -378,7 +378,7 @@ def nerf_stage(args) -> dict:
     shutil.copytree(args.run, tmp, ignore=shutil.ignore_patterns("nerf", "refined", "pose", "eval"))
     cfg = fast_config(None)
     t = time.perf_counter()
-    metrics = run_nerf(tmp, cfg, progress_bar=False, log=lambda s: print("  " + s, flush=True))
+    metrics = nerf_main(cfg, tmp, progress=False, log=lambda s: print("  " + s, flush=True))
     sec = time.perf_counter() - t
     return {"stage_seconds": sec, "train_seconds": metrics["train_seconds"], "steps": metrics["steps"],
             "train_view_psnr": metrics["train_views"]["psnr_mean"],
@@ -443,7 +443,7 @@ def summary(res: dict) -> str:
                       if tt["reached"] else "not within its run"))
     if "stage" in res:
         s = res["stage"]
-        lines.append(f"NeRF stage (fast preset, run_nerf): {s['stage_seconds']:.0f} s total, {s['train_seconds']:.0f} s training")
+        lines.append(f"NeRF stage (fast preset, the nerf stage): {s['stage_seconds']:.0f} s total, {s['train_seconds']:.0f} s training")
     return "\n".join(lines)
 
 

@@ -84,25 +84,9 @@ class Log:
 
 
 def preset_cli(preset: str) -> tuple[list[str], list[str]]:
-    """`wscloc nerf` and `wscloc pose` arguments equal to a `wscloc run` preset's settings."""
-    from wscloc.stages.run import PRESETS
-
-    nerf = dict(PRESETS[preset]["nerf"])
-    nerf_args = ["--preset", nerf.pop("preset")]
-    for key, flag in (("backend", "--backend"), ("steps", "--steps"), ("test_views", "--max-test-views")):
-        if key in nerf:
-            nerf_args += [flag, str(nerf.pop(key))]
-    for k, v in nerf.items():
-        nerf_args += ["--set", f"{k}={json.dumps(v)}"]
-    pose = dict(PRESETS[preset]["pose"])
-    flags = {"backbone": "--backbone", "steps": "--steps", "batch_size": "--batch-size", "input_width": "--width",
-             "lr": "--lr"}
-    pose_args = []
-    for k, v in pose.items():
-        if k not in flags:
-            raise SystemExit(f"paper.py: preset {preset!r} sets pose option {k!r}, which has no `wscloc pose` flag here")
-        pose_args += [flags[k], str(v)]
-    return nerf_args, pose_args
+    """`wscloc nerf` and `wscloc pose` arguments equal to a `wscloc run` preset's settings: every
+    stage takes the run presets."""
+    return ["--preset", preset], ["--preset", preset]
 
 
 def read_json(path: Path) -> dict:
@@ -170,10 +154,10 @@ def main(argv=None) -> int:
     ap.add_argument("--docs", default=str(ROOT / "docs" / "RESULTS.md"), help="Markdown output ('' = none)")
     args = ap.parse_args(argv)
 
-    from wscloc.stages.run import PRESETS
+    from wscloc.presets import names
 
-    if args.preset not in PRESETS:
-        raise SystemExit(f"paper.py: unknown preset {args.preset!r}; choose one of {', '.join(PRESETS)}")
+    if args.preset not in names("run"):
+        raise SystemExit(f"paper.py: unknown preset {args.preset!r}; choose one of {', '.join(names('run'))}")
     work = Path(args.work).resolve()
     work.mkdir(parents=True, exist_ok=True)
     data = args.data or "builtin"
@@ -217,7 +201,7 @@ def main(argv=None) -> int:
                         dst.parent.mkdir(parents=True, exist_ok=True)
                         (shutil.copytree if src.is_dir() else shutil.copy2)(src, dst)
             if not (run / "nerf" / "metrics.json").is_file():
-                log.sh(wscloc("nerf", str(run), *nerf_args, *switches, "--no-progress"), f"nerf ablation {name}")
+                log.sh(wscloc("nerf", str(run), *nerf_args, *switches, "--quiet"), f"nerf ablation {name}")
             nerf_ablations[name] = read_json(run / "nerf" / "metrics.json")
         for name, (_, _, switches) in POSE_ABLATIONS.items():
             if not (sparse / "pose" / name / "model.json").is_file():

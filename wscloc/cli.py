@@ -1,8 +1,9 @@
 """The ``wscloc`` command line.  It only parses arguments and calls the stage functions.
 
-Each command lives in its own module with a ``register(subparsers)`` function that adds its
-parser and sets ``func``; modules keep heavy imports (torch, cv2, pycolmap) inside their
-functions so ``wscloc --help`` stays fast.
+Each command lives in a module whose ``register(subparsers)`` adds its parser (the stages
+generate theirs from their config, `wscloc.config.StageCommand`) and sets ``func``.  Only the
+module of the command being run is imported, so ``wscloc --help`` stays fast while the stage
+modules import torch, OpenCV and COLMAP at their top like any other module.
 """
 
 from __future__ import annotations
@@ -16,36 +17,69 @@ import threading
 from . import __version__
 from .errors import WsclocError
 
-# Order here is the order in `wscloc --help`.
-COMMAND_MODULES = [
-    "wscloc.synth.command",
-    "wscloc.formats.command",
-    "wscloc.stages.prepare",
-    "wscloc.stages.label",
-    "wscloc.stages.nerf",
-    "wscloc.stages.pose",
-    "wscloc.stages.eval",
-    "wscloc.stages.run",
+# (command, module that registers it, one-line help), in the order of `wscloc --help`.
+COMMANDS = [
+    ("synth", "wscloc.synth.command", "built-in synthetic scene with exact ground truth (7-Scenes layout)"),
+    ("info", "wscloc.formats.command", "what a dataset holds, as the loaders see it"),
+    ("convert", "wscloc.formats.command", "convert a dataset between formats"),
+    ("prepare", "wscloc.stages.prepare", "stage 1: sparse subset, time codes, histograms, matches"),
+    ("label", "wscloc.stages.label", "stage 2: weak pose labels of the kept frames -> RUN/labels/initial/ (COLMAP text)"),
+    ("nerf", "wscloc.stages.nerf", "stage 3: WFT-NeRF with sim(3) pose refinement -> RUN/labels/refined, RUN/nerf"),
+    ("render", "wscloc.stages.render", "images and depth from the trained radiance field"),
+    ("pose", "wscloc.stages.pose", "stage 4: WFT-Pose, train a pose regressor -> RUN/pose/"),
+    ("localize", "wscloc.stages.localize", "poses of new images with the trained regressor, hloc format"),
+    ("eval", "wscloc.stages.eval", "test-split errors of every trained pose model, label quality, PSNR -> RUN/eval/ "
+                                   "(+ report)"),
+    ("run", "wscloc.stages.run", "all stages: prepare, label, nerf, pose, eval (no DATA: the built-in synthetic scene)"),
 ]
+HELP = {name: text for name, _, text in COMMANDS}
 
 
-def build_parser() -> argparse.ArgumentParser:
+class _OneCommand:
+    """Stands in for argparse's subparsers action while one module registers: the chosen
+    command gets its real parser (with the help line of :data:`COMMANDS`); any other command
+    that module registers is ignored."""
+
+    def __init__(self, sub, chosen: str):
+        self._sub, self._chosen = sub, chosen
+
+    def add_parser(self, name: str, **kwargs):
+        if name != self._chosen:
+            return argparse.ArgumentParser(add_help=False)
+        kwargs["help"] = HELP[name]
+        return self._sub.add_parser(name, **kwargs)
+
+
+def _chosen_command(argv: list[str]) -> str | None:
+    for token in argv:
+        if not token.startswith("-"):
+            return token if token in HELP else None
+    return None
+
+
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The parser for ``argv``: every command listed, the one ``argv`` names fully built (all
+    of them fully built when ``argv`` is None, e.g. for documentation)."""
     parser = argparse.ArgumentParser(
         prog="wscloc",
         description="Weakly-supervised, sparse-view camera relocalization via radiance fields (WSCLoc).",
     )
     parser.add_argument("--version", action="version", version=f"wscloc {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for mod in COMMAND_MODULES:
-        importlib.import_module(mod).register(sub)
+    chosen = _chosen_command(argv) if argv is not None else None
+    for name, module, text in COMMANDS:
+        if argv is None or name == chosen:
+            importlib.import_module(module).register(_OneCommand(sub, name))
+        else:
+            sub.add_parser(name, help=text, add_help=False)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
     argv = sys.argv[1:] if argv is None else argv
     if not argv:
         argv = ["run"]  # with no arguments: the whole job on the built-in scene
+    parser = build_parser(argv)
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()

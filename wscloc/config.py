@@ -197,13 +197,13 @@ def config_from_args(cls, args: argparse.Namespace, base: dict | None = None, wh
 
 @dataclass(frozen=True)
 class StageCommand:
-    """How one stage appears on the command line: its parser is generated from ``config``
+    """How one stage appears on the command line (its one-line help is in ``wscloc.cli``): its
+    parser is generated from ``config``
     (the config class) and ``options``; ``run`` builds the config from the parsed arguments
     and calls the stage's ``main``.  ``preset_kind``: the stage whose presets ``--preset``
     selects (with the run presets), None for none."""
 
     name: str
-    help: str
     description: str
     config: Any
     options: tuple
@@ -215,7 +215,7 @@ class StageCommand:
     extra: Any = None  # (parser) -> None: options that are not config keys
 
     def register(self, sub) -> argparse.ArgumentParser:
-        p = sub.add_parser(self.name, help=self.help, description=self.description)
+        p = sub.add_parser(self.name, description=self.description)
         for name, kw in self.positionals:
             p.add_argument(name, **kw)
         add_config_options(p, self.config, list(self.options))

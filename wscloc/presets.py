@@ -43,11 +43,11 @@ PRESETS: dict[str, dict[str, dict]] = {
         # 1536 rays per step from one image, 1e5 steps (GPU); the paper has no match losses.
         "paper": dict(backend="mlp", field_options=dict(depth=8, width=128, skip=4, xyz_freqs=10, dir_freqs=4),
                       n_coarse=64, n_fine=64, rays_per_step=1536, frames_per_step=1, steps=100_000,
-                      match_weight=0.0, epipolar_weight=0.0, checkpoint_every=5000, log_every=100, test_views=20),
+                      match_weight=0.0, epipolar_weight=0.0, checkpoint_every=5000, log_every=100),
         # The paper's MLP field at CPU size: same structure, smaller everything.
         "small": dict(backend="mlp", field_options=dict(depth=4, width=64, skip=2, xyz_freqs=8, dir_freqs=4,
                                                         colour_width=32, transient_depth=2),
-                      n_coarse=32, n_fine=32, rays_per_step=1024, frames_per_step=0, steps=2000, test_views=20),
+                      n_coarse=32, n_fine=32, rays_per_step=1024, frames_per_step=0, steps=2000),
         # The fast grid backend at the small settings: 1000 steps of 1024 rays, minutes on a
         # 2-core CPU; what `wscloc run` uses.
         "fast": dict(backend="grid", field_options={}, n_coarse=32, n_fine=32, rays_per_step=1024,
@@ -58,7 +58,7 @@ PRESETS: dict[str, dict[str, dict]] = {
                                                        colour_width=16, transient_depth=1),
                      n_coarse=16, n_fine=16, rays_per_step=256, frames_per_step=0, steps=200, log_every=20,
                      lr_field=1e-2, lr_field_end=1e-3, lr_rho=3e-3, lr_rho_end=3e-4, lr_phi=3e-3, lr_phi_end=3e-4,
-                     checkpoint_every=100, time_freqs=4, render_chunk=2048, test_views=20),
+                     checkpoint_every=100, time_freqs=4, render_chunk=2048),
     },
     "sfm": {
         # Every step beyond COLMAP's defaults on.

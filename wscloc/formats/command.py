@@ -29,7 +29,6 @@ def _add_input_options(p: argparse.ArgumentParser) -> None:
 def register(sub) -> None:
     p = sub.add_parser(
         "info",
-        help="what a dataset holds, as the loaders see it",
         description="Print the splits, sequences, image sizes, intrinsics and pose extent of a dataset.",
     )
     p.add_argument("data", metavar="DATA", help="dataset folder (or a transforms.json file)")
@@ -38,7 +37,6 @@ def register(sub) -> None:
 
     p = sub.add_parser(
         "convert",
-        help="convert a dataset between formats",
         description="Convert DATA to another format at OUT (which must not exist or be empty). Images are "
         "copied; the output appears only when complete.",
     )

@@ -1,5 +1,5 @@
 """The settings of a WFT-NeRF training run (:class:`NerfConfig`, saved as RUN/nerf/config.json)
-and its presets (:data:`PRESETS`, :func:`make_config`).
+built from a preset of ``wscloc.presets`` by :func:`make_config`.
 
 Light on purpose: no torch or other heavy import, so the command line can build its options
 from these dataclasses without loading the trainer.
@@ -7,17 +7,20 @@ from these dataclasses without loading the trainer.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import asdict, dataclass, field
 
-from ..errors import WsclocError
+from .. import presets
+from ..config import config_from_dict
+
+# What `wscloc nerf` trains without --preset: the NeRF of the default `wscloc run`.
+DEFAULT_PRESET = "standard"
 
 
 @dataclass
 class NerfConfig:
     """Everything that defines a WFT-NeRF training run (saved as RUN/nerf/config.json)."""
 
-    preset: str = "small"
+    preset: str = "fast"  # the NeRF preset it started from (a record: make_config applies presets)
     backend: str = "mlp"  # "mlp" (paper-faithful) or a registered fast backend
     field_options: dict = field(default_factory=dict)  # backend constructor options
     # conditioning
@@ -83,11 +86,12 @@ class NerfConfig:
     keep_checkpoints: int = 2
     test_pose_steps: int = 0  # test-time pose optimisation steps per test view (BARF)
     render_chunk: int = 4096
+    test_views: int = 20  # test views rendered for the test-view PSNR (0: all)
     device: str = "auto"
 
     # keys that may change between a checkpoint and its resume
     BOOKKEEPING = ("log_every", "checkpoint_every", "eval_max_frames", "eval_width", "keep_checkpoints",
-                   "test_pose_steps", "render_chunk", "device")
+                   "test_pose_steps", "render_chunk", "test_views", "device")
     # Keys a config.json may hold that no setting reads any more.  They are bookkeeping (never
     # in trajectory_dict, which a resume compares), so dropping them cannot change a run.
     IGNORED = ("eval_every",)
@@ -97,46 +101,20 @@ class NerfConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "NerfConfig":
-        d = {k: v for k, v in d.items() if k not in cls.IGNORED}
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise WsclocError(f"unknown NeRF configuration keys: {', '.join(unknown)}")
-        return cls(**d)
+        return config_from_dict(cls, {k: v for k, v in d.items() if k not in cls.IGNORED}, "NeRF configuration")
 
     def trajectory_dict(self) -> dict:
         """The keys that determine the training trajectory (checked on resume)."""
         return {k: v for k, v in self.to_dict().items() if k not in self.BOOKKEEPING}
 
 
-PRESETS: dict[str, dict] = {
-    # DFNet NeRF-H scale: 8 x 128, skip at 4, xyz 10 / dir 4 frequencies, 64 + 64 samples,
-    # 1536 rays per step from one image, 1e5 steps (GPU).
-    "paper": dict(field_options=dict(depth=8, width=128, skip=4, xyz_freqs=10, dir_freqs=4),
-                  n_coarse=64, n_fine=64, rays_per_step=1536, frames_per_step=1, steps=100_000, match_weight=0.0,
-                  epipolar_weight=0.0, checkpoint_every=5000, log_every=100),
-    # The same structure at a size a CPU trains (tiny images): smaller everything.
-    "small": dict(field_options=dict(depth=4, width=64, skip=2, xyz_freqs=8, dir_freqs=4, colour_width=32,
-                                     transient_depth=2),
-                  n_coarse=32, n_fine=32, rays_per_step=1024, frames_per_step=0, steps=2000),
-    # The fast grid backend (wscloc.nerf.grid_field) at the "small" settings: 1000 steps of
-    # 1024 rays; what `wscloc run` uses.
-    "fast": dict(backend="grid", field_options={}, n_coarse=32, n_fine=32, rays_per_step=1024, frames_per_step=0,
-                 steps=1000, log_every=50, checkpoint_every=250, eval_max_frames=4, eval_width=160),
-    # For tests: the smallest field that still learns the tiny synthetic scene.
-    "tiny": dict(field_options=dict(depth=3, width=32, skip=0, xyz_freqs=6, dir_freqs=2, colour_width=16,
-                                    transient_depth=1),
-                 n_coarse=16, n_fine=16, rays_per_step=256, frames_per_step=0, steps=200, log_every=20,
-                 lr_field=1e-2, lr_field_end=1e-3, lr_rho=3e-3, lr_rho_end=3e-4, lr_phi=3e-3, lr_phi_end=3e-4,
-                 checkpoint_every=100, time_freqs=4, render_chunk=2048),
-}
-
-
-def make_config(preset: str = "small", **overrides) -> NerfConfig:
-    """A preset with keyword overrides (``field_options`` entries merge into the preset's)."""
-    if preset not in PRESETS:
-        raise WsclocError(f"unknown NeRF preset {preset!r}; choose one of {', '.join(PRESETS)}")
-    d = {k: (dict(v) if isinstance(v, dict) else v) for k, v in PRESETS[preset].items()}
+def make_config(preset: str = DEFAULT_PRESET, **overrides) -> NerfConfig:
+    """The config of a preset with keyword overrides (``field_options`` entries merge into the
+    preset's).  ``preset``: a NeRF preset (``wscloc.presets``, kind ``nerf``) or a run preset,
+    whose nerf section names a NeRF preset and overrides some of its keys."""
+    preset, section = presets.resolve("nerf", preset)
+    overrides = {**section, **overrides}
+    d = presets.preset("nerf", preset)
     # the preset's field options belong to its backend: another backend starts from its defaults
     same_backend = overrides.get("backend", d.get("backend", "mlp")) == d.get("backend", "mlp")
     fo = dict(d.get("field_options", {})) if same_backend else {}

@@ -788,8 +788,7 @@ def _command(args) -> int:
 
 def register(sub) -> None:
     p = sub.add_parser(
-        "eval", help="test-split errors of every trained pose model, label quality, PSNR -> RUN/eval/ (+ report)",
-        description="Evaluate the run on its full test split: for every finished pose model under RUN (RUN/pose/, "
+        "eval", description="Evaluate the run on its full test split: for every finished pose model under RUN (RUN/pose/, "
                     "RUN/pose-baseline/, RUN/pose/NAME/ ...) the median / mean translation and rotation errors and the "
                     "fraction of frames under the usual thresholds, after mapping its label frame to ground truth with "
                     "the Sim(3) of its TRAINING labels (never the test predictions); the quality of the initial and "

@@ -28,7 +28,7 @@ import shutil
 import sys
 import tempfile
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -473,8 +473,7 @@ def _command(args) -> int:
 
 
 COMMAND = StageCommand(
-    name="label", help="stage 2: weak pose labels of the kept frames -> RUN/labels/initial/ (COLMAP text)",
-    description="Write the initial weak pose labels of a prepared run's kept training frames as a COLMAP text model "
+    name="label", description="Write the initial weak pose labels of a prepared run's kept training frames as a COLMAP text model "
                 "in RUN/labels/initial/, with labels.json (per-frame status) and, when ground truth is known, "
                 "quality.json (errors after one Sim(3) alignment).",
     config=LabelConfig, options=OPTIONS, run=_command,

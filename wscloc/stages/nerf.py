@@ -1,10 +1,41 @@
-"""``wscloc nerf RUN`` (stage 3, WFT-NeRF) and ``wscloc render RUN`` (images and depth from the
-trained radiance field)."""
+"""Stage 3, ``wscloc nerf RUN``: WFT-NeRF trained jointly with one sim(3) correction per kept
+frame, from the initial labels; writes RUN/nerf/ and RUN/labels/refined/.
+
+RUN/nerf/ holds config.json (the `NerfConfig`), checkpoints/ (the last ``keep_checkpoints``,
+see `wscloc.nerf.checkpoint`; resumed automatically), tb/ (TensorBoard), history.json (the
+logged training records) and metrics.json (final training / test PSNR, label quality, time,
+memory).  RUN/labels/refined/ is a COLMAP text model of the refined labels in the frame of
+the initial ones, with wscloc.json (per-frame sim(3) scales), labels.json (the per-frame
+status) and, when ground truth is known, quality.json.
+
+The parser is generated from `NerfConfig`; ``--preset`` takes a NeRF preset or a run preset
+(default ``standard``: the NeRF ``wscloc run`` trains).
+"""
 
 from __future__ import annotations
 
-import json
+import resource
+import shutil
+import sys
+import time
+import warnings
+from pathlib import Path
 
+import numpy as np
+import torch
+
+from ..config import Option, StageCommand, add_torch_threads, apply_torch_threads, nest, overrides_from_args
+from ..device import pick_device
+from ..formats.colmap import write_colmap_text
+from ..io import atomic_directory, atomic_write_json
+from ..nerf.config import DEFAULT_PRESET, NerfConfig, make_config
+from ..nerf.data import load_training_data
+from ..nerf.evaluation import read_test_image, test_view_psnr, trainer_renderer, training_view_psnr
+from ..nerf.trainer import Trainer
+from ..run_dir import RunDir
+from .label import format_quality, label_quality
+
+# The paper's ablations, one switch each: flag -> (config key, value, what it does).
 ABLATIONS = {
     "no_scale": ("use_scale", False, "SE(3) corrections only (no per-frame scale)"),
     "no_time": ("time_encoding", "none", "no explicit time encoding"),
@@ -17,207 +48,149 @@ ABLATIONS = {
 }
 
 
-def _parse_value(text: str):
+def main(config: NerfConfig, run: str | Path | RunDir, *, overwrite: bool = False, progress: bool = True,
+         log=None) -> dict:
+    """Train (or resume) WFT-NeRF on a run; write RUN/nerf/ and RUN/labels/refined/; returns
+    RUN/nerf/metrics.json.  ``overwrite`` discards the checkpoints and starts over."""
+    log = log or (lambda m: print(m, file=sys.stderr, flush=True))
+    cfg = config
+    run = run if isinstance(run, RunDir) else RunDir(run)
+    run.check()
+    data = load_training_data(run, log=log)
+    out_dir = run.nerf_dir
+    if overwrite and out_dir.exists():
+        for sub in ("checkpoints", "tb"):
+            shutil.rmtree(out_dir / sub, ignore_errors=True)
+    device = pick_device(cfg.device)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        tr = Trainer(data, cfg, out_dir=out_dir, device=device, log=log)
+    resumed = tr.resume()
+    atomic_write_json(out_dir / "config.json", cfg.to_dict())
+    n = tr.norm
+    log(f"nerf: {len(data.names)} frames, backend {cfg.backend}, preset {cfg.preset}, device {device}; "
+        f"scene centre {np.round(n.centre, 3).tolist()}, scale {n.scale:.4g}, near {n.near:.3g}, far {n.far:.3g} "
+        f"(normalised; from {n.source})")
+    if tr.epipolar_matches:
+        pairs = data.match_pairs or []
+        cross = sum(1 for i, j, _, _ in pairs if data.sequences[i] != data.sequences[j])
+        log(f"nerf: epipolar loss on {tr.epipolar_matches} verified matches of {len(pairs)} frame pairs "
+            f"({cross} across sequences)")
+    if tr.step >= cfg.steps:
+        log(f"nerf: already trained ({tr.step} steps); re-evaluating")
+    t0 = time.perf_counter()
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
     try:
-        return json.loads(text)
-    except json.JSONDecodeError:
-        return text
+        tr.train(progress_bar=progress)
+    finally:
+        tr.close()
+        atomic_write_json(out_dir / "history.json", tr.history)
+    seconds = time.perf_counter() - t0
+    metrics = {"steps": tr.step, "resumed": resumed, "train_seconds": seconds, "device": str(device),
+               "normalization": tr.norm.to_dict(), "poses": tr.poses.update_size()}
+    metrics["peak_memory_mb"] = _peak_memory_mb(device)
+    write_refined_labels(run, tr, metrics, log)
+    r = trainer_renderer(tr)
+    tv = training_view_psnr(r, data, cfg.eval_max_frames, cfg.eval_width)
+    metrics["train_views"] = tv
+    log(f"nerf: training-view PSNR {tv['psnr_mean']:.2f} dB (static only {tv['psnr_static_mean']:.2f} dB) "
+        f"on {len(tv['frames'])} frames")
+    tests = test_view_psnr(r, data, cfg.test_views, cfg.test_pose_steps, read=lambda v: read_test_image(run, v),
+                           width=cfg.eval_width)
+    if tests is not None:
+        metrics["test_views"] = tests
+        msg = f"nerf: test-view PSNR {tests['psnr_mean']:.2f} dB on {len(tests['views'])} views at aligned GT poses"
+        if "psnr_optimised_mean" in tests:
+            msg += f", {tests['psnr_optimised_mean']:.2f} dB after {cfg.test_pose_steps} pose steps"
+        log(msg)
+    atomic_write_json(out_dir / "metrics.json", metrics)
+    return metrics
 
 
-def config_from_args(args):
-    from ..errors import WsclocError
-    from ..nerf.config import make_config
 
-    overrides: dict = {}
-    for item in args.set or []:
-        if "=" not in item:
-            raise WsclocError(f"--set expects KEY=VALUE, got {item!r}")
-        k, v = item.split("=", 1)
-        k = k.strip()
-        if k.startswith("field."):
-            overrides.setdefault("field_options", {})[k[len("field."):]] = _parse_value(v)
-        else:
-            overrides[k] = _parse_value(v)
-    if args.backend is not None:
-        overrides["backend"] = args.backend
+
+def _peak_memory_mb(device: torch.device) -> float:
+    if device.type == "cuda":
+        return torch.cuda.max_memory_allocated(device) / 2 ** 20
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: kB
+
+
+def write_refined_labels(run: RunDir, tr: Trainer, metrics: dict, log=print) -> None:
+    """RUN/labels/refined: COLMAP text model + wscloc.json + labels.json (+ quality.json)."""
+    data = tr.data
+    refined = tr.refined_c2w()
+    scales = tr.refined_scales()
+    flags = {n: ("interpolated",) for n, s in data.flags.items() if s == "interpolated"}
+    with atomic_directory(run.labels_dir("refined"), overwrite=True) as tmp:
+        write_colmap_text(tmp, list(zip(data.names, data.intrinsics, refined)), None, flags=flags or None,
+                          sidecar={"init": "nerf", "refined_from": "initial",
+                                   "sim3_scale": {n: float(s) for n, s in zip(data.names, scales)}})
+        atomic_write_json(tmp / "labels.json", {
+            "init": "nerf", "refined_from": "initial", "steps": tr.step,
+            "frames": [{"name": n, "sequence": s, "time_index": int(t), "status": data.flags.get(n, "given"),
+                        "sim3_scale": float(sc)}
+                       for n, s, t, sc in zip(data.names, data.sequences, data.time_indices, scales)]})
+        if data.gt_c2w is not None:
+            gt = dict(zip(data.names, data.gt_c2w))
+            q = label_quality(dict(zip(data.names, refined)), gt, flags=data.flags)
+            q0 = label_quality(dict(zip(data.names, data.init_c2w)), gt, flags=data.flags)
+            q["init"] = "nerf"
+            q["initial"] = q0.get("errors")
+            atomic_write_json(tmp / "quality.json", q)
+            metrics["label_quality"] = {"initial": q0.get("errors"), "refined": q.get("errors")}
+            log(format_quality(q, units="GT units").replace("label error", "refined label error"))
+            if q0.get("errors"):
+                e = q0["errors"]
+                log(f"  (initial labels: median {e['translation_median']:.4f} / {e['rotation_median_deg']:.3f} deg)")
+
+
+def _config(args) -> NerfConfig:
+    """The preset (``make_config``: its field options belong to its backend), then the flags
+    and the ablation switches, then --set."""
+    overrides = overrides_from_args(args)
     for flag, (key, value, _) in ABLATIONS.items():
         if getattr(args, flag):
-            overrides[key] = value
-    for key in ("steps", "near", "far", "device", "seed"):
-        v = getattr(args, key, None)
-        if v is not None:
-            overrides[key] = v
-    try:
-        return make_config(args.preset, **overrides)
-    except TypeError as e:
-        raise WsclocError(f"bad NeRF configuration: {e}") from None
+            overrides.setdefault(key, value)
+    return make_config(args.preset, **nest(overrides))
 
 
-def _nerf_command(args) -> int:
-    import torch
-
-    from ..nerf.stage import run_nerf
-
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    cfg = config_from_args(args)
-    run_nerf(args.run, cfg, restart=args.restart, progress_bar=not args.no_progress,
-             max_test_views=args.max_test_views)
+def _command(args) -> int:
+    apply_torch_threads(args)
+    main(_config(args), args.run, overwrite=args.overwrite, progress=not args.quiet)
     return 0
 
 
-def _read_poses(path):
-    """Poses from a text file: lines 'NAME qw qx qy qz tx ty tz' (cam_from_world, hloc format)
-    or 16 numbers (one 4x4 camera-to-world matrix).  Returns [(name, c2w)]."""
-    from pathlib import Path
-
-    import numpy as np
-
-    from ..errors import WsclocError
-    from ..geometry import quat_wxyz_to_matrix
-
-    path = Path(path)
-    try:
-        lines = [ln.split("#", 1)[0].strip() for ln in path.read_text().splitlines()]
-    except OSError as e:
-        raise WsclocError(f"{path}: cannot read ({e})") from None
-    lines = [ln for ln in lines if ln]
-    tokens = " ".join(lines).split()
-    try:
-        if len(tokens) == 16 and all(_is_float(t) for t in tokens):
-            return [(path.stem, np.array([float(t) for t in tokens]).reshape(4, 4))]
-        out = []
-        for i, ln in enumerate(lines, 1):
-            t = ln.split()
-            if len(t) != 8:
-                raise WsclocError(f"{path}:{i}: expected 'NAME qw qx qy qz tx ty tz', got {len(t)} fields")
-            q = np.array([float(x) for x in t[1:5]])
-            if not np.all(np.isfinite(q)) or np.linalg.norm(q) < 1e-9:
-                raise WsclocError(f"{path}:{i}: bad quaternion {t[1:5]}")
-            R = quat_wxyz_to_matrix(q / np.linalg.norm(q))
-            tr = np.array([float(x) for x in t[5:8]])
-            c2w = np.eye(4)
-            c2w[:3, :3] = R.T
-            c2w[:3, 3] = -R.T @ tr
-            out.append((t[0].replace("/", "_"), c2w))
-        return out
-    except ValueError as e:
-        raise WsclocError(f"{path}: not a number ({e})") from None
+OPTIONS = (
+    Option("--backend", "backend", "field backend: mlp (paper-faithful) or grid (fast) (default: the preset's)",
+           type=str),
+    Option("--steps", "steps", "training steps (default: the preset's)", type=int),
+    Option("--near", "near", "near z-depth in normalised scene units (default: derived)", type=float),
+    Option("--far", "far", "far z-depth in normalised scene units (default: derived)", type=float),
+    Option("--seed", "seed", "random seed", type=int),
+    Option("--device", "device", "auto (cuda if available), cpu, cuda, cuda:1 ...", type=str),
+    Option("--max-test-views", "test_views", "test views rendered for the test PSNR (0 = all) (default: the "
+           "preset's)", type=int),
+)
 
 
-def _is_float(t: str) -> bool:
-    try:
-        float(t)
-        return True
-    except ValueError:
-        return False
-
-
-def _render_command(args) -> int:
-    from pathlib import Path
-
-    import numpy as np
-
-    from ..errors import WsclocError
-    from ..io import read_image, write_depth_png, write_image
-    from ..nerf.api import NerfRenderer
-    from ..run_dir import RunDir
-
-    run = RunDir(args.run)
-    r = NerfRenderer.load(run, device=args.device)
-    frames = {f.name: f for f in run.frames()}
-    jobs = []  # (output stem, c2w, intrinsics, default codes frame)
-    for name in args.frame or []:
-        if name not in r.index:
-            raise WsclocError(f"--frame {name!r}: not a training frame of the radiance field")
-        jobs.append((name.replace("/", "_"), r.refined_c2w(name), frames[name].intrinsics if name in frames else None, name))
-    if args.pose:
-        for stem, c2w in _read_poses(args.pose):
-            jobs.append((stem, c2w, None, None))
-    if not jobs:
-        raise WsclocError("nothing to render: give --frame NAME (a training frame) or --pose FILE")
-    default_intr = frames[r.names[0]].intrinsics
-    out = Path(args.out) if args.out else run.stage_dir("nerf") / "renders"
-    for stem, c2w, intr, own in jobs:
-        intr = intr or default_intr
-        if args.width or args.height:
-            w = args.width or round(intr.width * args.height / intr.height)
-            h = args.height or round(intr.height * args.width / intr.width)
-            intr = intr.scaled(w, h)
-        like = args.time_frame or own or r.nearest_frame(c2w)
-        tau = args.tau
-        if args.appearance_image:
-            codes = r.codes_from_image(read_image(args.appearance_image), tau=tau, like_frame=like)
-        else:
-            base = r.codes_for_frame(args.appearance_frame or like)
-            t = r.codes_for_frame(like).tau if tau is None else tau
-            codes = type(base)(base.histogram, t, base.snap_to_seen)
-        img = r.render(c2w, intr, codes, with_transient=args.transient)
-        write_image(out / f"{stem}.png", (np.clip(img.rgb[0], 0, 1) * 255).round().astype(np.uint8))
-        write_depth_png(out / f"{stem}.depth.png", img.depth[0])
-        write_image(out / f"{stem}.depth_vis.png", _depth_vis(img.depth[0]))
-        print(f"render: {out / (stem + '.png')} (+ .depth.png in label units x 1000, .depth_vis.png)")
-    return 0
-
-
-def _depth_vis(depth):
-    import numpy as np
-    from matplotlib import colormaps
-
-    ok = np.isfinite(depth)
-    out = np.zeros(depth.shape + (3,), np.uint8)
-    if ok.any():
-        lo, hi = np.percentile(depth[ok], [2, 98])
-        v = np.clip((depth - lo) / max(hi - lo, 1e-9), 0, 1)
-        rgb = colormaps["turbo"](np.where(ok, v, 0))[..., :3]
-        out = np.where(ok[..., None], (rgb * 255).round(), 0).astype(np.uint8)
-    return out
-
-
-def register(sub) -> None:
-    p = sub.add_parser(
-        "nerf", help="stage 3: WFT-NeRF with sim(3) pose refinement -> RUN/labels/refined, RUN/nerf",
-        description="Train the WFT-NeRF radiance field jointly with one sim(3) correction per kept frame, starting "
-                    "from RUN/labels/initial.  Resumes from the last checkpoint in RUN/nerf/checkpoints.  Writes the "
-                    "refined labels (COLMAP text) to RUN/labels/refined with quality.json when ground truth is known, "
-                    "and RUN/nerf/metrics.json (training / test-view PSNR).  TensorBoard logs: RUN/nerf/tb.")
-    p.add_argument("run", metavar="RUN")
-    p.add_argument("--preset", default="small", help="paper (DFNet NeRF-H scale, GPU), small (MLP at CPU size, default), fast (grid backend, "
-                        "what `wscloc run` uses), tiny (tests)")
-    p.add_argument("--backend", default=None, help="field backend: mlp (paper-faithful) or grid (fast)")
-    p.add_argument("--steps", type=int, default=None, help="training steps (preset's by default)")
-    p.add_argument("--near", type=float, default=None, help="near z-depth in normalised scene units (default: derived)")
-    p.add_argument("--far", type=float, default=None, help="far z-depth in normalised scene units (default: derived)")
-    p.add_argument("--seed", type=int, default=None)
-    p.add_argument("--device", default=None, help="auto (default: cuda if available), cpu, cuda, cuda:1 ...")
+def _extra(p) -> None:
     for flag, (_, _, text) in ABLATIONS.items():
         p.add_argument("--" + flag.replace("_", "-"), action="store_true", help=f"ablation: {text}")
-    p.add_argument("--set", action="append", metavar="KEY=VALUE",
-                   help="override any NerfConfig key (JSON value), e.g. --set lr_phi=5e-4, --set field.width=128; "
-                        "keys: see wscloc/nerf/config.py NerfConfig")
-    p.add_argument("--restart", action="store_true", help="discard existing checkpoints and start over")
-    p.add_argument("--max-test-views", type=int, default=20, help="test views rendered for the test PSNR (0 = all)")
-    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch's default)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(func=_nerf_command)
+    add_torch_threads(p)
 
-    r = sub.add_parser(
-        "render", help="images and depth maps from the trained radiance field",
-        description="Render RGB and depth from RUN/nerf at the refined pose of a training frame (--frame) or at poses "
-                    "from a file (--pose: lines 'NAME qw qx qy qz tx ty tz' world-to-camera as in hloc results, or one "
-                    "4x4 camera-to-world matrix), in the frame of the run's labels.  Codes: the time code of --time-frame "
-                    "(default: the rendered frame, or the nearest training frame) or --tau, the appearance of "
-                    "--appearance-frame or of the histogram of --appearance-image.")
-    r.add_argument("run", metavar="RUN")
-    r.add_argument("--frame", action="append", metavar="NAME", help="a training frame (repeatable)")
-    r.add_argument("--pose", metavar="FILE", help="poses to render")
-    r.add_argument("--out", metavar="DIR", help="output folder (default RUN/nerf/renders)")
-    r.add_argument("--time-frame", metavar="NAME", help="take the time code from this training frame")
-    r.add_argument("--tau", type=float, default=None, help="explicit time coordinate in [0, 1]")
-    r.add_argument("--appearance-frame", metavar="NAME", help="take the appearance code from this training frame")
-    r.add_argument("--appearance-image", metavar="PATH", help="appearance code from this image's histogram")
-    r.add_argument("--transient", action="store_true", help="include the transient component")
-    r.add_argument("--width", type=int, default=0)
-    r.add_argument("--height", type=int, default=0)
-    r.add_argument("--device", default=None)
-    r.set_defaults(func=_render_command)
+
+COMMAND = StageCommand(
+    name="nerf", description="Train the WFT-NeRF radiance field jointly with one sim(3) correction per kept frame, starting "
+                "from RUN/labels/initial.  Resumes from the last checkpoint in RUN/nerf/checkpoints.  Writes the "
+                "refined labels (COLMAP text) to RUN/labels/refined with quality.json when ground truth is known, "
+                "and RUN/nerf/metrics.json (training / test-view PSNR).  TensorBoard logs: RUN/nerf/tb.  Presets: "
+                "the run presets (quick, standard = the NeRF of `wscloc run`), or a NeRF preset: paper (DFNet "
+                "NeRF-H scale, GPU), small (MLP at CPU size), fast (grid backend), tiny (tests).  --set takes any "
+                "key of wscloc/nerf/config.py NerfConfig, e.g. --set lr_phi=5e-4 --set field_options.width=128.",
+    config=NerfConfig, options=OPTIONS, run=_command,
+    preset_kind="nerf", default_preset=DEFAULT_PRESET,
+    overwrite_help="discard existing checkpoints and start over",
+    extra=_extra,
+)
+register = COMMAND.register

@@ -6,18 +6,17 @@ geometric loss, into RUN/pose/ (or RUN/pose/NAME/ with ``config.name``).  The pa
 generated from `PoseTrainConfig`; ``--preset`` takes the run presets' pose settings (default
 ``standard``: what ``wscloc run`` trains).
 
-This module builds the command line, so torch is imported only when a command runs.
 """
 
 from __future__ import annotations
 
 import sys
-import warnings
 from pathlib import Path
 
 from ..config import Option, StageCommand, add_torch_threads, apply_torch_threads, config_from_args, overrides_from_args
 from ..presets import stage_preset
 from ..pose.config import PoseTrainConfig
+from ..pose.train import PoseTrainer
 from ..run_dir import RunDir
 
 
@@ -25,8 +24,6 @@ def main(config: PoseTrainConfig, run: str | Path | RunDir, *, overwrite: bool =
          log=None, renderer=None) -> dict:
     """Train (or resume) the pose model ``config.name`` of ``run``; returns its model.json.
     ``renderer``: the frozen radiance field (None: the run's WFT-NeRF, loaded when needed)."""
-    from ..pose.train import PoseTrainer  # torch: see the module docstring
-
     log = log or (lambda m: print(m, file=sys.stderr))
     return PoseTrainer(run, config, renderer=renderer, log=log, progress=progress, overwrite=overwrite).train()
 
@@ -105,8 +102,7 @@ def _pose_command(args) -> int:
 
 
 POSE = StageCommand(
-    name="pose", help="stage 4: WFT-Pose, train a pose regressor -> RUN/pose/",
-    description=(
+    name="pose", description=(
         "Train a pose regressor on the run's labels with TE-based random view synthesis (rendered by the frozen "
         "WFT-NeRF) and the inter-frame geometric loss. `--labels initial --no-rvs --no-if` trains the paper's "
         "baseline (the regressor on raw SfM labels). Resumes from RUN/pose/checkpoint.* when interrupted; logs to "
@@ -120,39 +116,5 @@ POSE = StageCommand(
 )
 
 
-def _localize(args) -> int:
-    from ..pose.localize import localize_run, note_path
-
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        loc = localize_run(args.run, args.images, args.out, batch_size=args.batch_size, device=args.device,
-                           name=args.name)
-    for w in caught:
-        print(f"wscloc localize: warning: {w.message}", file=sys.stderr)
-    sim3 = loc.meta.get("label_to_gt")
-    print(f"wscloc localize: {len(loc.names)} poses (world-to-camera, {loc.meta.get('labels', '?')} label frame) "
-          f"-> {args.out}; notes in {note_path(args.out)}", file=sys.stderr)
-    if sim3:
-        print(f"wscloc localize: label frame -> ground truth: Sim(3) with scale {sim3['scale']:.6g} "
-              f"(see {note_path(args.out)})", file=sys.stderr)
-    return 0
-
-
 def register(sub) -> None:
     POSE.register(sub)
-    q = sub.add_parser(
-        "localize", help="poses of new images with the trained regressor, hloc format",
-        description=(
-            "Write one line per image, 'name qw qx qy qz tx ty tz' (world-to-camera, in the frame of the labels "
-            "the regressor was trained on), and FILE.json with that frame and its Sim(3) to ground truth when "
-            "known. Images must be RGB; another size is resized (with a warning) if the aspect ratio matches the "
-            "training images, else refused."
-        ),
-    )
-    q.add_argument("run", metavar="RUN", help="run directory with a trained pose model (RUN/pose/)")
-    q.add_argument("images", metavar="IMAGES", nargs="*", help="image files or directories of images")
-    q.add_argument("--out", required=True, metavar="FILE", help="output file (hloc format)")
-    q.add_argument("--batch-size", type=int, default=32)
-    q.add_argument("--name", default=None, help="the pose model in RUN/pose/NAME/ (default RUN/pose/)")
-    q.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
-    q.set_defaults(func=_localize)

@@ -35,7 +35,7 @@ import os
 import re
 import sys
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import cv2
@@ -441,8 +441,7 @@ def _command(args) -> int:
 
 
 COMMAND = StageCommand(
-    name="prepare", help="stage 1: sparse subset, time codes, histograms, matches",
-    description=(
+    name="prepare", description=(
         "Keep every K-th training frame of each sequence and the whole test split, resize them to the "
         "working resolution, compute luminance histograms, SIFT features and verified matches between "
         "adjacent kept frames (and, for small sets, all other pairs), and write them to a new run directory RUN."

@@ -26,11 +26,15 @@ from ..errors import WsclocError
 from ..formats import load_scene
 from ..io import read_json
 from ..pose.config import PoseTrainConfig
+from ..pose.models import model_class
 from ..presets import names as preset_names
-from ..presets import preset, resolve, stage_preset
+from ..presets import preset, stage_preset
 from ..run_dir import RunDir
+from ..nerf.config import make_config
+from ..synth import preset_config, synthesize
 from .label import LabelConfig
 from .label import main as label_main
+from .nerf import main as nerf_main
 from .pose import main as pose_main
 from .pose import preset_overrides
 from .prepare import PrepareConfig
@@ -97,9 +101,6 @@ def check_data(data: Path) -> None:
 
 
 def run_all(opts: RunOptions) -> dict:
-    # torch comes in only when a run starts: this module also builds `wscloc run --help`
-    from ..pose.models import model_class
-
     preset("run", opts.preset)  # an unknown preset stops here, before any work
     for model in opts.models:  # so does an unknown model name
         model_class(model)
@@ -148,21 +149,12 @@ def run_all(opts: RunOptions) -> dict:
 
 
 def _synth(out: Path, opts: RunOptions) -> None:
-    from ..synth import preset_config, synthesize
-
     synthesize(out, preset_config(preset("run", opts.preset).get("synth", "room"), opts.seed), progress=opts.progress)
 
 
 def _nerf(run: RunDir, opts: RunOptions) -> None:
-    from ..nerf.stage import run_nerf
-    from ..nerf.config import make_config
-
-    name, overrides = resolve("nerf", opts.preset)
-    test_views = overrides.pop("test_views", 20)
-    overrides["seed"] = opts.seed
-    if opts.device:
-        overrides["device"] = opts.device
-    run_nerf(run.path, make_config(name, **overrides), progress_bar=opts.progress, log=_log, max_test_views=test_views)
+    overrides = {"seed": opts.seed, **({"device": opts.device} if opts.device else {})}
+    nerf_main(make_config(opts.preset, **overrides), run, progress=opts.progress, log=_log)
 
 
 def pose_config(model: str, preset_name: str, switches: dict, backbone: str | None = None, **kw) -> PoseTrainConfig:
@@ -205,8 +197,7 @@ def _command(args) -> int:
 
 def register(sub) -> None:
     p = sub.add_parser(
-        "run", help="all stages: prepare, label, nerf, pose, eval (no DATA: the built-in synthetic scene)",
-        description=(
+        "run", description=(
             "Run every stage in order on DATA into RUN, skipping stages whose outputs are complete and resuming "
             "an interrupted one. With no DATA, the built-in synthetic room scene (exact ground truth) is generated "
             "as RUN.scene/. Trains two pose regressors: 'baseline' (raw SfM labels, no view synthesis, no "

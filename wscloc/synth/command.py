@@ -34,8 +34,7 @@ the single-degradation switches and the other options.  The same settings give t
 
 def register(sub) -> None:
     p = sub.add_parser(
-        "synth", help="built-in synthetic scene with exact ground truth (7-Scenes layout)",
-        description=HELP, formatter_class=argparse.RawDescriptionHelpFormatter,
+        "synth", description=HELP, formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("out", metavar="OUT", help="output directory (must not exist or be empty, unless --overwrite)")
     p.add_argument("--preset", choices=presets.names("synth"), default="room", help="scene and capture preset (default: room)")

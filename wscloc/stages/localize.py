@@ -1,0 +1,44 @@
+"""``wscloc localize RUN IMAGES... --out FILE``: poses of new images with a run's trained pose
+regressor, in the hloc format (`wscloc.pose.localize`)."""
+
+from __future__ import annotations
+
+import sys
+import warnings
+
+from ..pose.localize import localize_run, note_path
+
+
+def _localize(args) -> int:
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        loc = localize_run(args.run, args.images, args.out, batch_size=args.batch_size, device=args.device,
+                           name=args.name)
+    for w in caught:
+        print(f"wscloc localize: warning: {w.message}", file=sys.stderr)
+    sim3 = loc.meta.get("label_to_gt")
+    print(f"wscloc localize: {len(loc.names)} poses (world-to-camera, {loc.meta.get('labels', '?')} label frame) "
+          f"-> {args.out}; notes in {note_path(args.out)}", file=sys.stderr)
+    if sim3:
+        print(f"wscloc localize: label frame -> ground truth: Sim(3) with scale {sim3['scale']:.6g} "
+              f"(see {note_path(args.out)})", file=sys.stderr)
+    return 0
+
+
+def register(sub) -> None:
+    q = sub.add_parser(
+        "localize", description=(
+            "Write one line per image, 'name qw qx qy qz tx ty tz' (world-to-camera, in the frame of the labels "
+            "the regressor was trained on), and FILE.json with that frame and its Sim(3) to ground truth when "
+            "known. Images must be RGB; another size is resized (with a warning) if the aspect ratio matches the "
+            "training images, else refused."
+        ),
+    )
+    q.add_argument("run", metavar="RUN", help="run directory with a trained pose model (RUN/pose/)")
+    q.add_argument("images", metavar="IMAGES", nargs="*", help="image files or directories of images")
+    q.add_argument("--out", required=True, metavar="FILE", help="output file (hloc format)")
+    q.add_argument("--batch-size", type=int, default=32)
+    q.add_argument("--name", default=None, help="the pose model in RUN/pose/NAME/ (default RUN/pose/)")
+    q.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
+    q.set_defaults(func=_localize)
