@@ -9,36 +9,22 @@ import io
 import json
 import shutil
 import subprocess
-import sys
 from html.parser import HTMLParser
 from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 from scipy.spatial.transform import Rotation
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from pose_fixtures import make_run  # noqa: E402
-
-from wscloc.errors import WsclocError  # noqa: E402
-from wscloc.stages.eval import EvalConfig, evaluate, find_pose_models, format_summary  # noqa: E402
+from wscloc.errors import WsclocError
+from wscloc.stages.eval import EvalConfig, evaluate, find_pose_models, format_summary
 
 SMALL = dict(backbone="mobilenet_v3_small", hidden_dim=64, dropout=0.0, input_width=24, batch_size=8, val_fraction=0.25)
 FAST = dict(render_frames=2, synthetic_views=2, render_width=40)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 @pytest.fixture(scope="module")
-def complete_run(tmp_path_factory):
+def complete_run(tmp_path_factory, tiny_room):
     """prepare (exact fixture) -> noisy initial labels -> 4 WFT-NeRF steps -> baseline and
     WSCLoc (RVS + inter-frame loss) in RUN/pose/baseline and RUN/pose/wscloc (the layout of
     `wscloc run`), 2 steps each."""
@@ -46,12 +32,9 @@ def complete_run(tmp_path_factory):
     from wscloc.nerf.train import make_config
     from wscloc.pose.config import PoseTrainConfig, RVSConfig
     from wscloc.pose.train import train_pose
-    from wscloc.synth.scene import make_scene
 
-    torch.set_num_threads(1)
-    scene = make_scene("tiny", 0)
     root = tmp_path_factory.mktemp("eval")
-    run, _ = make_run(root / "run", scene, n=8, labels=("initial",), label_noise=0.05)
+    run, _ = tiny_room.make_run(root / "run", n=8, labels=("initial",), label_noise=0.05)
     run_nerf(run.path, make_config("tiny", steps=4, checkpoint_every=4, device="cpu", eval_max_frames=2),
              progress_bar=False, log=lambda m: None, max_test_views=2)
     quiet = dict(progress=False, log=lambda m: None)

@@ -15,15 +15,6 @@ from wscloc.nerf.occupancy import (OccupancyConfig, OccupancyGrid, march, ray_cu
                                    render_rays_occupancy)
 from wscloc.nerf.render import Rays
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    # On a shared 2-core machine two intra-op threads are many times slower than one.
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 TINY = dict(dense_resolutions=(4, 8), dense_features=2, plane_resolutions=(8, 16), plane_features=2, hidden=16,
             geo_features=7, colour_depth=1, transient_depth=1, dir_freqs=2, occupancy_resolution=8)
 

@@ -24,14 +24,6 @@ from wscloc.nerf.train import (NerfConfig, Trainer, TrainingData, TrainingDiverg
                                read_checkpoint)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)  # tiny tensors: threads only add overhead on a shared 2-core machine
-    yield
-    torch.set_num_threads(n)
-
-
 # -- an analytic scene: the inside of a textured box ---------------------------------------------
 
 HALF = np.array([1.0, 0.8, 0.6])

@@ -2,19 +2,12 @@
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from pose_fixtures import INTRINSICS, SynthRenderer, exact_matches, make_run, trajectory  # noqa: E402
-
-from wscloc.errors import WsclocError  # noqa: E402
-from wscloc.geometry import (  # noqa: E402
+from wscloc.errors import WsclocError
+from wscloc.geometry import (
     axis_angle_to_matrix,
     matrix_to_quat_wxyz,
     pose_errors,
@@ -22,25 +15,15 @@ from wscloc.geometry import (  # noqa: E402
     rotation_angle,
     se3_exp,
 )
-from wscloc.io import read_image, write_image  # noqa: E402
-from wscloc.pose import data, losses, models  # noqa: E402
-from wscloc.pose.config import PoseTrainConfig, RVSConfig  # noqa: E402
-from wscloc.pose.localize import Localizer, localize_run, note_path, read_hloc, write_hloc  # noqa: E402
-from wscloc.pose.rvs import ViewSynthesizer, label_units_per_metre, sample_perturbations  # noqa: E402
-from wscloc.pose.train import train_pose, validation_indices  # noqa: E402
-from wscloc.synth.renderer import render  # noqa: E402
-
-torch.set_num_threads(1)
+from wscloc.io import read_image, write_image
+from wscloc.pose import data, losses, models
+from wscloc.pose.config import PoseTrainConfig, RVSConfig
+from wscloc.pose.localize import Localizer, localize_run, note_path, read_hloc, write_hloc
+from wscloc.pose.rvs import ViewSynthesizer, label_units_per_metre, sample_perturbations
+from wscloc.pose.train import train_pose, validation_indices
+from wscloc.synth.renderer import render
 
 SMALL = dict(backbone="mobilenet_v3_small", hidden_dim=64, dropout=0.0)
-
-
-@pytest.fixture(scope="module")
-def scene():
-    from wscloc.synth.scene import make_scene
-
-    return make_scene("tiny", 0)
-
 
 def random_rotations(rng, n):
     return axis_angle_to_matrix(rng.normal(size=(n, 3)))
@@ -189,25 +172,25 @@ def test_gaussian_kl_matches_torch_distributions():
     assert torch.allclose(losses.gaussian_kl(mu1, cov1, mu2, cov2), expect, rtol=1e-10)
 
 
-def _pair_inputs(scene, i=3, j=4):
-    poses = trajectory(scene, 12)
-    uv_i, uv_j = exact_matches(scene, INTRINSICS, poses[i], poses[j])
+def _pair_inputs(room, i=3, j=4):
+    poses = room.trajectory(12)
+    uv_i, uv_j = room.exact_matches(poses[i], poses[j])
     assert len(uv_i) > 30
     return poses[i], poses[j], torch.as_tensor(uv_i)[None], torch.as_tensor(uv_j)[None]
 
 
-def _if_loss(renderer, c2w_i, c2w_j, uv_i, uv_j, **kw):
-    K = torch.as_tensor(INTRINSICS.K)
-    d_i = renderer.render_depth_at(c2w_i, uv_i, [INTRINSICS], ["i"])
-    d_j = renderer.render_depth_at(c2w_j, uv_j, [INTRINSICS], ["j"])
+def _if_loss(room, renderer, c2w_i, c2w_j, uv_i, uv_j, **kw):
+    K = torch.as_tensor(room.intrinsics.K)
+    d_i = renderer.render_depth_at(c2w_i, uv_i, [room.intrinsics], ["i"])
+    d_j = renderer.render_depth_at(c2w_j, uv_j, [room.intrinsics], ["j"])
     return losses.interframe_loss(c2w_i, c2w_j, uv_i, uv_j, d_i, d_j, K, K, **kw)
 
 
-def test_interframe_loss_is_zero_at_ground_truth_and_grows_with_relative_pose_error(scene):
-    r = SynthRenderer(scene)
-    P_i, P_j, uv_i, uv_j = _pair_inputs(scene)
+def test_interframe_loss_is_zero_at_ground_truth_and_grows_with_relative_pose_error(tiny_room):
+    r = tiny_room.renderer()
+    P_i, P_j, uv_i, uv_j = _pair_inputs(tiny_room)
     gi, gj = torch.as_tensor(P_i)[None], torch.as_tensor(P_j)[None]
-    at_gt = _if_loss(r, gi, gj, uv_i, uv_j, kl_weight=1.0)
+    at_gt = _if_loss(tiny_room, r, gi, gj, uv_i, uv_j, kl_weight=1.0)
     assert float(at_gt.point) < 1e-9 and abs(float(at_gt.kl)) < 1e-9
 
     # the same global motion of both cameras (no relative error) moves the rendered depth:
@@ -218,7 +201,7 @@ def test_interframe_loss_is_zero_at_ground_truth_and_grows_with_relative_pose_er
         D = np.eye(4)
         D[:3, :3] = axis_angle_to_matrix(np.deg2rad(deg) * axis)
         D[:3, 3] = 0.01 * cm * axis
-        terms = _if_loss(r, gi, torch.as_tensor(P_j @ D)[None], uv_i, uv_j, kl_weight=1.0)
+        terms = _if_loss(tiny_room, r, gi, torch.as_tensor(P_j @ D)[None], uv_i, uv_j, kl_weight=1.0)
         totals.append(float(terms.total))
         points.append(float(terms.point))
         kls.append(float(terms.kl))
@@ -227,13 +210,13 @@ def test_interframe_loss_is_zero_at_ground_truth_and_grows_with_relative_pose_er
     assert points[0] > 1e-3 and kls[-1] > 0
 
 
-def test_interframe_pairs_are_the_adjacent_pairs_only(scene, tmp_path):
+def test_interframe_pairs_are_the_adjacent_pairs_only(tiny_room, tmp_path):
     """prepare also writes other verified pairs (for the NeRF's epipolar loss); the inter-frame
     loss keeps the paper's consecutive kept frames."""
     from wscloc.features import load_matches, save_matches
     from wscloc.pose.train import load_pairs
 
-    run, _ = make_run(tmp_path / "run", scene, n=5)
+    run, _ = tiny_room.make_run(tmp_path / "run", n=5)
     names = [f.name for f in run.frames("train")]
     m = load_matches(run)
     n_adjacent = len(m["pairs"])
@@ -244,14 +227,14 @@ def test_interframe_pairs_are_the_adjacent_pairs_only(scene, tmp_path):
     assert [(p.i, p.j) for p in got] == [(k, k + 1) for k in range(n_adjacent)]
 
 
-def test_interframe_loss_gradient_reaches_the_poses(scene):
-    r = SynthRenderer(scene)
-    P_i, P_j, uv_i, uv_j = _pair_inputs(scene)
+def test_interframe_loss_gradient_reaches_the_poses(tiny_room):
+    r = tiny_room.renderer()
+    P_i, P_j, uv_i, uv_j = _pair_inputs(tiny_room)
     xi0 = torch.tensor([0.02, -0.01, 0.015, 0.01, 0.02, -0.015], dtype=torch.float64)
 
     def loss_of(xi):
         c2w_j = torch.as_tensor(P_j)[None] @ se3_exp(xi)[None]
-        return _if_loss(r, torch.as_tensor(P_i)[None], c2w_j, uv_i, uv_j, kl_weight=0.5).total
+        return _if_loss(tiny_room, r, torch.as_tensor(P_i)[None], c2w_j, uv_i, uv_j, kl_weight=0.5).total
 
     xi = xi0.clone().requires_grad_()
     grad = torch.autograd.grad(loss_of(xi), xi)[0]
@@ -271,22 +254,22 @@ def test_interframe_loss_gradient_reaches_the_poses(scene):
     assert float(loss_of(xi).detach()) < 0.1 * first
 
 
-def test_interframe_loss_ignores_padding_and_missing_depth(scene):
-    r = SynthRenderer(scene)
-    P_i, P_j, uv_i, uv_j = _pair_inputs(scene)
+def test_interframe_loss_ignores_padding_and_missing_depth(tiny_room):
+    r = tiny_room.renderer()
+    P_i, P_j, uv_i, uv_j = _pair_inputs(tiny_room)
     D = np.eye(4)
     D[:3, 3] = [0.02, 0.0, 0.01]
     gi, gj = torch.as_tensor(P_i)[None], torch.as_tensor(P_j @ D)[None]
-    ref = _if_loss(r, gi, gj, uv_i, uv_j)
+    ref = _if_loss(tiny_room, r, gi, gj, uv_i, uv_j)
     pad = 7
     uv_i_p = torch.cat([uv_i, uv_i[:, :1].expand(1, pad, 2)], 1)
     uv_j_p = torch.cat([uv_j, uv_j[:, :1].expand(1, pad, 2)], 1)
     mask = torch.cat([torch.ones(1, uv_i.shape[1]), torch.zeros(1, pad)], 1)
-    padded = _if_loss(r, gi, gj, uv_i_p, uv_j_p, mask=mask)
+    padded = _if_loss(tiny_room, r, gi, gj, uv_i_p, uv_j_p, mask=mask)
     assert float(padded.total) == pytest.approx(float(ref.total), rel=1e-10)
-    K = torch.as_tensor(INTRINSICS.K)
-    d_i = r.render_depth_at(gi, uv_i, [INTRINSICS], ["i"]).clone()
-    d_j = r.render_depth_at(gj, uv_j, [INTRINSICS], ["j"])
+    K = torch.as_tensor(tiny_room.intrinsics.K)
+    d_i = r.render_depth_at(gi, uv_i, [tiny_room.intrinsics], ["i"]).clone()
+    d_j = r.render_depth_at(gj, uv_j, [tiny_room.intrinsics], ["j"])
     d_i[0, 0] = float("nan")
     terms = losses.interframe_loss(gi.requires_grad_(), gj, uv_i, uv_j, d_i, d_j, K, K)
     terms.total.backward()
@@ -296,19 +279,19 @@ def test_interframe_loss_ignores_padding_and_missing_depth(scene):
 # -- view synthesis -------------------------------------------------------------------------
 
 
-def test_view_synthesis_renders_at_the_poses_it_records(scene, tmp_path):
-    poses = trajectory(scene, 4)
+def test_view_synthesis_renders_at_the_poses_it_records(tiny_room, tmp_path):
+    poses = tiny_room.trajectory(4)
     names = [f"f{k}" for k in range(4)]
-    K = INTRINSICS.scaled(32, 24)
+    K = tiny_room.intrinsics.scaled(32, 24)
     cfg = RVSConfig(translation_m=0.2, rotation_deg=10.0, render_batch=3)
-    r = SynthRenderer(scene)
+    r = tiny_room.renderer()
     synth = ViewSynthesizer(r, names, poses, [K] * 4, cfg, views_per_frame=3, units_per_metre=1.0,
                             cache_dir=tmp_path / "rvs", identity=r.identity)
     views = synth.views(0)
     assert len(views) == 12 and views.images.shape == (12, 24, 32, 3)
     assert views.sources == [n for n in names for _ in range(3)]
     for im, pose in zip(views.images, views.c2w):
-        rgb, _ = render(scene, K, pose)
+        rgb, _ = render(tiny_room.scene, K, pose)
         assert np.abs(im.astype(float) - rgb * 255).max() <= 0.5 + 1e-6  # only the uint8 rounding
     # each view was rendered with its source frame's codes
     assert [n for call in r.rgb_calls for n in call[2]] == views.sources
@@ -321,7 +304,7 @@ def test_view_synthesis_renders_at_the_poses_it_records(scene, tmp_path):
     assert ang.max() <= np.sqrt(3) * 10 + 1e-9 and ang.min() > 0.1
 
     # the cache: a new synthesizer of the same set loads round 0 without rendering
-    r2 = SynthRenderer(scene)
+    r2 = tiny_room.renderer()
     again = ViewSynthesizer(r2, names, poses, [K] * 4, cfg, 3, 1.0, tmp_path / "rvs", identity=r.identity)
     cached = again.views(0)
     assert r2.rgb_calls == [] and np.array_equal(cached.images, views.images) and np.array_equal(cached.c2w, views.c2w)
@@ -372,10 +355,10 @@ def test_validation_frames_are_spread_and_never_the_ends():
 
 
 @pytest.fixture(scope="module")
-def trained(scene, tmp_path_factory):
+def trained(tiny_room, tmp_path_factory):
     """A regressor trained for 200 steps on the tiny run's 12 frames (no synthesis, no IF)."""
     root = tmp_path_factory.mktemp("trained")
-    run, poses = make_run(root / "run", scene)
+    run, poses = tiny_room.make_run(root / "run")
     cfg = PoseTrainConfig(model="posenet", input_width=24, labels="refined", rvs=False, interframe=False, steps=200,
                           batch_size=12, lr=1e-3, val_fraction=0.0, **SMALL)
     result = train_pose(run, cfg, progress=False, log=lambda m: None)
@@ -407,14 +390,14 @@ def _config_of(run):
     return read_json(run.stage_dir("pose") / "config.json")
 
 
-def test_wscloc_training_with_synthesis_and_interframe_loss_resumes_exactly(scene, tmp_path, monkeypatch):
+def test_wscloc_training_with_synthesis_and_interframe_loss_resumes_exactly(tiny_room, tmp_path, monkeypatch):
     import wscloc.pose.train as train_mod
 
     cfg = PoseTrainConfig(model="dfnet", input_width=24, labels="refined", steps=6, batch_size=4, lr=1e-3,
                           if_pairs=2, if_matches=32, if_start=0.0, val_fraction=0.1, val_every=3, checkpoint_every=3,
                           rvs_config=RVSConfig(views_per_frame=1, refresh_epochs=1), **SMALL)
-    run_a, _ = make_run(tmp_path / "a", scene, n=10)
-    renderer_a = SynthRenderer(scene)
+    run_a, _ = tiny_room.make_run(tmp_path / "a", n=10)
+    renderer_a = tiny_room.renderer()
     result_a = train_pose(run_a, cfg, renderer=renderer_a, progress=False, log=lambda m: None)
     assert result_a["synthetic_views"] == 9 and result_a["interframe_pairs"] == 7  # frame 5 is held out
     assert result_a["val_frames"] == ["seq-01/frame-000005.png"]
@@ -422,7 +405,7 @@ def test_wscloc_training_with_synthesis_and_interframe_loss_resumes_exactly(scen
     assert (run_a.stage_dir("pose") / "rvs").is_dir()
 
     # the same training interrupted after its first checkpoint, then resumed
-    run_b, _ = make_run(tmp_path / "b", scene, n=10)
+    run_b, _ = tiny_room.make_run(tmp_path / "b", n=10)
     real_save = train_mod._save_state
 
     def save_then_stop(*args):
@@ -431,11 +414,11 @@ def test_wscloc_training_with_synthesis_and_interframe_loss_resumes_exactly(scen
 
     monkeypatch.setattr(train_mod, "_save_state", save_then_stop)
     with pytest.raises(KeyboardInterrupt):
-        train_pose(run_b, cfg, renderer=SynthRenderer(scene), progress=False, log=lambda m: None)
+        train_pose(run_b, cfg, renderer=tiny_room.renderer(), progress=False, log=lambda m: None)
     monkeypatch.setattr(train_mod, "_save_state", real_save)
     assert not (run_b.stage_dir("pose") / "model.json").exists()
     logs = []
-    train_pose(run_b, cfg, renderer=SynthRenderer(scene), progress=False, log=logs.append)
+    train_pose(run_b, cfg, renderer=tiny_room.renderer(), progress=False, log=logs.append)
     assert any("resuming from step 3" in m for m in logs)
     wa = models.load_model(run_a.stage_dir("pose"))[0].state_dict()
     wb = models.load_model(run_b.stage_dir("pose"))[0].state_dict()
@@ -444,11 +427,11 @@ def test_wscloc_training_with_synthesis_and_interframe_loss_resumes_exactly(scen
 
     # another configuration on a finished run is refused rather than mixed
     with pytest.raises(WsclocError, match="differs in: steps"):
-        train_pose(run_b, PoseTrainConfig(**{**cfg.to_dict(), "steps": 7}), renderer=SynthRenderer(scene), progress=False)
+        train_pose(run_b, PoseTrainConfig(**{**cfg.to_dict(), "steps": 7}), renderer=tiny_room.renderer(), progress=False)
 
 
-def test_missing_labels_and_renderer_are_clear_errors(scene, tmp_path):
-    run, _ = make_run(tmp_path / "run", scene, n=4, labels=("initial",))
+def test_missing_labels_and_renderer_are_clear_errors(tiny_room, tmp_path):
+    run, _ = tiny_room.make_run(tmp_path / "run", n=4, labels=("initial",))
     with pytest.raises(WsclocError, match=r"labels/refined: no refined labels; run `wscloc nerf .*--labels initial"):
         train_pose(run, PoseTrainConfig(labels="refined", rvs=False, interframe=False, **SMALL), progress=False)
     with pytest.raises(WsclocError, match="no trained radiance field|no radiance-field renderer"):
@@ -508,7 +491,7 @@ def test_localize_writes_the_models_predictions(trained, tmp_path):
     assert len(by_dir.names) == len(run.frames())
 
 
-def test_localize_bad_inputs(trained, scene, tmp_path):
+def test_localize_bad_inputs(trained, tiny_room, tmp_path):
     run, _, _ = trained
     loc = Localizer.from_run(run)
     src = run.image_path(run.frames("test")[0])
@@ -538,16 +521,16 @@ def test_localize_bad_inputs(trained, scene, tmp_path):
     with pytest.raises(WsclocError, match="image not found"):
         loc.localize([tmp_path / "missing.png"])
     empty_run = tmp_path / "empty"
-    make_run(empty_run, scene, n=3)
+    tiny_room.make_run(empty_run, n=3)
     with pytest.raises(WsclocError, match="no trained pose model"):
         localize_run(empty_run, [src], tmp_path / "o.txt")
     assert not (tmp_path / "o.txt").exists()
 
 
-def test_command_line_trains_the_baseline_and_reports_bad_input(scene, tmp_path, capsys):
+def test_command_line_trains_the_baseline_and_reports_bad_input(tiny_room, tmp_path, capsys):
     from wscloc.cli import main
 
-    run, _ = make_run(tmp_path / "run", scene, n=6)
+    run, _ = tiny_room.make_run(tmp_path / "run", n=6)
     base = ["pose", str(run.path), "--labels", "initial", "--no-rvs", "--no-if", "--backbone", "mobilenet_v3_small",
             "--width", "24", "--steps", "3", "--quiet", "--val-fraction", "0"]
     assert main(base) == 0
@@ -575,25 +558,25 @@ def test_command_line_trains_the_baseline_and_reports_bad_input(scene, tmp_path,
     assert "reserved" in capsys.readouterr().err
 
 
-def test_the_runs_radiance_field_plugs_in_through_the_protocol(scene, tmp_path):
+def test_the_runs_radiance_field_plugs_in_through_the_protocol(tiny_room, tmp_path):
     """The trained WFT-NeRF of a run (a few steps of the tiny preset) as the Renderer: colour
     images at any pose, depth differentiable in the pose, and a full WSCLoc training step."""
     from wscloc.nerf.stage import run_nerf
     from wscloc.nerf.train import make_config
     from wscloc.pose.renderer import Renderer, load_renderer
 
-    run, poses = make_run(tmp_path / "run", scene, n=6, labels=("initial",))
+    run, poses = tiny_room.make_run(tmp_path / "run", n=6, labels=("initial",))
     run_nerf(run.path, make_config("tiny", steps=4, checkpoint_every=4, device="cpu"), progress_bar=False,
              log=lambda m: None, max_test_views=1)
     r = load_renderer(run)
     assert isinstance(r, Renderer) and r.identity.startswith("step_")
     names = [f.name for f in run.frames("train")]
-    K = INTRINSICS.scaled(24, 18)
+    K = tiny_room.intrinsics.scaled(24, 18)
     rgb = r.render_rgb(torch.as_tensor(poses[:2]), K, names[:2])
     assert rgb.shape == (2, 18, 24, 3) and float(rgb.min()) >= 0 and float(rgb.max()) <= 1
     c2w = torch.as_tensor(poses[:2]).clone().requires_grad_()
     uv = torch.as_tensor(np.array([[[10.0, 12.0], [20.0, 5.0], [30.5, 20.0]]] * 2))
-    d = r.render_depth_at(c2w, uv, [INTRINSICS] * 2, names[:2])
+    d = r.render_depth_at(c2w, uv, [tiny_room.intrinsics] * 2, names[:2])
     assert d.shape == (2, 3)
     torch.nan_to_num(d).sum().backward()
     assert torch.isfinite(c2w.grad).all()
@@ -603,15 +586,15 @@ def test_the_runs_radiance_field_plugs_in_through_the_protocol(scene, tmp_path):
     assert result["synthetic_views"] == 6 and result["interframe_pairs"] == 5
 
 
-def test_interpolated_labels_are_left_out_of_the_baseline_and_of_the_alignment(scene, tmp_path):
+def test_interpolated_labels_are_left_out_of_the_baseline_and_of_the_alignment(tiny_room, tmp_path):
     from wscloc.formats.colmap import write_colmap_text
 
-    run, poses = make_run(tmp_path / "run", scene, n=6)
+    run, poses = tiny_room.make_run(tmp_path / "run", n=6)
     frames = run.frames("train")
     bad = poses.copy()
     bad[2, :3, 3] += [0.5, -0.3, 0.2]  # an interpolated guess, far off
     for kind in ("initial", "refined"):
-        write_colmap_text(run.labels_dir(kind), [(f.name, INTRINSICS, p) for f, p in zip(frames, bad)],
+        write_colmap_text(run.labels_dir(kind), [(f.name, tiny_room.intrinsics, p) for f, p in zip(frames, bad)],
                           flags={frames[2].name: ("interpolated",)})
     cfg = dict(input_width=24, rvs=False, interframe=False, steps=1, val_fraction=0.0, **SMALL)
     logs = []

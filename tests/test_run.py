@@ -7,7 +7,6 @@ from __future__ import annotations
 import json
 
 import pytest
-import torch
 
 from wscloc.errors import WsclocError
 from wscloc.stages import run as run_stage
@@ -28,10 +27,6 @@ TEST_PRESET = dict(
 @pytest.fixture(autouse=True)
 def _test_preset(monkeypatch):
     monkeypatch.setitem(run_stage.PRESETS, "test", TEST_PRESET)
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def opts(run, **kw) -> RunOptions:

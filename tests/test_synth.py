@@ -20,11 +20,6 @@ from wscloc.synth.degrade import SWITCHES
 
 
 @pytest.fixture(scope="module")
-def tiny_scene():
-    return make_scene("tiny", 0)
-
-
-@pytest.fixture(scope="module")
 def tiny_dataset(tmp_path_factory):
     out = tmp_path_factory.mktemp("synth") / "tiny"
     cfg = preset_config("tiny", 0).with_overrides({"width": 96, "height": 72})
