@@ -247,18 +247,6 @@ def test_sfm_on_textureless_images_is_a_clear_error_and_leaves_run_as_it_was(tmp
 
 # -- the COLMAP path on a tiny synthetic scene -----------------------------------------------
 
-@pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
-    """A prepared run of the built-in tiny scene: one training sequence of 12 clean frames,
-    240 x 180 (the preset's 64 x 48 is too small for SIFT)."""
-    root = tmp_path_factory.mktemp("tiny")
-    data, run = root / "data", root / "run"
-    assert main(["synth", str(data), "--preset", "tiny", "--width", "240", "--sequences", "2", "--frames", "12",
-                 "--test-sequences", "2", "--quiet"]) == 0
-    assert main(["prepare", str(data), str(run)]) == 0
-    return run
-
-
 def _relative_rotation_errors(poses: dict, frames: list[RunFrame]) -> np.ndarray:
     from wscloc.geometry import rotation_distance
 
@@ -270,11 +258,11 @@ def _relative_rotation_errors(poses: dict, frames: list[RunFrame]) -> np.ndarray
     return np.array(out)
 
 
-def test_sfm_labels_on_tiny_scene_register_and_match_ground_truth(tiny_run, capsys):
+def test_sfm_labels_on_tiny_scene_register_and_match_ground_truth(tiny_run, tmp_path, capsys):
     import shutil
 
-    run = tiny_run
-    shutil.rmtree(run / "labels", ignore_errors=True)
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
     assert main(["label", str(run), "--init", "sfm"]) == 0
     frames = RunDir(run).frames("train")
     poses, flags, labels = _read_labels(run)

@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import shutil
 import numpy as np
 import pytest
 import torch
@@ -595,13 +596,9 @@ def test_bad_training_data():
 
 
 @pytest.fixture(scope="module")
-def labelled_run(tmp_path_factory):
-    from wscloc.cli import main
-
-    root = tmp_path_factory.mktemp("nerf_run")
-    data, run = root / "data", root / "run"
-    assert main(["synth", str(data), "--preset", "tiny", "--quiet"]) == 0
-    assert main(["prepare", str(data), str(run), "--every", "2", "--quiet"]) == 0
+def labelled_run(tiny_preset_run, tmp_path_factory):
+    run = tmp_path_factory.mktemp("nerf_run") / "run"
+    shutil.copytree(tiny_preset_run, run)  # the tests here label it and train on it
     return run
 
 

@@ -24,7 +24,8 @@ from wscloc.features import (
     sampson_distances,
 )
 from wscloc.geometry.camera import Intrinsics, pixel_to_ray
-from wscloc.io import write_image
+from wscloc.io import read_image, write_image
+from wscloc.run_dir import RunDir
 from wscloc.scene import Frame, Scene
 from wscloc.stages.prepare import PrepareConfig, prepare, prepare_scene, safe_image_names
 
@@ -284,8 +285,6 @@ def test_prepare_outputs_are_consistent(tmp_path):
         assert f.intrinsics == src.intrinsics.scaled(240, 180)
         np.testing.assert_array_equal(f.gt_c2w, src.gt_c2w)
         assert f.input_c2w is None
-        from wscloc.io import read_image
-
         img = read_image(rd.image_path(f))
         assert img.shape == (180, 240, 3)
         assert f.histogram == luminance_histogram(img).tolist()
@@ -529,13 +528,12 @@ def _look(pos, yaw_deg) -> np.ndarray:
     return c2w
 
 
-def test_verified_matches_follow_the_synthetic_scene_geometry():
-    from wscloc.synth import make_scene, render
+def test_verified_matches_follow_the_synthetic_scene_geometry(tiny_scene):
+    from wscloc.synth import render
 
-    scene = make_scene("tiny", seed=0)
     c1, c2 = _look([-1.2, -0.3, 1.3], 10.0), _look([-1.1, -0.15, 1.32], 14.0)
-    rgb1, _ = render(scene, INTR, c1)
-    rgb2, _ = render(scene, INTR, c2)
+    rgb1, _ = render(tiny_scene, INTR, c1)
+    rgb2, _ = render(tiny_scene, INTR, c2)
     k1, k2 = extract_sift(rgb1), extract_sift(rgb2)
     F = fundamental_from_poses(INTR.K, c1, INTR.K, c2)
     # Raw nearest neighbours (no ratio or mutual test) contain many wrong matches...
@@ -553,25 +551,27 @@ def test_verified_matches_follow_the_synthetic_scene_geometry():
     assert np.median(raw_err_v) < 0.5 and (raw_err_v > 3).sum() <= 0.05 * (raw_err > 3).sum()
 
 
-def test_prepare_on_the_tiny_synthetic_dataset(tmp_path):
-    """`wscloc synth --preset tiny` (7-Scenes layout, 64x48) through load_scene: every file is
-    there and readable; at 64x48 SIFT finds too few keypoints to verify pairs, which prepare
-    says in a warning rather than failing."""
-    from wscloc.synth import preset_config, synthesize
-
-    data = tmp_path / "tiny"
-    synthesize(data, preset_config("tiny"), progress=False)
-    rd = prepare(data, tmp_path / "run", PrepareConfig(every=2), progress=False, verbose=False)
+def test_prepare_on_the_tiny_synthetic_dataset(tiny_preset_run):
+    """`wscloc synth --preset tiny` (7-Scenes layout, 64x48) through load_scene, every 2nd frame:
+    every file is there and holds the dataset's pixels and poses; at 64x48 SIFT finds too few
+    keypoints to verify pairs, which prepare says in a warning rather than failing."""
+    rd = RunDir(tiny_preset_run)
+    data = tiny_preset_run.parent / "data"
     frames = rd.frames()
     train = [f for f in frames if f.split == "train"]
     assert len(train) == 10 and len([f for f in frames if f.split == "test"]) == 10
     assert {f.time_index for f in train} == {0, 2, 4, 6, 8}
-    assert all(rd.image_path(f).is_file() and f.gt_c2w is not None for f in frames)
+    for f in frames:  # the working size is the dataset's: the images are the dataset's, unchanged
+        img = read_image(rd.image_path(f))
+        np.testing.assert_array_equal(img, read_image(data / f.name))
+        np.testing.assert_allclose(f.gt_c2w, np.loadtxt(data / f.name.replace(".color.png", ".pose.txt")), atol=1e-12)
+        assert f.histogram == luminance_histogram(img).tolist()
     feats = load_features(rd)
     matches = load_matches(rd, feats)
     assert feats["names"] == [f.name for f in train] and len(matches["pairs"]) == 8
     assert all(len(k) > 0 for k in feats["keypoints"])
     summary = json.loads((rd.prepare_dir / "summary.json").read_text())
+    assert summary["keypoints_per_frame"]["median"] == np.median([len(k) for k in feats["keypoints"]])
     n_unmatched = sum(1 for m in matches["matches"] if len(m) == 0)
     assert summary["unmatched_pairs"] == n_unmatched
     assert any("verified matches" in w for w in summary["warnings"]) == (2 * n_unmatched > 8)
