@@ -670,6 +670,23 @@ def test_nerf_stage_and_render(labelled_run, tmp_path, capsys):
     assert read_image(out_dir / "novel.png").shape == (24, 32, 3)
     (tmp_path / "bad.txt").write_text("novel 1 0 0\n")
     assert main(["render", str(run), "--pose", str(tmp_path / "bad.txt")]) == 2
+    # the frame's own pose given with --pose renders the --frame image (the frame is its own
+    # nearest, so its codes are used); another frame's pose renders another image
+    from wscloc.io import read_depth_png
+
+    P0 = r.refined_c2w(r.names[0])
+    R0 = P0[:3, :3].T
+    with (tmp_path / "poses.txt").open("a") as f:
+        f.write("other " + " ".join(map(str, [*matrix_to_quat_wxyz(R0), *(-R0 @ P0[:3, 3])])) + "\n")
+    both = tmp_path / "both"
+    assert main(["render", str(run), "--frame", name, "--pose", str(tmp_path / "poses.txt"), "--out", str(both),
+                 "--width", "32"]) == 0
+    rgb = {s: read_image(both / f"{s}.png").astype(int) for s in (stem, "novel", "other")}
+    depth = {s: read_depth_png(both / f"{s}.depth.png") for s in (stem, "novel", "other")}
+    assert rgb[stem].shape == (24, 32, 3) and np.abs(rgb["novel"] - rgb[stem]).max() <= 1
+    np.testing.assert_allclose(depth["novel"], depth[stem], atol=1e-3)  # the PNG's 1/1000 steps
+    # a few training steps give a nearly flat field: the other view differs, but not by much
+    assert np.abs(rgb["other"] - rgb[stem]).mean() > 0.5 and np.nanmean(np.abs(depth["other"] - depth[stem])) > 1e-3
 
 
 def test_label_errors_fit_leaves_out_flagged_frames():

@@ -270,10 +270,17 @@ def test_interframe_loss_ignores_padding_and_missing_depth(tiny_room):
     K = torch.as_tensor(tiny_room.intrinsics.K)
     d_i = r.render_depth_at(gi, uv_i, [tiny_room.intrinsics], ["i"]).clone()
     d_j = r.render_depth_at(gj, uv_j, [tiny_room.intrinsics], ["j"])
+    # a match without depth counts as a masked one: same loss, same (finite) gradient
+    without_first = torch.ones_like(d_i)
+    without_first[0, 0] = 0
+    gm = gi.clone().requires_grad_()
+    masked = losses.interframe_loss(gm, gj, uv_i, uv_j, d_i, d_j, K, K, mask=without_first)
+    masked.total.backward()
     d_i[0, 0] = float("nan")
     terms = losses.interframe_loss(gi.requires_grad_(), gj, uv_i, uv_j, d_i, d_j, K, K)
     terms.total.backward()
-    assert torch.isfinite(terms.total) and torch.isfinite(gi.grad).all()
+    assert float(terms.total.detach()) == pytest.approx(float(masked.total.detach()), rel=1e-12)
+    assert torch.isfinite(gi.grad).all() and torch.allclose(gi.grad, gm.grad, rtol=1e-10, atol=0)
 
 
 # -- view synthesis -------------------------------------------------------------------------
@@ -561,6 +568,7 @@ def test_command_line_trains_the_baseline_and_reports_bad_input(tiny_room, tmp_p
 def test_the_runs_radiance_field_plugs_in_through_the_protocol(tiny_room, tmp_path):
     """The trained WFT-NeRF of a run (a few steps of the tiny preset) as the Renderer: colour
     images at any pose, depth differentiable in the pose, and a full WSCLoc training step."""
+    from wscloc.nerf.api import NerfRenderer
     from wscloc.nerf.stage import run_nerf
     from wscloc.nerf.train import make_config
     from wscloc.pose.renderer import Renderer, load_renderer
@@ -572,12 +580,18 @@ def test_the_runs_radiance_field_plugs_in_through_the_protocol(tiny_room, tmp_pa
     assert isinstance(r, Renderer) and r.identity.startswith("step_")
     names = [f.name for f in run.frames("train")]
     K = tiny_room.intrinsics.scaled(24, 18)
+    # the field's own renders at those poses, with each named frame's codes
+    nerf = NerfRenderer.load(run, device="cpu")
+    codes = [nerf.codes_for_frame(n) for n in names[:2]]
     rgb = r.render_rgb(torch.as_tensor(poses[:2]), K, names[:2])
     assert rgb.shape == (2, 18, 24, 3) and float(rgb.min()) >= 0 and float(rgb.max()) <= 1
+    assert np.array_equal(rgb.numpy(), nerf.render(poses[:2], K, codes).rgb)
     c2w = torch.as_tensor(poses[:2]).clone().requires_grad_()
     uv = torch.as_tensor(np.array([[[10.0, 12.0], [20.0, 5.0], [30.5, 20.0]]] * 2))
     d = r.render_depth_at(c2w, uv, [tiny_room.intrinsics] * 2, names[:2])
-    assert d.shape == (2, 3)
+    want = nerf.depth_at(torch.as_tensor(poses[:2]), uv, tiny_room.intrinsics, codes)
+    assert d.shape == (2, 3) and torch.equal(torch.isnan(d), torch.isnan(want))
+    assert torch.allclose(torch.nan_to_num(d), torch.nan_to_num(want).to(d.dtype), rtol=1e-6, atol=0)
     torch.nan_to_num(d).sum().backward()
     assert torch.isfinite(c2w.grad).all()
     cfg = PoseTrainConfig(model="posenet", input_width=24, labels="refined", steps=2, batch_size=4, if_pairs=1,

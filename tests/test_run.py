@@ -5,12 +5,18 @@ the finished ones intact and resumes, bad input stops before any work."""
 from __future__ import annotations
 
 import json
+import shutil
 
+import numpy as np
 import pytest
 
+import wscloc.pose.train as pose_train
 from wscloc.errors import WsclocError
+from wscloc.geometry import align_poses_sim3, pose_errors
+from wscloc.pose.localize import read_hloc
+from wscloc.run_dir import RunDir
 from wscloc.stages import run as run_stage
-from wscloc.stages.run import RunOptions, run_all
+from wscloc.stages.run import RunOptions, builtin_scene_path, run_all
 
 # The smallest run that goes through every stage: the tiny synthetic scene, every 2nd frame,
 # a few WFT-NeRF and regressor steps.
@@ -33,6 +39,22 @@ def opts(run, **kw) -> RunOptions:
     return RunOptions(run=str(run), preset="test", init="noisy", device="cpu", progress=False, **kw)
 
 
+def assert_test_errors_follow_from_the_predictions(run, metrics) -> None:
+    """Each model's test-split errors, recomputed from its predictions file, the Sim(3) eval
+    reports for it and the ground truth of the test frames."""
+    gt = {f.name: f.gt_c2w for f in RunDir(run).frames("test")}
+    for name, m in metrics["models"].items():
+        names, c2w = read_hloc(run / "eval" / m["predictions"])
+        assert sorted(names) == sorted(gt), name
+        a = m["alignment"]
+        aligned = align_poses_sim3(c2w, a["scale"], np.asarray(a["rotation"]), np.asarray(a["translation"]))
+        trans, rot = pose_errors(aligned, np.stack([gt[n] for n in names]))
+        e = m["errors"]
+        assert e["count"] == len(gt) == metrics["test_frames"], name
+        assert e["trans_median"] == pytest.approx(np.median(trans), rel=1e-6), name
+        assert e["rot_median_deg"] == pytest.approx(np.median(rot), rel=1e-6, abs=1e-9), name
+
+
 def test_run_builtin_scene_all_stages_then_skips_and_adds_a_model(tmp_path, capsys):
     run = tmp_path / "wscloc-run"
     metrics = run_all(opts(run))
@@ -44,8 +66,10 @@ def test_run_builtin_scene_all_stages_then_skips_and_adds_a_model(tmp_path, caps
     assert set(metrics["models"]) == {"pose/baseline", "pose/wscloc"}
     assert metrics["models"]["pose/baseline"]["labels"] == "initial" and not metrics["models"]["pose/baseline"]["rvs"]
     assert metrics["models"]["pose/wscloc"]["labels"] == "refined" and metrics["models"]["pose/wscloc"]["interframe"]
-    for m in metrics["models"].values():
-        assert m["errors"]["trans_median"] >= 0 and m["errors"]["count"] == metrics["test_frames"]
+    assert_test_errors_follow_from_the_predictions(run, metrics)
+    # --init noisy: every initial label is off by the label stage's default 0.1 m; the Sim(3)
+    # fitted to a few frames takes a little of that up
+    assert 0.05 < metrics["labels"]["initial"]["errors"]["trans_median"] < 0.12
     # the closing table: label errors before / after, one row per model, where the report is
     assert "WSCLoc run summary" in out.out and "label error" in out.out and "report:" in out.out
     assert "baseline" in out.out and "wscloc" in out.out
@@ -62,12 +86,14 @@ def test_run_builtin_scene_all_stages_then_skips_and_adds_a_model(tmp_path, caps
     assert (run / "pose" / "wscloc" / "model.json").stat().st_mtime_ns == mtime
     assert set(metrics["models"]) == {"pose/baseline", "pose/wscloc", "pose/dfnet-baseline", "pose/dfnet-wscloc"}
     assert metrics["models"]["pose/dfnet-wscloc"]["model"] == "dfnet"
+    assert_test_errors_follow_from_the_predictions(run, metrics)
 
 
-def test_run_interrupted_stage_resumes_and_keeps_finished_ones(tmp_path, monkeypatch):
+def test_run_interrupted_stage_resumes_and_keeps_finished_ones(tiny_preset_run, tmp_path, monkeypatch, capsys):
+    # from a run whose scene and prepare stage are done (what this preset's run makes of them)
     run = tmp_path / "run"
-    import wscloc.pose.train as pose_train
-
+    shutil.copytree(tiny_preset_run.parent / "data", builtin_scene_path(run))
+    shutil.copytree(tiny_preset_run, run)
     real = pose_train.train_pose
 
     def interrupted(*a, **k):
@@ -76,6 +102,8 @@ def test_run_interrupted_stage_resumes_and_keeps_finished_ones(tmp_path, monkeyp
     monkeypatch.setattr(pose_train, "train_pose", interrupted)
     with pytest.raises(KeyboardInterrupt):
         run_all(opts(run))
+    err = capsys.readouterr().err
+    assert "run: synth: complete, skipped" in err and "run: prepare: complete, skipped" in err
     refined = run / "labels" / "refined" / "labels.json"
     assert refined.is_file() and not (run / "pose" / "baseline" / "model.json").exists()
     mtime = refined.stat().st_mtime_ns
@@ -83,6 +111,7 @@ def test_run_interrupted_stage_resumes_and_keeps_finished_ones(tmp_path, monkeyp
     metrics = run_all(opts(run))
     assert refined.stat().st_mtime_ns == mtime  # the NeRF stage was not redone
     assert set(metrics["models"]) == {"pose/baseline", "pose/wscloc"}
+    assert_test_errors_follow_from_the_predictions(run, metrics)
 
 
 def test_run_bad_input_stops_before_any_work(tmp_path):
