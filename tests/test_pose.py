@@ -2,11 +2,21 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
+import torchvision
+from PIL import Image
+from safetensors.torch import save_file
+from torch.distributions import MultivariateNormal, kl_divergence
 
+import wscloc.pose.train as train_mod
+from wscloc.cli import main
 from wscloc.errors import WsclocError
+from wscloc.features import load_matches, save_matches
+from wscloc.formats.colmap import write_colmap_text
 from wscloc.geometry import (
     axis_angle_to_matrix,
     matrix_to_quat_wxyz,
@@ -15,12 +25,17 @@ from wscloc.geometry import (
     rotation_angle,
     se3_exp,
 )
-from wscloc.io import read_image, write_image
+from wscloc.io import read_image, read_json, write_image
+from wscloc.nerf.api import NerfRenderer
+from wscloc.nerf.stage import run_nerf
+from wscloc.nerf.train import make_config
 from wscloc.pose import data, losses, models
 from wscloc.pose.config import PoseTrainConfig, RVSConfig
 from wscloc.pose.localize import Localizer, localize_run, note_path, read_hloc, write_hloc
+from wscloc.pose.renderer import Renderer, load_renderer
 from wscloc.pose.rvs import ViewSynthesizer, label_units_per_metre, sample_perturbations
-from wscloc.pose.train import train_pose, validation_indices
+from wscloc.pose.train import load_pairs, train_pose, validation_indices
+from wscloc.stages.eval import PoseModel, label_to_gt_sim3
 from wscloc.synth.renderer import render
 
 SMALL = dict(backbone="mobilenet_v3_small", hidden_dim=64, dropout=0.0)
@@ -91,9 +106,6 @@ def test_default_backbones_are_the_papers():
 
 
 def test_pretrained_weights_come_from_a_local_file_only(tmp_path):
-    import torchvision
-    from safetensors.torch import save_file
-
     torch.manual_seed(1)
     ref = torchvision.models.resnet18(weights=None)
     torch.save(ref.state_dict(), tmp_path / "resnet18.pth")
@@ -166,8 +178,6 @@ def test_gaussian_kl_matches_torch_distributions():
     Bm = torch.as_tensor(rng.normal(size=(3, 3, 3)))
     cov1, cov2 = A @ A.transpose(1, 2) + 0.1 * torch.eye(3), Bm @ Bm.transpose(1, 2) + 0.1 * torch.eye(3)
     mu1, mu2 = torch.as_tensor(rng.normal(size=(3, 3))), torch.as_tensor(rng.normal(size=(3, 3)))
-    from torch.distributions import MultivariateNormal, kl_divergence
-
     expect = kl_divergence(MultivariateNormal(mu1, cov1), MultivariateNormal(mu2, cov2))
     assert torch.allclose(losses.gaussian_kl(mu1, cov1, mu2, cov2), expect, rtol=1e-10)
 
@@ -213,9 +223,6 @@ def test_interframe_loss_is_zero_at_ground_truth_and_grows_with_relative_pose_er
 def test_interframe_pairs_are_the_adjacent_pairs_only(tiny_room, tmp_path):
     """prepare also writes other verified pairs (for the NeRF's epipolar loss); the inter-frame
     loss keeps the paper's consecutive kept frames."""
-    from wscloc.features import load_matches, save_matches
-    from wscloc.pose.train import load_pairs
-
     run, _ = tiny_room.make_run(tmp_path / "run", n=5)
     names = [f.name for f in run.frames("train")]
     m = load_matches(run)
@@ -392,14 +399,10 @@ def test_a_regressor_fits_its_training_poses(trained):
 
 
 def _config_of(run):
-    from wscloc.io import read_json
-
     return read_json(run.stage_dir("pose") / "config.json")
 
 
 def test_wscloc_training_with_synthesis_and_interframe_loss_resumes_exactly(tiny_room, tmp_path, monkeypatch):
-    import wscloc.pose.train as train_mod
-
     cfg = PoseTrainConfig(model="dfnet", input_width=24, labels="refined", steps=6, batch_size=4, lr=1e-3,
                           if_pairs=2, if_matches=32, if_start=0.0, val_fraction=0.1, val_every=3, checkpoint_every=3,
                           rvs_config=RVSConfig(views_per_frame=1, refresh_epochs=1), **SMALL)
@@ -488,8 +491,6 @@ def test_localize_writes_the_models_predictions(trained, tmp_path):
     x = data.to_float(data.to_tensor(np.stack([data.read_query_image(p, 24, 18, (40, 30))[0] for p in images])), "cpu")
     assert np.allclose(c2w, model.predict(x).numpy(), atol=1e-9)
     assert np.allclose(c2w, loc.c2w, atol=1e-9)
-    import json
-
     note = json.loads(note_path(out).read_text())
     assert note["label_to_ground_truth_sim3"]["scale"] == pytest.approx(1.0, abs=1e-9)
     assert "world-to-camera" in note["format"]
@@ -514,8 +515,6 @@ def test_localize_bad_inputs(trained, tiny_room, tmp_path):
     with pytest.raises(WsclocError, match=r"wide.png: image is 80x30, aspect ratio 2.6667.*40x30"):
         loc.localize([wide])
     big = tmp_path / "big.png"
-    from PIL import Image
-
     write_image(big, np.asarray(Image.fromarray(rgb).resize((80, 60), Image.NEAREST)))
     with pytest.warns(UserWarning, match="not 40x30 like the training images and were resized"):
         res = loc.localize([big, src])
@@ -535,8 +534,6 @@ def test_localize_bad_inputs(trained, tiny_room, tmp_path):
 
 
 def test_command_line_trains_the_baseline_and_reports_bad_input(tiny_room, tmp_path, capsys):
-    from wscloc.cli import main
-
     run, _ = tiny_room.make_run(tmp_path / "run", n=6)
     base = ["pose", str(run.path), "--labels", "initial", "--no-rvs", "--no-if", "--backbone", "mobilenet_v3_small",
             "--width", "24", "--steps", "3", "--quiet", "--val-fraction", "0"]
@@ -568,11 +565,6 @@ def test_command_line_trains_the_baseline_and_reports_bad_input(tiny_room, tmp_p
 def test_the_runs_radiance_field_plugs_in_through_the_protocol(tiny_room, tmp_path):
     """The trained WFT-NeRF of a run (a few steps of the tiny preset) as the Renderer: colour
     images at any pose, depth differentiable in the pose, and a full WSCLoc training step."""
-    from wscloc.nerf.api import NerfRenderer
-    from wscloc.nerf.stage import run_nerf
-    from wscloc.nerf.train import make_config
-    from wscloc.pose.renderer import Renderer, load_renderer
-
     run, poses = tiny_room.make_run(tmp_path / "run", n=6, labels=("initial",))
     run_nerf(run.path, make_config("tiny", steps=4, checkpoint_every=4, device="cpu"), progress_bar=False,
              log=lambda m: None, max_test_views=1)
@@ -601,8 +593,6 @@ def test_the_runs_radiance_field_plugs_in_through_the_protocol(tiny_room, tmp_pa
 
 
 def test_interpolated_labels_are_left_out_of_the_baseline_and_of_the_alignment(tiny_room, tmp_path):
-    from wscloc.formats.colmap import write_colmap_text
-
     run, poses = tiny_room.make_run(tmp_path / "run", n=6)
     frames = run.frames("train")
     bad = poses.copy()
@@ -625,8 +615,6 @@ def test_interpolated_labels_are_left_out_of_the_baseline_and_of_the_alignment(t
     assert sim3["frames"] == 5 and sim3["scale"] == pytest.approx(1.0, abs=1e-9)
     assert np.allclose(sim3["translation"], 0, atol=1e-9)
     # ... and so does eval's (from the model's training frames, interpolated ones left out)
-    from wscloc.stages.eval import PoseModel, label_to_gt_sim3
-
     model = PoseModel("pose/w2", run.pose_dir("w2"), {"labels": "refined"}, ref)
     by_name = {f.name: f for f in frames}
     labels = {f.name: p for f, p in zip(frames, bad)}

@@ -6,9 +6,11 @@ import functools
 import json
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
+from wscloc.cli import main
 from wscloc.errors import WsclocError
 from wscloc.features import (
     MatchConfig,
@@ -23,11 +25,12 @@ from wscloc.features import (
     save_matches,
     sampson_distances,
 )
-from wscloc.geometry.camera import Intrinsics, pixel_to_ray
-from wscloc.io import read_image, write_image
+from wscloc.geometry.camera import Intrinsics, pixel_to_ray, project
+from wscloc.io import atomic_save_npz, read_image, write_image
 from wscloc.run_dir import RunDir
 from wscloc.scene import Frame, Scene
 from wscloc.stages.prepare import PrepareConfig, prepare, prepare_scene, safe_image_names
+from wscloc.synth import render
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 STAIRS = SHARED_DATA / "7scenes_stairs_mini"
@@ -37,8 +40,6 @@ STAIRS = SHARED_DATA / "7scenes_stairs_mini"
 
 def _texture(seed: int, size: int = 512) -> np.ndarray:
     """Multi-scale smooth noise, (size, size, 3) float in [0, 1]: rich in SIFT blobs."""
-    import cv2
-
     rng = np.random.default_rng(seed)
     tex = np.zeros((size, size, 3))
     for cells, weight in ((8, 1.0), (32, 0.6), (96, 0.4)):
@@ -58,8 +59,6 @@ TEXTURES = {}
 
 def render_planes(K: np.ndarray, c2w: np.ndarray, width: int, height: int) -> np.ndarray:
     """Ray-cast the three planes: (H, W, 3) uint8.  Texture period 3 m, 512 px."""
-    import cv2
-
     uv = np.stack(np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64)), -1)
     o, d = pixel_to_ray(uv, K, c2w)
     best_t = np.full((height, width), np.inf)
@@ -183,8 +182,6 @@ def test_fundamental_from_poses_satisfies_projections():
     rng = np.random.default_rng(3)
     c1, c2 = _pose(0.1, -0.2, 0.0, 5.0), _pose(0.6, 0.1, 0.3, -8.0)
     X = rng.uniform([-1, -1, 3], [1, 1, 5], (30, 3))
-    from wscloc.geometry.camera import project
-
     x1, _ = project(X, INTR.K, c1)
     x2, _ = project(X, INTR.K, c2)
     F = fundamental_from_poses(INTR.K, c1, INTR.K, c2)
@@ -420,8 +417,6 @@ def test_load_features_rejects_missing_and_bad_files(tmp_path):
 def test_matches_without_adjacency_flags_read_as_adjacent(tmp_path):
     """matches.npz from before other pairs were matched has no 'adjacent' array: all its pairs
     are adjacent ones; a written file keeps the flags."""
-    from wscloc.io import atomic_save_npz
-
     (tmp_path / "prepare").mkdir()
     path = tmp_path / "prepare" / "matches.npz"
     pairs = np.array([[0, 1], [1, 2]], np.int32)
@@ -473,8 +468,6 @@ def test_prepare_on_7scenes_sample(tmp_path):
 def test_usac_failure_falls_back_to_ransac(monkeypatch):
     """OpenCV's USAC asserts on some near-degenerate real pairs (seen on the Middlebury dino);
     verification then retries with plain RANSAC instead of failing the whole run."""
-    import cv2
-
     im1, im2, c1, c2 = _moving_patch_pair()
     k1, k2 = extract_sift(im1), extract_sift(im2)
     real = cv2.findFundamentalMat
@@ -495,8 +488,6 @@ def test_usac_failure_falls_back_to_ransac(monkeypatch):
 
 
 def test_cli_on_an_image_folder_uses_the_fundamental_matrix(tmp_path, capsys):
-    from wscloc.cli import main
-
     scene = _plane_scene(tmp_path / "frames", lengths=(4,), n_test=0, size=(160, 120))
     data = scene.root / "seq-01"  # a plain folder of images: intrinsics are guessed
     run = tmp_path / "run"
@@ -529,8 +520,6 @@ def _look(pos, yaw_deg) -> np.ndarray:
 
 
 def test_verified_matches_follow_the_synthetic_scene_geometry(tiny_scene):
-    from wscloc.synth import render
-
     c1, c2 = _look([-1.2, -0.3, 1.3], 10.0), _look([-1.1, -0.15, 1.32], 14.0)
     rgb1, _ = render(tiny_scene, INTR, c1)
     rgb2, _ = render(tiny_scene, INTR, c2)

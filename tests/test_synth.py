@@ -3,12 +3,11 @@ the 7-Scenes layout and the ``wscloc synth`` command."""
 
 import json
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from wscloc.cli import main
+from wscloc.cli import build_parser, main
 from wscloc.errors import WsclocError
 from wscloc.geometry.camera import Intrinsics, look_at, pixel_grid, pixel_to_ray, project
 from wscloc.io import read_depth_png, read_image
@@ -16,7 +15,9 @@ from wscloc.synth import (
     Degradations, capture_frame, capture_schedule, make_paths, make_scene, path_stats, preset_config,
     render, synthesize, trace,
 )
+from wscloc.synth.command import config_from_args
 from wscloc.synth.degrade import SWITCHES
+from wscloc.synth.renderer import _rays
 
 
 @pytest.fixture(scope="module")
@@ -71,8 +72,6 @@ def test_screen_space_culling_is_exact(tiny_scene):
     """render() traces each box only inside its projected rectangle; the result must equal
     tracing every box against every ray, for global and per-row (rolling shutter) poses,
     including cameras right next to a box."""
-    from wscloc.synth.renderer import _rays
-
     K = Intrinsics(48, 36, 40.0, 40.0, 23.5, 17.5)
     rng = np.random.default_rng(3)
     cases = []
@@ -326,6 +325,9 @@ def test_cli_writes_layout_and_refuses_non_empty_out(tmp_path, capsys):
     rc = main(["synth", str(out), "--preset", "tiny", "--frames", "2", "--quiet"])
     assert rc == 0
     assert (out / "TrainSplit.txt").exists() and (out / "seq-03" / "frame-000001.color.png").exists()
+    meta = json.loads((out / "synth.json").read_text())
+    assert meta["preset"] == "tiny" and meta["seed"] == 0 and meta["config"]["frames"] == 2  # --frames wins
+    assert len([p for p in out.rglob("*") if p.is_file()]) == 3 * 2 * 3 + 4  # colour, depth, pose per frame
     before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
     rc = main(["synth", str(out), "--preset", "tiny", "--seed", "1", "--quiet"])
     assert rc == 2
@@ -336,9 +338,6 @@ def test_cli_writes_layout_and_refuses_non_empty_out(tmp_path, capsys):
 
 
 def test_cli_switches_and_config_file(tmp_path, capsys):
-    from wscloc.cli import build_parser
-    from wscloc.synth.command import config_from_args
-
     parse = build_parser().parse_args
     cfg = config_from_args(parse(["synth", "x", "--preset", "room", "--no-rolling-shutter"]))
     assert cfg.degradations.motion_blur and not cfg.degradations.rolling_shutter
