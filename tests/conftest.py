@@ -26,7 +26,7 @@ import torch
 from wscloc.cli import main
 from wscloc.features import Keypoints, save_features, save_matches
 from wscloc.formats.colmap import write_colmap_text
-from wscloc.geometry.camera import Intrinsics, pixel_grid, pixel_to_ray, project
+from wscloc.geometry.camera import Intrinsics, pixel_grid, pixel_to_ray, project, rotation_looking
 from wscloc.io import atomic_write_json, write_image
 from wscloc.run_dir import RunDir, RunFrame
 from wscloc.stages.prepare import PrepareConfig, prepare
@@ -49,18 +49,6 @@ def tiny_scene() -> SynthScene:
 
 
 # -- exact renders, depth and matches in the tiny room ----------------------------------------
-
-
-def _look_c2w(centre, yaw: float, pitch: float = 0.0) -> np.ndarray:
-    """Camera at ``centre`` looking horizontally along yaw (radians from +x), OpenCV axes."""
-    fwd = np.array([np.cos(yaw) * np.cos(pitch), np.sin(yaw) * np.cos(pitch), np.sin(pitch)])
-    right = np.cross(fwd, [0.0, 0.0, 1.0])
-    right /= np.linalg.norm(right)
-    down = np.cross(fwd, right)
-    c2w = np.eye(4)
-    c2w[:3, :3] = np.stack([right, down, fwd], 1)
-    c2w[:3, 3] = centre
-    return c2w
 
 
 def _slabs_torch(o, d, box):
@@ -123,14 +111,16 @@ class TinyRoom:
         self.scene = scene
 
     def trajectory(self, n: int, start: float = 0.0, span: float = 1.2 * np.pi) -> np.ndarray:
-        """n poses (n, 4, 4) on an arc around the room centre, looking outwards (walls, posters)."""
+        """n poses (n, 4, 4) on an arc around the room centre, looking outwards (walls, posters):
+        yaw 0.35 rad ahead of the position's angle, a little pitch, the image's up towards +z."""
         half = self.scene.room.half
-        out = []
-        for k in range(n):
-            a = start + span * k / max(1, n - 1)
-            centre = np.array([0.5 * half[0] * np.cos(a), 0.5 * half[1] * np.sin(a), 1.3 + 0.1 * np.sin(3 * a)])
-            out.append(_look_c2w(centre, a + 0.35, pitch=0.05 * np.cos(2 * a)))
-        return np.stack(out)
+        a = start + span * np.arange(n) / max(1, n - 1)
+        yaw, pitch = a + 0.35, 0.05 * np.cos(2 * a)
+        forward = np.stack([np.cos(yaw) * np.cos(pitch), np.sin(yaw) * np.cos(pitch), np.sin(pitch)], -1)
+        c2w = np.tile(np.eye(4), (n, 1, 1))
+        c2w[:, :3, :3] = rotation_looking(forward, [0.0, 0.0, 1.0])
+        c2w[:, :3, 3] = np.stack([0.5 * half[0] * np.cos(a), 0.5 * half[1] * np.sin(a), 1.3 + 0.1 * np.sin(3 * a)], -1)
+        return c2w
 
     def renderer(self) -> SynthRenderer:
         return SynthRenderer(self.scene)
