@@ -134,13 +134,20 @@ def test_outputs_get_umask_permissions_not_owner_only(tmp_path):
     assert stat.S_IMODE((tmp_path / "d").stat().st_mode) == 0o777 & ~mask
 
 
-def test_cli_does_not_import_torch():
+def test_cli_imports_only_the_command_it_runs():
+    """`wscloc --help` and the commands that need no torch do not import it; `wscloc nerf`
+    does (its stage imports its trainer like any module)."""
     import subprocess
     import sys
 
-    code = "import sys, wscloc.cli; wscloc.cli.build_parser(); print('torch' in sys.modules)"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
-    assert out.strip() == "False"
+    def imports_torch(argv: list[str]) -> bool:
+        code = f"import sys, wscloc.cli; wscloc.cli.build_parser({argv!r}); print('torch' in sys.modules)"
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+        return out.strip() == "True"
+
+    for argv in (["--help"], ["prepare", "--help"], ["label", "--help"], ["synth", "--help"], ["info", "x"]):
+        assert not imports_torch(argv), argv
+    assert imports_torch(["nerf", "--help"])
 
 
 def test_pycolmap_import_keeps_sigterm_and_wscloc_turns_it_into_an_interrupt(tmp_path):

@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import shutil
 import numpy as np
 import pytest
 import torch
@@ -25,14 +26,6 @@ from wscloc.nerf.losses import nerfw_loss
 from wscloc.nerf.render import Rays, camera_rays, render_rays, sample_pdf
 from wscloc.nerf.sampling import TrainingRays, bilinear, compute_normalization, match_table, triangulate_matches
 from wscloc.nerf.trainer import Trainer, TrainingDiverged, label_errors
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)  # tiny tensors: threads only add overhead on a shared 2-core machine
-    yield
-    torch.set_num_threads(n)
 
 
 # -- an analytic scene: the inside of a textured box ---------------------------------------------
@@ -596,9 +589,9 @@ def test_bad_training_data():
         TrainingData(["a", "b"], images, [K, K], bad, np.zeros((2, 10)), ["s", "s"], [0, 1])
     with pytest.raises(WsclocError, match="intrinsics"):
         TrainingData(["a", "b"], images, [K, K.scaled(20, 15)], P, np.zeros((2, 10)), ["s", "s"], [0, 1])
-    with pytest.raises(WsclocError, match="unknown NeRF preset"):
+    with pytest.raises(WsclocError, match="unknown nerf preset"):
         make_config("huge")
-    with pytest.raises(WsclocError, match="unknown NeRF configuration keys"):
+    with pytest.raises(WsclocError, match="NeRF configuration: unknown key.*learning_rate"):
         make_config("tiny", learning_rate=1.0)
 
 
@@ -606,20 +599,16 @@ def test_bad_training_data():
 
 
 @pytest.fixture(scope="module")
-def labelled_run(tmp_path_factory):
-    from wscloc.cli import main
-
-    root = tmp_path_factory.mktemp("nerf_run")
-    data, run = root / "data", root / "run"
-    assert main(["synth", str(data), "--preset", "tiny", "--quiet"]) == 0
-    assert main(["prepare", str(data), str(run), "--every", "2", "--quiet"]) == 0
+def labelled_run(tiny_preset_run, tmp_path_factory):
+    run = tmp_path_factory.mktemp("nerf_run") / "run"
+    shutil.copytree(tiny_preset_run, run)  # the tests here label it and train on it
     return run
 
 
 def test_nerf_without_labels_is_an_error(labelled_run, capsys):
     from wscloc.cli import main
 
-    assert main(["nerf", str(labelled_run), "--preset", "tiny", "--steps", "2", "--no-progress"]) == 2
+    assert main(["nerf", str(labelled_run), "--preset", "tiny", "--steps", "2", "--quiet"]) == 2
     assert "no initial labels" in capsys.readouterr().err
 
 
@@ -629,7 +618,7 @@ def test_nerf_stage_and_render(labelled_run, tmp_path, capsys):
 
     run = labelled_run
     assert main(["label", str(run), "--init", "noisy"]) == 0
-    args = ["nerf", str(run), "--preset", "tiny", "--steps", "12", "--no-progress", "--set", "checkpoint_every=6",
+    args = ["nerf", str(run), "--preset", "tiny", "--steps", "12", "--quiet", "--set", "checkpoint_every=6",
             "--max-test-views", "2"]
     assert main(args) == 0
     refined = run / "labels" / "refined"
@@ -684,6 +673,23 @@ def test_nerf_stage_and_render(labelled_run, tmp_path, capsys):
     assert read_image(out_dir / "novel.png").shape == (24, 32, 3)
     (tmp_path / "bad.txt").write_text("novel 1 0 0\n")
     assert main(["render", str(run), "--pose", str(tmp_path / "bad.txt")]) == 2
+    # the frame's own pose given with --pose renders the --frame image (the frame is its own
+    # nearest, so its codes are used); another frame's pose renders another image
+    from wscloc.io import read_depth_png
+
+    P0 = r.refined_c2w(r.names[0])
+    R0 = P0[:3, :3].T
+    with (tmp_path / "poses.txt").open("a") as f:
+        f.write("other " + " ".join(map(str, [*matrix_to_quat_wxyz(R0), *(-R0 @ P0[:3, 3])])) + "\n")
+    both = tmp_path / "both"
+    assert main(["render", str(run), "--frame", name, "--pose", str(tmp_path / "poses.txt"), "--out", str(both),
+                 "--width", "32"]) == 0
+    rgb = {s: read_image(both / f"{s}.png").astype(int) for s in (stem, "novel", "other")}
+    depth = {s: read_depth_png(both / f"{s}.depth.png") for s in (stem, "novel", "other")}
+    assert rgb[stem].shape == (24, 32, 3) and np.abs(rgb["novel"] - rgb[stem]).max() <= 1
+    np.testing.assert_allclose(depth["novel"], depth[stem], atol=1e-3)  # the PNG's 1/1000 steps
+    # a few training steps give a nearly flat field: the other view differs, but not by much
+    assert np.abs(rgb["other"] - rgb[stem]).mean() > 0.5 and np.nanmean(np.abs(depth["other"] - depth[stem])) > 1e-3
 
 
 def test_label_errors_fit_leaves_out_flagged_frames():
@@ -713,7 +719,7 @@ def test_label_errors_fit_leaves_out_flagged_frames():
 
 def test_evaluation_width_downsamples_image_and_camera_together():
     from wscloc.geometry.camera import Intrinsics
-    from wscloc.nerf.stage import _at_width
+    from wscloc.nerf.evaluation import _at_width
 
     img = np.zeros((240, 320, 3), np.uint8)
     img[:, 160:] = 200  # right half bright: area averaging keeps the split at the same place
