@@ -459,7 +459,7 @@ def _normalised(c2w, X):
 
 
 def test_translation_given_rotation_recovers_direction_and_sign_among_outliers():
-    from wscloc.sfm import translation_given_rotation
+    from wscloc.geometry.twoview import translation_given_rotation
 
     rng = np.random.default_rng(3)
     X = rng.uniform([-3, -2, 2], [3, 2, 12], size=(60, 3))  # depth varies: the direction is well fixed
@@ -484,7 +484,7 @@ def test_translation_given_rotation_recovers_direction_and_sign_among_outliers()
 
 
 def test_closest_point_to_rays_meets_crossing_rays_and_measures_skew_ones():
-    from wscloc.sfm import closest_point_to_rays
+    from wscloc.geometry.twoview import closest_point_to_rays
 
     p = np.array([1.0, 2.0, 3.0])
     o = np.array([[0.0, 0.0, 0.0], [4.0, 0.0, 1.0]])

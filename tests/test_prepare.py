@@ -12,18 +12,16 @@ import pytest
 from wscloc.errors import WsclocError
 from wscloc.features import (
     MatchConfig,
-    epipolar_distances,
     extract_sift,
-    fundamental_from_poses,
     load_features,
     load_matches,
     luminance_histogram,
     match_descriptors,
     match_pair,
     save_matches,
-    sampson_distances,
 )
 from wscloc.geometry.camera import Intrinsics, pixel_to_ray
+from wscloc.geometry.twoview import epipolar_distances, fundamental_from_poses, sampson_distances
 from wscloc.io import write_image
 from wscloc.scene import Frame, Scene
 from wscloc.stages.prepare import PrepareConfig, prepare, prepare_scene, safe_image_names

@@ -331,50 +331,6 @@ def match_pair(
     return VerifiedMatches(verified, putative, model, kind)
 
 
-# -- epipolar geometry from poses (checks and diagnostics) ----------------------------------
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
-def fundamental_from_poses(K1: np.ndarray, c2w1: np.ndarray, K2: np.ndarray, c2w2: np.ndarray) -> np.ndarray:
-    """Fundamental matrix F (3, 3) with x2^T F x1 = 0 for pixels x1 in camera 1, x2 in camera 2.
-
-    K1, K2: (3, 3); c2w1, c2w2: (4, 4) camera-to-world, OpenCV axes.
-    """
-    R1, t1 = c2w1[:3, :3], c2w1[:3, 3]
-    R2, t2 = c2w2[:3, :3], c2w2[:3, 3]
-    R21 = R2.T @ R1  # camera 1 -> camera 2
-    t21 = R2.T @ (t1 - t2)
-    E = _skew(t21) @ R21
-    return np.linalg.inv(K2).T @ E @ np.linalg.inv(K1)
-
-
-def epipolar_distances(F: np.ndarray, xy1: np.ndarray, xy2: np.ndarray) -> np.ndarray:
-    """Symmetric point-to-epipolar-line distance in pixels, (M,), for matched pixels
-    xy1, xy2 (M, 2): the mean of the distance of x2 to F x1 and of x1 to F^T x2."""
-    x1 = np.concatenate([np.asarray(xy1, np.float64), np.ones((len(xy1), 1))], 1)
-    x2 = np.concatenate([np.asarray(xy2, np.float64), np.ones((len(xy2), 1))], 1)
-    l2 = x1 @ F.T  # lines in image 2
-    l1 = x2 @ F  # lines in image 1
-    r = np.abs(np.sum(x2 * l2, 1))
-    d2 = r / np.maximum(np.hypot(l2[:, 0], l2[:, 1]), 1e-300)
-    d1 = r / np.maximum(np.hypot(l1[:, 0], l1[:, 1]), 1e-300)
-    return 0.5 * (d1 + d2)
-
-
-def sampson_distances(F: np.ndarray, xy1: np.ndarray, xy2: np.ndarray) -> np.ndarray:
-    """Sampson distance in pixels, (M,): the first-order geometric error of x2^T F x1 = 0."""
-    x1 = np.concatenate([np.asarray(xy1, np.float64), np.ones((len(xy1), 1))], 1)
-    x2 = np.concatenate([np.asarray(xy2, np.float64), np.ones((len(xy2), 1))], 1)
-    Fx1 = x1 @ F.T
-    Ftx2 = x2 @ F
-    r = np.sum(x2 * Fx1, 1)
-    den = Fx1[:, 0] ** 2 + Fx1[:, 1] ** 2 + Ftx2[:, 0] ** 2 + Ftx2[:, 1] ** 2
-    return np.abs(r) / np.sqrt(np.maximum(den, 1e-300))
-
-
 # -- run directory files --------------------------------------------------------------------
 
 

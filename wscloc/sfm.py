@@ -60,6 +60,15 @@ import numpy as np
 from ._pycolmap import import_pycolmap
 from .errors import WsclocError
 from .geometry.camera import Intrinsics
+from .geometry.twoview import (
+    closest_point_to_rays,
+    closest_point_uncertainty,
+    direction_rotation_sensitivity,
+    fundamental_from_poses,
+    parallax_deg,
+    sampson_distances,
+    translation_given_rotation,
+)
 
 PRESETS = ("sparse", "colmap-defaults")
 FEATURE_SOURCES = ("colmap", "prepare")
@@ -514,8 +523,6 @@ def _restore_far_pairs(db_path: Path, held: dict, rec, opt: SfmOptions) -> tuple
     repeated texture fakes).  Returns (restored, rejected)."""
     pycolmap = import_pycolmap()
 
-    from .features import fundamental_from_poses, sampson_distances
-
     posed = {img.name: img for img in rec.images.values() if img.has_pose}
     restored = rejected = 0
     db = pycolmap.Database.open(str(db_path))
@@ -775,8 +782,6 @@ def anchored_scale(src_anchor: np.ndarray, main_anchor: np.ndarray, evidence: li
     Returns (scale, support: matches that fit at it, rival: the most that fit at any scale
     more than a factor ``band`` away).  Support well above rival is what fixes the scale;
     a flat profile (scale unobservable) or a second peak (repeated texture) does not."""
-    from .features import fundamental_from_poses, sampson_distances
-
     ev = [e for e in evidence if len(e[2])]
 
     def profile(scales: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -866,119 +871,6 @@ def _merge_anchored(rec, new: list[str], main_rec, verified: dict, opt: SfmOptio
 
 
 # -- leftover frames posed from relative poses ---------------------------------------------
-
-def _rays(y: np.ndarray) -> np.ndarray:
-    """(M, 3) viewing rays (x, y, 1) of normalised image points y (M, 2)."""
-    y = np.asarray(y, np.float64).reshape(-1, 2)
-    return np.concatenate([y, np.ones((len(y), 1))], 1)
-
-
-def translation_given_rotation(R: np.ndarray, y_a: np.ndarray, y_b: np.ndarray, max_err: float,
-                               iterations: int = 500, seed: int = 0) -> tuple[np.ndarray | None, np.ndarray, float]:
-    """Unit direction t of x_b = R x_a + t (camera a to camera b) when the rotation R is known.
-
-    y_a, y_b: (M, 2) matched undistorted normalised image points.  Each match constrains t
-    linearly, t . ((R y_a) x y_b) = 0, so two matches give a hypothesis: 2-point RANSAC on
-    the Sampson error of E = [t]x R (normalised units, ``max_err`` = pixels / focal), the
-    inliers refined by least squares, the sign chosen to put them in front of both cameras.
-    Returns (t (3,) or None, inlier mask (M,), the standard deviation of t's direction in
-    radians, from the inliers' residuals (first order; inf when they leave it free))."""
-    from .features import _skew
-
-    M = len(y_a)
-    none = (None, np.zeros(M, dtype=bool), math.inf)
-    if M < 2:
-        return none
-    ya, yb = _rays(y_a), _rays(y_b)
-    ra = ya @ np.asarray(R, np.float64).T  # R y_a
-    W = np.cross(ra, yb)  # row i . t = 0 for match i
-
-    def sampson_scale(t: np.ndarray) -> np.ndarray:  # Sampson error = |W t| / this
-        E = _skew(t) @ R
-        Ea, Eb = ya @ E.T, yb @ E
-        return np.sqrt(np.maximum(Ea[:, 0] ** 2 + Ea[:, 1] ** 2 + Eb[:, 0] ** 2 + Eb[:, 1] ** 2, 1e-300))
-
-    def errors(t: np.ndarray) -> np.ndarray:
-        return np.abs(W @ t) / sampson_scale(t)
-
-    rng = np.random.default_rng(seed)
-    best = None
-    for _ in range(iterations):
-        i, j = rng.choice(M, 2, replace=False)
-        t = np.cross(W[i], W[j])
-        norm = np.linalg.norm(t)
-        if norm < 1e-12:
-            continue
-        inl = errors(t / norm) < max_err
-        if best is None or inl.sum() > best.sum():
-            best, t_best = inl, t / norm
-    if best is None or best.sum() < 2:
-        return none
-    t = t_best
-    for _ in range(4):  # least squares on the inliers' Sampson errors (reweighted), then their set again
-        t = np.linalg.svd(W[best] / sampson_scale(t)[best, None])[2][-1]
-        inl = errors(t) < max_err
-        if inl.sum() < 2:
-            break
-        best = inl
-    # Depths (s_a, s_b) with s_b y_b = s_a R y_a + t: most inliers must have both positive.
-    A = np.stack([ra[best], -yb[best]], 2)  # (K, 3, 2)
-    depth = np.array([np.linalg.lstsq(a, -t, rcond=None)[0] for a in A])
-    front = np.sum((depth[:, 0] > 0) & (depth[:, 1] > 0))
-    behind = np.sum((depth[:, 0] < 0) & (depth[:, 1] < 0))
-    # Covariance of t on its unit sphere: Sampson residuals r = W t / scale, noise from their spread.
-    J = W[best] / sampson_scale(t)[best, None]
-    k = int(best.sum())
-    sigma2 = float(np.sum((J @ t) ** 2)) / max(k - 2, 1)
-    basis = np.linalg.svd(np.eye(3) - np.outer(t, t))[0][:, :2]  # the tangent plane at t
-    info = basis.T @ J.T @ J @ basis
-    ev = np.linalg.eigvalsh(info)
-    std = math.sqrt(sigma2 / ev[0]) if ev[0] > 0 else math.inf
-    return (-t if behind > front else t), best, std
-
-
-def direction_rotation_sensitivity(R: np.ndarray, y_a: np.ndarray, y_b: np.ndarray, t: np.ndarray,
-                                   rotation_std_deg: float) -> float:
-    """How far (radians, root sum of squares over the three axes) the direction t fitted under a
-    fixed rotation R (`translation_given_rotation`, on its inliers y_a, y_b) turns when R is
-    off by ``rotation_std_deg`` about each axis: at low parallax a small rotation error moves
-    the fitted translation a lot."""
-    from .geometry.lie import so3_exp
-
-    ya, yb = _rays(y_a), _rays(y_b)
-    total = 0.0
-    for axis in np.eye(3):
-        R2 = np.asarray(so3_exp(math.radians(rotation_std_deg) * axis), np.float64) @ R
-        W = np.cross(ya @ R2.T, yb)
-        W = W / np.maximum(np.linalg.norm(W, axis=1, keepdims=True), 1e-300)
-        t2 = np.linalg.svd(W)[2][-1]
-        total += math.acos(min(1.0, abs(float(np.dot(t2, t))))) ** 2
-    return math.sqrt(total)
-
-
-def parallax_deg(R: np.ndarray, y_a: np.ndarray, y_b: np.ndarray) -> float:
-    """Median angle (degrees) between the two viewing rays of matched normalised points
-    y_a, y_b (M, 2) of cameras related by x_b = R x_a + t; 0 for none."""
-    if len(y_a) == 0:
-        return 0.0
-    ra, rb = _rays(y_a) @ np.asarray(R, np.float64).T, _rays(y_b)
-    cos = np.sum(ra * rb, 1) / np.linalg.norm(ra, axis=1) / np.linalg.norm(rb, axis=1)
-    return float(np.degrees(np.median(np.arccos(np.clip(cos, -1.0, 1.0)))))
-
-
-def closest_point_to_rays(origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The point nearest (least squares) to the rays o_i + s d_i, (K >= 2, not all parallel).
-    Returns (point (3,), s_i of the foot of the point on each ray (K,), distance of the point
-    from each ray (K,))."""
-    o = np.asarray(origins, np.float64)
-    d = np.asarray(directions, np.float64)
-    d = d / np.linalg.norm(d, axis=1, keepdims=True)
-    P = np.eye(3)[None] - d[:, :, None] * d[:, None, :]  # projectors onto each ray's normal plane
-    x = np.linalg.solve(P.sum(0), np.einsum("kij,kj->i", P, o))
-    along = np.sum((x - o) * d, 1)
-    gap = np.linalg.norm(x - (o + along[:, None] * d), axis=1)
-    return x, along, gap
-
 
 def _link_poses(db_path: Path, image_dir: Path, rec, images: list[SfmImage], missing: list[str],
                 verified: dict[tuple[str, str], np.ndarray], opt: SfmOptions, dense: dict,
@@ -1109,14 +1001,8 @@ def _link_poses(db_path: Path, image_dir: Path, rec, images: list[SfmImage], mis
             x, along, gap = closest_point_to_rays(np.stack([reg[m0][:3, 3], reg[m][:3, 3]]), np.stack([ray0, ray]))
             angle = math.degrees(math.acos(np.clip(np.dot(ray0, ray) / np.linalg.norm(ray0) / np.linalg.norm(ray),
                                                    -1.0, 1.0)))
-            # How far the point may be off, given the two directions' uncertainties: nearly
-            # parallel rays (cameras on one line) leave it free along them.
-            info = np.zeros((3, 3))
-            for d, a, sd in ((ray0, along[0], std0), (ray, along[1], std)):
-                d = d / np.linalg.norm(d)
-                info += (np.eye(3) - np.outer(d, d)) / max(abs(a) * sd, 1e-300) ** 2
-            ev = np.linalg.eigvalsh(info)
-            uncertainty = math.sqrt(1.0 / ev[0]) if ev[0] > 0 else math.inf
+            # Nearly parallel rays (cameras on one line) leave the position free along them.
+            uncertainty = closest_point_uncertainty((ray0, ray), along, (std0, std))
             if along.min() <= 0:
                 refused.append(f"{show(m)} ({k}): the rays meet behind a camera")
             elif gap.max() > opt.link_max_gap * along.min():
@@ -1165,8 +1051,6 @@ def _add_posed_images(rec, db_path: Path, poses: dict[str, np.ndarray]) -> None:
 def _epipolar_agreement(cam_a, c2w_a, xy_a, cam_b, c2w_b, xy_b, max_px: float) -> float:
     """Fraction of matches (xy_a[i], xy_b[i]) (COLMAP pixels) within ``max_px`` Sampson
     distance of the epipolar geometry of the two poses."""
-    from .features import fundamental_from_poses, sampson_distances
-
     F = fundamental_from_poses(np.asarray(cam_a.calibration_matrix()), c2w_a,
                                np.asarray(cam_b.calibration_matrix()), c2w_b)
     return float(np.mean(sampson_distances(F, xy_a, xy_b) < max_px)) if len(xy_a) else 0.0

@@ -1,6 +1,8 @@
-"""Pose geometry: rotations, Lie groups SO(3)/SE(3)/Sim(3), alignment, pose metrics, cameras.
+"""Pose geometry: rotations, Lie groups SO(3)/SE(3)/Sim(3), alignment, pose metrics, cameras,
+two-view geometry.
 
-All functions accept numpy arrays or torch tensors, batched over leading dimensions.
+All functions accept numpy arrays or torch tensors, batched over leading dimensions, except the
+two-view geometry (`twoview`), which is numpy only.
 Poses are camera-to-world 4x4 float64 matrices; Sim(3) elements are [[s R, t], [0, 1]].
 """
 
@@ -48,3 +50,16 @@ from .lie import (
 )
 from .align import align_poses_sim3, umeyama
 from .metrics import aligned_pose_errors, pose_errors, split_coverage, summarize_errors
+from .twoview import (
+    closest_point_to_rays,
+    closest_point_uncertainty,
+    direction_rotation_sensitivity,
+    epipolar_distances,
+    essential_from_motion,
+    fundamental_from_poses,
+    homogeneous,
+    parallax_deg,
+    sampson_distances,
+    sampson_terms,
+    translation_given_rotation,
+)
