@@ -11,7 +11,7 @@ import pytest
 
 from wscloc.cli import main
 from wscloc.errors import WsclocError
-from wscloc.geometry.camera import Intrinsics, look_at
+from wscloc.geometry.camera import Intrinsics
 from wscloc.io import atomic_write_json, write_image
 from wscloc.run_dir import RunDir, RunFrame
 from wscloc.stages.label import (
@@ -21,6 +21,8 @@ from wscloc.stages.label import (
     label_quality,
     noisy_poses,
 )
+
+from test_sfm import tiny_run  # noqa: F401  (a fixture: the prepared tiny run the SfM tests use too)
 
 K_SMALL = Intrinsics(64, 48, 60.0, 60.0, 31.5, 23.5)
 
@@ -247,18 +249,6 @@ def test_sfm_on_textureless_images_is_a_clear_error_and_leaves_run_as_it_was(tmp
 
 # -- the COLMAP path on a tiny synthetic scene -----------------------------------------------
 
-@pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
-    """A prepared run of the built-in tiny scene: one training sequence of 12 clean frames,
-    240 x 180 (the preset's 64 x 48 is too small for SIFT)."""
-    root = tmp_path_factory.mktemp("tiny")
-    data, run = root / "data", root / "run"
-    assert main(["synth", str(data), "--preset", "tiny", "--width", "240", "--sequences", "2", "--frames", "12",
-                 "--test-sequences", "2", "--quiet"]) == 0
-    assert main(["prepare", str(data), str(run)]) == 0
-    return run
-
-
 def _relative_rotation_errors(poses: dict, frames: list[RunFrame]) -> np.ndarray:
     from wscloc.geometry import rotation_distance
 
@@ -333,200 +323,3 @@ def test_frame_without_sfm_pose_is_interpolated_and_flagged(tiny_run, tmp_path):
     before = (run / "labels" / "initial" / "labels.json").read_bytes()
     assert main(["label", str(run), "--init", "sfm", "--require-all"]) == 2
     assert (run / "labels" / "initial" / "labels.json").read_bytes() == before
-
-
-def test_colmap_defaults_preset_runs_on_the_same_frames(tiny_run, tmp_path):
-    from wscloc.sfm import SfmImage, SfmOptions, run_sfm
-
-    rd = RunDir(tiny_run)
-    frames = rd.frames("train")
-    images = [SfmImage(f.name, f.image, f.sequence, f.time_index, f.intrinsics) for f in frames]
-    res = run_sfm(images, rd.images_dir, tmp_path / "w", SfmOptions.from_preset("colmap-defaults"))
-    assert set(res.poses) <= {f.name for f in frames} and len(res.poses) >= 3
-    assert [s.name for s in res.steps] == ["features", "matching", "mapping"]
-
-
-# -- sfm helpers -----------------------------------------------------------------------------
-
-def test_pairs_capture_order_plus_keyframes():
-    from wscloc.sfm import SfmImage, SfmOptions, _pairs
-
-    ims = [SfmImage(f"{s}/{i}", f"{s}_{i:03d}.png", s, 10 * i, K_SMALL) for s in "ab" for i in range(50)]
-    few = _pairs(ims[:12], SfmOptions())
-    assert len(few) == 12 * 11 // 2  # small set: every pair
-    many = set(_pairs(ims, SfmOptions(exhaustive_max_images=20, keyframes=20, sequential_overlap=3)))
-    assert all(frozenset(p) for p in many) and len({frozenset(p) for p in many}) == len(many)
-    # Capture order: each frame with its next 3 in its own sequence.
-    assert {("a_010.png", "a_011.png"), ("a_010.png", "a_013.png")} <= many
-    assert ("a_010.png", "a_014.png") not in many
-    # Keyframes (every 5th of 100) link the two sequences.
-    assert ("a_000.png", "b_000.png") in many and ("a_005.png", "b_045.png") in many
-    assert not any(a[0] != b[0] and (int(a[2:5]) % 5 or int(b[2:5]) % 5) for a, b in many)
-
-
-def test_colmap_conventions():
-    from wscloc.sfm import c2w_from_cam_from_world, colmap_camera_params, sift_descriptors_to_colmap
-
-    model, params = colmap_camera_params(K_SMALL)
-    assert model == "PINHOLE" and params == [60.0, 60.0, 32.0, 24.0]  # COLMAP's pixel centres at +0.5
-    model, params = colmap_camera_params(Intrinsics(64, 48, 60.0, 61.0, 31.5, 23.5, (0.1, -0.01, 0.0, 0.001)))
-    assert model == "OPENCV" and params[4:] == [0.1, -0.01, 0.0, 0.001]
-    import pycolmap
-
-    c2w = _trajectory(3)[2]
-    R, t = c2w[:3, :3].T, -c2w[:3, :3].T @ c2w[:3, 3]
-    cam_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(R), t)
-    np.testing.assert_allclose(c2w_from_cam_from_world(cam_from_world), c2w, atol=1e-12)
-    d = np.abs(np.random.default_rng(0).normal(size=(5, 128))) * 40
-    u8 = sift_descriptors_to_colmap(d)
-    ref = np.sqrt(d / d.sum(1, keepdims=True))  # L1-root: unit L2 norm
-    np.testing.assert_allclose(u8 / 512.0, np.minimum(ref, 255 / 512), atol=1 / 1024 + 1e-12)
-
-
-def _look_at(centre, target):
-    """c2w (OpenCV axes) at ``centre`` looking at ``target``, world y down."""
-    return look_at(centre, target, up=[0.0, -1.0, 0.0])
-
-
-def _project(K, c2w, X):
-    cam = (X - c2w[:3, 3]) @ c2w[:3, :3]
-    uv = cam @ K.T
-    return uv[:, :2] / uv[:, 2:]
-
-
-def _anchored_case(wrong_scale_copy: bool = False):
-    """Main-model frames (world), a sub-model = the world through a known similarity, sharing
-    the anchor frame; evidence = exact matches of the sub-model's new frames with main frames."""
-    from wscloc.sfm import _sim3_pose
-
-    rng = np.random.default_rng(0)
-    K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
-    X = rng.uniform([-2, -1, 4], [2, 1, 7], size=(150, 3))
-    world = {n: _look_at(np.array([x, 0.1 * i, 0.0]), [0.0, 0.0, 5.5])
-             for i, (n, x) in enumerate([("anchor", 0.0), ("m1", 1.0), ("m2", -1.2), ("n1", 0.5), ("n2", -0.6)])}
-    s_true, R_true, t_true = 0.4, _rot([1, 2, 3], 35.0), np.array([3.0, -1.0, 2.0])  # source -> main
-    src = {n: _sim3_pose(c, 1 / s_true, R_true.T, -R_true.T @ t_true / s_true) for n, c in world.items()
-           if n in ("anchor", "n1", "n2")}
-    evidence = []
-    for n in ("n1", "n2"):
-        for m in ("m1", "m2"):
-            evidence.append((K, src[n], _project(K, world[n], X), K, world[m], _project(K, world[m], X)))
-            if wrong_scale_copy:
-                # Repeated texture: a second, self-consistent set of matches that fits twice the scale.
-                wrong = world[n].copy()
-                wrong[:3, 3] = world["anchor"][:3, 3] + 2.0 * (world[n][:3, 3] - world["anchor"][:3, 3])
-                evidence.append((K, src[n], _project(K, wrong, X), K, world[m], _project(K, world[m], X)))
-    return world, src, evidence, s_true, K
-
-
-def test_anchored_merge_recovers_a_known_similarity_from_one_shared_frame():
-    from wscloc.sfm import _sim3_pose, anchored_scale, anchored_sim3
-
-    world, src, evidence, s_true, _ = _anchored_case()
-    s, support, rival = anchored_scale(src["anchor"], world["anchor"], evidence, max_px=1.0, s0=1.0)
-    assert abs(s / s_true - 1) < 2e-3
-    assert support == 4 * 150 and rival < 0.2 * support  # one clear peak
-    sim = anchored_sim3(src["anchor"], world["anchor"], s)
-    np.testing.assert_allclose(_sim3_pose(src["anchor"], *sim), world["anchor"], atol=1e-9)  # the anchor exactly
-    for n in ("n1", "n2"):
-        moved = _sim3_pose(src[n], *sim)
-        np.testing.assert_allclose(moved[:3, :3], world[n][:3, :3], atol=1e-9)
-        assert np.linalg.norm(moved[:3, 3] - world[n][:3, 3]) < 2e-3
-
-
-def test_anchored_merge_scale_is_not_fixed_by_the_anchor_nor_by_two_peaks():
-    from wscloc.sfm import SfmOptions, anchored_scale
-
-    world, src, evidence, _, K = _anchored_case()
-    margin = SfmOptions().merge_min_inliers
-    # Matches with the anchor itself fit every scale (the epipolar geometry ignores scale).
-    X = np.random.default_rng(1).uniform([-2, -1, 4], [2, 1, 7], size=(100, 3))
-    only_anchor = [(K, src["n1"], _project(K, world["n1"], X), K, world["anchor"], _project(K, world["anchor"], X))]
-    _, support, rival = anchored_scale(src["anchor"], world["anchor"], only_anchor, max_px=1.0)
-    assert support == 100 and support - rival < margin
-    # Two self-consistent geometries (repeated texture) at scales 2x apart: no unique scale.
-    _, _, evidence2, _, _ = _anchored_case(wrong_scale_copy=True)
-    _, support, rival = anchored_scale(src["anchor"], world["anchor"], evidence2, max_px=1.0)
-    assert support >= 4 * 150 and support - rival < margin
-    assert anchored_scale(src["anchor"], world["anchor"], [], max_px=1.0)[1:] == (0, 0)
-
-
-# -- leftover frames posed from relative poses ------------------------------------------------
-
-def _normalised(c2w, X):
-    cam = (X - c2w[:3, 3]) @ c2w[:3, :3]
-    return cam[:, :2] / cam[:, 2:]
-
-
-def test_translation_given_rotation_recovers_direction_and_sign_among_outliers():
-    from wscloc.geometry.twoview import translation_given_rotation
-
-    rng = np.random.default_rng(3)
-    X = rng.uniform([-3, -2, 2], [3, 2, 12], size=(60, 3))  # depth varies: the direction is well fixed
-    a = _look_at(np.array([0.0, 0.0, 0.0]), [0.0, 0.0, 5.5])
-    b = _look_at(np.array([0.8, -0.2, 0.3]), [0.3, 0.0, 5.5])
-    R = b[:3, :3].T @ a[:3, :3]  # x_b = R x_a + t
-    t_true = b[:3, :3].T @ (a[:3, 3] - b[:3, 3])
-    t_true /= np.linalg.norm(t_true)
-    y_a, y_b = _normalised(a, X), _normalised(b, X)
-    y_b[:40] = rng.uniform(-0.5, 0.5, size=(40, 2))  # two thirds outliers
-    t, inl, std = translation_given_rotation(R, y_a, y_b, max_err=1.0 / 300)
-    # Within a fraction of a degree (an outlier may fall within the threshold), the sign too
-    # (in front of both cameras).
-    assert np.degrees(np.arccos(np.clip(t @ t_true, -1, 1))) < 0.2
-    assert inl[40:].all() and inl[:40].sum() <= 3
-    t_clean, inl_clean, std_clean = translation_given_rotation(R, y_a[40:], y_b[40:], max_err=1.0 / 300)
-    np.testing.assert_allclose(t_clean, t_true, atol=1e-9)
-    # The same matches under a rotation 10 degrees off fit no direction well.
-    _, inl_wrong, _ = translation_given_rotation(_rot([0, 1, 0], 10.0) @ R, y_a, y_b, max_err=1.0 / 300)
-    assert inl_wrong.sum() < 10
-    assert translation_given_rotation(R, y_a[:1], y_b[:1], 1.0)[0] is None
-
-
-def test_closest_point_to_rays_meets_crossing_rays_and_measures_skew_ones():
-    from wscloc.geometry.twoview import closest_point_to_rays
-
-    p = np.array([1.0, 2.0, 3.0])
-    o = np.array([[0.0, 0.0, 0.0], [4.0, 0.0, 1.0]])
-    x, along, gap = closest_point_to_rays(o, (p - o) * [[2.0], [0.5]])  # lengths do not matter
-    np.testing.assert_allclose(x, p, atol=1e-12)
-    np.testing.assert_allclose(along, np.linalg.norm(p - o, axis=1), atol=1e-12)
-    np.testing.assert_allclose(gap, 0.0, atol=1e-12)
-    # Two skew lines 2 apart: x axis at z = 0, y axis at z = 2; the point is midway.
-    x, along, gap = closest_point_to_rays([[-5.0, 0.0, 0.0], [0.0, -3.0, 2.0]], [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
-    np.testing.assert_allclose(x, [0.0, 0.0, 1.0], atol=1e-12)
-    np.testing.assert_allclose(along, [5.0, 3.0], atol=1e-12)
-    np.testing.assert_allclose(gap, [1.0, 1.0], atol=1e-12)
-
-
-def test_link_poses_refuse_cameras_on_a_line_and_a_dropped_frame_goes_back_into_the_model(tiny_run, tmp_path):
-    """On COLMAP's model of the tiny scene (one nearly straight path): a registered frame taken
-    out of the model is not re-posed from relative poses, because rays from cameras on one line
-    leave its position along the line free, and the reasons say so.  Put back at its pose, the
-    frame is registered again and COLMAP triangulates its matches."""
-    import pycolmap
-
-    from wscloc.sfm import (SfmImage, SfmOptions, _add_posed_images, _c2w_by_image_name, _link_poses,
-                            _verified_matches, run_sfm)
-
-    run = RunDir(tiny_run)
-    frames = run.frames("train")
-    images = [SfmImage(f.name, f.image, f.sequence, f.time_index, f.intrinsics) for f in frames]
-    work = tmp_path / "sfm"
-    res = run_sfm(images, run.images_dir, work, SfmOptions())
-    assert len(res.poses) == len(frames) and not res.linked  # nothing left to link
-    model = max((pycolmap.Reconstruction(str(p.parent)) for p in work.rglob("images.bin")),
-                key=lambda r: r.num_reg_images())
-    before = _c2w_by_image_name(model)
-    db = work / "database.db"
-    for victim in (frames[3].image, frames[6].image):
-        model.deregister_frame(model.find_image_with_name(victim).frame_id)
-        linked, why = _link_poses(db, run.images_dir, model, images, [victim], _verified_matches(db), SfmOptions(), {})
-        assert victim not in linked
-        assert "parallax" in why[victim] or "fix the position to" in why[victim], why[victim]
-        _add_posed_images(model, db, {victim: before[victim]})
-        np.testing.assert_allclose(_c2w_by_image_name(model)[victim], before[victim], atol=1e-9)
-    out = tmp_path / "tri"
-    out.mkdir()
-    model = pycolmap.triangulate_points(model, str(db), str(run.images_dir), str(out), clear_points=False)
-    assert model.find_image_with_name(frames[6].image).num_points3D > 50

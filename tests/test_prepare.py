@@ -176,20 +176,6 @@ def test_ratio_and_mutual_tests_on_constructed_descriptors():
     assert match_descriptors(d1b, d2, ratio=0.8, mutual=True).tolist() == [[0, 3]]
 
 
-def test_fundamental_from_poses_satisfies_projections():
-    rng = np.random.default_rng(3)
-    c1, c2 = _pose(0.1, -0.2, 0.0, 5.0), _pose(0.6, 0.1, 0.3, -8.0)
-    X = rng.uniform([-1, -1, 3], [1, 1, 5], (30, 3))
-    from wscloc.geometry.camera import project
-
-    x1, _ = project(X, INTR.K, c1)
-    x2, _ = project(X, INTR.K, c2)
-    F = fundamental_from_poses(INTR.K, c1, INTR.K, c2)
-    assert np.max(epipolar_distances(F, x1, x2)) < 1e-8
-    assert np.max(sampson_distances(F, x1, x2)) < 1e-8
-    assert np.min(epipolar_distances(F, x1, x2 + [0.0, 3.0])) > 0.5  # an offset point is off its line
-
-
 # -- prepare on constructed scenes -----------------------------------------------------------
 
 def _plane_scene(root: Path, lengths=(7, 5), n_test=3, size=(320, 240), step=0.04) -> Scene:
