@@ -14,18 +14,16 @@ from wscloc.cli import main
 from wscloc.errors import WsclocError
 from wscloc.features import (
     MatchConfig,
-    epipolar_distances,
     extract_sift,
-    fundamental_from_poses,
     load_features,
     load_matches,
     luminance_histogram,
     match_descriptors,
     match_pair,
     save_matches,
-    sampson_distances,
 )
-from wscloc.geometry.camera import Intrinsics, pixel_to_ray, project
+from wscloc.geometry.camera import Intrinsics, pixel_to_ray
+from wscloc.geometry.twoview import epipolar_distances, fundamental_from_poses, sampson_distances
 from wscloc.io import atomic_save_npz, read_image, write_image
 from wscloc.run_dir import RunDir
 from wscloc.scene import Frame, Scene
@@ -176,18 +174,6 @@ def test_ratio_and_mutual_tests_on_constructed_descriptors():
     d1b = np.vstack([d2[3] + 0.5, d2[3] + 2.0]).astype(np.float32)
     assert match_descriptors(d1b, d2, ratio=0.8, mutual=False).tolist() == [[0, 3], [1, 3]]
     assert match_descriptors(d1b, d2, ratio=0.8, mutual=True).tolist() == [[0, 3]]
-
-
-def test_fundamental_from_poses_satisfies_projections():
-    rng = np.random.default_rng(3)
-    c1, c2 = _pose(0.1, -0.2, 0.0, 5.0), _pose(0.6, 0.1, 0.3, -8.0)
-    X = rng.uniform([-1, -1, 3], [1, 1, 5], (30, 3))
-    x1, _ = project(X, INTR.K, c1)
-    x2, _ = project(X, INTR.K, c2)
-    F = fundamental_from_poses(INTR.K, c1, INTR.K, c2)
-    assert np.max(epipolar_distances(F, x1, x2)) < 1e-8
-    assert np.max(sampson_distances(F, x1, x2)) < 1e-8
-    assert np.min(epipolar_distances(F, x1, x2 + [0.0, 3.0])) > 0.5  # an offset point is off its line
 
 
 # -- prepare on constructed scenes -----------------------------------------------------------
