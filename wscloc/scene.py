@@ -9,11 +9,12 @@ test) and, when the dataset has them, poses:
 * ``input_c2w``: poses that came with the data as weak labels (a COLMAP model, a
   transforms.json from ARKit or odometry).  ``wscloc label --init input`` uses them.
 
-Poses are camera-to-world 4x4 float64 in OpenCV axes (see METHOD.md, Conventions).
+Poses are camera-to-world 4x4 float64 in OpenCV axes (docs/CONVENTIONS.md).
 """
 
 from __future__ import annotations
 
+import re
 from collections import OrderedDict
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -121,8 +122,6 @@ def assign_time_indices(frames: Iterable[Frame]) -> None:
 
 def natural_key(s: str):
     """Sort key that orders 'frame2' before 'frame10'."""
-    import re
-
     return [int(p) if p.isdigit() else p for p in re.split(r"(\d+)", s)]
 
 

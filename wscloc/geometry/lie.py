@@ -1,6 +1,6 @@
 """Lie groups SO(3), SE(3), Sim(3): exponential / logarithm maps, composition, inverses.
 
-Conventions (METHOD.md): se3 vectors are (rho, phi) (..., 6), sim3 vectors are
+Conventions (docs/CONVENTIONS.md): se3 vectors are (rho, phi) (..., 6), sim3 vectors are
 (rho, phi, sigma) (..., 7) with rho the translation part, phi the rotation vector and sigma
 the log-scale.  Group elements are (..., 4, 4) matrices: SE(3) [[R, t], [0, 1]], Sim(3)
 [[s R, t], [0, 1]] with s = exp(sigma).  The generator of sim3 is
