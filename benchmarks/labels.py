@@ -121,7 +121,7 @@ def sfm_variant(run: Path, options, work: Path) -> dict:
     """Run SfM with ``options`` on the run's kept frames; registered count, errors, time."""
     from wscloc.run_dir import RunDir
     from wscloc.sfm import SfmImage, run_sfm
-    from wscloc.stages.label import label_quality
+    from wscloc.metrics import label_quality
 
     rd = RunDir(run)
     frames = rd.frames("train")
@@ -146,8 +146,8 @@ def sfm_variant(run: Path, options, work: Path) -> dict:
     gt = {f.name: f.gt_c2w for f in frames}
     if len(res.poses) >= 3:
         q = label_quality(res.poses, gt, {n: "registered" for n in res.poses}, total=len(frames))
-        out.update(t_med=q["errors"]["translation_median"], r_med=q["errors"]["rotation_median_deg"],
-                   t_mean=q["errors"]["translation_mean"], r_mean=q["errors"]["rotation_mean_deg"],
+        out.update(t_med=q["errors"]["trans_median"], r_med=q["errors"]["rot_median_deg"],
+                   t_mean=q["errors"]["trans_mean"], r_mean=q["errors"]["rot_mean_deg"],
                    scale=q["alignment"]["scale"])
     return out
 
@@ -166,8 +166,8 @@ def label_stage(run: Path) -> dict:
     out = {"registered": q["registered"], "interpolated": q["interpolated"], "labelled": q["labelled"],
            "frames": q["frames"], "seconds": seconds}
     if "errors" in q:
-        out.update(t_med=q["errors"]["translation_median"], r_med=q["errors"]["rotation_median_deg"],
-                   t_mean=q["errors"]["translation_mean"], r_mean=q["errors"]["rotation_mean_deg"],
+        out.update(t_med=q["errors"]["trans_median"], r_med=q["errors"]["rot_median_deg"],
+                   t_mean=q["errors"]["trans_mean"], r_mean=q["errors"]["rot_mean_deg"],
                    scale=q["alignment"]["scale"])
     return out
 

@@ -26,6 +26,8 @@ import sys
 import time
 from pathlib import Path
 
+from wscloc.metrics import read_error_summary
+
 ABLATIONS = ["no-scale", "no-time", "no-c2f", "no-transient", "uniform-rays", "no-match", "no-epipolar"]
 
 
@@ -45,10 +47,10 @@ def wscloc(*args: str) -> list[str]:
 def read_metrics(run: Path) -> dict:
     m = json.loads((run / "nerf" / "metrics.json").read_text())
     q = m.get("label_quality", {})
-    ini, ref = q.get("initial") or {}, q.get("refined") or {}
+    ini, ref = read_error_summary(q.get("initial")) or {}, read_error_summary(q.get("refined")) or {}
     return {
-        "initial_t": ini.get("translation_median"), "initial_r": ini.get("rotation_median_deg"),
-        "refined_t": ref.get("translation_median"), "refined_r": ref.get("rotation_median_deg"),
+        "initial_t": ini.get("trans_median"), "initial_r": ini.get("rot_median_deg"),
+        "refined_t": ref.get("trans_median"), "refined_r": ref.get("rot_median_deg"),
         "train_psnr": m["train_views"]["psnr_mean"], "train_psnr_static": m["train_views"]["psnr_static_mean"],
         "test_psnr": (m.get("test_views") or {}).get("psnr_mean"), "seconds": m["train_seconds"],
         "peak_memory_mb": m["peak_memory_mb"], "steps": m["steps"], "device": m["device"],

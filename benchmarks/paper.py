@@ -115,19 +115,20 @@ def dense_label_errors(run: Path, dense: Path, kind: str) -> dict | None:
     one Sim(3) (Umeyama on camera centres) fitted on the frames both have that SfM registered in
     both (an interpolated guess can be a metre off and would tilt the fit, as in label quality),
     errors over every frame both have."""
-    from wscloc.geometry import align_poses_sim3, pose_errors, summarize_errors, umeyama
-    from wscloc.pose.data import load_label_flags, load_labels
+    from wscloc.geometry import align_poses_sim3, pose_errors, umeyama
+    from wscloc.metrics import label_status, summarize_errors
+    from wscloc.pose.data import load_labels
     from wscloc.run_dir import RunDir
 
     try:
         est = load_labels(RunDir(run), kind)
         ref = load_labels(RunDir(dense), "initial")
-        ref_flags = load_label_flags(RunDir(dense), "initial")
-        own_flags = load_label_flags(RunDir(run), "initial")  # the refined labels keep these frames' status
+        ref_status = label_status(RunDir(dense).labels_dir("initial"))
+        own_status = label_status(RunDir(run).labels_dir("initial"))  # the refined labels keep these frames' status
     except Exception:
         return None
-    names = sorted(n for n in est if n in ref and "interpolated" not in ref_flags.get(n, ()))
-    fit = np.array(["interpolated" not in own_flags.get(n, ()) for n in names], dtype=bool)
+    names = sorted(n for n in est if n in ref and ref_status.get(n) != "interpolated")
+    fit = np.array([own_status.get(n) != "interpolated" for n in names], dtype=bool)
     if fit.sum() < 3:
         return None
     a, b = np.stack([est[n] for n in names]), np.stack([ref[n] for n in names])
@@ -146,11 +147,10 @@ def fmt(e: dict | None, t_key="trans_median", r_key="rot_median_deg", digits=3) 
 
 
 def fmt_labels(e: dict | None) -> str:
-    if not e:
-        return "-"
-    if "translation_median" in e:
-        return f"{e['translation_median']:.3f} / {e['rotation_median_deg']:.2f}"
-    return fmt(e)
+    """A label-quality summary of nerf/metrics.json, from this or an older run."""
+    from wscloc.metrics import read_error_summary
+
+    return fmt(read_error_summary(e))
 
 
 def percent(every: int) -> str:

@@ -161,11 +161,10 @@ def test_metrics_match_an_independent_computation(complete_run):
 
     # label quality equals what the nerf stage wrote (same function, same alignment); PSNR is its
     stored = json.loads((run.labels_dir("refined") / "quality.json").read_text())
-    names = {"count": "count", "trans_median": "translation_median", "trans_mean": "translation_mean",
-             "rot_median_deg": "rotation_median_deg", "rot_mean_deg": "rotation_mean_deg"}
+    keys = {"count", "trans_median", "trans_mean", "rot_median_deg", "rot_mean_deg"}  # one schema everywhere
     for kind, want in (("initial", stored["initial"]), ("refined", stored["errors"])):
         got = metrics["labels"][kind]["errors"]
-        assert got.keys() == names.keys() and all(got[k] == pytest.approx(want[names[k]], rel=1e-9) for k in got)
+        assert got.keys() == want.keys() == keys and all(got[k] == pytest.approx(want[k], rel=1e-9) for k in got)
     nerf_metrics = json.loads((run.stage_dir("nerf") / "metrics.json").read_text())
     assert metrics["psnr"]["test_views"]["psnr_mean"] == pytest.approx(nerf_metrics["test_views"]["psnr_mean"])
     assert metrics["psnr"]["test_views"]["views"] == 2

@@ -407,7 +407,7 @@ def test_align_poses_sim3_closed_form():
     np.testing.assert_allclose(outt.numpy(), out, atol=1e-14)
 
 
-# --------------------------------------------------------------------------------- metrics
+# ----------------------------------------------------------------------------- pose errors
 
 
 def test_pose_errors_closed_forms():
@@ -423,7 +423,7 @@ def test_pose_errors_closed_forms():
     np.testing.assert_allclose(te, np.linalg.norm(offsets, axis=-1), rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(re, np.degrees(angles), rtol=1e-6, atol=1e-12)
     assert abs(re[1] - np.degrees(1e-9)) < 1e-15  # tiny errors keep their digits
-    # METHOD.md's definitions: arccos((trace(R_gt^T R_est) - 1) / 2) = 2 acos(|<q_gt, q_est>|)
+    # the textbook forms: arccos((trace(R_gt^T R_est) - 1) / 2) = 2 acos(|<q_gt, q_est>|)
     i = 3
     rel = gt[i, :3, :3].T @ est[i, :3, :3]
     assert abs(re[i] - np.degrees(np.arccos((np.trace(rel) - 1) / 2))) < 1e-9
@@ -432,45 +432,6 @@ def test_pose_errors_closed_forms():
     tt, rt = G.pose_errors(torch.tensor(est), torch.tensor(gt))
     np.testing.assert_allclose(tt.numpy(), te, atol=1e-14)
     np.testing.assert_allclose(rt.numpy(), re, atol=1e-10)
-
-
-def test_summarize_errors():
-    s = G.summarize_errors(np.array([0.1, 0.4, 0.2, 10.0]), np.array([1.0, 3.0, 2.0, 90.0]))
-    assert s == {"count": 4, "trans_median": pytest.approx(0.3), "trans_mean": pytest.approx(2.675),
-                 "rot_median_deg": pytest.approx(2.5), "rot_mean_deg": pytest.approx(24.0)}
-    e = G.summarize_errors(np.zeros(0), np.zeros(0))
-    assert e["count"] == 0 and math.isnan(e["trans_median"])
-    with pytest.raises(ValueError):
-        G.summarize_errors(np.zeros(3), np.zeros(2))
-
-
-def test_aligned_pose_errors_recovers_alignment_and_reports_errors():
-    n = 12
-    est = G.se3_exp(_random_sim3(n)[:, :6])
-    s, R, t = _random_similarity()
-    gt = G.align_poses_sim3(est, s, R, t)
-    # perturb three frames of the ground truth; fit on the others only
-    bad = np.array([0, 5, 9])
-    d_t = np.array([[0.1, 0, 0], [0, -0.2, 0], [0, 0, 0.3]])
-    d_ang = np.radians([2.0, 4.0, 8.0])
-    gt[bad, :3, 3] += d_t
-    gt[bad, :3, :3] = gt[bad, :3, :3] @ G.axis_angle_to_matrix(np.array([[0, 0, 1.0]]) * d_ang[:, None])
-    fit = np.ones(n, bool)
-    fit[bad] = False
-    out = G.aligned_pose_errors(est, gt, fit_mask=fit)
-    s2, R2, t2 = out["sim3"]
-    assert abs(s2 - s) < 1e-9 * s
-    np.testing.assert_allclose(R2, R, atol=1e-9)
-    np.testing.assert_allclose(out["trans_err"][bad], [0.1, 0.2, 0.3], atol=1e-9)
-    np.testing.assert_allclose(out["rot_err_deg"][bad], [2.0, 4.0, 8.0], atol=1e-9)
-    np.testing.assert_allclose(out["trans_err"][fit], 0, atol=1e-9)
-    assert out["summary"]["count"] == n
-    assert out["summary"]["trans_mean"] == pytest.approx(0.6 / n, abs=1e-9)
-    ev = G.aligned_pose_errors(est, gt, fit_mask=fit, eval_mask=~fit)["summary"]
-    assert ev["count"] == 3 and ev["rot_median_deg"] == pytest.approx(4.0, abs=1e-9)
-    np.testing.assert_allclose(out["aligned_c2w"][fit], gt[fit], atol=1e-9)
-    with pytest.raises(WsclocError, match="aligning 2 estimated camera centres"):
-        G.aligned_pose_errors(est, gt, fit_mask=np.arange(n) < 2)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device on this machine")
@@ -502,23 +463,3 @@ def test_look_at_points_the_optical_axis_at_the_target_with_image_up_towards_up(
     above, _ = project((target + 0.1 * up)[None], K.K, c2w)
     assert above[0, 1] < 23.5 and np.isclose(above[0, 0], 31.5)  # a point above it is higher in the image
     assert abs(R[:, 0] @ up) < 1e-12  # no roll: the image x axis is horizontal
-
-
-def test_split_coverage_nearest_and_retrieval():
-    def pose(deg_z, x):
-        P = np.eye(4)
-        P[:3, :3] = SciRot.from_euler("z", deg_z, degrees=True).as_matrix()
-        P[0, 3] = x
-        return P
-
-    refs = np.stack([pose(0, 0.0), pose(40, 0.3)])
-    # The nearest centre (ref 0, 0.05 m) and the nearest rotation (ref 1, 5 deg) differ; the
-    # retrieval oracle weighs both (1 m ~ 20 deg) and picks ref 1: 0.25 m / 5 deg.
-    cov = G.split_coverage(pose(35, 0.05)[None], refs)
-    assert cov["nearest_m"] == pytest.approx(0.05) and cov["nearest_deg"] == pytest.approx(5.0)
-    assert cov["retrieval_m"] == pytest.approx(0.25) and cov["retrieval_deg"] == pytest.approx(5.0)
-    # Medians over queries: a query on a reference pose scores zero everywhere.
-    cov = G.split_coverage(np.stack([refs[0], refs[0], pose(35, 0.05)]), refs)
-    assert cov == pytest.approx({"nearest_m": 0.0, "nearest_deg": 0.0, "retrieval_m": 0.0, "retrieval_deg": 0.0}, abs=1e-7)
-    with pytest.raises(ValueError):
-        G.split_coverage(np.zeros((0, 4, 4)), refs)

@@ -18,7 +18,6 @@ from wscloc.stages.label import (
     LabelConfig,
     interpolate_missing,
     interpolate_pose,
-    label_quality,
     noisy_poses,
 )
 
@@ -67,47 +66,11 @@ def make_run(tmp: Path, n: int = 12, sequences: int = 1, with_gt: bool = True, i
 
 
 def _read_labels(run: Path):
-    from wscloc.formats.colmap import read_colmap_flags, read_colmap_poses
+    from wscloc.formats.colmap import read_colmap_poses
+    from wscloc.metrics import label_status
 
     d = run / "labels" / "initial"
-    return read_colmap_poses(d), read_colmap_flags(d), json.loads((d / "labels.json").read_text())
-
-
-# -- quality ---------------------------------------------------------------------------------
-
-def test_quality_is_zero_for_a_similarity_of_ground_truth():
-    gt = {f"f{i}": p for i, p in enumerate(_trajectory(10))}
-    s, R, t = 2.5, _rot([1, 2, 3], 40), np.array([1.0, -2.0, 3.0])
-    # labels = ground truth seen in another frame: x_label = (x_gt - t) R / s
-    labels = {}
-    for n, p in gt.items():
-        q = np.eye(4)
-        q[:3, :3] = R.T @ p[:3, :3]
-        q[:3, 3] = R.T @ (p[:3, 3] - t) / s
-        labels[n] = q
-    q = label_quality(labels, gt, {n: "registered" for n in gt})
-    assert q["errors"]["translation_median"] < 1e-9
-    assert q["errors"]["rotation_median_deg"] < 1e-6
-    assert q["alignment"]["scale"] == pytest.approx(s, rel=1e-9)
-    assert q["registered"] == 10 and q["interpolated"] == 0 and q["frames"] == 10
-
-
-def test_quality_reports_known_perturbation_and_fits_on_registered_only():
-    gt = {f"f{i}": p for i, p in enumerate(_trajectory(12))}
-    labels = {n: p.copy() for n, p in gt.items()}
-    labels["f5"][:3, 3] += [0.0, 0.0, 3.0]  # one interpolated frame, far off
-    labels["f5"][:3, :3] = labels["f5"][:3, :3] @ _rot([0, 0, 1], 30)
-    flags = {n: "registered" for n in gt}
-    flags["f5"] = "interpolated"
-    q = label_quality(labels, gt, flags, total=13)
-    per = {e["name"]: e for e in q["per_frame"]}
-    # The alignment ignores the interpolated frame, so it is exact and f5's error is the offset.
-    assert per["f5"]["translation"] == pytest.approx(3.0, abs=1e-9)
-    assert per["f5"]["rotation_deg"] == pytest.approx(30.0, abs=1e-6)
-    assert per["f0"]["translation"] < 1e-9
-    assert q["errors_registered"]["translation_median"] < 1e-9
-    assert q["errors"]["translation_mean"] == pytest.approx(3.0 / 12, abs=1e-9)
-    assert q["frames"] == 13 and q["labelled"] == 12 and q["interpolated"] == 1
+    return read_colmap_poses(d), label_status(d), json.loads((d / "labels.json").read_text())
 
 
 # -- interpolation ---------------------------------------------------------------------------
@@ -144,7 +107,7 @@ def test_gt_labels_have_zero_error_and_roundtrip_through_colmap(tmp_path):
         np.testing.assert_allclose(poses[f.name][1], f.gt_c2w, atol=1e-9)
         assert poses[f.name][0] == f.intrinsics
     q = json.loads((run / "labels" / "initial" / "quality.json").read_text())
-    assert q["errors"]["translation_median"] < 1e-9 and q["errors"]["rotation_median_deg"] < 1e-6
+    assert q["errors"]["trans_median"] < 1e-9 and q["errors"]["rot_median_deg"] < 1e-6
     assert q["alignment"]["scale"] == pytest.approx(1.0)
     assert json.loads((run / "labels" / "initial" / "config.json").read_text())["init"] == "gt"
 
@@ -153,8 +116,8 @@ def test_noisy_labels_have_the_requested_error_size(tmp_path):
     run = make_run(tmp_path, n=40, sequences=2)
     assert main(["label", str(run), "--init", "noisy", "--noise-t", "0.1", "--noise-r", "5", "--seed", "3"]) == 0
     q = json.loads((run / "labels" / "initial" / "quality.json").read_text())
-    assert q["errors"]["translation_median"] == pytest.approx(0.1, rel=0.15)
-    assert q["errors"]["rotation_median_deg"] == pytest.approx(5.0, rel=0.1)
+    assert q["errors"]["trans_median"] == pytest.approx(0.1, rel=0.15)
+    assert q["errors"]["rot_median_deg"] == pytest.approx(5.0, rel=0.1)
     # Independent check on the written model: per-frame errors before alignment are exact.
     poses, _, _ = _read_labels(run)
     from wscloc.geometry import pose_errors
@@ -284,17 +247,17 @@ def test_sfm_labels_on_tiny_scene_register_and_match_ground_truth(tiny_run, caps
     # poorly conditioned on the short straight path of the tiny scene).
     assert _relative_rotation_errors(c2w, frames).max() < 3.0
     # Independent recomputation of the report from the written model.
-    from wscloc.geometry import aligned_pose_errors
+    from wscloc.metrics import aligned_pose_errors
 
     est = np.stack([c2w[f.name] for f in frames])
     gt = np.stack([f.gt_c2w for f in frames])
     ref = aligned_pose_errors(est, gt)
     q = json.loads((run / "labels" / "initial" / "quality.json").read_text())
-    assert q["errors"]["translation_median"] == pytest.approx(float(np.median(ref["trans_err"])), rel=1e-6, abs=1e-9)
-    assert q["errors"]["rotation_median_deg"] == pytest.approx(float(np.median(ref["rot_err_deg"])), rel=1e-6, abs=1e-9)
+    assert q["errors"]["trans_median"] == pytest.approx(float(np.median(ref["trans_err"])), rel=1e-6, abs=1e-9)
+    assert q["errors"]["rot_median_deg"] == pytest.approx(float(np.median(ref["rot_err_deg"])), rel=1e-6, abs=1e-9)
     assert q["alignment"]["scale"] == pytest.approx(ref["sim3"][0], rel=1e-6)
     extent = np.linalg.norm(gt[:, :3, 3].max(0) - gt[:, :3, 3].min(0))
-    assert q["errors"]["translation_median"] < 0.06 * extent
+    assert q["errors"]["trans_median"] < 0.06 * extent
     # SfM points are written for the NeRF stage's scene normalisation.
     pts = (run / "labels" / "initial" / "points3D.txt").read_text().splitlines()
     assert sum(1 for line in pts if line and not line.startswith("#")) > 50
@@ -320,7 +283,7 @@ def test_frame_without_sfm_pose_is_interpolated_and_flagged(tiny_run, tmp_path):
     poses, flags, labels = _read_labels(run)
     status = {f["name"]: f for f in labels["frames"]}
     assert status[victim.name]["status"] == "interpolated" and "reason" in status[victim.name]
-    assert flags[victim.name] == ("interpolated",)
+    assert flags[victim.name] == "interpolated"
     expected = interpolate_pose(poses[frames[4].name][1], poses[frames[6].name][1], 0.5)
     np.testing.assert_allclose(poses[victim.name][1], expected, atol=1e-9)
     q = json.loads((run / "labels" / "initial" / "quality.json").read_text())

@@ -4,7 +4,7 @@ CSS, no scripts, so it opens offline anywhere).
 
 Figures are drawn with matplotlib's object-oriented API on the Agg canvas (no pyplot, no
 global backend switch, no display needed).  This module knows nothing about torch or the
-radiance field: `wscloc.stages.eval` renders what the report shows and hands it over in a
+radiance field: `wscloc.report_data` renders what the report shows and hands it over in a
 :class:`ReportData`.
 """
 

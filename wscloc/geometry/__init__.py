@@ -1,10 +1,10 @@
-"""Pose geometry: rotations, Lie groups SO(3)/SE(3)/Sim(3), alignment, pose metrics, cameras.
+"""Pose geometry: rotations, Lie groups SO(3)/SE(3)/Sim(3), alignment and pose errors, cameras.
 
 All functions accept numpy arrays or torch tensors, batched over leading dimensions.
 Poses are camera-to-world 4x4 float64 matrices; Sim(3) elements are [[s R, t], [0, 1]].
 """
 
-from .camera import Intrinsics, look_at, pixel_grid, pixel_to_ray, project, rotation_looking
+from .camera import Intrinsics, look_at, pixel_grid, pixel_to_ray, pixels_to_normalised, project, rotation_looking
 from .rotations import (
     axis_angle_to_matrix,
     axis_angle_to_quat_wxyz,
@@ -46,5 +46,4 @@ from .lie import (
     so3_log,
     transform_points,
 )
-from .align import align_poses_sim3, umeyama
-from .metrics import aligned_pose_errors, pose_errors, split_coverage, summarize_errors
+from .align import align_poses_sim3, pose_errors, umeyama

@@ -1,5 +1,9 @@
-"""Similarity alignment of point sets (Umeyama 1991) and of camera trajectories.
+"""Similarity alignment of point sets (Umeyama 1991) and of camera trajectories, and the
+per-pose errors left after it.
 
+Rotation error is the angle of R_gt^T R_est, computed as atan2(sin, cos) of its parts, which
+stays accurate for tiny errors where arccos((trace - 1) / 2) loses half the digits.
+Translation error is the distance between camera centres (docs/CONVENTIONS.md, "Evaluation").
 Works on numpy arrays and torch tensors; batched over leading dimensions.
 """
 
@@ -10,6 +14,7 @@ import numpy as np
 from ..errors import WsclocError
 from . import _backend as B
 from .lie import pose_from_rt
+from .rotations import rotation_distance
 
 # Second singular value of the centred source points, relative to the first, below which the
 # set is treated as collinear (rotation about the line undetermined).
@@ -79,3 +84,17 @@ def align_poses_sim3(c2w, s, R, t):
     Rc, c = c2w[..., :3, :3], c2w[..., :3, 3]
     centre = s[..., None] * (R @ c[..., None])[..., 0] + t
     return pose_from_rt(R @ Rc, centre)
+
+
+def pose_errors(est_c2w, gt_c2w):
+    """Per-pose errors of camera-to-world poses (..., 4, 4) (broadcast).
+
+    Returns (trans_err (...), rot_err_deg (...)): ||c_est - c_gt|| in scene units and the
+    rotation angle of R_gt^T R_est in degrees.  Same array kind as the inputs.
+    """
+    est, gt = B.common(est_c2w, gt_c2w)
+    xp = B.xp_of(est)
+    d = est[..., :3, 3] - gt[..., :3, 3]
+    trans = xp.sqrt((d * d).sum(-1))
+    rot = rotation_distance(gt[..., :3, :3], est[..., :3, :3], degrees=True)
+    return trans, rot

@@ -11,6 +11,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from . import _backend as B
+
 
 @dataclass(frozen=True)
 class Intrinsics:
@@ -62,17 +64,6 @@ class Intrinsics:
         )
 
 
-def _lib(x):
-    try:
-        import torch
-
-        if isinstance(x, torch.Tensor):
-            return torch
-    except ImportError:  # pragma: no cover - torch is a dependency
-        pass
-    return np
-
-
 def pixel_to_ray(uv, K, c2w=None):
     """Back-project pixels to rays.
 
@@ -81,7 +72,7 @@ def pixel_to_ray(uv, K, c2w=None):
     (so ``origin + depth * direction`` is the point at z-depth ``depth``), rotated into the
     world frame when c2w is given; they are not normalised.
     """
-    xp = _lib(uv)
+    xp = B.xp_of(uv)
     x = (uv[..., 0] - K[0, 2]) / K[0, 0]
     y = (uv[..., 1] - K[1, 2]) / K[1, 1]
     d_cam = xp.stack([x, y, xp.ones_like(x)], -1)
@@ -93,6 +84,21 @@ def pixel_to_ray(uv, K, c2w=None):
     return origins, d_world
 
 
+def pixels_to_normalised(uv, K, dist=()) -> np.ndarray:
+    """Pixels (..., 2) -> undistorted normalised camera coordinates (M, 2) float64 (numpy).
+
+    K: (3, 3); dist: OpenCV distortion coefficients (k1, k2, p1, p2[, k3]); none or all zero:
+    the pinhole ((u - cx) / fx, (v - cy) / fy)."""
+    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+    K = np.asarray(K, dtype=np.float64)
+    if dist is None or not any(abs(c) > 0 for c in dist):
+        return np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1]], -1)
+    import cv2  # only distorted cameras need OpenCV: the geometry stays importable without it
+
+    pts = cv2.undistortPoints(uv.reshape(-1, 1, 2), K, np.asarray(dist, dtype=np.float64))
+    return pts.reshape(-1, 2).astype(np.float64)
+
+
 def project(points_world, K, c2w):
     """Project world points (..., 3) into a camera with c2w (4, 4).
 
@@ -100,12 +106,12 @@ def project(points_world, K, c2w):
     the camera get z <= 0; callers decide what to do with them.
     """
     R, t = c2w[..., :3, :3], c2w[..., :3, 3]
-    Rt = R.transpose(-1, -2) if _lib(points_world) is not np else np.swapaxes(R, -1, -2)
+    Rt = R.transpose(-1, -2) if B.xp_of(points_world) is not np else np.swapaxes(R, -1, -2)
     p_cam = (Rt @ (points_world - t)[..., None])[..., 0]
     z = p_cam[..., 2]
     u = K[0, 0] * p_cam[..., 0] / z + K[0, 2]
     v = K[1, 1] * p_cam[..., 1] / z + K[1, 2]
-    xp = _lib(points_world)
+    xp = B.xp_of(points_world)
     return xp.stack([u, v], -1), z
 
 

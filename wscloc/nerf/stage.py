@@ -5,8 +5,9 @@ RUN/nerf/ holds config.json (the :class:`NerfConfig`), checkpoints/step_*.safete
 last ``keep_checkpoints``; resumed automatically), tb/ (TensorBoard), history.json (the
 logged training records) and metrics.json (final training / test PSNR, label quality, time,
 memory).  RUN/labels/refined/ is a COLMAP text model of the refined labels in the frame of
-the initial ones, with wscloc.json (per-frame sim(3) scales and flags), labels.json and, when
-ground truth is known, quality.json (``wscloc.stages.label.label_quality``).
+the initial ones, with wscloc.json (per-frame sim(3) scales), labels.json (per-frame status, as
+in the initial labels) and, when ground truth is known, quality.json
+(``wscloc.metrics.label_quality``).
 """
 
 from __future__ import annotations
@@ -21,7 +22,8 @@ import torch
 
 from .._pycolmap import import_pycolmap
 from ..errors import WsclocError
-from ..io import atomic_write_json, read_image, read_json
+from ..io import atomic_write_json, read_image
+from ..metrics import alignment_mask, format_quality, label_quality, label_status
 from ..run_dir import RunDir
 from .api import NerfRenderer, psnr_np
 from .sampling import match_pairs, match_table, triangulate_matches
@@ -38,10 +40,7 @@ def load_training_data(run: RunDir, log=print) -> TrainingData:
     if not labels_dir.is_dir() or find_model(labels_dir) is None:
         raise WsclocError(f"{run.path}: no initial labels in {labels_dir}; run `wscloc label {run.path}` first")
     poses = read_colmap_poses(labels_dir)
-    status = {}
-    labels_json = labels_dir / "labels.json"
-    if labels_json.is_file():
-        status = {d["name"]: d.get("status", "given") for d in read_json(labels_json).get("frames", [])}
+    status = label_status(labels_dir)
     kept = [f for f in train if f.name in poses]
     missing = [f.name for f in train if f.name not in poses]
     if missing:
@@ -155,8 +154,7 @@ def test_view_psnr(renderer: NerfRenderer, data: TrainingData, max_views: int, p
     if data.gt_c2w is None or not data.test:
         return None
     refined = renderer.refined_c2w()
-    fit = data.not_interpolated()
-    fit = fit if fit.sum() >= 3 else np.ones(len(fit), bool)  # interpolated guesses must not tilt it
+    fit = alignment_mask(data.not_interpolated())
     s, R, t = umeyama(data.gt_c2w[fit, :3, 3], refined[fit, :3, 3], with_scale=True)
     views = data.test
     if 0 < max_views < len(views):
@@ -268,9 +266,8 @@ def write_refined_labels(run: RunDir, tr: Trainer, metrics: dict, log=print) -> 
     data = tr.data
     refined = tr.refined_c2w()
     scales = tr.refined_scales()
-    flags = {n: ("interpolated",) for n, s in data.flags.items() if s == "interpolated"}
     with atomic_directory(run.labels_dir("refined"), overwrite=True) as tmp:
-        write_colmap_text(tmp, list(zip(data.names, data.intrinsics, refined)), None, flags=flags or None,
+        write_colmap_text(tmp, list(zip(data.names, data.intrinsics, refined)), None,
                           sidecar={"init": "nerf", "refined_from": "initial",
                                    "sim3_scale": {n: float(s) for n, s in zip(data.names, scales)}})
         atomic_write_json(tmp / "labels.json", {
@@ -279,11 +276,9 @@ def write_refined_labels(run: RunDir, tr: Trainer, metrics: dict, log=print) -> 
                         "sim3_scale": float(sc)}
                        for n, s, t, sc in zip(data.names, data.sequences, data.time_indices, scales)]})
         if data.gt_c2w is not None:
-            from ..stages.label import format_quality, label_quality
-
             gt = dict(zip(data.names, data.gt_c2w))
-            q = label_quality(dict(zip(data.names, refined)), gt, flags=data.flags)
-            q0 = label_quality(dict(zip(data.names, data.init_c2w)), gt, flags=data.flags)
+            q = label_quality(dict(zip(data.names, refined)), gt, status=data.flags)
+            q0 = label_quality(dict(zip(data.names, data.init_c2w)), gt, status=data.flags)
             q["init"] = "nerf"
             q["initial"] = q0.get("errors")
             atomic_write_json(tmp / "quality.json", q)
@@ -291,4 +286,4 @@ def write_refined_labels(run: RunDir, tr: Trainer, metrics: dict, log=print) -> 
             log(format_quality(q, units="GT units").replace("label error", "refined label error"))
             if q0.get("errors"):
                 e = q0["errors"]
-                log(f"  (initial labels: median {e['translation_median']:.4f} / {e['rotation_median_deg']:.3f} deg)")
+                log(f"  (initial labels: median {e['trans_median']:.4f} / {e['rot_median_deg']:.3f} deg)")

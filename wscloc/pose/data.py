@@ -34,14 +34,6 @@ def load_labels(run: RunDir, kind: str) -> dict[str, np.ndarray]:
     return {name: np.asarray(c2w, dtype=np.float64) for name, (_, c2w) in poses.items()}
 
 
-def load_label_flags(run: RunDir, kind: str) -> dict[str, tuple[str, ...]]:
-    """Frame name -> flags of the labels of ``kind`` (e.g. ("interpolated",): the label stage
-    filled in a frame SfM did not register); {} when the model has none."""
-    from ..formats.colmap import read_colmap_flags
-
-    return read_colmap_flags(run.labels_dir(kind))
-
-
 def frame_label(labels: dict[str, np.ndarray], frame: RunFrame) -> np.ndarray | None:
     """The label of a run frame: label models name images by frame name (or by the working
     image's file name)."""

@@ -32,6 +32,7 @@ import torch
 from ..errors import WsclocError
 from ..geometry import pose_errors, umeyama
 from ..io import atomic_write_bytes, atomic_write_json, read_image, read_json
+from ..metrics import alignment_mask, label_status
 from ..run_dir import RunDir, RunFrame
 from . import data
 from .losses import interframe_loss
@@ -216,12 +217,12 @@ class PoseTrainer:
         cfg = self.config
         frames = self.run.frames("train")
         labels = data.load_labels(self.run, cfg.labels)
-        flags = data.load_label_flags(self.run, cfg.labels)
+        status = label_status(self.run.labels_dir(cfg.labels))
         use_interp = bool(cfg.use_interpolated)
         kept, poses, solid, missing, dropped = [], [], [], [], []
         for f in frames:
             c2w = data.frame_label(labels, f)
-            interp = "interpolated" in flags.get(f.name, ())
+            interp = status.get(f.name) == "interpolated"
             if c2w is None:
                 missing.append(f.name)
             elif interp and not use_interp:
@@ -327,7 +328,7 @@ class PoseTrainer:
         scale = float(np.sqrt(np.mean(np.sum((centres - centre) ** 2, -1)))) if len(centres) > 1 else 1.0
         scale = scale if scale > 1e-9 else 1.0
         gt = np.stack([f.gt_c2w for f in frames]) if all(f.gt_c2w is not None for f in frames) else None
-        fit = solid if solid.sum() >= 3 else np.ones(len(frames), bool)  # interpolated guesses must not pull it
+        fit = alignment_mask(solid)
         units_per_metre, units_source = label_units_per_metre(labels[fit], None if gt is None else gt[fit], cfg.rvs_config)
         label_to_gt = None
         if gt is not None and fit.sum() >= 3:

@@ -1,6 +1,6 @@
 """``wscloc eval RUN``: the test split, every finished pose model of the run, and the report.
 
-What it measures (METHOD.md, "Evaluation protocol"):
+What it measures (docs/CONVENTIONS.md, "Evaluation"):
 
 * per pose model, on the FULL test split: median / mean translation error (ground-truth units:
   metres for 7-Scenes, Cambridge and the built-in scene) and rotation error (degrees), and the
@@ -9,11 +9,11 @@ What it measures (METHOD.md, "Evaluation protocol"):
   to ground truth by ONE Sim(3): Umeyama on the camera centres of those labels of the training
   frames the model saw (model.json's train + validation frames) against their ground truth.
   Test predictions never enter the alignment (BARF protocol);
-* label quality of the initial and the refined labels (``wscloc.stages.label.label_quality``,
+* label quality of the initial and the refined labels (``wscloc.metrics.label_quality``,
   the function the label and nerf stages use);
 * test-view PSNR of WFT-NeRF: RUN/nerf/metrics.json when the nerf stage computed it, else
   computed with the same function (``wscloc.nerf.stage.test_view_psnr``);
-* the test split's coverage (``wscloc.geometry.split_coverage``, ground truth only): median
+* the test split's coverage (``wscloc.metrics.split_coverage``, ground truth only): median
   distance and angle from each test view to the nearest kept training frame, and the errors of
   the best kept pose given as the answer.  A regressor interpolates between its training
   poses, so this says how far the test split is within its reach.
@@ -41,13 +41,22 @@ import math
 import re
 import sys
 import time
-from dataclasses import dataclass
+import warnings
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
+# torch, the pose models and the radiance field are imported where they are used: EvalConfig
+# must stay importable without them.
 from ..errors import WsclocError
+from ..formats.colmap import find_model, read_colmap_poses
+from ..geometry import align_poses_sim3, pose_errors, umeyama
+from ..io import atomic_directory, atomic_write_json, read_json
+from ..metrics import (MIN_ALIGNMENT_FRAMES, alignment_mask, label_quality, label_status, split_coverage,
+                       summarize_errors, threshold_fractions)
+from ..report import write_report
 from ..run_dir import RunDir, RunFrame
 
 # (translation in ground-truth units, rotation in degrees): the usual relocalization buckets
@@ -174,8 +183,6 @@ def _candidate_dirs(run: RunDir) -> list[Path]:
 def find_pose_models(run: RunDir) -> tuple[list[PoseModel], list[str]]:
     """Finished pose models under RUN (depth 1 and 2) and the names of unfinished ones (a
     checkpoint without model.json: training was interrupted)."""
-    from ..io import read_json
-
     models, unfinished = [], []
     for d in _candidate_dirs(run):
         name = d.relative_to(run.path).as_posix()
@@ -216,8 +223,6 @@ def pick_main(models: list[PoseModel], main: str | None = None) -> PoseModel:
 def check_stages(run: RunDir, partial: bool = False) -> dict:
     """Which stages the run has; raises a WsclocError naming the stage(s) to run when one that
     eval needs is missing.  Returns {"frames", "nerf": bool, "refined": bool}."""
-    from ..formats.colmap import find_model
-
     run.check()
     frames = run.frames()  # names `wscloc prepare` when it has not finished
     p = run.path
@@ -251,17 +256,15 @@ def label_to_gt_sim3(model: PoseModel, labels: dict[str, np.ndarray], train: dic
                      interpolated: set[str] = frozenset()):
     """Sim(3) (s, R, t) with x_gt = s R x_label + t: Umeyama on the camera centres of the
     model's training labels (its train + validation frames, else every labelled training
-    frame; frames in ``interpolated`` left out, as in the label report) vs their ground
-    truth.  Returns (s, R, t, fit frame names)."""
-    from ..geometry import umeyama
-
+    frame; the frames in ``interpolated`` left out by `wscloc.metrics.alignment_mask`, as in
+    the label report) vs their ground truth.  Returns (s, R, t, fit frame names)."""
     names = list(model.meta.get("train_frames") or []) + list(model.meta.get("val_frames") or [])
     if not names:
         names = [n for n in train if n in labels]
     names = [n for n in names if n in labels and n in train and train[n].gt_c2w is not None]
-    solid = [n for n in names if n not in interpolated]
-    names = solid if len(solid) >= 3 else names  # interpolated guesses must not tilt the alignment
-    if len(names) < 3:
+    fit = alignment_mask([n not in interpolated for n in names])
+    names = [n for n, keep in zip(names, fit) if keep]
+    if len(names) < MIN_ALIGNMENT_FRAMES:
         raise WsclocError(f"only {len(names)} training frames of {model.name} have labels and ground truth; "
                           f"a Sim(3) needs 3")
     src = np.stack([labels[n][:3, 3] for n in names])
@@ -270,36 +273,8 @@ def label_to_gt_sim3(model: PoseModel, labels: dict[str, np.ndarray], train: dic
     return float(s), np.asarray(R), np.asarray(t), names
 
 
-def _summary_names(e: dict | None) -> dict | None:
-    """label_quality's error summary under summarize_errors' key names (one naming in metrics.json)."""
-    if not e:
-        return None
-    return {"count": e["count"], "trans_median": e["translation_median"], "trans_mean": e["translation_mean"],
-            "rot_median_deg": e["rotation_median_deg"], "rot_mean_deg": e["rotation_mean_deg"]}
-
-
-def threshold_fractions(trans: np.ndarray, rot: np.ndarray, thresholds) -> list[dict]:
-    """Fraction of frames with translation < T AND rotation < R, per (T, R)."""
-    n = len(trans)
-    return [{"translation": t, "rotation_deg": r,
-             "fraction": float(np.mean((trans < t) & (rot < r))) if n else float("nan")}
-            for t, r in thresholds]
-
-
-def _label_flags(directory: Path) -> dict[str, str]:
-    from ..io import read_json
-
-    p = directory / "labels.json"
-    if not p.is_file():
-        return {}
-    return {d["name"]: d.get("status", "given") for d in read_json(p).get("frames", [])}
-
-
 def _label_quality(run: RunDir, kind: str, train: list[RunFrame]) -> dict | None:
     """label_quality of RUN/labels/KIND against ground truth, or None without labels / GT."""
-    from ..formats.colmap import find_model, read_colmap_poses
-    from .label import label_quality
-
     d = run.labels_dir(kind)
     if find_model(d) is None:
         return None
@@ -307,173 +282,11 @@ def _label_quality(run: RunDir, kind: str, train: list[RunFrame]) -> dict | None
     gt = {f.name: f.gt_c2w for f in train if f.gt_c2w is not None}
     if not gt or any(n not in gt for n in poses):
         return None
-    return label_quality(poses, gt, _label_flags(d), total=len(train))
+    return label_quality(poses, gt, label_status(d), total=len(train))
 
 
-# -- the evaluation ------------------------------------------------------------------------------
-
-
-def _localizer(model: PoseModel, device, frames: list[RunFrame]):
-    from ..pose.localize import Localizer
-    from ..pose.models import load_model
-
-    net, meta = load_model(model.path, device=device)
-    meta = dict(meta)
-    if frames and not meta.get("source_size"):
-        meta["source_size"] = [frames[0].intrinsics.width, frames[0].intrinsics.height]
-    return Localizer(net, meta, device)
-
-
-def evaluate(run_path: str | Path, config: EvalConfig | None = None, log: Callable[[str], None] | None = None) -> dict:
-    """Evaluate every (or the chosen) finished pose model of a run on its test split, write
-    RUN/eval/ (see the module docstring) and return the metrics.json content."""
-    import warnings
-
-    import torch
-
-    from ..geometry import split_coverage
-    from ..io import atomic_directory, atomic_write_json, read_image, read_json
-    from ..pose.data import load_labels
-    from ..pose.localize import localization_note, write_hloc
-    from ..pose.train import pick_device
-
-    cfg = config or EvalConfig()
-    log = log or (lambda s: print(s, file=sys.stderr))
-    t0 = time.perf_counter()
-    run = RunDir(run_path)
-    stages = check_stages(run, partial=cfg.partial)
-    frames: list[RunFrame] = stages["frames"]
-    train = [f for f in frames if f.split == "train"]
-    test = [f for f in frames if f.split == "test"]
-    train_by_name = {f.name: f for f in train}
-    models: list[PoseModel] = stages["models"]
-    if cfg.pose:
-        chosen = [resolve_model(models, n) for n in cfg.pose]
-        models = [m for m in models if any(m is c for c in chosen)]
-    main = pick_main(models, cfg.main)
-    models = [main] + [m for m in models if m is not main]
-    stems = [m.file_stem() for m in models]
-    if len(set(stems)) < len(stems):  # e.g. RUN/baseline and RUN/pose/baseline: use full paths
-        stems = [re.sub(r"[^A-Za-z0-9._-]+", "_", m.name) for m in models]
-    stem_of = {m.name: st for m, st in zip(models, stems)}
-    if not test:
-        raise WsclocError(f"{run.frames_json}: the run has no test frames; nothing to evaluate")
-    device = pick_device(cfg.device)
-    gt_train = bool(train) and all(f.gt_c2w is not None for f in train)
-    test_gt = [f for f in test if f.gt_c2w is not None]
-    notes: list[str] = []
-    if not gt_train or not test_gt:
-        notes.append("The dataset has no ground-truth poses" + ("" if not gt_train and not test_gt else
-                     " for the training frames" if not gt_train else " for the test frames")
-                     + ": no pose errors, thresholds or label quality; predictions are in the label frame.")
-    elif len(test_gt) < len(test):
-        notes.append(f"{len(test) - len(test_gt)} of {len(test)} test frames have no ground truth: "
-                     f"errors are over the other {len(test_gt)}.")
-    for u in stages["unfinished"]:
-        notes.append(f"{u}: pose training was interrupted (checkpoint, no model.json); not evaluated. "
-                     f"Resume it with `wscloc pose {run.path}`.")
-    if not stages["nerf"]:
-        notes.append(f"No trained radiance field (stage nerf): no refined labels, test-view PSNR or renders; "
-                     f"run `wscloc nerf {run.path}`.")
-
-    metrics: dict = {
-        "run": str(run.path.resolve()),
-        "data": read_json(run.run_json).get("data"),
-        "units": "ground-truth units (metres for 7-Scenes, Cambridge and the built-in scene); rotations in degrees",
-        "protocol": "each model's predictions are mapped to ground truth by ONE Sim(3): Umeyama on the camera "
-                    "centres of the labels it was trained on (its training frames) vs their ground truth; test "
-                    "predictions never enter the alignment",
-        "test_frames": len(test), "test_frames_with_gt": len(test_gt), "train_frames": len(train),
-        "ground_truth": gt_train and bool(test_gt), "thresholds": [list(t) for t in cfg.thresholds],
-        "main": main.name, "models": {}, "labels": {}, "psnr": None, "test_psnr": None, "notes": notes,
-        "device": str(device),
-        # how far the test views are from the kept training frames (ground truth): what an
-        # absolute pose regressor, which interpolates its training poses, can reach
-        "test_coverage": split_coverage(np.stack([f.gt_c2w for f in test_gt]), np.stack([f.gt_c2w for f in train]))
-        if gt_train and test_gt else None,
-    }
-
-    # -- label quality -------------------------------------------------------------------
-    quality = {}
-    for kind in ("initial", "refined"):
-        q = _label_quality(run, kind, train) if gt_train else None
-        quality[kind] = q
-        if q is not None:
-            metrics["labels"][kind] = {k: q[k] for k in ("frames", "labelled", "registered", "interpolated", "given")
-                                       if k in q}
-            metrics["labels"][kind].update({"errors": _summary_names(q.get("errors")),
-                                            "errors_registered": _summary_names(q.get("errors_registered")),
-                                            "alignment": q.get("alignment"), "note": q.get("note")})
-    init_cfg = run.labels_dir("initial") / "config.json"
-    metrics["labels"]["init"] = read_json(init_cfg).get("init") if init_cfg.is_file() else None
-
-    # -- pose models on the test split ---------------------------------------------------
-    label_sets: dict[str, dict[str, np.ndarray]] = {}
-    predictions: dict[str, np.ndarray] = {}  # model name -> (M, 4, 4) label frame, test order
-    aligned_pred: dict[str, np.ndarray] = {}
-    test_paths = [run.image_path(f) for f in test]
-    for m in models:
-        if m.labels not in label_sets:
-            label_sets[m.labels] = load_labels(run, m.labels)
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            loc = _localizer(m, device, train).localize(test_paths, batch_size=cfg.batch_size)
-        for w in caught:
-            log(f"eval: {m.name}: {w.message}")
-        predictions[m.name] = loc.c2w
-        entry = {**m.summary(), "predictions": "predictions.txt" if m is main else f"predictions_{stem_of[m.name]}.txt"}
-        if gt_train and test_gt:
-            interp = {n for n, st in _label_flags(run.labels_dir(m.labels)).items() if st == "interpolated"}
-            s, R, t, fit = label_to_gt_sim3(m, label_sets[m.labels], train_by_name, interp)
-            entry.update(_errors(loc.c2w, test, s, R, t, cfg.thresholds))
-            entry["alignment"] = {"scale": s, "rotation": R.tolist(), "translation": t.tolist(), "fit_frames": len(fit),
-                                  "from": f"Umeyama on the {m.labels} labels of {len(fit)} training frames"}
-            from ..geometry import align_poses_sim3
-
-            aligned_pred[m.name] = np.asarray(align_poses_sim3(loc.c2w, s, R, t))
-        metrics["models"][m.name] = entry
-        if "errors" in entry:
-            e = entry["errors"]
-            log(f"eval: {m.name} ({m.title()}): median {e['trans_median']:.4g} / {e['rot_median_deg']:.3g} deg, "
-                f"mean {e['trans_mean']:.4g} / {e['rot_mean_deg']:.3g} deg on {e['count']} test frames")
-
-    # -- the radiance field ----------------------------------------------------------------
-    renderer = None
-    if stages["nerf"]:
-        from ..nerf.api import NerfRenderer
-
-        renderer = NerfRenderer.load(run, device=str(device))
-        metrics["psnr"] = _psnr(run, renderer, cfg, log)
-        metrics["test_psnr"] = ((metrics["psnr"] or {}).get("test_views") or {}).get("psnr_mean")
-
-    # -- write ----------------------------------------------------------------------------
-    with atomic_directory(run.stage_dir("eval"), overwrite=True) as tmp:
-        names = [f.name for f in test]
-        for m in models:
-            entry = metrics["models"][m.name]
-            note = localization_note(m.meta, run)
-            note["model_dir"] = m.name
-            if "alignment" in entry:
-                note["label_to_ground_truth_sim3"] = {k: entry["alignment"][k] for k in ("scale", "rotation", "translation")}
-                note["label_to_ground_truth_from"] = entry["alignment"]["from"] + " (the evaluation's alignment)"
-            write_hloc(tmp / entry["predictions"], names, predictions[m.name], note)
-        if cfg.report:
-            from .. import report as report_mod
-
-            data = _report_data(run, metrics, models, train, test, quality, predictions, aligned_pred, label_sets,
-                                renderer, cfg, read_image, log)
-            metrics["report"] = report_mod.write_report(tmp, data)
-        metrics["seconds"] = round(time.perf_counter() - t0, 2)
-        atomic_write_json(tmp / "metrics.json", _jsonable(metrics))
-    if device.type == "cuda":
-        torch.cuda.empty_cache()
-    log(f"eval: wrote {run.stage_dir('eval')}" + (f" (report: {run.stage_dir('eval') / 'report.html'})" if cfg.report else ""))
-    return _jsonable(metrics)
-
-
-def _errors(pred_c2w: np.ndarray, test: list[RunFrame], s, R, t, thresholds) -> dict:
-    from ..geometry import align_poses_sim3, pose_errors, summarize_errors
-
+def _test_errors(pred_c2w: np.ndarray, test: list[RunFrame], s, R, t, thresholds) -> dict:
+    """Errors of the predictions of the test frames with ground truth after x -> s R x + t."""
     has = np.array([f.gt_c2w is not None for f in test])
     aligned = np.asarray(align_poses_sim3(pred_c2w[has], s, R, t))
     gt = np.stack([f.gt_c2w for f, h in zip(test, has) if h])
@@ -487,10 +300,210 @@ def _errors(pred_c2w: np.ndarray, test: list[RunFrame], s, R, t, thresholds) -> 
     }
 
 
+# -- the evaluation ------------------------------------------------------------------------------
+
+
+@dataclass
+class Evaluation:
+    """What `evaluate` gathers on its way, step by step (the report is built from it)."""
+
+    run: RunDir
+    cfg: EvalConfig
+    train: list[RunFrame]
+    test: list[RunFrame]
+    models: list[PoseModel]  # the main model first
+    stem_of: dict[str, str]  # model name -> NAME of its predictions_NAME.txt
+    device: object  # torch.device
+    nerf: bool  # the run has a finished radiance field
+    unfinished: list[str]  # pose models whose training was interrupted
+    metrics: dict = field(default_factory=dict)  # the metrics.json content so far
+    quality: dict = field(default_factory=dict)  # label kind -> label_quality (None: not measurable)
+    label_sets: dict = field(default_factory=dict)  # label kind -> frame name -> c2w
+    predictions: dict = field(default_factory=dict)  # model name -> (M, 4, 4) label frame, test order
+    aligned_pred: dict = field(default_factory=dict)  # model name -> (M, 4, 4) in ground truth
+    renderer: object = None  # the radiance field (wscloc.nerf.api.NerfRenderer) when there is one
+
+    @property
+    def main(self) -> PoseModel:
+        return self.models[0]
+
+    @property
+    def gt_train(self) -> bool:
+        return bool(self.train) and all(f.gt_c2w is not None for f in self.train)
+
+    @property
+    def test_gt(self) -> list[RunFrame]:
+        return [f for f in self.test if f.gt_c2w is not None]
+
+
+def evaluate(run_path: str | Path, config: EvalConfig | None = None, log: Callable[[str], None] | None = None) -> dict:
+    """Evaluate every (or the chosen) finished pose model of a run on its test split, write
+    RUN/eval/ (see the module docstring) and return the metrics.json content."""
+    import torch
+
+    log = log or (lambda s: print(s, file=sys.stderr))
+    t0 = time.perf_counter()
+    ev = _setup(RunDir(run_path), config or EvalConfig())
+    ev.metrics = _metrics_head(ev, _notes(ev))
+    _label_metrics(ev)
+    for m in ev.models:
+        _model_metrics(ev, m, log)
+    if ev.nerf:
+        from ..nerf.api import NerfRenderer
+
+        ev.renderer = NerfRenderer.load(ev.run, device=str(ev.device))
+        ev.metrics["psnr"] = _psnr(ev.run, ev.renderer, ev.cfg, log)
+        ev.metrics["test_psnr"] = ((ev.metrics["psnr"] or {}).get("test_views") or {}).get("psnr_mean")
+    _write(ev, log, t0)
+    if ev.device.type == "cuda":
+        torch.cuda.empty_cache()
+    out = ev.run.stage_dir("eval")
+    log(f"eval: wrote {out}" + (f" (report: {out / 'report.html'})" if ev.cfg.report else ""))
+    return _jsonable(ev.metrics)
+
+
+def _setup(run: RunDir, cfg: EvalConfig) -> Evaluation:
+    """The run's frames and the pose models to evaluate, the main one first."""
+    from ..pose.train import pick_device
+
+    stages = check_stages(run, partial=cfg.partial)
+    frames: list[RunFrame] = stages["frames"]
+    models: list[PoseModel] = stages["models"]
+    if cfg.pose:
+        chosen = [resolve_model(models, n) for n in cfg.pose]
+        models = [m for m in models if any(m is c for c in chosen)]
+    main = pick_main(models, cfg.main)
+    models = [main] + [m for m in models if m is not main]
+    stems = [m.file_stem() for m in models]
+    if len(set(stems)) < len(stems):  # e.g. RUN/baseline and RUN/pose/baseline: use full paths
+        stems = [re.sub(r"[^A-Za-z0-9._-]+", "_", m.name) for m in models]
+    test = [f for f in frames if f.split == "test"]
+    if not test:
+        raise WsclocError(f"{run.frames_json}: the run has no test frames; nothing to evaluate")
+    return Evaluation(run, cfg, [f for f in frames if f.split == "train"], test, models,
+                      {m.name: st for m, st in zip(models, stems)}, pick_device(cfg.device), stages["nerf"],
+                      stages["unfinished"])
+
+
+def _notes(ev: Evaluation) -> list[str]:
+    """What the evaluation could not measure, and why."""
+    notes: list[str] = []
+    test, test_gt, gt_train, run = ev.test, ev.test_gt, ev.gt_train, ev.run
+    if not gt_train or not test_gt:
+        notes.append("The dataset has no ground-truth poses" + ("" if not gt_train and not test_gt else
+                     " for the training frames" if not gt_train else " for the test frames")
+                     + ": no pose errors, thresholds or label quality; predictions are in the label frame.")
+    elif len(test_gt) < len(test):
+        notes.append(f"{len(test) - len(test_gt)} of {len(test)} test frames have no ground truth: "
+                     f"errors are over the other {len(test_gt)}.")
+    for u in ev.unfinished:
+        notes.append(f"{u}: pose training was interrupted (checkpoint, no model.json); not evaluated. "
+                     f"Resume it with `wscloc pose {run.path}`.")
+    if not ev.nerf:
+        notes.append(f"No trained radiance field (stage nerf): no refined labels, test-view PSNR or renders; "
+                     f"run `wscloc nerf {run.path}`.")
+    return notes
+
+
+def _metrics_head(ev: Evaluation, notes: list[str]) -> dict:
+    """metrics.json before any model is evaluated: the run, the protocol, the test split's reach."""
+    test_gt, gt_train = ev.test_gt, ev.gt_train
+    return {
+        "run": str(ev.run.path.resolve()),
+        "data": read_json(ev.run.run_json).get("data"),
+        "units": "ground-truth units (metres for 7-Scenes, Cambridge and the built-in scene); rotations in degrees",
+        "protocol": "each model's predictions are mapped to ground truth by ONE Sim(3): Umeyama on the camera "
+                    "centres of the labels it was trained on (its training frames) vs their ground truth; test "
+                    "predictions never enter the alignment",
+        "test_frames": len(ev.test), "test_frames_with_gt": len(test_gt), "train_frames": len(ev.train),
+        "ground_truth": gt_train and bool(test_gt), "thresholds": [list(t) for t in ev.cfg.thresholds],
+        "main": ev.main.name, "models": {}, "labels": {}, "psnr": None, "test_psnr": None, "notes": notes,
+        "device": str(ev.device),
+        # how far the test views are from the kept training frames (ground truth): what an
+        # absolute pose regressor, which interpolates its training poses, can reach
+        "test_coverage": split_coverage(np.stack([f.gt_c2w for f in test_gt]), np.stack([f.gt_c2w for f in ev.train]))
+        if gt_train and test_gt else None,
+    }
+
+
+def _label_metrics(ev: Evaluation) -> None:
+    """Quality of the initial and the refined labels (the label report's function)."""
+    for kind in ("initial", "refined"):
+        q = _label_quality(ev.run, kind, ev.train) if ev.gt_train else None
+        ev.quality[kind] = q
+        if q is not None:
+            entry = {k: q[k] for k in ("frames", "labelled", "registered", "interpolated", "given") if k in q}
+            entry.update({"errors": q.get("errors"), "errors_registered": q.get("errors_registered"),
+                          "alignment": q.get("alignment"), "note": q.get("note")})
+            ev.metrics["labels"][kind] = entry
+    init_cfg = ev.run.labels_dir("initial") / "config.json"
+    ev.metrics["labels"]["init"] = read_json(init_cfg).get("init") if init_cfg.is_file() else None
+
+
+def _localizer(model: PoseModel, device, frames: list[RunFrame]):
+    from ..pose.localize import Localizer
+    from ..pose.models import load_model
+
+    net, meta = load_model(model.path, device=device)
+    meta = dict(meta)
+    if frames and not meta.get("source_size"):
+        meta["source_size"] = [frames[0].intrinsics.width, frames[0].intrinsics.height]
+    return Localizer(net, meta, device)
+
+
+def _model_metrics(ev: Evaluation, m: PoseModel, log) -> None:
+    """One pose model on the full test split: its predictions and, with ground truth, their
+    errors after its training labels' Sim(3)."""
+    from ..pose.data import load_labels
+
+    if m.labels not in ev.label_sets:
+        ev.label_sets[m.labels] = load_labels(ev.run, m.labels)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        loc = _localizer(m, ev.device, ev.train).localize([ev.run.image_path(f) for f in ev.test],
+                                                          batch_size=ev.cfg.batch_size)
+    for w in caught:
+        log(f"eval: {m.name}: {w.message}")
+    ev.predictions[m.name] = loc.c2w
+    entry = {**m.summary(), "predictions": "predictions.txt" if m is ev.main else f"predictions_{ev.stem_of[m.name]}.txt"}
+    if ev.gt_train and ev.test_gt:
+        interp = {n for n, st in label_status(ev.run.labels_dir(m.labels)).items() if st == "interpolated"}
+        s, R, t, fit = label_to_gt_sim3(m, ev.label_sets[m.labels], {f.name: f for f in ev.train}, interp)
+        entry.update(_test_errors(loc.c2w, ev.test, s, R, t, ev.cfg.thresholds))
+        entry["alignment"] = {"scale": s, "rotation": R.tolist(), "translation": t.tolist(), "fit_frames": len(fit),
+                              "from": f"Umeyama on the {m.labels} labels of {len(fit)} training frames"}
+        ev.aligned_pred[m.name] = np.asarray(align_poses_sim3(loc.c2w, s, R, t))
+    ev.metrics["models"][m.name] = entry
+    if "errors" in entry:
+        e = entry["errors"]
+        log(f"eval: {m.name} ({m.title()}): median {e['trans_median']:.4g} / {e['rot_median_deg']:.3g} deg, "
+            f"mean {e['trans_mean']:.4g} / {e['rot_mean_deg']:.3g} deg on {e['count']} test frames")
+
+
+def _write(ev: Evaluation, log, t0: float) -> None:
+    """RUN/eval/, built in a temporary directory: predictions, the report, metrics.json."""
+    from ..pose.localize import localization_note, write_hloc
+
+    with atomic_directory(ev.run.stage_dir("eval"), overwrite=True) as tmp:
+        names = [f.name for f in ev.test]
+        for m in ev.models:
+            entry = ev.metrics["models"][m.name]
+            note = localization_note(m.meta, ev.run)
+            note["model_dir"] = m.name
+            if "alignment" in entry:
+                note["label_to_ground_truth_sim3"] = {k: entry["alignment"][k] for k in ("scale", "rotation", "translation")}
+                note["label_to_ground_truth_from"] = entry["alignment"]["from"] + " (the evaluation's alignment)"
+            write_hloc(tmp / entry["predictions"], names, ev.predictions[m.name], note)
+        if ev.cfg.report:
+            from ..report_data import report_data
+
+            ev.metrics["report"] = write_report(tmp, report_data(ev, log))
+        ev.metrics["seconds"] = round(time.perf_counter() - t0, 2)
+        atomic_write_json(tmp / "metrics.json", _jsonable(ev.metrics))
+
+
 def _psnr(run: RunDir, renderer, cfg: EvalConfig, log) -> dict | None:
     """Training / test-view PSNR: from RUN/nerf/metrics.json, else computed."""
-    from ..io import read_json
-
     path = run.stage_dir("nerf") / "metrics.json"
     stored = read_json(path) if path.is_file() else {}
     out: dict = {}
@@ -517,180 +530,6 @@ def _psnr(run: RunDir, renderer, cfg: EvalConfig, log) -> dict | None:
     if "steps" in stored:
         out["nerf_steps"] = stored["steps"]
     return out or None
-
-
-# -- report material (renders need the radiance field) ---------------------------------------------
-
-
-def _spread(n: int, k: int) -> list[int]:
-    if n <= 0 or k <= 0:
-        return []
-    return sorted(set(np.linspace(0, n - 1, min(k, n)).round().astype(int).tolist()))
-
-
-def _render_size(intr, width: int):
-    if intr.width <= width:
-        return intr
-    w = int(width)
-    return intr.scaled(w, max(1, round(intr.height * w / intr.width)))
-
-
-def _report_data(run, metrics, models, train, test, quality, predictions, aligned_pred, label_sets, renderer, cfg,
-                 read_image, log):
-    from ..geometry import align_poses_sim3, umeyama
-    from ..report import Panel, RenderRow, ReportData
-
-    main = models[0]
-    gt_ok = metrics["ground_truth"]
-    d = ReportData(metrics=metrics, frame="ground truth" if gt_ok else "label frame")
-    # training camera positions
-    seq_of = {f.name: f.sequence for f in train}
-    order = sorted(train, key=lambda f: (f.sequence, f.time_index))
-    if gt_ok:
-        d.train_positions["ground truth"] = (np.stack([f.gt_c2w[:3, 3] for f in order]), [f.sequence for f in order])
-    for kind in ("initial", "refined"):
-        labels = label_sets.get(kind)
-        if labels is None:
-            try:
-                from ..pose.data import load_labels
-
-                labels = load_labels(run, kind)
-            except WsclocError:
-                continue
-        names = [f.name for f in order if f.name in labels]
-        P = np.stack([labels[n] for n in names])
-        q = quality.get(kind)
-        if gt_ok:
-            if not q or "alignment" not in q:
-                continue
-            a = q["alignment"]
-            P = np.asarray(align_poses_sim3(P, a["scale"], np.asarray(a["rotation"]), np.asarray(a["translation"])))
-        d.train_positions[kind] = (P[:, :3, 3], [seq_of[n] for n in names])
-    # test positions
-    test_order = sorted(range(len(test)), key=lambda i: (test[i].sequence, test[i].time_index))
-    has = [i for i in test_order if test[i].gt_c2w is not None]
-    if gt_ok and has:
-        d.test_gt = (np.stack([test[i].gt_c2w[:3, 3] for i in has]), [test[i].sequence for i in has])
-        for m in models:
-            if m.name in aligned_pred:
-                d.test_predictions[m.title() + f" [{m.name}]"] = aligned_pred[m.name][has, :3, 3]
-    else:
-        for m in models:
-            d.test_predictions[m.title() + f" [{m.name}]"] = predictions[m.name][test_order, :3, 3]
-    d.model_titles = {m.name: m.title() for m in models}
-    if renderer is None:
-        return d
-
-    # the ground-truth frame -> label frame Sim(3) of the radiance field's training frames (as
-    # the nerf stage's test-view PSNR uses it): test poses to render, depth in metres
-    t0 = time.perf_counter()
-    train_by_name = {g.name: g for g in train}
-    fit = [f for f in train if f.name in renderer.index and f.gt_c2w is not None]
-    to_label = None
-    if gt_ok and len(fit) >= 3:
-        refined = np.stack([renderer.refined_c2w(f.name) for f in fit])
-        try:
-            to_label = umeyama(np.stack([f.gt_c2w[:3, 3] for f in fit]), refined[:, :3, 3], with_scale=True)
-        except WsclocError:
-            to_label = None
-    depth_scale, depth_unit = (1.0 / float(to_label[0]), "m") if to_label is not None else (1.0, "label units")
-    if cfg.render_frames > 0:
-        # training frames at their refined labels, with their own codes
-        names = [n for n in renderer.names if n in train_by_name]
-        for i in _spread(len(names), cfg.render_frames):
-            f = train_by_name[names[i]]
-            K = _render_size(f.intrinsics, cfg.render_width)
-            out = renderer.render(renderer.refined_c2w(f.name), K, renderer.codes_for_frame(f.name))
-            d.render_rows.append(RenderRow(f"training frame {f.name}", [
-                Panel("real frame", read_image(run.image_path(f))),
-                Panel("WFT-NeRF at the refined label", out.rgb[0]),
-                Panel(f"depth ({depth_unit})", out.depth[0] * depth_scale, "depth"),
-            ]))
-        # test frames: at the ground-truth pose mapped into the label frame, and at the prediction
-        errs = {p["name"]: p for p in metrics["models"][main.name].get("per_frame", [])}
-        for i in [test_order[k] for k in _spread(len(test_order), cfg.render_frames)]:
-            f = test[i]
-            K = _render_size(f.intrinsics, cfg.render_width)
-            panels = [Panel("real test frame", read_image(run.image_path(f)))]
-            P_pred = predictions[main.name][i]
-            if to_label is not None and f.gt_c2w is not None:
-                P_gt = np.asarray(align_poses_sim3(f.gt_c2w[None], *to_label))[0]
-                codes = renderer.codes_from_histogram(f.histogram, like_frame=renderer.nearest_frame(P_gt))
-                out = renderer.render(np.stack([P_gt, P_pred]), K, codes)
-                e = errs.get(f.name)
-                off = f"\n({e['translation']:.3g} m, {e['rotation_deg']:.3g}° off)" if e else ""
-                panels += [Panel("WFT-NeRF at the\nground-truth pose", out.rgb[0]),
-                           Panel(f"its depth ({depth_unit})", out.depth[0] * depth_scale, "depth"),
-                           Panel(f"WFT-NeRF at the {main.title()}\nprediction{off}", out.rgb[1])]
-            else:
-                codes = renderer.codes_from_histogram(f.histogram, like_frame=renderer.nearest_frame(P_pred))
-                out = renderer.render(P_pred, K, codes)
-                panels += [Panel(f"WFT-NeRF at the\n{main.title()} prediction", out.rgb[0]),
-                           Panel(f"its depth ({depth_unit})", out.depth[0] * depth_scale, "depth")]
-            d.render_rows.append(RenderRow(f"test frame {f.name}", panels))
-    # synthetic views
-    if cfg.synthetic_views > 0:
-        d.synthetic, d.synthetic_source = _synthetic_views(run, models, renderer, label_sets, train, metrics, cfg,
-                                                           read_image)
-    log(f"eval: report renders in {time.perf_counter() - t0:.1f} s")
-    return d
-
-
-def _synthetic_views(run, models, renderer, label_sets, train, metrics, cfg, read_image):
-    """The cached random-view-synthesis views of the first model that has them, else views
-    rendered at perturbed refined poses (the pose stage's perturbation, its default ranges)."""
-    from ..geometry import pose_errors
-    from ..io import read_json
-    from ..pose.rvs import VIEWS_FILE, label_units_per_metre, sample_perturbations
-    from ..pose.config import RVSConfig
-    from ..report import SyntheticView
-
-    train_by_name = {f.name: f for f in train}
-    for m in models:
-        rounds = sorted((m.path / "rvs").glob(f"round_*/{VIEWS_FILE}"))
-        if not rounds:
-            continue
-        meta = read_json(rounds[-1])
-        entries = meta.get("views") or []
-        labels = label_sets.get(m.labels) or {}
-        scale = (metrics["models"][m.name].get("alignment") or {}).get("scale")
-        out = []
-        for k in _spread(len(entries), cfg.synthetic_views):
-            e = entries[k]
-            src = train_by_name.get(e["source"])
-            if src is None:
-                continue
-            view = read_image(rounds[-1].parent / e["image"])
-            cap = ""
-            if e["source"] in labels:
-                tr, rot = pose_errors(np.asarray(e["c2w"]), labels[e["source"]])
-                tr = float(tr) * scale if scale else float(tr)
-                cap = f"moved {tr:.3g} {'m' if scale else 'label units'}, turned {float(rot):.3g}°"
-            out.append(SyntheticView(e["source"], read_image(run.image_path(src)), view, cap))
-        if out:
-            return out, (f"Cached views of {m.name} (round {meta.get('round')}, rendered by the frozen WFT-NeRF with "
-                         f"their source frame's time and appearance codes)")
-    # none cached: render perturbations of a few refined training poses
-    rv = RVSConfig()
-    names = [n for n in renderer.names if n in train_by_name]
-    refined = renderer.refined_c2w()
-    P = np.stack([refined[renderer.index[n]] for n in names])
-    gt = np.stack([train_by_name[n].gt_c2w for n in names]) if all(train_by_name[n].gt_c2w is not None for n in names) else None
-    upm, _ = label_units_per_metre(P, gt, rv)
-    pick = _spread(len(names), cfg.synthetic_views)
-    views, src = sample_perturbations(P[pick], 1, rv.translation_m * upm, rv.rotation_deg,
-                                      np.random.default_rng(cfg.seed))
-    out = []
-    for v, j in zip(views, src):
-        n = names[pick[j]]
-        f = train_by_name[n]
-        K = _render_size(f.intrinsics, cfg.render_width)
-        img = renderer.render(v, K, renderer.codes_for_frame(n)).rgb[0]
-        tr, rot = pose_errors(v, P[pick[j]])
-        out.append(SyntheticView(n, read_image(run.image_path(f)), img,
-                                 f"moved {float(tr) / upm:.3g} m, turned {float(rot):.3g}°"))
-    return out, (f"No cached views: rendered now at perturbed refined poses (uniform per axis, +-{rv.translation_m:g} m, "
-                 f"+-{rv.rotation_deg:g} deg) with the source frame's codes")
 
 
 def _jsonable(obj):

@@ -5,13 +5,13 @@ succeeds):
 
 * cameras.txt, images.txt, points3D.txt: a COLMAP text model of the labelled kept training
   frames (images named by frame name; SfM points when there are any, which the NeRF stage
-  uses to normalise the scene), plus wscloc.json with per-image flags ("interpolated");
+  uses to normalise the scene), plus wscloc.json (how the labels were made);
 * labels.json: per frame its status (``registered``: an SfM pose; ``interpolated``: no SfM
   pose, interpolated in time from registered neighbours of its sequence; ``given``: from the
   dataset or ground truth), the reason a frame was not registered, frames dropped, and the
   SfM steps with their timings;
 * config.json: the `LabelConfig` it ran with;
-* quality.json when every kept frame has ground truth: see `label_quality`.
+* quality.json when every kept frame has ground truth: see `wscloc.metrics.label_quality`.
 
 Label sources:
 
@@ -34,10 +34,13 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import WsclocError
+from ..formats.colmap import write_colmap_text
+from ..geometry.camera import Intrinsics
+from ..io import atomic_directory, atomic_write_json
+from ..metrics import format_quality, label_quality
 from ..run_dir import RunDir, RunFrame
 
 INITS = ("sfm", "input", "gt", "noisy")
-STATUSES = ("registered", "interpolated", "given")
 
 
 @dataclass
@@ -94,104 +97,6 @@ class LabelConfig:
         if unknown:
             raise WsclocError(f"label config: unknown keys {sorted(unknown)}")
         return cls(**d)
-
-
-# -- label quality ---------------------------------------------------------------------------
-
-def label_quality(
-    label_c2w: dict[str, np.ndarray],
-    gt_c2w: dict[str, np.ndarray],
-    flags: dict[str, str] | None = None,
-    total: int | None = None,
-    fit_on: tuple[str, ...] = ("registered", "given"),
-) -> dict:
-    """Errors of pose labels against ground truth after ONE Sim(3) alignment.
-
-    label_c2w: frame name -> (4, 4) label c2w in any frame and scale; gt_c2w: frame name ->
-    (4, 4) ground truth for (at least) every labelled frame; flags: frame name -> status
-    ("registered", "interpolated", "given"; default "given"); total: number of frames that
-    should have a label (default: len(gt_c2w)).
-
-    The similarity is Umeyama on the camera centres (labels -> ground truth) of the labelled
-    frames whose status is in ``fit_on`` (all labelled frames if fewer than 3 are), so that
-    interpolated guesses do not pull the alignment; it is applied to every label.
-    Translation errors are in ground-truth units, rotation errors in degrees.
-    Returns a JSON-ready dict: counts, ``alignment`` (scale, rotation, translation), errors
-    over all labelled frames (median / mean), the same over registered frames only when both
-    kinds exist, and per-frame errors.
-    """
-    from ..geometry import aligned_pose_errors
-
-    names = [n for n in label_c2w]
-    missing = [n for n in names if n not in gt_c2w]
-    if missing:
-        raise WsclocError(f"label quality: no ground truth for {len(missing)} labelled frame(s): {', '.join(missing[:5])}")
-    flags = {n: (flags or {}).get(n, "given") for n in names}
-    counts = {s: sum(1 for n in names if flags[n] == s) for s in STATUSES}
-    out: dict = {
-        "frames": int(total if total is not None else len(gt_c2w)),
-        "labelled": len(names),
-        **counts,
-    }
-    if len(names) < 3:
-        out["note"] = "fewer than 3 labelled frames: no Sim(3) alignment"
-        return out
-    est = np.stack([np.asarray(label_c2w[n], dtype=np.float64) for n in names])
-    gt = np.stack([np.asarray(gt_c2w[n], dtype=np.float64) for n in names])
-    fit = np.array([flags[n] in fit_on for n in names])
-    if fit.sum() < 3:
-        fit[:] = True
-    aligned = aligned_pose_errors(est, gt, fit_mask=fit)
-    t_err = np.asarray(aligned["trans_err"], dtype=np.float64)
-    r_err = np.asarray(aligned["rot_err_deg"], dtype=np.float64)
-    s, R, t = aligned["sim3"]
-
-    def summary(mask: np.ndarray) -> dict:
-        return {
-            "count": int(mask.sum()),
-            "translation_median": float(np.median(t_err[mask])),
-            "translation_mean": float(np.mean(t_err[mask])),
-            "rotation_median_deg": float(np.median(r_err[mask])),
-            "rotation_mean_deg": float(np.mean(r_err[mask])),
-        }
-
-    everything = np.ones(len(names), bool)
-    # Umeyama on camera centres fixes the rotation about the line of a straight path poorly:
-    # say so, so nobody reads an alignment artefact as label error.
-    centred = gt[fit, :3, 3] - gt[fit, :3, 3].mean(0)
-    sv = np.linalg.svd(centred, compute_uv=False)
-    conditioning = float(sv[1] / sv[0]) if sv[0] > 0 else 0.0
-    if conditioning < 0.1:
-        out["note"] = (f"camera centres nearly collinear (second/first singular value {conditioning:.3f}): the "
-                       f"alignment's rotation about the path is poorly determined, rotation errors may be inflated")
-    out["alignment"] = {"fit_frames": int(fit.sum()), "conditioning": conditioning, "scale": float(s), "rotation": np.asarray(R).tolist(), "translation": np.asarray(t).tolist()}
-    out["errors"] = summary(everything)
-    registered = np.array([flags[n] == "registered" for n in names])
-    if registered.any() and not registered.all():
-        out["errors_registered"] = summary(registered)
-    out["per_frame"] = [
-        {"name": n, "status": flags[n], "translation": float(te), "rotation_deg": float(re)}
-        for n, te, re in zip(names, t_err, r_err)
-    ]
-    return out
-
-
-def format_quality(q: dict, units: str = "m") -> str:
-    """One or two lines for the terminal."""
-    head = (f"labels: {q['labelled']}/{q['frames']} kept frames labelled "
-            f"({q['registered']} registered, {q['interpolated']} interpolated, {q['given']} given)")
-    if "errors" not in q:
-        return head + (f"; {q['note']}" if "note" in q else "")
-    e = q["errors"]
-    line = (f"{head}\nlabel error after Sim(3) alignment to ground truth: median {e['translation_median']:.4f} {units} / "
-            f"{e['rotation_median_deg']:.3f} deg, mean {e['translation_mean']:.4f} {units} / {e['rotation_mean_deg']:.3f} deg, "
-            f"scale {q['alignment']['scale']:.4g}")
-    if "errors_registered" in q:
-        r = q["errors_registered"]
-        line += (f"\n  registered only: median {r['translation_median']:.4f} {units} / {r['rotation_median_deg']:.3f} deg")
-    if "note" in q:
-        line += f"\n  note: {q['note']}"
-    return line
 
 
 # -- interpolation in time -------------------------------------------------------------------
@@ -348,95 +253,103 @@ def run_label(run_path: str | Path, cfg: LabelConfig, log=None) -> dict:
     return labels
 
 
+@dataclass
+class _Labelling:
+    """The labels of the kept frames before they are written."""
+
+    poses: dict[str, np.ndarray]
+    status: dict[str, str]  # frame name -> one of wscloc.metrics.STATUSES
+    intrinsics: dict[str, Intrinsics]
+    points: np.ndarray | None = None
+    colors: np.ndarray | None = None
+    reasons: dict[str, str] = field(default_factory=dict)  # frame name -> why SfM did not register it
+    dropped: list[dict] = field(default_factory=list)
+    sfm: dict | None = None
+
+
+def _sfm_labelling(run: RunDir, frames: list[RunFrame], cfg: LabelConfig, tmp: Path, log) -> _Labelling:
+    """SfM poses; the frames SfM did not register interpolated in time (or dropped)."""
+    work = tmp / "sfm" if cfg.keep_sfm else Path(tempfile.mkdtemp(prefix="wscloc-sfm-"))
+    try:
+        res = _sfm_labels(run, frames, cfg, work, log)
+    finally:
+        if not cfg.keep_sfm:
+            shutil.rmtree(work, ignore_errors=True)
+    lab = _Labelling(poses=dict(res.poses), status={n: "registered" for n in res.poses},
+                     intrinsics={**{f.name: f.intrinsics for f in frames}, **res.intrinsics},
+                     points=res.points_xyz, colors=res.points_rgb, reasons=dict(res.unregistered))
+    if lab.reasons and not cfg.drop_unregistered:
+        filled = interpolate_missing(frames, res.poses)
+        lab.poses.update(filled)
+        lab.status.update({n: "interpolated" for n in filled})
+    for n, why in lab.reasons.items():
+        if n not in lab.poses:
+            lab.dropped.append({"name": n, "reason": why if cfg.drop_unregistered else
+                                f"{why}; no registered frame in its sequence to interpolate from"})
+    lab.sfm = {
+        "options": cfg.sfm_options().to_dict(),
+        "model_sizes": res.model_sizes,
+        "merged": res.merged,
+        "linked": res.linked,
+        "steps": [asdict(s) for s in res.steps],
+        "seconds": res.seconds,
+    }
+    for n, why in lab.reasons.items():
+        log(f"label: {n}: not registered: {why}" + (" -> interpolated" if lab.status.get(n) == "interpolated" else " -> dropped"))
+    return lab
+
+
+def _given_labelling(frames: list[RunFrame], cfg: LabelConfig) -> _Labelling:
+    """Poses that need no SfM: the dataset's own (input), ground truth, or noisy ground truth."""
+    if cfg.init == "input":
+        lacking = [f.name for f in frames if f.input_c2w is None]
+        if lacking:
+            raise WsclocError(
+                f"--init input: the dataset has no input poses for {len(lacking)} of {len(frames)} kept frames "
+                f"(e.g. {lacking[0]!r}); use --init sfm, or a dataset that brings its poses (a COLMAP model, "
+                f"a transforms.json)"
+            )
+        poses = {f.name: f.input_c2w for f in frames}
+    elif cfg.init == "gt":
+        lacking = [f.name for f in frames if f.gt_c2w is None]
+        if lacking:
+            raise WsclocError(f"--init gt: no ground truth for {len(lacking)} kept frames (e.g. {lacking[0]!r})")
+        poses = {f.name: f.gt_c2w for f in frames}
+    else:  # noisy
+        poses = noisy_poses(frames, cfg.noise_t, cfg.noise_r, cfg.scale_drift, cfg.seed)
+    return _Labelling(poses=poses, status={f.name: "given" for f in frames},
+                      intrinsics={f.name: f.intrinsics for f in frames})
+
+
 def _write_labels(run: RunDir, frames: list[RunFrame], cfg: LabelConfig, out_dir: Path, log, t_start: float):
-    from ..formats.colmap import write_colmap_text
-    from ..io import atomic_directory, atomic_write_json
-
-    status: dict[str, str] = {}
-    poses: dict[str, np.ndarray] = {}
-    intrinsics = {f.name: f.intrinsics for f in frames}
-    points = colors = None
-    reasons: dict[str, str] = {}
-    dropped: list[dict] = []
-    sfm_info: dict | None = None
+    """Label the kept frames and write RUN/labels/initial/ (see the module docstring)."""
     with atomic_directory(out_dir, overwrite=True) as tmp:
-        if cfg.init == "sfm":
-            work = tmp / "sfm" if cfg.keep_sfm else Path(tempfile.mkdtemp(prefix="wscloc-sfm-"))
-            try:
-                res = _sfm_labels(run, frames, cfg, work, log)
-            finally:
-                if not cfg.keep_sfm:
-                    shutil.rmtree(work, ignore_errors=True)
-            poses.update(res.poses)
-            status.update({n: "registered" for n in res.poses})
-            intrinsics.update(res.intrinsics)
-            reasons = dict(res.unregistered)
-            if reasons and not cfg.drop_unregistered:
-                filled = interpolate_missing(frames, res.poses)
-                poses.update(filled)
-                status.update({n: "interpolated" for n in filled})
-            for n, why in reasons.items():
-                if n not in poses:
-                    dropped.append({"name": n, "reason": why if cfg.drop_unregistered else
-                                    f"{why}; no registered frame in its sequence to interpolate from"})
-            points, colors = res.points_xyz, res.points_rgb
-            sfm_info = {
-                "options": cfg.sfm_options().to_dict(),
-                "model_sizes": res.model_sizes,
-                "merged": res.merged,
-                "linked": res.linked,
-                "steps": [asdict(s) for s in res.steps],
-                "seconds": res.seconds,
-            }
-            for n, why in reasons.items():
-                log(f"label: {n}: not registered: {why}" + (" -> interpolated" if status.get(n) == "interpolated" else " -> dropped"))
-        elif cfg.init == "input":
-            lacking = [f.name for f in frames if f.input_c2w is None]
-            if lacking:
-                raise WsclocError(
-                    f"--init input: the dataset has no input poses for {len(lacking)} of {len(frames)} kept frames "
-                    f"(e.g. {lacking[0]!r}); use --init sfm, or a dataset that brings its poses (a COLMAP model, "
-                    f"a transforms.json)"
-                )
-            poses = {f.name: f.input_c2w for f in frames}
-            status = {f.name: "given" for f in frames}
-        elif cfg.init == "gt":
-            lacking = [f.name for f in frames if f.gt_c2w is None]
-            if lacking:
-                raise WsclocError(f"--init gt: no ground truth for {len(lacking)} kept frames (e.g. {lacking[0]!r})")
-            poses = {f.name: f.gt_c2w for f in frames}
-            status = {f.name: "given" for f in frames}
-        else:  # noisy
-            poses = noisy_poses(frames, cfg.noise_t, cfg.noise_r, cfg.scale_drift, cfg.seed)
-            status = {f.name: "given" for f in frames}
-
-        ordered = [f for f in frames if f.name in poses]
-        entries = [(f.name, intrinsics[f.name], poses[f.name]) for f in ordered]
-        flags = {n: ("interpolated",) for n, s in status.items() if s == "interpolated"}
-        write_colmap_text(tmp, entries, points, colors=colors, flags=flags or None,
-                          sidecar={"init": cfg.init})
+        lab = _sfm_labelling(run, frames, cfg, tmp, log) if cfg.init == "sfm" else _given_labelling(frames, cfg)
+        ordered = [f for f in frames if f.name in lab.poses]
+        entries = [(f.name, lab.intrinsics[f.name], lab.poses[f.name]) for f in ordered]
+        write_colmap_text(tmp, entries, lab.points, colors=lab.colors, sidecar={"init": cfg.init})
         labels = {
             "init": cfg.init,
             "config": cfg.to_dict(),
             "frames": [
-                {"name": f.name, "sequence": f.sequence, "time_index": f.time_index, "status": status[f.name],
-                 **({"reason": reasons[f.name]} if f.name in reasons else {})}
+                {"name": f.name, "sequence": f.sequence, "time_index": f.time_index, "status": lab.status[f.name],
+                 **({"reason": lab.reasons[f.name]} if f.name in lab.reasons else {})}
                 for f in ordered
             ],
-            "dropped": dropped,
+            "dropped": lab.dropped,
             "seconds": time.perf_counter() - t_start,
         }
-        if sfm_info is not None:
-            labels["sfm"] = sfm_info
+        if lab.sfm is not None:
+            labels["sfm"] = lab.sfm
         atomic_write_json(tmp / "labels.json", labels)
         atomic_write_json(tmp / "config.json", cfg.to_dict())
         quality = None
         if all(f.gt_c2w is not None for f in frames):
-            quality = label_quality({f.name: poses[f.name] for f in ordered}, {f.name: f.gt_c2w for f in frames},
-                                    status, total=len(frames))
+            quality = label_quality({f.name: lab.poses[f.name] for f in ordered}, {f.name: f.gt_c2w for f in frames},
+                                    lab.status, total=len(frames))
             quality["init"] = cfg.init
             atomic_write_json(tmp / "quality.json", quality)
-    return labels, quality, ordered, status
+    return labels, quality, ordered, lab.status
 
 
 def _command(args) -> int:
