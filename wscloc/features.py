@@ -37,6 +37,12 @@ from pathlib import Path
 import numpy as np
 
 from .errors import WsclocError
+from .geometry import hat, pixels_to_normalised
+from .io import atomic_save_npz
+from .run_dir import RunDir
+
+# OpenCV and scipy are imported where they are used: stages.prepare's config imports this
+# module and must stay importable without them.
 
 HISTOGRAM_BINS = 10
 
@@ -236,14 +242,6 @@ def match_descriptors(desc1: np.ndarray, desc2: np.ndarray, ratio: float = 0.8, 
     return np.stack([i, j], 1).astype(np.int32).reshape(-1, 2)
 
 
-def _normalise(xy: np.ndarray, K: np.ndarray, dist) -> np.ndarray:
-    import cv2
-
-    pts = np.asarray(xy, dtype=np.float64).reshape(-1, 1, 2)
-    d = np.asarray(dist, dtype=np.float64) if dist is not None and len(dist) else None
-    return cv2.undistortPoints(pts, np.asarray(K, dtype=np.float64), d).reshape(-1, 2)
-
-
 @dataclass
 class VerifiedMatches:
     """Result of `match_pair`.
@@ -287,7 +285,7 @@ def verify_matches(
     cv2.setRNGSeed(int(c.seed))
     kind = "essential" if use_e else "fundamental"
     if use_e:
-        n1, n2 = _normalise(p1, K1, dist1), _normalise(p2, K2, dist2)
+        n1, n2 = pixels_to_normalised(p1, K1, dist1), pixels_to_normalised(p2, K2, dist2)
         focal = float(np.mean([K1[0, 0], K1[1, 1], K2[0, 0], K2[1, 1]]))
 
     def estimate(method):
@@ -334,10 +332,6 @@ def match_pair(
 # -- epipolar geometry from poses (checks and diagnostics) ----------------------------------
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
 def fundamental_from_poses(K1: np.ndarray, c2w1: np.ndarray, K2: np.ndarray, c2w2: np.ndarray) -> np.ndarray:
     """Fundamental matrix F (3, 3) with x2^T F x1 = 0 for pixels x1 in camera 1, x2 in camera 2.
 
@@ -347,7 +341,7 @@ def fundamental_from_poses(K1: np.ndarray, c2w1: np.ndarray, K2: np.ndarray, c2w
     R2, t2 = c2w2[:3, :3], c2w2[:3, 3]
     R21 = R2.T @ R1  # camera 1 -> camera 2
     t21 = R2.T @ (t1 - t2)
-    E = _skew(t21) @ R21
+    E = np.asarray(hat(t21)) @ R21
     return np.linalg.inv(K2).T @ E @ np.linalg.inv(K1)
 
 
@@ -380,8 +374,6 @@ def sampson_distances(F: np.ndarray, xy1: np.ndarray, xy2: np.ndarray) -> np.nda
 
 def save_features(path: str | Path, names: list[str], keypoints: list[Keypoints]) -> None:
     """Write features.npz (see the module docstring) atomically."""
-    from .io import atomic_save_npz
-
     if len(names) != len(keypoints):
         raise ValueError(f"{len(names)} names but {len(keypoints)} keypoint sets")
     arrays: dict[str, np.ndarray] = {"names": np.array(list(names), dtype=np.str_).reshape(-1)}
@@ -397,8 +389,6 @@ def save_matches(path: str | Path, pairs: np.ndarray, matches: list[np.ndarray],
                  adjacent: np.ndarray | None = None) -> None:
     """Write matches.npz (see the module docstring) atomically.  ``adjacent`` (P,) bool
     marks the pairs of adjacent kept frames (default: all)."""
-    from .io import atomic_save_npz
-
     pairs = np.asarray(pairs, np.int32).reshape(-1, 2)
     adjacent = np.ones(len(pairs), bool) if adjacent is None else np.asarray(adjacent, bool).reshape(-1)
     if len(matches) != len(pairs) or len(putative) != len(pairs) or len(adjacent) != len(pairs):
@@ -411,8 +401,6 @@ def save_matches(path: str | Path, pairs: np.ndarray, matches: list[np.ndarray],
 
 
 def _npz_path(run, attr: str, filename: str) -> Path:
-    from .run_dir import RunDir
-
     if isinstance(run, RunDir):
         return getattr(run, attr)
     p = Path(run)

@@ -883,7 +883,7 @@ def translation_given_rotation(R: np.ndarray, y_a: np.ndarray, y_b: np.ndarray, 
     inliers refined by least squares, the sign chosen to put them in front of both cameras.
     Returns (t (3,) or None, inlier mask (M,), the standard deviation of t's direction in
     radians, from the inliers' residuals (first order; inf when they leave it free))."""
-    from .features import _skew
+    from .geometry import hat
 
     M = len(y_a)
     none = (None, np.zeros(M, dtype=bool), math.inf)
@@ -894,7 +894,7 @@ def translation_given_rotation(R: np.ndarray, y_a: np.ndarray, y_b: np.ndarray, 
     W = np.cross(ra, yb)  # row i . t = 0 for match i
 
     def sampson_scale(t: np.ndarray) -> np.ndarray:  # Sampson error = |W t| / this
-        E = _skew(t) @ R
+        E = np.asarray(hat(t)) @ R
         Ea, Eb = ya @ E.T, yb @ E
         return np.sqrt(np.maximum(Ea[:, 0] ** 2 + Ea[:, 1] ** 2 + Eb[:, 0] ** 2 + Eb[:, 1] ** 2, 1e-300))
 
@@ -994,7 +994,8 @@ def _link_poses(db_path: Path, image_dir: Path, rec, images: list[SfmImage], mis
     how)}, {image name: why not})."""
     import cv2
 
-    from .features import SiftConfig, _normalise, create_sift, extract_sift, match_descriptors
+    from .features import SiftConfig, create_sift, extract_sift, match_descriptors
+    from .geometry import pixels_to_normalised
     from .io import read_image
 
     pycolmap = import_pycolmap()
@@ -1039,8 +1040,8 @@ def _link_poses(db_path: Path, image_dir: Path, rec, images: list[SfmImage], mis
         for _, m in partners[:3]:
             K_m = cams[m]
             pair = verified[(n, m)]
-            y_n = _normalise(colmap_xy[n][pair[:, 0]], K_n.K, K_n.dist)
-            y_m = _normalise(colmap_xy[m][pair[:, 1]], K_m.K, K_m.dist)
+            y_n = pixels_to_normalised(colmap_xy[n][pair[:, 0]], K_n.K, K_n.dist)
+            y_m = pixels_to_normalised(colmap_xy[m][pair[:, 1]], K_m.K, K_m.dist)
             focal = float(np.mean([K_n.fx, K_n.fy, K_m.fx, K_m.fy]))
             cv2.setRNGSeed(int(opt.seed))
             # USAC with local optimisation: plain RANSAC's rotations were 2-5 deg off here (0.3 deg).
@@ -1083,8 +1084,8 @@ def _link_poses(db_path: Path, image_dir: Path, rec, images: list[SfmImage], mis
                 continue
             K_m = cams[m]
             R_nm = reg[m][:3, :3].T @ R_n
-            y_n = _normalise(kp_n.xy[put[:, 0]], K_n.K, K_n.dist)
-            y_m = _normalise(kp_m.xy[put[:, 1]], K_m.K, K_m.dist)
+            y_n = pixels_to_normalised(kp_n.xy[put[:, 0]], K_n.K, K_n.dist)
+            y_m = pixels_to_normalised(kp_m.xy[put[:, 1]], K_m.K, K_m.dist)
             t, inl, std = translation_given_rotation(
                 R_nm, y_n, y_m, opt.link_max_px / float(np.mean([K_n.fx, K_n.fy, K_m.fx, K_m.fy])), seed=opt.seed)
             if t is None:
