@@ -64,6 +64,7 @@ def wscloc(*args: str) -> None:
 def make_dino(out: Path) -> None:
     """The dino ring as a COLMAP project (images/ + sparse/0 with ground-truth poses)."""
     from wscloc.formats.colmap import write_colmap_text
+    from wscloc.geometry import pose_from_rt, pose_inverse
     from wscloc.geometry.camera import Intrinsics
 
     entries = []
@@ -73,8 +74,7 @@ def make_dino(out: Path) -> None:
             continue
         v = np.array(tok[1:], dtype=np.float64)
         K, R, t = v[:9].reshape(3, 3), v[9:18].reshape(3, 3), v[18:21]
-        c2w = np.eye(4)
-        c2w[:3, :3], c2w[:3, 3] = R.T, -R.T @ t  # the file gives world-to-camera K [R | t]
+        c2w = pose_inverse(pose_from_rt(R, t))  # the file gives world-to-camera K [R | t]
         # Pixel convention of the calibration: taken as OpenCV's (centre of the top-left
         # pixel at 0); at fx = 3310 a half-pixel shift is 0.01 degrees.
         entries.append((tok[0], Intrinsics(640, 480, K[0, 0], K[1, 1], K[0, 2], K[1, 2]), c2w))

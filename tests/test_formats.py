@@ -525,6 +525,50 @@ def test_folder_of_images(tmp_path):
     assert load_scene(root, "folder", intrinsics=given).frames[0].intrinsics == given.scaled(40, 30)
 
 
+
+def test_folder_takes_every_image_suffix_and_skips_other_files(tmp_path):
+    from PIL import Image
+
+    root = tmp_path / "shots"
+    root.mkdir()
+    for name in ("a.png", "b.JPG", "c.tif", "d.bmp", "e.webp"):
+        Image.fromarray(np.full((12, 16, 3), 90, np.uint8)).save(root / name, format=None if name != "b.JPG" else "JPEG")
+    (root / "notes.txt").write_text("not an image")
+    (root / "poses.json").write_text("{}")
+    (root / "depth.npy").write_bytes(b"\x93NUMPY")
+    scene = load_scene(root, "folder")
+    assert [f.name for f in scene.frames] == ["a.png", "b.JPG", "c.tif", "d.bmp", "e.webp"]
+    assert {(f.intrinsics.width, f.intrinsics.height) for f in scene.frames} == {(16, 12)}
+
+
+def test_hloc_files_round_trip_and_name_their_bad_lines(tmp_path):
+    from wscloc.formats.hloc import format_hloc_line, read_hloc
+
+    c2w = np.tile(np.eye(4), (3, 1, 1))
+    c2w[:, :3, :3] = Rotation.random(3, random_state=5).as_matrix()
+    c2w[:, :3, 3] = [[1.0, 2.0, 3.0], [-0.5, 0.0, 4.0], [0.0, 0.0, 0.0]]
+    lines = [format_hloc_line(f"q/im#{k}.png", p) for k, p in enumerate(c2w)]
+    path = tmp_path / "poses.txt"
+    path.write_text("# a comment\n\n" + lines[0] + "  # trailing note\n" + "\n".join(lines[1:]) + "\n")
+    names, back = read_hloc(path)
+    assert names == ["q/im#0.png", "q/im#1.png", "q/im#2.png"]  # '#' inside a name is kept
+    np.testing.assert_allclose(back, c2w, atol=1e-12)
+    w2c = np.linalg.inv(c2w[0])
+    parts = lines[0].split()
+    np.testing.assert_allclose([float(v) for v in parts[5:]], w2c[:3, 3], atol=1e-12)  # world-to-camera
+    assert float(parts[1]) >= 0
+    doubled = tmp_path / "doubled.txt"
+    q = [2 * float(v) for v in parts[1:5]]
+    doubled.write_text(" ".join(["x", *map(str, q), *parts[5:]]) + "\n")
+    with pytest.raises(WsclocError, match=r"doubled.txt:1: quaternion must be finite and of unit norm, got norm 2"):
+        read_hloc(doubled)
+    np.testing.assert_allclose(read_hloc(doubled, normalise=True)[1][0], c2w[0], atol=1e-12)
+    (tmp_path / "zero.txt").write_text("x 0 0 0 0 1 2 3\n")
+    with pytest.raises(WsclocError, match=r"zero.txt:1: quaternion must be finite and of non-zero norm"):
+        read_hloc(tmp_path / "zero.txt", normalise=True)
+    with pytest.raises(WsclocError, match=r"nowhere.txt: file not found"):
+        read_hloc(tmp_path / "nowhere.txt")
+
 # --------------------------------------------------------------------------- detection and the CLI
 
 

@@ -450,6 +450,24 @@ def test_geometry_runs_on_cuda():
     assert R.device.type == "cuda"
 
 
+def test_pixels_to_normalised_pinhole_and_distorted():
+    import cv2
+
+    K = np.array([[300.0, 0, 159.5], [0, 290.0, 119.5], [0, 0, 1]])
+    uv = RNG.uniform(0, 320, size=(50, 2))
+    for dist in ((), None, (0.0, 0.0, 0.0, 0.0)):
+        xy = G.pixels_to_normalised(uv, K, dist)
+        np.testing.assert_allclose(xy, (uv - [159.5, 119.5]) / [300.0, 290.0], rtol=0, atol=1e-15)
+    # distorted: projecting the normalised points with the distortion gives the pixels back
+    # (OpenCV's undistortion iterates a fixed number of times: mild distortion, sub-pixel check)
+    dist = (-0.05, 0.01, 0.0005, -0.0005, 0.0)
+    xy = G.pixels_to_normalised(uv, K, dist)
+    assert xy.shape == (50, 2) and xy.dtype == np.float64
+    pts = np.concatenate([xy, np.ones((50, 1))], 1)
+    back, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), K, np.array(dist))
+    np.testing.assert_allclose(back.reshape(-1, 2), uv, atol=1e-3)
+
+
 def test_look_at_points_the_optical_axis_at_the_target_with_image_up_towards_up():
     from wscloc.geometry import Intrinsics, look_at, project
 

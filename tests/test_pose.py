@@ -14,6 +14,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from pose_fixtures import INTRINSICS, SynthRenderer, exact_matches, make_run, trajectory  # noqa: E402
 
 from wscloc.errors import WsclocError  # noqa: E402
+from wscloc.formats.hloc import read_hloc  # noqa: E402
 from wscloc.geometry import (  # noqa: E402
     axis_angle_to_matrix,
     matrix_to_quat_wxyz,
@@ -25,7 +26,7 @@ from wscloc.geometry import (  # noqa: E402
 from wscloc.io import read_image, write_image  # noqa: E402
 from wscloc.pose import data, losses, models  # noqa: E402
 from wscloc.pose.config import PoseTrainConfig, RVSConfig  # noqa: E402
-from wscloc.pose.localize import Localizer, localize_run, note_path, read_hloc, write_hloc  # noqa: E402
+from wscloc.pose.localize import Localizer, localize_run, note_path, write_hloc  # noqa: E402
 from wscloc.pose.rvs import ViewSynthesizer, label_units_per_metre, sample_perturbations  # noqa: E402
 from wscloc.pose.train import train_pose, validation_indices  # noqa: E402
 from wscloc.synth.renderer import render  # noqa: E402

@@ -30,6 +30,7 @@ from ..geometry.camera import Intrinsics
 from ..io import atomic_directory, atomic_write_text
 from ..scene import Frame, Scene, assign_time_indices, natural_key
 from . import common
+from ..geometry.lie import pose_inverse
 from ..geometry.rotations import matrix_to_quat_wxyz
 
 PIXEL_OFFSET = 0.5  # COLMAP pixel coordinate of the centre of the top-left pixel
@@ -160,10 +161,9 @@ def write_colmap_text(
         names.add(name)
         c2w = common.checked_c2w(c2w, f"pose of {name}")
         cam_id = cameras.setdefault(intr, len(cameras) + 1)
-        R_cw = c2w[:3, :3].T
-        t_cw = -R_cw @ c2w[:3, 3]
-        q = matrix_to_quat_wxyz(R_cw)
-        fields = [str(image_id), *map(_num, q), *map(_num, t_cw), str(cam_id), name]
+        cam_from_world = pose_inverse(c2w)
+        q = matrix_to_quat_wxyz(cam_from_world[:3, :3])
+        fields = [str(image_id), *map(_num, q), *map(_num, cam_from_world[:3, 3]), str(cam_id), name]
         image_lines.append(" ".join(fields) + "\n\n")
 
     cam_lines = []

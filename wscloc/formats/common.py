@@ -22,7 +22,8 @@ from ..io import atomic_write_json, read_json
 from ..scene import Frame, Scene
 from ..geometry.rotations import check_rotation
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+# every image suffix a reader or `wscloc localize` takes (PIL reads them all)
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".ppm", ".pgm", ".webp")
 SIDECAR = "wscloc.json"
 POSE_KINDS = ("gt", "input")
 

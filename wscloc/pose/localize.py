@@ -1,6 +1,6 @@
 """Localization: poses of new images from a trained regressor, in the hloc format.
 
-Output, one line per image (the hloc / visuallocalization.net format)::
+Output, one line per image (the hloc / visuallocalization.net format, `wscloc.formats.hloc`)::
 
     name qw qx qy qz tx ty tz
 
@@ -26,14 +26,13 @@ import numpy as np
 import torch
 
 from ..errors import WsclocError
-from ..geometry import matrix_to_quat_wxyz, quat_wxyz_to_matrix
+from ..formats.common import IMAGE_SUFFIXES
+from ..formats.hloc import format_hloc_line
 from ..io import atomic_write_json, atomic_write_text
 from ..run_dir import RunDir
 from ..scene import natural_key
 from . import data
 from .models import PoseRegressor, load_model
-
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 
 def expand_images(inputs: Sequence[str | Path]) -> list[Path]:
@@ -111,15 +110,6 @@ class Localizer:
         return Localization(names, np.concatenate(out), self.meta)
 
 
-def format_hloc_line(name: str, c2w: np.ndarray) -> str:
-    """``name qw qx qy qz tx ty tz`` (world-to-camera) for a camera-to-world (4, 4) pose."""
-    R = np.asarray(c2w[:3, :3], dtype=np.float64)
-    R_w2c = R.T
-    t_w2c = -R_w2c @ np.asarray(c2w[:3, 3], dtype=np.float64)
-    q = matrix_to_quat_wxyz(R_w2c)
-    return " ".join([name] + [repr(float(x)) for x in (*q, *t_w2c)])
-
-
 def write_hloc(path: str | Path, names: Sequence[str], c2w: np.ndarray, note: dict | None = None) -> None:
     """Write the hloc file (atomically) and, with ``note``, FILE.json beside it."""
     if len(names) != len(c2w):
@@ -134,40 +124,6 @@ def write_hloc(path: str | Path, names: Sequence[str], c2w: np.ndarray, note: di
 def note_path(path: str | Path) -> Path:
     path = Path(path)
     return path.with_name(path.name + ".json")
-
-
-def read_hloc(path: str | Path) -> tuple[list[str], np.ndarray]:
-    """Read an hloc pose file -> (names, camera-to-world (N, 4, 4) float64).  Blank lines and
-    lines starting with '#' are skipped; anything else malformed is a WsclocError naming the
-    line."""
-    path = Path(path)
-    try:
-        lines = path.read_text(encoding="utf-8").splitlines()
-    except FileNotFoundError:
-        raise WsclocError(f"{path}: file not found") from None
-    names, poses = [], []
-    for lineno, line in enumerate(lines, 1):
-        s = line.strip()
-        if not s or s.startswith("#"):
-            continue
-        parts = s.split()
-        if len(parts) != 8:
-            raise WsclocError(f"{path}:{lineno}: expected 'name qw qx qy qz tx ty tz' (8 fields), got {len(parts)}")
-        try:
-            vals = np.array([float(x) for x in parts[1:]])
-        except ValueError:
-            raise WsclocError(f"{path}:{lineno}: pose values must be numbers, got {' '.join(parts[1:])!r}") from None
-        q, t = vals[:4], vals[4:]
-        nq = np.linalg.norm(q)
-        if not np.all(np.isfinite(vals)) or abs(nq - 1) > 1e-3:
-            raise WsclocError(f"{path}:{lineno}: quaternion must be finite and of unit norm, got norm {nq:.6g}")
-        R_w2c = quat_wxyz_to_matrix(q)
-        c2w = np.eye(4)
-        c2w[:3, :3] = R_w2c.T
-        c2w[:3, 3] = -R_w2c.T @ t
-        names.append(parts[0])
-        poses.append(c2w)
-    return names, np.array(poses).reshape(-1, 4, 4)
 
 
 def localization_note(meta: dict, run: RunDir | None = None) -> dict:

@@ -74,35 +74,18 @@ def _read_poses(path):
     import numpy as np
 
     from ..errors import WsclocError
-    from ..geometry import quat_wxyz_to_matrix
+    from ..formats.hloc import read_hloc
 
     path = Path(path)
     try:
         lines = [ln.split("#", 1)[0].strip() for ln in path.read_text().splitlines()]
     except OSError as e:
         raise WsclocError(f"{path}: cannot read ({e})") from None
-    lines = [ln for ln in lines if ln]
     tokens = " ".join(lines).split()
-    try:
-        if len(tokens) == 16 and all(_is_float(t) for t in tokens):
-            return [(path.stem, np.array([float(t) for t in tokens]).reshape(4, 4))]
-        out = []
-        for i, ln in enumerate(lines, 1):
-            t = ln.split()
-            if len(t) != 8:
-                raise WsclocError(f"{path}:{i}: expected 'NAME qw qx qy qz tx ty tz', got {len(t)} fields")
-            q = np.array([float(x) for x in t[1:5]])
-            if not np.all(np.isfinite(q)) or np.linalg.norm(q) < 1e-9:
-                raise WsclocError(f"{path}:{i}: bad quaternion {t[1:5]}")
-            R = quat_wxyz_to_matrix(q / np.linalg.norm(q))
-            tr = np.array([float(x) for x in t[5:8]])
-            c2w = np.eye(4)
-            c2w[:3, :3] = R.T
-            c2w[:3, 3] = -R.T @ tr
-            out.append((t[0].replace("/", "_"), c2w))
-        return out
-    except ValueError as e:
-        raise WsclocError(f"{path}: not a number ({e})") from None
+    if len(tokens) == 16 and all(_is_float(t) for t in tokens):
+        return [(path.stem, np.array([float(t) for t in tokens]).reshape(4, 4))]
+    names, c2w = read_hloc(path, normalise=True)
+    return [(n.replace("/", "_"), p) for n, p in zip(names, c2w)]
 
 
 def _is_float(t: str) -> bool:

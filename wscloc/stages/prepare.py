@@ -41,11 +41,11 @@ import numpy as np
 
 from ..errors import WsclocError
 from ..features import MatchConfig, SiftConfig
+from ..formats.common import IMAGE_SUFFIXES
 from ..run_dir import RunDir, RunFrame
 from ..scene import Frame, Scene
 
 PAIR_MODES = ("auto", "adjacent", "all")
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".ppm", ".pgm", ".webp")
 
 
 @dataclass
