@@ -64,6 +64,7 @@ def wscloc(*args: str) -> None:
 def make_dino(out: Path) -> None:
     """The dino ring as a COLMAP project (images/ + sparse/0 with ground-truth poses)."""
     from wscloc.formats.colmap import write_colmap_text
+    from wscloc.geometry import pose_from_rt, pose_inverse
     from wscloc.geometry.camera import Intrinsics
 
     entries = []
@@ -73,8 +74,7 @@ def make_dino(out: Path) -> None:
             continue
         v = np.array(tok[1:], dtype=np.float64)
         K, R, t = v[:9].reshape(3, 3), v[9:18].reshape(3, 3), v[18:21]
-        c2w = np.eye(4)
-        c2w[:3, :3], c2w[:3, 3] = R.T, -R.T @ t  # the file gives world-to-camera K [R | t]
+        c2w = pose_inverse(pose_from_rt(R, t))  # the file gives world-to-camera K [R | t]
         # Pixel convention of the calibration: taken as OpenCV's (centre of the top-left
         # pixel at 0); at fx = 3310 a half-pixel shift is 0.01 degrees.
         entries.append((tok[0], Intrinsics(640, 480, K[0, 0], K[1, 1], K[0, 2], K[1, 2]), c2w))
@@ -121,7 +121,7 @@ def sfm_variant(run: Path, options, work: Path) -> dict:
     """Run SfM with ``options`` on the run's kept frames; registered count, errors, time."""
     from wscloc.run_dir import RunDir
     from wscloc.sfm import SfmImage, run_sfm
-    from wscloc.stages.label import label_quality
+    from wscloc.metrics import label_quality
 
     rd = RunDir(run)
     frames = rd.frames("train")
@@ -146,8 +146,8 @@ def sfm_variant(run: Path, options, work: Path) -> dict:
     gt = {f.name: f.gt_c2w for f in frames}
     if len(res.poses) >= 3:
         q = label_quality(res.poses, gt, {n: "registered" for n in res.poses}, total=len(frames))
-        out.update(t_med=q["errors"]["translation_median"], r_med=q["errors"]["rotation_median_deg"],
-                   t_mean=q["errors"]["translation_mean"], r_mean=q["errors"]["rotation_mean_deg"],
+        out.update(t_med=q["errors"]["trans_median"], r_med=q["errors"]["rot_median_deg"],
+                   t_mean=q["errors"]["trans_mean"], r_mean=q["errors"]["rot_mean_deg"],
                    scale=q["alignment"]["scale"])
     return out
 
@@ -166,8 +166,8 @@ def label_stage(run: Path) -> dict:
     out = {"registered": q["registered"], "interpolated": q["interpolated"], "labelled": q["labelled"],
            "frames": q["frames"], "seconds": seconds}
     if "errors" in q:
-        out.update(t_med=q["errors"]["translation_median"], r_med=q["errors"]["rotation_median_deg"],
-                   t_mean=q["errors"]["translation_mean"], r_mean=q["errors"]["rotation_mean_deg"],
+        out.update(t_med=q["errors"]["trans_median"], r_med=q["errors"]["rot_median_deg"],
+                   t_mean=q["errors"]["trans_mean"], r_mean=q["errors"]["rot_mean_deg"],
                    scale=q["alignment"]["scale"])
     return out
 

@@ -110,13 +110,13 @@ def evaluate(tr, frames: int) -> dict:
     import torch
 
     from wscloc.nerf.evaluation import trainer_renderer, training_view_psnr
-    from wscloc.nerf.trainer import label_errors
+    from wscloc.metrics import aligned_pose_errors
 
     with torch.no_grad():
         tv = training_view_psnr(trainer_renderer(tr), tr.data, frames)
-    e = label_errors(tr.refined_c2w(), tr.data.gt_c2w)
+    e = aligned_pose_errors(tr.refined_c2w(), tr.data.gt_c2w)["summary"]
     return {"step": tr.step, "psnr": tv["psnr_mean"], "psnr_static": tv["psnr_static_mean"],
-            "label_t": e["median_translation"], "label_r": e["median_rotation_deg"]}
+            "label_t": e["trans_median"], "label_r": e["rot_median_deg"]}
 
 
 def worker(args) -> dict:
@@ -127,7 +127,8 @@ def worker(args) -> dict:
 
     torch.set_num_threads(args.threads)
     from wscloc.nerf.data import load_training_data
-    from wscloc.nerf.trainer import Trainer, label_errors
+    from wscloc.metrics import aligned_pose_errors
+    from wscloc.nerf.trainer import Trainer
     from wscloc.run_dir import RunDir
 
     cfg = mlp_config(args.steps) if args.worker == "mlp" else fast_config(args.steps)
@@ -136,9 +137,9 @@ def worker(args) -> dict:
         warnings.simplefilter("ignore", UserWarning)
         tr = Trainer(data, cfg, out_dir=None, tensorboard=False)
     rss_before = _rss_mb()
-    e0 = label_errors(tr.refined_c2w(), data.gt_c2w)
+    e0 = aligned_pose_errors(tr.refined_c2w(), data.gt_c2w)["summary"]
     out = {"backend": cfg.backend, "config": cfg.to_dict(), "threads": args.threads,
-           "initial_label_t": e0["median_translation"], "initial_label_r": e0["median_rotation_deg"],
+           "initial_label_t": e0["trans_median"], "initial_label_r": e0["rot_median_deg"],
            "rss_before_training_mb": rss_before}
     if cfg.backend == "grid":
         from wscloc.nerf.grid_field import describe

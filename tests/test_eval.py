@@ -17,7 +17,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from wscloc.errors import WsclocError
-from wscloc.stages.eval import EvalConfig, evaluate, find_pose_models, format_summary
+from wscloc.stages.eval import EvalConfig, find_pose_models, format_summary
+from wscloc.stages.eval import main as eval_main
 
 SMALL = dict(backbone="mobilenet_v3_small", hidden_dim=64, dropout=0.0, input_width=24, batch_size=8, val_fraction=0.25)
 FAST = dict(render_frames=2, synthetic_views=2, render_width=40)
@@ -40,7 +41,7 @@ def complete_run(tmp_path_factory, tiny_room):
     pose_main(PoseTrainConfig(labels="initial", rvs=False, interframe=False, steps=2, **SMALL, name="baseline"), run, **quiet)
     pose_main(PoseTrainConfig(labels="refined", steps=2, if_pairs=1, if_matches=16, if_start=0.0,
                                     rvs_config=RVSConfig(views_per_frame=1), **SMALL, name="wscloc"), run, **quiet)
-    metrics = evaluate(run.path, EvalConfig(**FAST), log=lambda m: None)
+    metrics = eval_main(EvalConfig(**FAST), run.path, log=lambda m: None)
     return run, metrics
 
 
@@ -142,11 +143,10 @@ def test_metrics_match_an_independent_computation(complete_run):
 
     # label quality equals what the nerf stage wrote (same function, same alignment); PSNR is its
     stored = json.loads((run.labels_dir("refined") / "quality.json").read_text())
-    names = {"count": "count", "trans_median": "translation_median", "trans_mean": "translation_mean",
-             "rot_median_deg": "rotation_median_deg", "rot_mean_deg": "rotation_mean_deg"}
+    keys = {"count", "trans_median", "trans_mean", "rot_median_deg", "rot_mean_deg"}  # one schema everywhere
     for kind, want in (("initial", stored["initial"]), ("refined", stored["errors"])):
         got = metrics["labels"][kind]["errors"]
-        assert got.keys() == names.keys() and all(got[k] == pytest.approx(want[names[k]], rel=1e-9) for k in got)
+        assert got.keys() == want.keys() == keys and all(got[k] == pytest.approx(want[k], rel=1e-9) for k in got)
     nerf_metrics = json.loads((run.stage_dir("nerf") / "metrics.json").read_text())
     assert metrics["psnr"]["test_views"]["psnr_mean"] == pytest.approx(nerf_metrics["test_views"]["psnr_mean"])
     assert metrics["psnr"]["test_views"]["views"] == 2
@@ -172,15 +172,15 @@ def test_pose_models_are_found_generically_and_can_be_chosen(complete_run, tmp_p
 
     models, unfinished = find_pose_models(RunDir(copy))
     assert [m.name for m in models] == ["pose-extra", "pose/wscloc"] and unfinished == ["pose/baseline"]
-    m = evaluate(copy, EvalConfig(pose=["pose-extra"], report=False), log=lambda s: None)
+    m = eval_main(EvalConfig(pose=["pose-extra"], report=False), copy, log=lambda s: None)
     assert list(m["models"]) == ["pose-extra"] and m["main"] == "pose-extra"
     assert (copy / "eval" / "predictions.txt").is_file() and not (copy / "eval" / "report.html").exists()
     assert any("pose/baseline" in n and "interrupted" in n for n in m["notes"])
-    m = evaluate(copy, EvalConfig(main="pose-extra", report=False), log=lambda s: None)
+    m = eval_main(EvalConfig(main="pose-extra", report=False), copy, log=lambda s: None)
     assert m["main"] == "pose-extra" and list(m["models"]) == ["pose-extra", "pose/wscloc"]
     assert (copy / "eval" / "predictions_wscloc.txt").is_file()
     with pytest.raises(WsclocError, match="--pose 'nope'.*found pose-extra, pose/wscloc"):
-        evaluate(copy, EvalConfig(pose=["nope"]), log=lambda s: None)
+        eval_main(EvalConfig(pose=["nope"]), copy, log=lambda s: None)
 
     from wscloc.cli import main
 
@@ -200,14 +200,14 @@ def test_a_failed_evaluation_leaves_the_previous_one(complete_run, tmp_path, mon
     copy = tmp_path / "run"
     shutil.copytree(run.path, copy)
     before = (copy / "eval" / "metrics.json").read_bytes()
-    import wscloc.pose.localize as localize
+    import wscloc.stages.eval as eval_stage
 
     def broken(*a, **k):
         raise RuntimeError("disk full")
 
-    monkeypatch.setattr(localize, "write_hloc", broken)
+    monkeypatch.setattr(eval_stage, "write_hloc", broken)
     with pytest.raises(RuntimeError, match="disk full"):
-        evaluate(copy, EvalConfig(report=False), log=lambda s: None)
+        eval_main(EvalConfig(report=False), copy, log=lambda s: None)
     assert (copy / "eval" / "metrics.json").read_bytes() == before
     assert sorted(p.name for p in copy.iterdir() if p.name.startswith(".")) == []  # no temporary left
 
@@ -230,16 +230,16 @@ def test_missing_stages_say_which_stage_to_run(complete_run, tmp_path, capsys):
         return dst
 
     with pytest.raises(WsclocError, match="run directory not found"):
-        evaluate(tmp_path / "nowhere")
+        eval_main(EvalConfig(), tmp_path / "nowhere")
     no_prepare = partial_copy("a", [])
     with pytest.raises(WsclocError, match="stage 'prepare' has not finished.*wscloc prepare"):
-        evaluate(no_prepare)
+        eval_main(EvalConfig(), no_prepare)
     no_labels = partial_copy("b", ["prepare"])
     with pytest.raises(WsclocError, match=r"stages label, nerf, pose missing; run `wscloc label .*`; then `wscloc nerf"):
-        evaluate(no_labels)
+        eval_main(EvalConfig(), no_labels)
     only_labels = partial_copy("c", ["prepare", "labels"])
     with pytest.raises(WsclocError, match=r"stages nerf, pose missing.*`wscloc nerf .*--partial.*`wscloc pose"):
-        evaluate(only_labels)
+        eval_main(EvalConfig(), only_labels)
     no_pose = partial_copy("d", ["prepare", "labels", "nerf"])
     assert main(["eval", str(no_pose)]) == 2
     err = capsys.readouterr().err
@@ -247,8 +247,8 @@ def test_missing_stages_say_which_stage_to_run(complete_run, tmp_path, capsys):
     baseline_only = partial_copy("e", ["prepare", "pose/baseline"])
     shutil.copytree(src / "labels" / "initial", baseline_only / "labels" / "initial")
     with pytest.raises(WsclocError, match="stage nerf missing.*--partial"):
-        evaluate(baseline_only)
-    m = evaluate(baseline_only, EvalConfig(partial=True, **FAST), log=lambda s: None)
+        eval_main(EvalConfig(), baseline_only)
+    m = eval_main(EvalConfig(partial=True, **FAST), baseline_only, log=lambda s: None)
     assert list(m["models"]) == ["pose/baseline"] and m["psnr"] is None
     assert "refined" not in m["labels"] and m["labels"]["initial"]["errors"]["count"] == 8
     assert any("stage nerf" in n for n in m["notes"])
@@ -268,7 +268,7 @@ def test_without_ground_truth_it_reports_what_it_can(complete_run, tmp_path):
     nm = json.loads(nerf_metrics.read_text())
     del nm["test_views"]
     nerf_metrics.write_text(json.dumps(nm))
-    m = evaluate(copy, EvalConfig(pose=["baseline"], **FAST), log=lambda s: None)
+    m = eval_main(EvalConfig(pose=["baseline"], **FAST), copy, log=lambda s: None)
     assert m["ground_truth"] is False and "errors" not in m["models"]["pose/baseline"]
     assert m["labels"].get("initial") is None and "test_views" not in (m["psnr"] or {})
     assert m["test_coverage"] is None

@@ -25,7 +25,8 @@ from wscloc.nerf.data import TrainingData
 from wscloc.nerf.losses import nerfw_loss
 from wscloc.nerf.render import Rays, camera_rays, render_rays, sample_pdf
 from wscloc.nerf.sampling import TrainingRays, bilinear, compute_normalization, match_table, triangulate_matches
-from wscloc.nerf.trainer import Trainer, TrainingDiverged, label_errors
+from wscloc.metrics import aligned_pose_errors
+from wscloc.nerf.trainer import Trainer, TrainingDiverged
 
 
 # -- an analytic scene: the inside of a textured box ---------------------------------------------
@@ -506,7 +507,7 @@ def _fit_cfg(**kw) -> NerfConfig:
 
 def rotation_errors_best_rotation(est: np.ndarray, gt: np.ndarray) -> np.ndarray:
     """Per-frame rotation error (deg) after the best global rotation (chordal mean).  The
-    Sim(3) of ``label_errors`` is fitted on camera centres only; on this small ring of cameras
+    Sim(3) of ``aligned_pose_errors`` is fitted on camera centres only; on this small ring of cameras
     its own rotation error (centre noise / ring radius) swamps the per-frame rotation errors."""
     from wscloc.geometry import project_to_so3, rotation_distance
 
@@ -520,13 +521,13 @@ def test_training_refines_noisy_poses_and_raises_psnr():
     errors go down and the training PSNR goes up."""
     data = box_data(8, noise=(0.08, 6.0), matches=True)
     tr = Trainer(data, _fit_cfg(steps=300, log_every=100))
-    e0 = label_errors(data.init_c2w, data.gt_c2w)
+    e0 = aligned_pose_errors(data.init_c2w, data.gt_c2w)["summary"]
     r0 = np.median(rotation_errors_best_rotation(data.init_c2w, data.gt_c2w))
     hist = tr.train()
-    e1 = label_errors(tr.refined_c2w(), data.gt_c2w)
+    e1 = aligned_pose_errors(tr.refined_c2w(), data.gt_c2w)["summary"]
     r1 = np.median(rotation_errors_best_rotation(tr.refined_c2w(), data.gt_c2w))
     assert hist[-1]["psnr"] > hist[0]["psnr"] + 3.0
-    assert e1["median_translation"] < 0.7 * e0["median_translation"], (e0["median_translation"], e1["median_translation"])
+    assert e1["trans_median"] < 0.7 * e0["trans_median"], (e0["trans_median"], e1["trans_median"])
     assert r1 < 0.75 * r0, (r0, r1)
 
 
@@ -692,7 +693,7 @@ def test_nerf_stage_and_render(labelled_run, tmp_path, capsys):
     assert np.abs(rgb["other"] - rgb[stem]).mean() > 0.5 and np.nanmean(np.abs(depth["other"] - depth[stem])) > 1e-3
 
 
-def test_label_errors_fit_leaves_out_flagged_frames():
+def test_aligned_errors_fit_leaves_out_flagged_frames():
     """One far-off frame must not tilt the alignment of all the others when it is left out of
     the fit (the trainer leaves out interpolated labels): the others come out exact."""
     from scipy.spatial.transform import Rotation
@@ -709,12 +710,12 @@ def test_label_errors_fit_leaves_out_flagged_frames():
     est[0, :3, 3] += 10.0
     fit = np.ones(12, bool)
     fit[0] = False
-    e = label_errors(est, gt, fit)
-    assert max(e["translation"][1:]) < 1e-9 and max(e["rotation_deg"][1:]) < 1e-6
-    assert e["translation"][0] == pytest.approx(10.0 * np.sqrt(3) / s, rel=1e-6)
-    assert math.isclose(e["sim3_scale"], 1 / s, rel_tol=1e-9)
-    skewed = label_errors(est, gt)  # fitted on all: the outlier moves every frame
-    assert np.median(skewed["translation"][1:]) > 0.1
+    e = aligned_pose_errors(est, gt, fit_mask=fit)
+    assert max(e["trans_err"][1:]) < 1e-9 and max(e["rot_err_deg"][1:]) < 1e-6
+    assert e["trans_err"][0] == pytest.approx(10.0 * np.sqrt(3) / s, rel=1e-6)
+    assert math.isclose(e["sim3"][0], 1 / s, rel_tol=1e-9)
+    skewed = aligned_pose_errors(est, gt)  # fitted on all: the outlier moves every frame
+    assert np.median(skewed["trans_err"][1:]) > 0.1
 
 
 def test_evaluation_width_downsamples_image_and_camera_together():

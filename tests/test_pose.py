@@ -31,7 +31,8 @@ from wscloc.stages.nerf import main as nerf_main
 from wscloc.nerf.config import make_config
 from wscloc.pose import data, losses, models
 from wscloc.pose.config import PoseTrainConfig, RVSConfig
-from wscloc.pose.localize import Localizer, localize_run, note_path, read_hloc, write_hloc
+from wscloc.formats.hloc import read_hloc
+from wscloc.pose.localize import Localizer, localize_run, note_path, write_hloc
 from wscloc.pose.renderer import Renderer, load_renderer
 from wscloc.pose.rvs import ViewSynthesizer, label_units_per_metre, sample_perturbations
 from wscloc.pose.train import load_pairs, validation_indices

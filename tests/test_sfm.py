@@ -9,7 +9,6 @@ import numpy as np
 import pycolmap
 import pytest
 
-from wscloc.cli import main
 from wscloc.geometry import so3_exp
 from wscloc.geometry.camera import Intrinsics, look_at, project
 from wscloc.geometry.twoview import (

@@ -156,8 +156,8 @@ def add_config_options(parser: argparse.ArgumentParser, cls, options: list[Optio
 
 
 def add_stage_options(parser: argparse.ArgumentParser, presets: list[str] | None = None,
-                      default_preset: str | None = None, overwrite_help: str = "discard this stage's outputs and "
-                      "start over") -> None:
+                      default_preset: str | None = None,
+                      overwrite_help: str | None = "discard this stage's outputs and start over") -> None:
     """The options every stage has, with the same names: --preset, --set, --overwrite,
     --quiet."""
     if presets:
@@ -166,7 +166,8 @@ def add_stage_options(parser: argparse.ArgumentParser, presets: list[str] | None
     parser.add_argument("--set", action="append", metavar="KEY=VALUE", default=None,
                         help="override any configuration key (JSON value), nested keys dotted, e.g. "
                              "--set steps=500 --set field_options.width=128; repeatable")
-    parser.add_argument("--overwrite", action="store_true", help=overwrite_help)
+    if overwrite_help is not None:  # None: a stage whose outputs are always rebuilt
+        parser.add_argument("--overwrite", action="store_true", help=overwrite_help)
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -211,7 +212,7 @@ class StageCommand:
     positionals: tuple = (("run", dict(metavar="RUN", help="run directory")),)
     preset_kind: str | None = None
     default_preset: str | None = None
-    overwrite_help: str = "discard this stage's outputs and start over"
+    overwrite_help: str | None = "discard this stage's outputs and start over"
     extra: Any = None  # (parser) -> None: options that are not config keys
 
     def register(self, sub) -> argparse.ArgumentParser:

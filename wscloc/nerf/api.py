@@ -34,7 +34,7 @@ import torch
 from ..device import pick_device
 from ..errors import WsclocError
 from ..features import luminance_histogram
-from ..geometry.camera import Intrinsics
+from ..geometry.camera import Intrinsics, pixels_to_normalised
 from ..geometry.lie import se3_exp
 from ..io import read_json
 from ..run_dir import RunDir
@@ -65,12 +65,7 @@ class ImageRender:
 
 def pixel_xy(intr: Intrinsics, uv: np.ndarray) -> np.ndarray:
     """Pixels (M, 2) -> undistorted normalised camera coordinates (M, 2) float64."""
-    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
-    if intr.dist and any(abs(c) > 0 for c in intr.dist):
-        import cv2
-
-        return cv2.undistortPoints(uv.reshape(-1, 1, 2), intr.K, np.asarray(intr.dist, dtype=np.float64)).reshape(-1, 2)
-    return np.stack([(uv[:, 0] - intr.cx) / intr.fx, (uv[:, 1] - intr.cy) / intr.fy], -1)
+    return pixels_to_normalised(uv, intr.K, intr.dist)
 
 
 def render_xy(model: WFTNeRF, cfg, c2w_n: torch.Tensor, xy: torch.Tensor, scale: torch.Tensor, near: float,

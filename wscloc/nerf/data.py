@@ -16,7 +16,8 @@ from ..errors import WsclocError
 from ..features import load_features, load_matches
 from ..formats.colmap import find_model, read_colmap_poses
 from ..geometry.camera import Intrinsics
-from ..io import read_image, read_json
+from ..io import read_image
+from ..metrics import label_status
 from ..run_dir import RunDir
 from .sampling import match_pairs, match_table, triangulate_matches
 
@@ -82,10 +83,7 @@ def load_training_data(run: RunDir, log=print) -> TrainingData:
     if not labels_dir.is_dir() or find_model(labels_dir) is None:
         raise WsclocError(f"{run.path}: no initial labels in {labels_dir}; run `wscloc label {run.path}` first")
     poses = read_colmap_poses(labels_dir)
-    status = {}
-    labels_json = labels_dir / "labels.json"
-    if labels_json.is_file():
-        status = {d["name"]: d.get("status", "given") for d in read_json(labels_json).get("frames", [])}
+    status = label_status(labels_dir)
     kept = [f for f in train if f.name in poses]
     missing = [f.name for f in train if f.name not in poses]
     if missing:

@@ -8,6 +8,7 @@ import numpy as np
 
 from ..geometry import align_poses_sim3, umeyama
 from ..io import read_image
+from ..metrics import alignment_mask
 from ..run_dir import RunDir
 from .api import NerfRenderer, psnr_np
 from .data import TestView, TrainingData
@@ -51,8 +52,7 @@ def test_view_psnr(renderer: NerfRenderer, data: TrainingData, max_views: int, p
     if data.gt_c2w is None or not data.test:
         return None
     refined = renderer.refined_c2w()
-    fit = data.not_interpolated()
-    fit = fit if fit.sum() >= 3 else np.ones(len(fit), bool)  # interpolated guesses must not tilt it
+    fit = alignment_mask(data.not_interpolated())
     s, R, t = umeyama(data.gt_c2w[fit, :3, 3], refined[fit, :3, 3], with_scale=True)
     views = data.test
     if 0 < max_views < len(views):

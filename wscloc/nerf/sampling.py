@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from ..errors import WsclocError
+from ..geometry.camera import pixels_to_normalised
 
 
 @dataclass
@@ -231,14 +232,7 @@ class TrainingRays:
 
     def undistort(self, i: int, uv: np.ndarray) -> np.ndarray:
         """Pixels (M, 2) of frame i -> normalised camera coordinates (M, 2) (undistorted)."""
-        K = self.K[i]
-        uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
-        if not any(abs(c) > 0 for c in self.dist[i]):
-            return np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1]], -1)
-        import cv2
-
-        pts = cv2.undistortPoints(uv.reshape(-1, 1, 2), K, np.asarray(self.dist[i], dtype=np.float64))
-        return pts.reshape(-1, 2).astype(np.float64)
+        return pixels_to_normalised(uv, self.K[i], self.dist[i])
 
     def size(self, i: int) -> tuple[int, int]:
         h, w = self.images[i].shape[:2]

@@ -21,12 +21,12 @@ from tqdm import tqdm
 
 from ..device import pick_device
 from ..errors import WsclocError
-from ..geometry import align_poses_sim3, pose_errors, umeyama
 from . import checkpoint
 from .config import NerfConfig
 from .data import TrainingData
 from .encodings import time_coordinates
 from .losses import epipolar_loss, keypoint_reprojection_loss, nerfw_loss, psnr
+from ..metrics import aligned_pose_errors, alignment_mask
 from .model import WFTNeRF, build_model
 from .occupancy import render_rays_auto
 from .poses import PoseCorrections
@@ -36,22 +36,6 @@ from .sampling import SceneNormalization, TrainingRays, compute_normalization
 
 class TrainingDiverged(WsclocError):
     """Training produced non-finite values; the last good checkpoint is kept."""
-
-
-def label_errors(est_c2w: np.ndarray, gt_c2w: np.ndarray, fit: np.ndarray | None = None) -> dict:
-    """Error of labels (F, 4, 4) after one Sim(3) (Umeyama on camera centres) to ground truth:
-    translation (units of gt) and rotation (deg) per frame, medians and means.  ``fit`` (F,)
-    bool: the frames the Sim(3) is fitted to (default all; the stage leaves out frames whose
-    initial label was interpolated, as the label report does, so a few far-off frames do not
-    tilt the alignment of all).  The training log's label errors: the label report's figures,
-    under the log's own key names."""
-    fit = np.ones(len(est_c2w), bool) if fit is None or np.sum(fit) < 3 else np.asarray(fit, bool)
-    s, R, t = umeyama(est_c2w[fit, :3, 3], gt_c2w[fit, :3, 3], with_scale=True)
-    aligned = align_poses_sim3(est_c2w, s, R, t)
-    te, re = pose_errors(aligned, gt_c2w)
-    return {"median_translation": float(np.median(te)), "median_rotation_deg": float(np.median(re)),
-            "mean_translation": float(np.mean(te)), "mean_rotation_deg": float(np.mean(re)),
-            "translation": te.tolist(), "rotation_deg": re.tolist(), "sim3_scale": float(s)}
 
 
 def _all_finite(tensors: list[torch.Tensor]) -> bool:
@@ -251,9 +235,10 @@ class Trainer:
                     rec.update({"pose_" + k: v for k, v in self.poses.update_size().items()})
                     rec["seconds"] = time.perf_counter() - t0
                     if self.data.gt_c2w is not None:
-                        err = label_errors(self.refined_c2w(), self.data.gt_c2w, self.data.not_interpolated())
-                        rec["label_median_translation"] = err["median_translation"]
-                        rec["label_median_rotation_deg"] = err["median_rotation_deg"]
+                        err = aligned_pose_errors(self.refined_c2w(), self.data.gt_c2w,
+                                                  fit_mask=alignment_mask(self.data.not_interpolated()))["summary"]
+                        rec["label_median_translation"] = err["trans_median"]
+                        rec["label_median_rotation_deg"] = err["rot_median_deg"]
                     self.history.append(rec)
                     self._tb(rec)
                     if bar is not None:

@@ -3,7 +3,7 @@ options from these defaults)."""
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 
 from ..config import config_from_dict
 from ..errors import WsclocError

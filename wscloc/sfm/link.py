@@ -19,8 +19,8 @@ import cv2
 import numpy as np
 
 from .._pycolmap import import_pycolmap
-from ..features import Keypoints, SiftConfig, _normalise, create_sift, extract_sift, match_descriptors
-from ..geometry.camera import Intrinsics
+from ..features import Keypoints, SiftConfig, create_sift, extract_sift, match_descriptors
+from ..geometry.camera import Intrinsics, pixels_to_normalised
 from ..geometry.twoview import (
     closest_point_to_rays,
     closest_point_uncertainty,
@@ -89,8 +89,8 @@ def _relative_rotation(frames: _Frames, n: str, m: str, pair: np.ndarray, opt: S
     """Frame n's relative pose to registered frame m from their verified matches ``pair`` (M, 2),
     or why it gives none."""
     K_n, K_m = frames.by_image[n].intrinsics, frames.intrinsics[m]
-    y_n = _normalise(frames.colmap_xy[n][pair[:, 0]], K_n.K, K_n.dist)
-    y_m = _normalise(frames.colmap_xy[m][pair[:, 1]], K_m.K, K_m.dist)
+    y_n = pixels_to_normalised(frames.colmap_xy[n][pair[:, 0]], K_n.K, K_n.dist)
+    y_m = pixels_to_normalised(frames.colmap_xy[m][pair[:, 1]], K_m.K, K_m.dist)
     focal = float(np.mean([K_n.fx, K_n.fy, K_m.fx, K_m.fy]))
     cv2.setRNGSeed(int(opt.seed))
     # USAC with local optimisation: plain RANSAC's rotations were 2-5 deg off here (0.3 deg).
@@ -150,8 +150,8 @@ def _second_rays(frames: _Frames, n: str, rot: _Rotation, R_n: np.ndarray,
             continue
         K_m = frames.intrinsics[m]
         R_nm = c2w_m[:3, :3].T @ R_n
-        y_n = _normalise(kp_n.xy[put[:, 0]], K_n.K, K_n.dist)
-        y_m = _normalise(kp_m.xy[put[:, 1]], K_m.K, K_m.dist)
+        y_n = pixels_to_normalised(kp_n.xy[put[:, 0]], K_n.K, K_n.dist)
+        y_m = pixels_to_normalised(kp_m.xy[put[:, 1]], K_m.K, K_m.dist)
         t, inl, std = translation_given_rotation(
             R_nm, y_n, y_m, opt.link_max_px / float(np.mean([K_n.fx, K_n.fy, K_m.fx, K_m.fy])), seed=opt.seed)
         if t is None:

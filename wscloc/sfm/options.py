@@ -11,10 +11,10 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from .. import presets
 from ..errors import WsclocError
 from ..geometry.camera import Intrinsics
 
-PRESETS = ("sparse", "colmap-defaults")
 FEATURE_SOURCES = ("colmap", "prepare")
 
 
@@ -108,27 +108,17 @@ class SfmOptions:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.preset not in PRESETS:
-            raise WsclocError(f"SfM preset must be one of {PRESETS}, got {self.preset!r}")
+        if self.preset not in presets.names("sfm"):
+            raise WsclocError(f"SfM preset must be one of {presets.names('sfm')}, got {self.preset!r}")
         if self.features not in FEATURE_SOURCES:
             raise WsclocError(f"SfM features must be one of {FEATURE_SOURCES}, got {self.features!r}")
 
     @classmethod
     def from_preset(cls, preset: str = "sparse", **overrides) -> "SfmOptions":
-        """``sparse``: every step on; ``colmap-defaults``: COLMAP's defaults (exhaustive
-        matching, default thresholds, intrinsics refined, largest model only)."""
-        if preset == "colmap-defaults":
-            base = dict(preset=preset, exhaustive_max_images=10**9, sequence_pairs=False, guided_matching=False,
-                        loop_filter=False,
-                        relaxed=False, two_view_tracks=False, register_leftovers=False, merge_models=False,
-                        link_leftovers=False, check_poses=False,
-                        refine_intrinsics=True)
-        elif preset == "sparse":
-            base = dict(preset=preset)
-        else:
-            raise WsclocError(f"SfM preset must be one of {PRESETS}, got {preset!r}")
-        base.update(overrides)
-        return cls(**base)
+        """The options of an SfM preset (``wscloc.presets``, kind ``sfm``) with overrides:
+        ``sparse``, every step on; ``colmap-defaults``, COLMAP's defaults (exhaustive matching,
+        default thresholds, intrinsics refined, largest model only)."""
+        return cls(**{**presets.preset("sfm", preset), **overrides})
 
     def to_dict(self) -> dict:
         return asdict(self)

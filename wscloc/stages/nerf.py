@@ -28,12 +28,12 @@ from ..config import Option, StageCommand, add_torch_threads, apply_torch_thread
 from ..device import pick_device
 from ..formats.colmap import write_colmap_text
 from ..io import atomic_directory, atomic_write_json
+from ..metrics import format_quality, label_quality
 from ..nerf.config import DEFAULT_PRESET, NerfConfig, make_config
 from ..nerf.data import load_training_data
 from ..nerf.evaluation import read_test_image, test_view_psnr, trainer_renderer, training_view_psnr
 from ..nerf.trainer import Trainer
 from ..run_dir import RunDir
-from .label import format_quality, label_quality
 
 # The paper's ablations, one switch each: flag -> (config key, value, what it does).
 ABLATIONS = {
@@ -121,9 +121,8 @@ def write_refined_labels(run: RunDir, tr: Trainer, metrics: dict, log=print) -> 
     data = tr.data
     refined = tr.refined_c2w()
     scales = tr.refined_scales()
-    flags = {n: ("interpolated",) for n, s in data.flags.items() if s == "interpolated"}
     with atomic_directory(run.labels_dir("refined"), overwrite=True) as tmp:
-        write_colmap_text(tmp, list(zip(data.names, data.intrinsics, refined)), None, flags=flags or None,
+        write_colmap_text(tmp, list(zip(data.names, data.intrinsics, refined)), None,
                           sidecar={"init": "nerf", "refined_from": "initial",
                                    "sim3_scale": {n: float(s) for n, s in zip(data.names, scales)}})
         atomic_write_json(tmp / "labels.json", {
@@ -133,8 +132,8 @@ def write_refined_labels(run: RunDir, tr: Trainer, metrics: dict, log=print) -> 
                        for n, s, t, sc in zip(data.names, data.sequences, data.time_indices, scales)]})
         if data.gt_c2w is not None:
             gt = dict(zip(data.names, data.gt_c2w))
-            q = label_quality(dict(zip(data.names, refined)), gt, flags=data.flags)
-            q0 = label_quality(dict(zip(data.names, data.init_c2w)), gt, flags=data.flags)
+            q = label_quality(dict(zip(data.names, refined)), gt, status=data.flags)
+            q0 = label_quality(dict(zip(data.names, data.init_c2w)), gt, status=data.flags)
             q["init"] = "nerf"
             q["initial"] = q0.get("errors")
             atomic_write_json(tmp / "quality.json", q)
@@ -142,7 +141,7 @@ def write_refined_labels(run: RunDir, tr: Trainer, metrics: dict, log=print) -> 
             log(format_quality(q, units="GT units").replace("label error", "refined label error"))
             if q0.get("errors"):
                 e = q0["errors"]
-                log(f"  (initial labels: median {e['translation_median']:.4f} / {e['rotation_median_deg']:.3f} deg)")
+                log(f"  (initial labels: median {e['trans_median']:.4f} / {e['rot_median_deg']:.3f} deg)")
 
 
 def _config(args) -> NerfConfig:

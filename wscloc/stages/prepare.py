@@ -45,6 +45,7 @@ from tqdm import tqdm
 from ..config import Option, StageCommand, config_from_dict, stage_config
 from ..errors import WsclocError
 from ..formats import load_scene
+from ..formats.common import IMAGE_SUFFIXES
 from ..features import (MatchConfig, SiftConfig, create_sift, extract_sift, luminance_histogram, match_pair,
                         save_features, save_matches)
 from ..io import atomic_directory, atomic_write_json, image_size, read_image
@@ -52,7 +53,6 @@ from ..run_dir import RunDir, RunFrame
 from ..scene import Frame, Scene, subsample
 
 PAIR_MODES = ("auto", "adjacent", "all")
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".ppm", ".pgm", ".webp")
 
 
 @dataclass

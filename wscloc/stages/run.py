@@ -32,6 +32,8 @@ from ..presets import preset, stage_preset
 from ..run_dir import RunDir
 from ..nerf.config import make_config
 from ..synth import preset_config, synthesize
+from .eval import EvalConfig, format_summary
+from .eval import main as eval_main
 from .label import LabelConfig
 from .label import main as label_main
 from .nerf import main as nerf_main
@@ -171,15 +173,11 @@ def _pose(run: RunDir, model: str, name: str, switches: dict, opts: RunOptions) 
 
 
 def _eval(run: RunDir) -> dict:
-    from .eval import evaluate
-
-    return evaluate(run.path)
+    return eval_main(EvalConfig(), run)
 
 
 def summary_table(metrics: dict, timings: dict) -> str:
     """The table `wscloc run` ends with: eval's summary plus where the time went."""
-    from .eval import format_summary
-
     spent = ", ".join(f"{k} {v:.0f} s" for k, v in timings.items() if k != "total" and v)
     return f"\nWSCLoc run summary\n{format_summary(metrics)}\ntime: {timings.get('total', 0):.0f} s ({spent})"
 
