@@ -14,7 +14,7 @@ from wscloc.pose.train import PoseTrainer
 from wscloc import presets
 from wscloc.errors import WsclocError
 from wscloc.geometry import align_poses_sim3, pose_errors
-from wscloc.pose.localize import read_hloc
+from wscloc.formats.hloc import read_hloc
 from wscloc.run_dir import RunDir
 from wscloc.stages.run import RunOptions, builtin_scene_path, run_all
 
