@@ -119,21 +119,14 @@ def kept_frames(run: Path) -> list:
 
 def sfm_variant(run: Path, options, work: Path) -> dict:
     """Run SfM with ``options`` on the run's kept frames; registered count, errors, time."""
-    from wscloc.run_dir import RunDir
-    from wscloc.sfm import SfmImage, run_sfm
     from wscloc.metrics import label_quality
+    from wscloc.run_dir import RunDir
+    from wscloc.sfm import run_sfm
+    from wscloc.stages.label import sfm_inputs
 
     rd = RunDir(run)
     frames = rd.frames("train")
-    images = [SfmImage(f.name, f.image, f.sequence, f.time_index, f.intrinsics) for f in frames]
-    features = matches = None
-    if options.features == "prepare":
-        from wscloc.features import load_features, load_matches
-
-        feats = load_features(rd)
-        features = {n: (feats["keypoints"][i], feats["descriptors"][i]) for i, n in enumerate(feats["names"])}
-        m = load_matches(rd, feats)
-        matches = {(feats["names"][i], feats["names"][j]): mm for (i, j), mm in zip(m["pairs"], m["matches"])}
+    images, features, matches = sfm_inputs(rd, frames, options.features)
     scratch = work / "scratch"
     shutil.rmtree(scratch, ignore_errors=True)
     t0 = time.perf_counter()

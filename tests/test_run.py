@@ -125,3 +125,35 @@ def test_run_bad_input_stops_before_any_work(tmp_path):
     with pytest.raises(WsclocError):
         run_all(RunOptions(data=str(tmp_path / "junk"), run=str(tmp_path / "c"), preset="test", progress=False))
     assert not (tmp_path / "c").exists()
+
+
+@pytest.mark.parametrize("preset", ["quick", "standard", "paper"])
+def test_each_stage_command_builds_the_config_run_uses(preset):
+    """`wscloc nerf RUN --preset P` and `wscloc pose RUN --preset P` train what `wscloc run
+    --preset P` trains (and `wscloc nerf RUN` alone what the default `wscloc run` trains)."""
+    from wscloc import presets as registry
+    from wscloc.cli import build_parser
+    from wscloc.nerf.config import make_config
+    from wscloc.stages import nerf as nerf_stage
+    from wscloc.stages import pose as pose_stage
+    from wscloc.stages.run import POSE_RUNS, pose_config
+
+    parse = lambda argv: build_parser(argv).parse_args(argv)  # noqa: E731
+    from_run = make_config(preset, seed=0)
+    assert nerf_stage._config(parse(["nerf", "R", "--preset", preset])) == from_run
+    assert from_run.preset in registry.names("nerf")
+    assert nerf_stage._config(parse(["nerf", "R"])) == make_config("standard", seed=0)
+    assert make_config("standard").backend == "grid" and make_config("standard").test_views == 8
+
+    captured = {}
+    original = pose_stage.main
+    try:
+        pose_stage.main = lambda config, run, **kw: captured.setdefault("cfg", config)
+        for model in ("posenet", "dfnet"):
+            captured.clear()
+            argv = ["pose", "R", "--preset", preset, "--model", model, "--name", "wscloc", "--labels", "refined"]
+            args = parse(argv)
+            args.func(args)
+            assert captured["cfg"] == pose_config(model, preset, POSE_RUNS["wscloc"], name="wscloc", seed=0)
+    finally:
+        pose_stage.main = original

@@ -34,15 +34,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 
 from .errors import WsclocError
 from .geometry import pixels_to_normalised
 from .io import atomic_save_npz
 from .run_dir import RunDir
-
-# OpenCV and scipy are imported where they are used: stages.prepare's config imports this
-# module and must stay importable without them.
 
 HISTOGRAM_BINS = 10
 
@@ -129,8 +128,6 @@ class Keypoints:
 
 
 def _to_gray_uint8(image: np.ndarray) -> np.ndarray:
-    import cv2
-
     img = np.asarray(image)
     if img.dtype != np.uint8:
         if not np.issubdtype(img.dtype, np.floating):
@@ -145,7 +142,6 @@ def _to_gray_uint8(image: np.ndarray) -> np.ndarray:
 
 def create_sift(config: SiftConfig | None = None):
     """A ``cv2.SIFT`` detector for ``config``; reuse it across images."""
-    import cv2
 
     c = config or SiftConfig()
     return cv2.SIFT_create(
@@ -225,7 +221,6 @@ def match_descriptors(desc1: np.ndarray, desc2: np.ndarray, ratio: float = 0.8, 
     d(i, j) < ratio * d(i, second nearest); with ``mutual`` also i must be j's nearest
     neighbour in desc1.  Returns (M, 2) int32 index pairs (i, j), sorted by i.
     """
-    from scipy.spatial import cKDTree
 
     d1 = np.asarray(desc1, dtype=np.float32)
     d2 = np.asarray(desc2, dtype=np.float32)
@@ -269,7 +264,6 @@ def verify_matches(
     length; without them a fundamental matrix in pixels.  Returns (inlier matches (Mi, 2)
     int32, model (3, 3) or None, kind).
     """
-    import cv2
 
     c = config or MatchConfig()
     m = np.asarray(matches, dtype=np.int32).reshape(-1, 2)

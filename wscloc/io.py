@@ -7,6 +7,7 @@ so an interrupted command never leaves a half-written file (or directory) behind
 from __future__ import annotations
 
 import contextlib
+import io as _io
 import json
 import os
 import shutil
@@ -15,6 +16,7 @@ from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
+from PIL import Image, UnidentifiedImageError
 
 from .errors import WsclocError
 
@@ -54,8 +56,6 @@ def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
 
 
 def atomic_save_npz(path: str | os.PathLike, **arrays: np.ndarray) -> None:
-    import io as _io
-
     buf = _io.BytesIO()
     np.savez_compressed(buf, **arrays)
     atomic_write_bytes(path, buf.getvalue())
@@ -101,7 +101,6 @@ def atomic_directory(path: str | os.PathLike, overwrite: bool = False) -> Iterat
 def read_image(path: str | os.PathLike) -> np.ndarray:
     """Read an image as uint8 RGB, shape (H, W, 3).  Grey images are expanded to 3 channels,
     alpha is dropped.  A missing or unreadable file is a WsclocError naming it."""
-    from PIL import Image, UnidentifiedImageError
 
     path = Path(path)
     try:
@@ -116,7 +115,6 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
 
 def image_size(path: str | os.PathLike) -> tuple[int, int]:
     """(width, height) of an image, read from its header only."""
-    from PIL import Image, UnidentifiedImageError
 
     path = Path(path)
     try:
@@ -130,9 +128,6 @@ def image_size(path: str | os.PathLike) -> tuple[int, int]:
 
 def write_image(path: str | os.PathLike, rgb: np.ndarray) -> None:
     """Write a uint8 (H, W, 3) or (H, W) image atomically; the format follows the suffix."""
-    import io as _io
-
-    from PIL import Image
 
     path = Path(path)
     arr = np.asarray(rgb)
@@ -150,7 +145,6 @@ def write_image(path: str | os.PathLike, rgb: np.ndarray) -> None:
 def read_depth_png(path: str | os.PathLike, scale: float = 1000.0) -> np.ndarray:
     """Read a 16-bit depth PNG (millimetres by default) as float64 metres; 0 and 65535 are
     invalid (7-Scenes convention) and become NaN."""
-    from PIL import Image
 
     path = Path(path)
     try:

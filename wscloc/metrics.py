@@ -24,6 +24,7 @@ from .formats.colmap import find_model, read_colmap_flags
 from .geometry import _backend as B
 from .geometry.align import align_poses_sim3, pose_errors, umeyama
 from .io import read_json
+from .run_dir import LABELS_JSON
 
 # The status of a label (labels.json): an SfM pose, a pose interpolated in time from registered
 # neighbours, or a pose from the dataset / ground truth.
@@ -60,7 +61,7 @@ def label_status(directory: str | Path) -> dict[str, str]:
     A label model without labels.json (a COLMAP model written by other means) gives its
     wscloc.json flags instead: "interpolated" for the flagged frames."""
     directory = Path(directory)
-    path = directory / "labels.json"
+    path = directory / LABELS_JSON
     if path.is_file():
         return {d["name"]: d.get("status", "given") for d in read_json(path).get("frames", [])}
     if find_model(directory) is None:

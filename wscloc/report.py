@@ -18,8 +18,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from matplotlib import colormaps
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.collections import LineCollection
+from matplotlib.figure import Figure
 
 from . import __version__
+from .io import atomic_write_bytes, atomic_write_text
 
 # one colour per pose model, in order (main model first); label kinds have their own
 MODEL_COLOURS = ["#d62728", "#1f77b4", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf"]
@@ -71,9 +76,6 @@ class ReportData:
 
 
 def _figure(w: float, h: float):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
     fig = Figure(figsize=(w, h), dpi=110)
     FigureCanvasAgg(fig)
     return fig
@@ -137,7 +139,6 @@ def plot_trajectories(d: ReportData) -> bytes | None:
         for j, (title, pos) in enumerate(d.test_predictions.items()):
             c = MODEL_COLOURS[j % len(MODEL_COLOURS)]
             if d.test_gt:  # error segments of every model, faint
-                from matplotlib.collections import LineCollection
 
                 seg = np.stack([d.test_gt[0][:, [a, b]], pos[:, [a, b]]], 1)
                 ax.add_collection(LineCollection(seg, colors=c, linewidths=0.6, alpha=0.45, zorder=2))
@@ -195,7 +196,6 @@ def plot_render_rows(rows: list[RenderRow], title: str) -> bytes | None:
     """Rows of panels: real frames beside WFT-NeRF renders and depth maps."""
     if not rows:
         return None
-    from matplotlib import colormaps
 
     cols = max(len(r.panels) for r in rows)
     h0, w0 = rows[0].panels[0].image.shape[:2]
@@ -392,7 +392,6 @@ figcaption{color:#555;font-size:.86em;margin-top:.3em}code{background:#f2f2f2;pa
 def write_report(directory: str | Path, d: ReportData) -> dict:
     """Write the figures (PNG), report.md and report.html into ``directory``; returns
     {"html": "report.html", "markdown": "report.md", "figures": [file names]}."""
-    from .io import atomic_write_bytes, atomic_write_text
 
     directory = Path(directory)
     m = d.metrics

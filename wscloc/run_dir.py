@@ -7,7 +7,7 @@ Layout (each stage owns its folder and writes it atomically)::
     RUN/prepare/frames.json          kept training frames + full test split (see RunFrame)
     RUN/prepare/images/NAME.png      images at the working resolution
     RUN/prepare/features.npz         SIFT keypoints per kept training frame
-    RUN/prepare/matches.npz          verified matches between adjacent kept frames
+    RUN/prepare/matches.npz          verified matches between kept frames (adjacent ones flagged)
     RUN/labels/initial/              COLMAP text model of the weak labels + quality.json
     RUN/labels/refined/              COLMAP text model written by `nerf`
     RUN/nerf/, RUN/pose/, RUN/eval/  later stages
@@ -29,6 +29,18 @@ from .geometry.camera import Intrinsics
 from .io import atomic_write_json, read_json
 
 RUN_FORMAT_VERSION = 1
+
+# The file names of the run directory, in one place.  A stage writes its files into a
+# temporary folder that is renamed into place, so it joins these names to that folder.
+RUN_JSON = "run.json"
+CONFIG_JSON = "config.json"  # each stage's (and each pose model's) configuration
+SUMMARY_JSON = "summary.json"
+FRAMES_JSON = "frames.json"
+LABELS_JSON = "labels.json"  # per-frame label status: the one record every stage reads
+QUALITY_JSON = "quality.json"
+METRICS_JSON = "metrics.json"
+HISTORY_JSON = "history.json"
+MODEL_JSON = "model.json"  # a pose model's metadata, written last: the model is finished
 LABEL_KINDS = ("initial", "refined")
 
 
@@ -81,7 +93,7 @@ class RunDir:
     # -- layout -------------------------------------------------------------------------
     @property
     def run_json(self) -> Path:
-        return self.path / "run.json"
+        return self.path / RUN_JSON
 
     @property
     def prepare_dir(self) -> Path:
@@ -93,7 +105,7 @@ class RunDir:
 
     @property
     def frames_json(self) -> Path:
-        return self.prepare_dir / "frames.json"
+        return self.prepare_dir / FRAMES_JSON
 
     @property
     def features_npz(self) -> Path:
@@ -105,11 +117,11 @@ class RunDir:
 
     @property
     def prepare_config_json(self) -> Path:
-        return self.prepare_dir / "config.json"
+        return self.prepare_dir / CONFIG_JSON
 
     @property
     def prepare_summary_json(self) -> Path:
-        return self.prepare_dir / "summary.json"
+        return self.prepare_dir / SUMMARY_JSON
 
     def labels_dir(self, kind: str) -> Path:
         if kind not in LABEL_KINDS:
@@ -118,10 +130,10 @@ class RunDir:
 
     def labels_json(self, kind: str) -> Path:
         """Per-frame label status (the record every reader uses), written last by its stage."""
-        return self.labels_dir(kind) / "labels.json"
+        return self.labels_dir(kind) / LABELS_JSON
 
     def label_quality_json(self, kind: str) -> Path:
-        return self.labels_dir(kind) / "quality.json"
+        return self.labels_dir(kind) / QUALITY_JSON
 
     def stage_dir(self, stage: str) -> Path:
         return self.path / stage
@@ -136,11 +148,18 @@ class RunDir:
 
     @property
     def nerf_config_json(self) -> Path:
-        return self.nerf_dir / "config.json"
+        return self.nerf_dir / CONFIG_JSON
 
     @property
     def nerf_metrics_json(self) -> Path:
-        return self.nerf_dir / "metrics.json"
+        return self.nerf_dir / METRICS_JSON
+
+    @property
+    def nerf_history_json(self) -> Path:
+        return self.nerf_dir / HISTORY_JSON
+
+    def labels_config_json(self, kind: str) -> Path:
+        return self.labels_dir(kind) / CONFIG_JSON
 
     def pose_dir(self, name: str | None = None) -> Path:
         """RUN/pose/ for the default pose model, RUN/pose/NAME/ for a named one (`wscloc run`
@@ -162,8 +181,8 @@ class RunDir:
             "prepare": lambda: self.frames_json,
             "label": lambda: self.labels_json("initial"),
             "nerf": lambda: self.labels_json("refined"),
-            "pose": lambda: self.pose_dir(name) / "model.json",
-            "eval": lambda: self.eval_dir / "metrics.json",
+            "pose": lambda: self.pose_dir(name) / MODEL_JSON,
+            "eval": lambda: self.eval_dir / METRICS_JSON,
         }
         if stage not in marker:
             raise ValueError(f"unknown stage {stage!r}; stages: {', '.join(marker)}")
@@ -173,7 +192,7 @@ class RunDir:
     @staticmethod
     def write_run_json(directory: Path, data: str) -> None:
         atomic_write_json(
-            Path(directory) / "run.json",
+            Path(directory) / RUN_JSON,
             {"format_version": RUN_FORMAT_VERSION, "wscloc_version": __version__, "data": str(data)},
         )
 

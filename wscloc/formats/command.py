@@ -7,6 +7,11 @@ import sys
 from collections import Counter
 from pathlib import Path
 
+import numpy as np
+
+from ..errors import WsclocError
+from .scenes import load_scene, write_scene
+
 READ_FORMATS = ("transforms", "cambridge", "7scenes", "colmap", "folder")
 WRITE_FORMATS = ("colmap", "transforms", "7scenes")
 
@@ -48,15 +53,10 @@ def register(sub) -> None:
 
 
 def _load(args):
-    from .scenes import load_scene
-
     return load_scene(args.data, args.format, poses_as=args.poses_as, fov_deg=args.fov_deg)
 
 
 def run_convert(args) -> int:
-    from ..errors import WsclocError
-    from .scenes import write_scene
-
     out = Path(args.out)
     # Refuse a bad OUT before spending time on loading.
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
@@ -69,7 +69,6 @@ def run_convert(args) -> int:
 
 def describe(scene) -> str:
     """A human-readable summary of a scene: splits, sequences, sizes, intrinsics, poses."""
-    import numpy as np
 
     lines = [f"{scene.root}: format {scene.source_format}, {len(scene.frames)} frames"]
     lines.append(f"  splits: train {len(scene.train)}, test {len(scene.test)}")

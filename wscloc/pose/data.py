@@ -10,10 +10,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from PIL import Image, UnidentifiedImageError
 
 from ..errors import WsclocError
+from ..formats.colmap import read_colmap_poses
 from ..run_dir import RunDir, RunFrame
-
 from .config import LABEL_KINDS
 
 
@@ -28,7 +29,6 @@ def load_labels(run: RunDir, kind: str) -> dict[str, np.ndarray]:
             if kind == "refined" else f"run `wscloc label {run.path}` first"
         )
         raise WsclocError(f"{directory}: no {kind} labels; {hint}")
-    from ..formats.colmap import read_colmap_poses
 
     poses = read_colmap_poses(directory)
     return {name: np.asarray(c2w, dtype=np.float64) for name, (_, c2w) in poses.items()}
@@ -47,7 +47,6 @@ def resize_rgb(image: np.ndarray, width: int, height: int) -> np.ndarray:
     """uint8 (H, W, 3) -> uint8 (height, width, 3), area-averaging when shrinking."""
     if image.shape[1] == width and image.shape[0] == height:
         return image
-    from PIL import Image
 
     return np.asarray(Image.fromarray(image).resize((width, height), Image.BILINEAR, reducing_gap=None))
 
@@ -71,7 +70,6 @@ def read_query_image(path: str | Path, width: int, height: int,
     channel layouts (the regressor saw colour images), 16-bit images, another aspect ratio
     (the camera is not the one the regressor learned; resizing would distort it).
     ``expected_size``: (width, height) of the training images, the reference for the checks."""
-    from PIL import Image, UnidentifiedImageError
 
     path = Path(path)
     try:

@@ -39,10 +39,14 @@ from typing import ClassVar
 
 import numpy as np
 import torch
+import torchvision
+from safetensors.torch import load_file, save
 from torch import nn
 
 from ..errors import WsclocError
 from ..geometry import matrix_to_quat_wxyz, project_to_so3, quat_wxyz_to_matrix
+from ..io import atomic_write_bytes, atomic_write_json, read_json
+from .losses import dfnet_loss, posenet_loss
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -67,7 +71,6 @@ def load_state_dict_file(path: str | Path) -> dict[str, torch.Tensor]:
         raise WsclocError(f"{path}: pretrained weights file not found (give a local file; nothing is downloaded)")
     try:
         if path.suffix == ".safetensors":
-            from safetensors.torch import load_file
 
             sd = load_file(str(path))
         else:
@@ -113,7 +116,6 @@ def build_backbone(name: str, pretrained: str | Path | None = None, norm: str = 
     """
     if norm not in NORMS:
         raise WsclocError(f"unknown normalisation {norm!r}; expected one of {', '.join(NORMS)}")
-    import torchvision
 
     if name not in BACKBONES:
         raise WsclocError(f"unknown backbone {name!r}; known: {', '.join(sorted(BACKBONES))}")
@@ -353,8 +355,6 @@ class PoseNet(PoseRegressor):
         return quat_wxyz_to_matrix(q), raw[:, :3]
 
     def pose_loss(self, raw, R_gt, t_gt_norm):
-        from .losses import posenet_loss
-
         return posenet_loss(raw[:, :3], raw[:, 3:7], t_gt_norm, matrix_to_quat_wxyz(R_gt), self.config.rotation_weight)
 
 
@@ -378,8 +378,6 @@ class DFNet(PoseRegressor):
         return M[:, :, :3], M[:, :, 3]
 
     def pose_loss(self, raw, R_gt, t_gt_norm):
-        from .losses import dfnet_loss
-
         return dfnet_loss(raw, R_gt, t_gt_norm)
 
 
@@ -389,9 +387,6 @@ class DFNet(PoseRegressor):
 def save_model(directory: str | Path, model: PoseRegressor, extra: dict | None = None, stem: str = "model") -> None:
     """Write ``stem.safetensors`` (weights and buffers) and ``stem.json`` (config + extra),
     each atomically.  The JSON is written last: its presence marks a complete model."""
-    from safetensors.torch import save
-
-    from ..io import atomic_write_bytes, atomic_write_json
 
     directory = Path(directory)
     sd = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
@@ -402,9 +397,6 @@ def save_model(directory: str | Path, model: PoseRegressor, extra: dict | None =
 
 def load_model(directory: str | Path, device: str | torch.device = "cpu", stem: str = "model") -> tuple[PoseRegressor, dict]:
     """Rebuild a regressor saved by :func:`save_model`; returns (model in eval mode, metadata)."""
-    from safetensors.torch import load_file
-
-    from ..io import read_json
 
     directory = Path(directory)
     meta_path, weights_path = directory / f"{stem}.json", directory / f"{stem}.safetensors"

@@ -21,7 +21,9 @@ import torch
 
 from ..errors import WsclocError
 from ..geometry.camera import Intrinsics
+from ..nerf import api as nerf_api
 from ..nerf.checkpoint import latest_checkpoint
+from ..run_dir import RunDir
 
 
 @runtime_checkable
@@ -42,19 +44,8 @@ class Renderer(Protocol):
 
 def load_renderer(run, device: torch.device | str = "cpu") -> Renderer:
     """The frozen WFT-NeRF of a run (RUN/nerf/) as a :class:`Renderer`."""
-    from ..run_dir import RunDir
-
     run = run if isinstance(run, RunDir) else RunDir(run)
     nerf_dir = run.stage_dir("nerf")
-    try:
-        from ..nerf import api as nerf_api  # the radiance-field stage's rendering API
-    except ImportError:
-        nerf_api = None
-    if nerf_api is None or not hasattr(nerf_api, "load_pose_renderer"):
-        raise WsclocError(
-            f"{nerf_dir}: this wscloc has no radiance-field renderer for WFT-Pose yet; "
-            f"train without it (`wscloc pose {run.path} --no-rvs --no-if`)"
-        )
     if not Path(nerf_dir).is_dir():
         raise WsclocError(
             f"{nerf_dir}: no trained radiance field; run `wscloc nerf {run.path}` first, "

@@ -41,10 +41,12 @@ from typing import Sequence
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from ..errors import WsclocError
 from ..geometry import axis_angle_to_matrix, umeyama
 from ..geometry.camera import Intrinsics
+from ..io import atomic_directory, atomic_write_json, read_image, read_json, write_image
 from .config import RVSConfig
 from .renderer import Renderer
 
@@ -197,7 +199,6 @@ class ViewSynthesizer:
                 batches.append([i])
         it = batches
         if progress:
-            from tqdm import tqdm
 
             it = tqdm(batches, desc=f"view synthesis (round {r})", unit="batch", leave=False)
         for b in it:
@@ -210,8 +211,6 @@ class ViewSynthesizer:
         return SyntheticViews(np.stack(images), poses, [self.frames[s] for s in source], r)
 
     def save(self, views: SyntheticViews) -> None:
-        from ..io import atomic_directory, atomic_write_json, write_image
-
         with atomic_directory(self.round_dir(views.round), overwrite=True) as tmp:
             entries = []
             for i, (im, pose, src) in enumerate(zip(views.images, views.c2w, views.sources)):
@@ -221,8 +220,6 @@ class ViewSynthesizer:
             atomic_write_json(tmp / VIEWS_FILE, {"fingerprint": self.fingerprint, "round": views.round, "views": entries})
 
     def load(self, r: int) -> SyntheticViews | None:
-        from ..io import read_image, read_json
-
         path = self.round_dir(r) / VIEWS_FILE
         if not path.is_file():
             return None

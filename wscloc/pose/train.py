@@ -28,19 +28,23 @@ from typing import Callable
 
 import numpy as np
 import torch
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
 
 from ..device import pick_device
 from ..errors import WsclocError
+from ..features import load_features, load_matches
 from ..geometry import pose_errors, umeyama
 from ..io import atomic_write_bytes, atomic_write_json, read_image, read_json
 from ..metrics import alignment_mask, label_status
-from ..run_dir import RunDir, RunFrame
+from ..run_dir import CONFIG_JSON, MODEL_JSON, RunDir, RunFrame
 from . import data
-from .losses import interframe_loss
 from .config import NON_SEMANTIC, PoseTrainConfig
+from .losses import interframe_loss
 from .models import PoseRegressor, build_model, load_model, model_class, save_model
 from .renderer import Renderer, load_renderer
 from .rvs import ViewSynthesizer, default_views_per_frame, label_units_per_metre
+
 
 def input_size(config: PoseTrainConfig, frames: list[RunFrame]) -> tuple[int, int]:
     w0, h0 = frames[0].intrinsics.width, frames[0].intrinsics.height
@@ -66,7 +70,7 @@ def validation_indices(n: int, fraction: float) -> np.ndarray:
 def run_every(run: RunDir, frames: list[RunFrame]) -> int:
     """The run's frame subsampling factor: RUN/prepare/config.json, else the median gap of
     time indices between consecutive kept frames of a sequence."""
-    path = run.prepare_dir / "config.json"
+    path = run.prepare_dir / CONFIG_JSON
     if path.is_file():
         every = read_json(path).get("every")
         if isinstance(every, int) and every >= 1:
@@ -82,7 +86,7 @@ def run_every(run: RunDir, frames: list[RunFrame]) -> int:
 
 
 # What one pose model writes into its folder (RUN/pose/ or RUN/pose/NAME/).
-OWN_ENTRIES = ("config.json", "model.json", "model.safetensors", "checkpoint.json", "checkpoint.safetensors",
+OWN_ENTRIES = (CONFIG_JSON, MODEL_JSON, "model.safetensors", "checkpoint.json", "checkpoint.safetensors",
                "checkpoint_state.pt", "rvs", "tensorboard")
 RESERVED_NAMES = ("rvs", "tensorboard")
 
@@ -99,7 +103,6 @@ def load_pairs(run: RunDir, names: list[str], min_matches: int) -> list[InterFra
     """Verified matches between consecutive kept frames (the paper's inter-frame pairs; prepare's
     other pairs are left out), for pairs whose two frames are both in ``names`` (the frames
     being trained on)."""
-    from ..features import load_features, load_matches
 
     feats = load_features(run)
     matches = load_matches(run, feats)
@@ -178,13 +181,13 @@ class PoseTrainer:
     def _prepare_output(self) -> int:
         """Check RUN/pose against this configuration; returns the step to resume from (0 for a
         fresh start, -1 when the same model is already trained)."""
-        cfg_path = self.out / "config.json"
+        cfg_path = self.out / CONFIG_JSON
         if self.overwrite and self.out.exists():
             # only this model's own files: RUN/pose/ also holds the named models' folders
             for entry in OWN_ENTRIES:
                 for p in self.out.glob(entry):
                     shutil.rmtree(p) if p.is_dir() else p.unlink()
-        has_state = (self.out / "model.json").is_file() or (self.out / "checkpoint.json").is_file()
+        has_state = (self.out / MODEL_JSON).is_file() or (self.out / "checkpoint.json").is_file()
         if cfg_path.is_file() and has_state:
             old = read_json(cfg_path)
             new = self.config.to_dict()
@@ -194,7 +197,7 @@ class PoseTrainer:
                     f"{self.out}: holds a pose model trained with another configuration (differs in: "
                     f"{', '.join(diff)}); pass --overwrite to start over"
                 )
-            if (self.out / "model.json").is_file():
+            if (self.out / MODEL_JSON).is_file():
                 return -1
             if (self.out / "checkpoint.json").is_file() and (self.out / "checkpoint_state.pt").is_file():
                 return int(read_json(self.out / "checkpoint.json").get("step", 0))
@@ -248,7 +251,7 @@ class PoseTrainer:
         if start < 0:
             self.log(f"pose: {self.out / 'model.json'} is already trained with this configuration "
                      f"(pass --overwrite to train again)")
-            return read_json(self.out / "model.json")
+            return read_json(self.out / MODEL_JSON)
         t_start = time.time()
         torch.manual_seed(cfg.seed)
         st = self._setup()
@@ -256,12 +259,9 @@ class PoseTrainer:
             self._resume(st.model, st.optimizer)
             self.log(f"pose: resuming from step {start}")
 
-        from torch.utils.tensorboard import SummaryWriter
-
         writer = SummaryWriter(str(self.out / "tensorboard"))
         bar = None
         if self.progress:
-            from tqdm import tqdm
 
             bar = tqdm(total=cfg.steps, initial=start, desc=f"pose ({cfg.model})", unit="step", dynamic_ncols=True)
         last_val: dict = {}
@@ -449,7 +449,7 @@ class PoseTrainer:
         self.log(f"pose: training fit median {fit['median_translation']:.4g} units / {fit['median_rotation_deg']:.3g} deg"
                  + (f"; validation {last_val['median_translation']:.4g} units / {last_val['median_rotation_deg']:.3g} deg"
                     if last_val else "") + f"; model in {self.out}")
-        return read_json(self.out / "model.json")
+        return read_json(self.out / MODEL_JSON)
 
     def _interframe(self, c2w_i, c2w_j, chosen, frames, scale, prng):
         cfg = self.config

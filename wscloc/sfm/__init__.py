@@ -47,26 +47,13 @@ Modules: ``options`` (`SfmOptions` and its presets, `SfmImage`, `SfmStep`, `SfmR
 and the reasons), ``link`` (step 7), ``pipeline`` (`run_sfm`: the steps over one `SfmState`).
 The two-view geometry they use is `wscloc.geometry.twoview`.
 
-Public API (imported lazily, so that reading `SfmOptions` does not load pycolmap or OpenCV):
+Public API:
 run_sfm (from .pipeline), SfmOptions, SfmImage, SfmStep, SfmResult (from .options).
 """
 
 from __future__ import annotations
 
-import importlib
+from .options import SfmImage, SfmOptions, SfmResult, SfmStep
+from .pipeline import run_sfm
 
-_EXPORTS = {
-    "run_sfm": "pipeline",
-    "SfmOptions": "options",
-    "SfmImage": "options",
-    "SfmStep": "options",
-    "SfmResult": "options",
-}
-
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str):
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__all__ = ["run_sfm", "SfmOptions", "SfmImage", "SfmStep", "SfmResult"]

@@ -55,8 +55,15 @@ from ..errors import WsclocError
 from ..formats.colmap import find_model, read_colmap_poses
 from ..geometry import align_poses_sim3, pose_errors, umeyama
 from ..io import atomic_directory, atomic_write_json, read_json
-from ..metrics import (MIN_ALIGNMENT_FRAMES, alignment_mask, label_quality, label_status, split_coverage,
-                       summarize_errors, threshold_fractions)
+from ..metrics import (
+    MIN_ALIGNMENT_FRAMES,
+    alignment_mask,
+    label_quality,
+    label_status,
+    split_coverage,
+    summarize_errors,
+    threshold_fractions,
+)
 from ..nerf.api import NerfRenderer
 from ..nerf.checkpoint import latest_checkpoint
 from ..nerf.data import load_training_data
@@ -65,7 +72,8 @@ from ..pose.data import load_labels
 from ..pose.localize import Localizer, localization_note, write_hloc
 from ..pose.models import load_model
 from ..report import write_report
-from ..run_dir import RunDir, RunFrame
+from ..report_data import report_data
+from ..run_dir import CONFIG_JSON, METRICS_JSON, MODEL_JSON, RunDir, RunFrame
 
 # (translation in ground-truth units, rotation in degrees): the usual relocalization buckets
 DEFAULT_THRESHOLDS: tuple[tuple[float, float], ...] = ((0.05, 5.0), (0.25, 2.0), (0.5, 5.0), (5.0, 10.0))
@@ -175,7 +183,7 @@ class PoseModel:
 
 
 def _is_pose_dir(d: Path) -> bool:
-    return (d / "model.json").is_file() and (d / "model.safetensors").is_file() and (d / "config.json").is_file()
+    return (d / MODEL_JSON).is_file() and (d / "model.safetensors").is_file() and (d / CONFIG_JSON).is_file()
 
 
 def _candidate_dirs(run: RunDir) -> list[Path]:
@@ -195,13 +203,13 @@ def find_pose_models(run: RunDir) -> tuple[list[PoseModel], list[str]]:
     for d in _candidate_dirs(run):
         name = d.relative_to(run.path).as_posix()
         if _is_pose_dir(d):
-            meta, cfg = read_json(d / "model.json"), read_json(d / "config.json")
+            meta, cfg = read_json(d / MODEL_JSON), read_json(d / CONFIG_JSON)
             if not isinstance(meta, dict) or "model" not in meta:
                 raise WsclocError(f"{d / 'model.json'}: not a wscloc pose model description (no 'model' entry)")
             if not isinstance(cfg, dict) or "labels" not in cfg:
                 raise WsclocError(f"{d / 'config.json'}: not a wscloc pose configuration (no 'labels' entry)")
             models.append(PoseModel(name, d, cfg, meta))
-        elif (d / "checkpoint.json").is_file() and (d / "config.json").is_file():
+        elif (d / "checkpoint.json").is_file() and (d / CONFIG_JSON).is_file():
             unfinished.append(name)
     return sorted(models, key=lambda m: m.name), sorted(unfinished)
 
@@ -240,7 +248,7 @@ def check_stages(run: RunDir, partial: bool = False) -> dict:
     nerf_dir = run.stage_dir("nerf")
     has_ckpt = latest_checkpoint(nerf_dir) is not None
     refined = find_model(run.labels_dir("refined")) is not None
-    nerf_ok = has_ckpt and (nerf_dir / "config.json").is_file() and refined
+    nerf_ok = has_ckpt and (nerf_dir / CONFIG_JSON).is_file() and refined
     if not nerf_ok and not partial:
         why = "has not finished" if nerf_dir.is_dir() else "has not run"
         missing.append(("nerf", f"`wscloc nerf {p}` (stage nerf {why}; or `wscloc eval --partial` to evaluate without it)"))
@@ -441,7 +449,7 @@ def _label_metrics(ev: Evaluation) -> None:
             entry.update({"errors": q.get("errors"), "errors_registered": q.get("errors_registered"),
                           "alignment": q.get("alignment"), "note": q.get("note")})
             ev.metrics["labels"][kind] = entry
-    init_cfg = ev.run.labels_dir("initial") / "config.json"
+    init_cfg = ev.run.labels_dir("initial") / CONFIG_JSON
     ev.metrics["labels"]["init"] = read_json(init_cfg).get("init") if init_cfg.is_file() else None
 
 
@@ -495,16 +503,15 @@ def _write(ev: Evaluation, log, t0: float) -> None:
                 note["label_to_ground_truth_from"] = entry["alignment"]["from"] + " (the evaluation's alignment)"
             write_hloc(tmp / entry["predictions"], names, ev.predictions[m.name], note)
         if ev.cfg.report:
-            from ..report_data import report_data
 
             ev.metrics["report"] = write_report(tmp, report_data(ev, log))
         ev.metrics["seconds"] = round(time.perf_counter() - t0, 2)
-        atomic_write_json(tmp / "metrics.json", _jsonable(ev.metrics))
+        atomic_write_json(tmp / METRICS_JSON, _jsonable(ev.metrics))
 
 
 def _psnr(run: RunDir, renderer, cfg: EvalConfig, log) -> dict | None:
     """Training / test-view PSNR: from RUN/nerf/metrics.json, else computed."""
-    path = run.stage_dir("nerf") / "metrics.json"
+    path = run.stage_dir("nerf") / METRICS_JSON
     stored = read_json(path) if path.is_file() else {}
     out: dict = {}
     tv = stored.get("train_views")

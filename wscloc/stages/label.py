@@ -41,7 +41,7 @@ from ..geometry import axis_angle_to_matrix, so3_exp, so3_log
 from ..geometry.camera import Intrinsics
 from ..io import atomic_directory, atomic_write_json
 from ..metrics import format_quality, label_quality
-from ..run_dir import RunDir, RunFrame
+from ..run_dir import CONFIG_JSON, LABELS_JSON, QUALITY_JSON, RunDir, RunFrame
 from ..sfm import SfmImage, SfmOptions, run_sfm
 
 INITS = ("sfm", "input", "gt", "noisy")
@@ -187,15 +187,23 @@ def noisy_poses(frames: list[RunFrame], noise_t: float, noise_r_deg: float, scal
 
 # -- the stage -------------------------------------------------------------------------------
 
+def sfm_inputs(run: RunDir, frames: list[RunFrame], features_source: str):
+    """What `wscloc.sfm.run_sfm` takes for the kept ``frames``: (images, features, matches);
+    features and matches are prepare's when ``features_source`` is "prepare", else None
+    (COLMAP extracts and matches its own)."""
+    images = [SfmImage(f.name, f.image, f.sequence, f.time_index, f.intrinsics) for f in frames]
+    if features_source != "prepare":
+        return images, None, None
+    feats = load_features(run)
+    features = {n: (feats["keypoints"][i], feats["descriptors"][i]) for i, n in enumerate(feats["names"])}
+    m = load_matches(run, feats)
+    matches = {(feats["names"][i], feats["names"][j]): mm for (i, j), mm in zip(m["pairs"], m["matches"])}
+    return images, features, matches
+
+
 def _sfm_labels(run: RunDir, frames: list[RunFrame], cfg: LabelConfig, work: Path, log):
     """Run SfM on the kept frames (`wscloc.sfm.run_sfm`); errors for too few registered."""
-    images = [SfmImage(f.name, f.image, f.sequence, f.time_index, f.intrinsics) for f in frames]
-    features = matches = None
-    if cfg.sfm_features == "prepare":
-        feats = load_features(run)
-        features = {n: (feats["keypoints"][i], feats["descriptors"][i]) for i, n in enumerate(feats["names"])}
-        m = load_matches(run, feats)
-        matches = {(feats["names"][i], feats["names"][j]): mm for (i, j), mm in zip(m["pairs"], m["matches"])}
+    images, features, matches = sfm_inputs(run, frames, cfg.sfm_features)
     res = run_sfm(images, run.images_dir, work, cfg.sfm_options(), features=features, matches=matches, log=log)
     n = len(frames)
     need = max(3, math.ceil(cfg.min_registered * n))
@@ -338,14 +346,14 @@ def _write_labels(run: RunDir, frames: list[RunFrame], cfg: LabelConfig, out_dir
         }
         if lab.sfm is not None:
             labels["sfm"] = lab.sfm
-        atomic_write_json(tmp / "labels.json", labels)
-        atomic_write_json(tmp / "config.json", cfg.to_dict())
+        atomic_write_json(tmp / LABELS_JSON, labels)
+        atomic_write_json(tmp / CONFIG_JSON, cfg.to_dict())
         quality = None
         if all(f.gt_c2w is not None for f in frames):
             quality = label_quality({f.name: lab.poses[f.name] for f in ordered}, {f.name: f.gt_c2w for f in frames},
                                     lab.status, total=len(frames))
             quality["init"] = cfg.init
-            atomic_write_json(tmp / "quality.json", quality)
+            atomic_write_json(tmp / QUALITY_JSON, quality)
     return labels, quality, ordered, lab.status
 
 

@@ -33,7 +33,7 @@ from ..nerf.config import DEFAULT_PRESET, NerfConfig, make_config
 from ..nerf.data import load_training_data
 from ..nerf.evaluation import read_test_image, test_view_psnr, trainer_renderer, training_view_psnr
 from ..nerf.trainer import Trainer
-from ..run_dir import RunDir
+from ..run_dir import CONFIG_JSON, HISTORY_JSON, LABELS_JSON, METRICS_JSON, QUALITY_JSON, RunDir
 
 # The paper's ablations, one switch each: flag -> (config key, value, what it does).
 ABLATIONS = {
@@ -66,7 +66,7 @@ def main(config: NerfConfig, run: str | Path | RunDir, *, overwrite: bool = Fals
         warnings.simplefilter("ignore", UserWarning)
         tr = Trainer(data, cfg, out_dir=out_dir, device=device, log=log)
     resumed = tr.resume()
-    atomic_write_json(out_dir / "config.json", cfg.to_dict())
+    atomic_write_json(out_dir / CONFIG_JSON, cfg.to_dict())
     n = tr.norm
     log(f"nerf: {len(data.names)} frames, backend {cfg.backend}, preset {cfg.preset}, device {device}; "
         f"scene centre {np.round(n.centre, 3).tolist()}, scale {n.scale:.4g}, near {n.near:.3g}, far {n.far:.3g} "
@@ -85,7 +85,7 @@ def main(config: NerfConfig, run: str | Path | RunDir, *, overwrite: bool = Fals
         tr.train(progress_bar=progress)
     finally:
         tr.close()
-        atomic_write_json(out_dir / "history.json", tr.history)
+        atomic_write_json(out_dir / HISTORY_JSON, tr.history)
     seconds = time.perf_counter() - t0
     metrics = {"steps": tr.step, "resumed": resumed, "train_seconds": seconds, "device": str(device),
                "normalization": tr.norm.to_dict(), "poses": tr.poses.update_size()}
@@ -104,7 +104,7 @@ def main(config: NerfConfig, run: str | Path | RunDir, *, overwrite: bool = Fals
         if "psnr_optimised_mean" in tests:
             msg += f", {tests['psnr_optimised_mean']:.2f} dB after {cfg.test_pose_steps} pose steps"
         log(msg)
-    atomic_write_json(out_dir / "metrics.json", metrics)
+    atomic_write_json(out_dir / METRICS_JSON, metrics)
     return metrics
 
 
@@ -125,7 +125,7 @@ def write_refined_labels(run: RunDir, tr: Trainer, metrics: dict, log=print) -> 
         write_colmap_text(tmp, list(zip(data.names, data.intrinsics, refined)), None,
                           sidecar={"init": "nerf", "refined_from": "initial",
                                    "sim3_scale": {n: float(s) for n, s in zip(data.names, scales)}})
-        atomic_write_json(tmp / "labels.json", {
+        atomic_write_json(tmp / LABELS_JSON, {
             "init": "nerf", "refined_from": "initial", "steps": tr.step,
             "frames": [{"name": n, "sequence": s, "time_index": int(t), "status": data.flags.get(n, "given"),
                         "sim3_scale": float(sc)}
@@ -136,7 +136,7 @@ def write_refined_labels(run: RunDir, tr: Trainer, metrics: dict, log=print) -> 
             q0 = label_quality(dict(zip(data.names, data.init_c2w)), gt, status=data.flags)
             q["init"] = "nerf"
             q["initial"] = q0.get("errors")
-            atomic_write_json(tmp / "quality.json", q)
+            atomic_write_json(tmp / QUALITY_JSON, q)
             metrics["label_quality"] = {"initial": q0.get("errors"), "refined": q.get("errors")}
             log(format_quality(q, units="GT units").replace("label error", "refined label error"))
             if q0.get("errors"):

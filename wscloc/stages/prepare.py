@@ -44,12 +44,20 @@ from tqdm import tqdm
 
 from ..config import Option, StageCommand, config_from_dict, stage_config
 from ..errors import WsclocError
+from ..features import (
+    MatchConfig,
+    SiftConfig,
+    create_sift,
+    extract_sift,
+    luminance_histogram,
+    match_pair,
+    save_features,
+    save_matches,
+)
 from ..formats import load_scene
 from ..formats.common import IMAGE_SUFFIXES
-from ..features import (MatchConfig, SiftConfig, create_sift, extract_sift, luminance_histogram, match_pair,
-                        save_features, save_matches)
 from ..io import atomic_directory, atomic_write_json, image_size, read_image
-from ..run_dir import RunDir, RunFrame
+from ..run_dir import CONFIG_JSON, RUN_JSON, SUMMARY_JSON, RunDir, RunFrame
 from ..scene import Frame, Scene, subsample
 
 PAIR_MODES = ("auto", "adjacent", "all")
@@ -194,7 +202,7 @@ def _check_run_path(run_path: Path, data_path: Path | None, overwrite: bool) -> 
     if run_path.exists() and (not run_path.is_dir() or any(run_path.iterdir())):
         if not overwrite:
             raise WsclocError(f"{run_path}: already exists and is not empty; choose another RUN or pass --overwrite")
-        if not run_path.is_dir() or not (run_path / "run.json").is_file():
+        if not run_path.is_dir() or not (run_path / RUN_JSON).is_file():
             raise WsclocError(
                 f"{run_path}: exists and is not a wscloc run directory (no run.json); refusing to overwrite it"
             )
@@ -232,7 +240,6 @@ def prepare_scene(
     run_path = Path(run_path)
     _check_run_path(run_path, Path(data) if data else None, overwrite)
 
-
     kept_scene = subsample(scene, config.every)
     train, test = _ordered(kept_scene)
     warnings: list[str] = []
@@ -267,8 +274,8 @@ def prepare_scene(
                 kept_per_sequence=kept_per_seq, test_frames=len(test),
                 test_per_sequence={s: len(fr) for s, fr in kept_scene.sequences("test").items()},
             )
-            atomic_write_json(tmp / "prepare" / "config.json", config.to_dict())
-            atomic_write_json(tmp / "prepare" / "summary.json", summary)
+            atomic_write_json(tmp / "prepare" / CONFIG_JSON, config.to_dict())
+            atomic_write_json(tmp / "prepare" / SUMMARY_JSON, summary)
             RunDir.write_run_json(tmp, data)
     finally:
         cv2.setNumThreads(old_threads)
@@ -280,8 +287,6 @@ def prepare_scene(
 
 
 def _build(tmp: Path, frames, train, sizes, stems, config: PrepareConfig, use_e: bool, progress: bool) -> dict:
-
-
     rd = RunDir(tmp)
     rd.images_dir.mkdir(parents=True)
     detector = create_sift(config.sift)

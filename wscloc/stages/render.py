@@ -1,21 +1,24 @@
 """``wscloc render RUN``: images and depth maps from a run's trained radiance field, at the
 refined pose of a training frame or at poses from a file.
-
-This module builds the command line, so torch is imported only when the command runs.
 """
 
 from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from matplotlib import colormaps
+
+from ..errors import WsclocError
+from ..formats.hloc import read_hloc
+from ..io import read_image, write_depth_png, write_image
+from ..nerf.api import NerfRenderer
+from ..run_dir import RunDir
 
 
 def _read_poses(path):
     """Poses from a text file: lines 'NAME qw qx qy qz tx ty tz' (cam_from_world, hloc format)
     or 16 numbers (one 4x4 camera-to-world matrix).  Returns [(name, c2w)]."""
-    from pathlib import Path
-
-    import numpy as np
-
-    from ..errors import WsclocError
-    from ..formats.hloc import read_hloc
 
     path = Path(path)
     try:
@@ -38,15 +41,6 @@ def _is_float(t: str) -> bool:
 
 
 def _render_command(args) -> int:
-    from pathlib import Path
-
-    import numpy as np
-
-    from ..errors import WsclocError
-    from ..io import read_image, write_depth_png, write_image
-    from ..nerf.api import NerfRenderer
-    from ..run_dir import RunDir
-
     run = RunDir(args.run)
     r = NerfRenderer.load(run, device=args.device)
     frames = {f.name: f for f in run.frames()}
@@ -85,9 +79,6 @@ def _render_command(args) -> int:
 
 
 def _depth_vis(depth):
-    import numpy as np
-    from matplotlib import colormaps
-
     ok = np.isfinite(depth)
     out = np.zeros(depth.shape + (3,), np.uint8)
     if ok.any():

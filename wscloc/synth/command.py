@@ -3,9 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import time
 
 from .. import presets
 from ..errors import WsclocError
+from ..io import read_json
+from .degrade import SWITCHES
+from .generate import preset_config, synthesize
 
 HELP = """\
 Render the built-in synthetic scene: a textured box room (real photographs from
@@ -64,9 +68,6 @@ def register(sub) -> None:
 
 
 def config_from_args(args) -> "SynthConfig":  # noqa: F821
-    from ..io import read_json
-    from .degrade import SWITCHES
-    from .generate import preset_config
 
     cfg = preset_config(args.preset, args.seed)
     if args.config:
@@ -103,10 +104,6 @@ def config_from_args(args) -> "SynthConfig":  # noqa: F821
 
 
 def run(args) -> int:
-    import time
-
-    from .generate import synthesize
-
     if args.workers is not None and args.workers < 1:
         raise WsclocError(f"--workers: expected a positive integer, got {args.workers}")
     cfg = config_from_args(args)

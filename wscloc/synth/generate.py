@@ -15,18 +15,19 @@ the bytes depend only on the configuration: the same seed gives the same files.
 
 from __future__ import annotations
 
+import multiprocessing as mp
 import os
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
-from .. import __version__
+from .. import __version__, presets
 from ..errors import WsclocError
 from ..geometry.camera import Intrinsics
 from ..io import atomic_directory, atomic_write_json, atomic_write_text, write_depth_png, write_image
 from .degrade import Degradations, capture_frame, capture_schedule
-from .. import presets
 from .scene import SynthScene, make_scene
 from .trajectories import PathStyle, Revisit, Trajectory, make_revisit, make_trajectory, path_stats
 
@@ -177,7 +178,6 @@ def synthesize(out: str | os.PathLike, cfg: SynthConfig, *, overwrite: bool = Fa
     ``workers`` > 1 renders frames in that many processes (the output is identical);
     None: ``default_workers(cfg)``.  Returns the content of synth.json.
     """
-    from tqdm import tqdm
 
     cfg.validate()
     workers = default_workers(cfg) if workers is None else int(workers)
@@ -224,7 +224,6 @@ def synthesize(out: str | os.PathLike, cfg: SynthConfig, *, overwrite: bool = Fa
 
         try:
             if workers > 1:
-                import multiprocessing as mp
 
                 ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
                 with ctx.Pool(workers, _init_worker, (scene, cfg, paths, schedules)) as pool:

@@ -13,10 +13,13 @@ surface point has the same colour in every view: exact photo-consistency for tes
 
 from __future__ import annotations
 
+import colorsys
 from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
+import skimage.data
+from PIL import Image
 
 from .. import presets
 from ..errors import WsclocError
@@ -156,7 +159,6 @@ class SynthScene:
 
 def _load_skimage(name: str) -> np.ndarray:
     """An image shipped with scikit-image as float32 in [0, 1], (H, W) or (H, W, 3)."""
-    import skimage.data
 
     try:
         img = skimage.data.stereo_motorcycle()[0] if name == "motorcycle_left" else getattr(skimage.data, name)()
@@ -185,7 +187,6 @@ def _image(name: str) -> np.ndarray:
 
 def _resize(img: np.ndarray, width: int, height: int) -> np.ndarray:
     """Resample a float image (H, W[, 3]) to (height, width) with a Lanczos filter."""
-    from PIL import Image
 
     width, height = max(int(width), 1), max(int(height), 1)
     chans = img[..., None] if img.ndim == 2 else img
@@ -200,7 +201,6 @@ def _resize(img: np.ndarray, width: int, height: int) -> np.ndarray:
 
 def _smooth_field(rng: np.random.Generator, height: int, width: int, cells: int, amplitude: float) -> np.ndarray:
     """(height, width) smooth random field around 1 (a bicubic upsampling of a coarse grid)."""
-    from PIL import Image
 
     gh = max(2, int(round(cells * height / max(height, width))) + 1)
     gw = max(2, int(round(cells * width / max(height, width))) + 1)
@@ -210,8 +210,6 @@ def _smooth_field(rng: np.random.Generator, height: int, width: int, cells: int,
 
 
 def _random_tint(rng: np.random.Generator, saturation: tuple[float, float] = (0.15, 0.55)) -> np.ndarray:
-    import colorsys
-
     h = rng.uniform(0, 1)
     s = rng.uniform(*saturation)
     v = rng.uniform(0.7, 1.0)
