@@ -426,7 +426,9 @@ def test_matches_without_adjacency_flags_read_as_adjacent(tmp_path):
 @pytest.mark.skipif(not STAIRS.is_dir(), reason=f"7-Scenes sample not found at {STAIRS}")
 def test_prepare_on_7scenes_sample(tmp_path):
     run = tmp_path / "run"
-    rd = prepare_main(PrepareConfig(data=str(STAIRS), every=1), run, progress=False, verbose=False)
+    summary = prepare_main(PrepareConfig(data=str(STAIRS), every=1), run, progress=False, verbose=False)
+    rd = RunDir(run)
+    assert summary == json.loads(rd.prepare_summary_json.read_text())
     assert json.loads(rd.run_json.read_text())["data"] == str(STAIRS.resolve())
     frames = rd.frames()
     train, test = [f for f in frames if f.split == "train"], [f for f in frames if f.split == "test"]

@@ -56,7 +56,7 @@ from ..features import (
 )
 from ..formats import load_scene
 from ..formats.common import IMAGE_SUFFIXES
-from ..io import atomic_directory, atomic_write_json, image_size, read_image
+from ..io import atomic_directory, atomic_write_json, image_size, read_image, read_json
 from ..run_dir import CONFIG_JSON, RUN_JSON, SUMMARY_JSON, RunDir, RunFrame
 from ..scene import Frame, Scene, subsample
 
@@ -213,12 +213,13 @@ def _check_run_path(run_path: Path, data_path: Path | None, overwrite: bool) -> 
 
 
 def main(config: PrepareConfig, run: str | Path | RunDir, *, overwrite: bool = False, progress: bool = True,
-         verbose: bool = True) -> RunDir:
+         verbose: bool = True) -> dict:
     """Load the dataset at ``config.data`` and write a new run directory at ``run`` (run.json
     records the dataset's absolute path).
 
     An existing non-empty ``run`` is an error unless ``overwrite`` (then it must be a run
-    directory; it is replaced only when the new one is complete).  Returns its `RunDir`.
+    directory; it is replaced only when the new one is complete).  Returns the summary
+    (RUN/prepare/summary.json).
     """
     if not config.data:
         raise WsclocError("prepare: no dataset given (PrepareConfig.data)")
@@ -226,8 +227,9 @@ def main(config: PrepareConfig, run: str | Path | RunDir, *, overwrite: bool = F
     run_path = run.path if isinstance(run, RunDir) else Path(run)
     _check_run_path(run_path, data_path, overwrite)  # before loading: fail fast
     scene = load_scene(data_path, config.format)
-    return prepare_scene(scene, run_path, config, data=str(data_path.resolve()), overwrite=overwrite,
-                         progress=progress, verbose=verbose)
+    prepare_scene(scene, run_path, config, data=str(data_path.resolve()), overwrite=overwrite, progress=progress,
+                  verbose=verbose)
+    return read_json(RunDir(run_path).prepare_summary_json)
 
 
 def prepare_scene(
@@ -440,8 +442,8 @@ OPTIONS = (
 
 def _command(args) -> int:
     config = stage_config(PrepareConfig, args, base={"data": args.data}, stage="prepare")
-    run = main(config, args.run, overwrite=args.overwrite, progress=not args.quiet)
-    print(f"wrote {run.path}")
+    main(config, args.run, overwrite=args.overwrite, progress=not args.quiet)
+    print(f"wrote {args.run}")
     return 0
 
 
