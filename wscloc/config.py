@@ -150,8 +150,8 @@ def add_config_options(parser: argparse.ArgumentParser, cls, options: list[Optio
         text = opt.help
         if default is not None and "default" not in text:
             text = f"{text} (default {default})" if text else f"default {default}"
-        parser.add_argument(opt.flag, dest=dest, type=kind, default=None, choices=opt.choices,
-                            metavar=None if opt.choices else (opt.metavar or opt.flag.lstrip("-").upper().replace("-", "_")),
+        metavar = None if opt.choices else (opt.metavar or opt.flag.lstrip("-").upper().replace("-", "_"))
+        parser.add_argument(opt.flag, dest=dest, type=kind, default=None, choices=opt.choices, metavar=metavar,
                             nargs=opt.nargs, help=text.replace("%", "%%"))
 
 
@@ -198,11 +198,10 @@ def config_from_args(cls, args: argparse.Namespace, base: dict | None = None, wh
 
 @dataclass(frozen=True)
 class StageCommand:
-    """How one stage appears on the command line (its one-line help is in ``wscloc.cli``): its
-    parser is generated from ``config``
-    (the config class) and ``options``; ``run`` builds the config from the parsed arguments
-    and calls the stage's ``main``.  ``preset_kind``: the stage whose presets ``--preset``
-    selects (with the run presets), None for none."""
+    """How one stage appears on the command line (its one-line help is in ``wscloc.cli``): the
+    parser is generated from ``config`` (the config class) and ``options``; ``run`` builds the
+    config from the parsed arguments and calls the stage's ``main``.  ``preset_kind``: the
+    stage whose presets ``--preset`` selects (with the run presets), None for none."""
 
     name: str
     description: str
