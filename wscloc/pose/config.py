@@ -111,7 +111,7 @@ class PoseTrainConfig:
         return config_from_dict(cls, d, "pose configuration")
 
     def model_config(self, width: int, height: int):
-        from .models import ModelConfig
+        from .models import ModelConfig  # models imports torch; this config module stays light
 
         return ModelConfig(
             name=self.model, backbone=self.backbone, pretrained=self.pretrained, input_width=width,
