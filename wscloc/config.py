@@ -129,9 +129,9 @@ class Option:
     nargs: str | None = None
 
 
-def default_of(cls, key: str) -> Any:
-    """The default value of dotted ``key`` in config class ``cls``."""
-    obj = cls()
+def value_at(config, key: str) -> Any:
+    """The value of dotted ``key`` in a (nested) dataclass config."""
+    obj = config
     for part in key.split("."):
         obj = obj[part] if isinstance(obj, dict) else getattr(obj, part)
     return obj
@@ -139,13 +139,14 @@ def default_of(cls, key: str) -> Any:
 
 def add_config_options(parser: argparse.ArgumentParser, cls, options: list[Option]) -> None:
     """Add ``options`` to ``parser``; each help text ends with the config's default."""
+    defaults = cls()
     for opt in options:
         dest = "cfg:" + opt.key
         if opt.const is not None:
             parser.add_argument(opt.flag, dest=dest, action="store_const", const=opt.const, default=None,
                                 help=opt.help)
             continue
-        default = default_of(cls, opt.key)
+        default = value_at(defaults, opt.key)
         kind = opt.type or (type(default) if default is not None and not isinstance(default, bool) else str)
         text = opt.help
         if default is not None and "default" not in text:

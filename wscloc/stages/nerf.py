@@ -29,24 +29,12 @@ from ..device import pick_device
 from ..formats.colmap import write_colmap_text
 from ..io import atomic_directory, atomic_write_json
 from ..metrics import format_quality, label_quality
+from ..nerf.checkpoint import checkpoints_dir
 from ..nerf.config import DEFAULT_PRESET, NerfConfig, make_config
 from ..nerf.data import load_training_data
 from ..nerf.evaluation import read_test_image, test_view_psnr, trainer_renderer, training_view_psnr
 from ..nerf.trainer import Trainer
 from ..run_dir import CONFIG_JSON, HISTORY_JSON, LABELS_JSON, METRICS_JSON, QUALITY_JSON, RunDir
-
-# The paper's ablations, one switch each: flag -> (config key, value, what it does).
-ABLATIONS = {
-    "no_scale": ("use_scale", False, "SE(3) corrections only (no per-frame scale)"),
-    "no_time": ("time_encoding", "none", "no explicit time encoding"),
-    "no_c2f": ("coarse_to_fine", False, "full positional encoding from the first step (no coarse-to-fine)"),
-    "no_transient": ("transient", False, "no transient head (plain MSE loss)"),
-    "uniform_rays": ("uniform_rays", True, "uniform rays only (no SIFT-keypoint rays; implies no reprojection loss)"),
-    "no_match": ("match_weight", 0.0, "no keypoint reprojection loss (beyond the paper; the paper preset has none)"),
-    "no_epipolar": ("epipolar_weight", 0.0, "no epipolar loss of the verified matches (beyond the paper; the paper "
-                                            "preset has none)"),
-}
-
 
 def main(config: NerfConfig, run: str | Path | RunDir, *, overwrite: bool = False, progress: bool = True,
          log=None) -> dict:
@@ -59,8 +47,8 @@ def main(config: NerfConfig, run: str | Path | RunDir, *, overwrite: bool = Fals
     data = load_training_data(run, log=log)
     out_dir = run.nerf_dir
     if overwrite and out_dir.exists():
-        for sub in ("checkpoints", "tb"):
-            shutil.rmtree(out_dir / sub, ignore_errors=True)
+        for sub in (checkpoints_dir(out_dir), out_dir / "tb"):
+            shutil.rmtree(sub, ignore_errors=True)
     device = pick_device(cfg.device)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
@@ -108,8 +96,6 @@ def main(config: NerfConfig, run: str | Path | RunDir, *, overwrite: bool = Fals
     return metrics
 
 
-
-
 def _peak_memory_mb(device: torch.device) -> float:
     if device.type == "cuda":
         return torch.cuda.max_memory_allocated(device) / 2 ** 20
@@ -146,12 +132,8 @@ def write_refined_labels(run: RunDir, tr: Trainer, metrics: dict, log=print) -> 
 
 def _config(args) -> NerfConfig:
     """The preset (``make_config``: its field options belong to its backend), then the flags
-    and the ablation switches, then --set."""
-    overrides = overrides_from_args(args)
-    for flag, (key, value, _) in ABLATIONS.items():
-        if getattr(args, flag):
-            overrides.setdefault(key, value)
-    return make_config(args.preset, **nest(overrides))
+    (the ablation switches among them), then --set."""
+    return make_config(args.preset, **nest(overrides_from_args(args)))
 
 
 def _command(args) -> int:
@@ -170,13 +152,19 @@ OPTIONS = (
     Option("--device", "device", "auto (cuda if available), cpu, cuda, cuda:1 ...", type=str),
     Option("--max-test-views", "test_views", "test views rendered for the test PSNR (0 = all) (default: the "
            "preset's)", type=int),
+    # the paper's ablations, one switch each
+    Option("--no-scale", "use_scale", "ablation: SE(3) corrections only (no per-frame scale)", const=False),
+    Option("--no-time", "time_encoding", "ablation: no explicit time encoding", const="none"),
+    Option("--no-c2f", "coarse_to_fine", "ablation: full positional encoding from the first step (no "
+           "coarse-to-fine)", const=False),
+    Option("--no-transient", "transient", "ablation: no transient head (plain MSE loss)", const=False),
+    Option("--uniform-rays", "uniform_rays", "ablation: uniform rays only (no SIFT-keypoint rays; implies no "
+           "reprojection loss)", const=True),
+    Option("--no-match", "match_weight", "ablation: no keypoint reprojection loss (beyond the paper; the paper "
+           "preset has none)", const=0.0),
+    Option("--no-epipolar", "epipolar_weight", "ablation: no epipolar loss of the verified matches (beyond the "
+           "paper; the paper preset has none)", const=0.0),
 )
-
-
-def _extra(p) -> None:
-    for flag, (_, _, text) in ABLATIONS.items():
-        p.add_argument("--" + flag.replace("_", "-"), action="store_true", help=f"ablation: {text}")
-    add_torch_threads(p)
 
 
 COMMAND = StageCommand(
@@ -190,6 +178,6 @@ COMMAND = StageCommand(
     config=NerfConfig, options=OPTIONS, run=_command,
     preset_kind="nerf", default_preset=DEFAULT_PRESET,
     overwrite_help="discard existing checkpoints and start over",
-    extra=_extra,
+    extra=add_torch_threads,
 )
 register = COMMAND.register

@@ -13,7 +13,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from ..config import Option, StageCommand, add_torch_threads, apply_torch_threads, config_from_args, overrides_from_args
+from ..config import (Option, StageCommand, add_torch_threads, apply_torch_threads, config_from_dict, merge, nest,
+                      overrides_from_args)
 from ..presets import stage_preset
 from ..pose.config import PoseTrainConfig
 from ..pose.train import PoseTrainer
@@ -96,7 +97,7 @@ def _pose_command(args) -> int:
     base = preset_overrides(args.preset, given.get("model", PoseTrainConfig.model))
     if "seed" in given:  # one seed for the regressor and its synthetic views
         base["rvs_config"] = {"seed": given["seed"]}
-    config = config_from_args(PoseTrainConfig, args, base, where="pose configuration")
+    config = config_from_dict(PoseTrainConfig, merge(base, nest(given)), "pose configuration")
     main(config, args.run, overwrite=args.overwrite, progress=not args.quiet)
     return 0
 
