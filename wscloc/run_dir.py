@@ -132,19 +132,12 @@ class RunDir:
         """Per-frame label status (the record every reader uses), written last by its stage."""
         return self.labels_dir(kind) / LABELS_JSON
 
-    def label_quality_json(self, kind: str) -> Path:
-        return self.labels_dir(kind) / QUALITY_JSON
-
     def stage_dir(self, stage: str) -> Path:
         return self.path / stage
 
     @property
     def nerf_dir(self) -> Path:
         return self.path / "nerf"
-
-    @property
-    def nerf_checkpoints_dir(self) -> Path:
-        return self.nerf_dir / "checkpoints"
 
     @property
     def nerf_config_json(self) -> Path:

@@ -37,7 +37,7 @@ from ..features import luminance_histogram
 from ..geometry.camera import Intrinsics, pixels_to_normalised
 from ..geometry.lie import se3_exp
 from ..io import read_json
-from ..run_dir import CONFIG_JSON, RunDir
+from ..run_dir import RunDir
 from .checkpoint import latest_checkpoint, read_checkpoint, strip_prefix
 from .config import NerfConfig
 from .model import WFTNeRF, build_model
@@ -127,8 +127,8 @@ class NerfRenderer:
     def load(cls, run, checkpoint: str | Path | None = None, device: str | torch.device | None = None) -> "NerfRenderer":
         """Load RUN/nerf (the latest checkpoint unless ``checkpoint`` is given)."""
         run = run if isinstance(run, RunDir) else RunDir(run)
-        nerf_dir = run.stage_dir("nerf")
-        cfg_path = nerf_dir / CONFIG_JSON
+        nerf_dir = run.nerf_dir
+        cfg_path = run.nerf_config_json
         if not cfg_path.is_file():
             raise WsclocError(f"{nerf_dir}: no trained radiance field (no config.json); run `wscloc nerf {run.path}` first")
         cfg = NerfConfig.from_dict(read_json(cfg_path))

@@ -45,7 +45,7 @@ class Renderer(Protocol):
 def load_renderer(run, device: torch.device | str = "cpu") -> Renderer:
     """The frozen WFT-NeRF of a run (RUN/nerf/) as a :class:`Renderer`."""
     run = run if isinstance(run, RunDir) else RunDir(run)
-    nerf_dir = run.stage_dir("nerf")
+    nerf_dir = run.nerf_dir
     if not Path(nerf_dir).is_dir():
         raise WsclocError(
             f"{nerf_dir}: no trained radiance field; run `wscloc nerf {run.path}` first, "

@@ -70,7 +70,7 @@ def validation_indices(n: int, fraction: float) -> np.ndarray:
 def run_every(run: RunDir, frames: list[RunFrame]) -> int:
     """The run's frame subsampling factor: RUN/prepare/config.json, else the median gap of
     time indices between consecutive kept frames of a sequence."""
-    path = run.prepare_dir / CONFIG_JSON
+    path = run.prepare_config_json
     if path.is_file():
         every = read_json(path).get("every")
         if isinstance(every, int) and every >= 1:

@@ -245,10 +245,10 @@ def check_stages(run: RunDir, partial: bool = False) -> dict:
     missing = []
     if find_model(run.labels_dir("initial")) is None:
         missing.append(("label", f"`wscloc label {p}`"))
-    nerf_dir = run.stage_dir("nerf")
+    nerf_dir = run.nerf_dir
     has_ckpt = latest_checkpoint(nerf_dir) is not None
     refined = find_model(run.labels_dir("refined")) is not None
-    nerf_ok = has_ckpt and (nerf_dir / CONFIG_JSON).is_file() and refined
+    nerf_ok = has_ckpt and run.nerf_config_json.is_file() and refined
     if not nerf_ok and not partial:
         why = "has not finished" if nerf_dir.is_dir() else "has not run"
         missing.append(("nerf", f"`wscloc nerf {p}` (stage nerf {why}; or `wscloc eval --partial` to evaluate without it)"))
@@ -372,7 +372,7 @@ def main(config: EvalConfig, run: str | Path | RunDir, *, overwrite: bool = True
     _write(ev, log, t0)
     if ev.device.type == "cuda":
         torch.cuda.empty_cache()
-    out = ev.run.stage_dir("eval")
+    out = ev.run.eval_dir
     log(f"eval: wrote {out}" + (f" (report: {out / 'report.html'})" if ev.cfg.report else ""))
     return _jsonable(ev.metrics)
 
@@ -449,7 +449,7 @@ def _label_metrics(ev: Evaluation) -> None:
             entry.update({"errors": q.get("errors"), "errors_registered": q.get("errors_registered"),
                           "alignment": q.get("alignment"), "note": q.get("note")})
             ev.metrics["labels"][kind] = entry
-    init_cfg = ev.run.labels_dir("initial") / CONFIG_JSON
+    init_cfg = ev.run.labels_config_json("initial")
     ev.metrics["labels"]["init"] = read_json(init_cfg).get("init") if init_cfg.is_file() else None
 
 
@@ -492,7 +492,7 @@ def _model_metrics(ev: Evaluation, m: PoseModel, log) -> None:
 def _write(ev: Evaluation, log, t0: float) -> None:
     """RUN/eval/, built in a temporary directory: predictions, the report, metrics.json."""
 
-    with atomic_directory(ev.run.stage_dir("eval"), overwrite=True) as tmp:
+    with atomic_directory(ev.run.eval_dir, overwrite=True) as tmp:
         names = [f.name for f in ev.test]
         for m in ev.models:
             entry = ev.metrics["models"][m.name]
@@ -511,7 +511,7 @@ def _write(ev: Evaluation, log, t0: float) -> None:
 
 def _psnr(run: RunDir, renderer, cfg: EvalConfig, log) -> dict | None:
     """Training / test-view PSNR: from RUN/nerf/metrics.json, else computed."""
-    path = run.stage_dir("nerf") / METRICS_JSON
+    path = run.nerf_metrics_json
     stored = read_json(path) if path.is_file() else {}
     out: dict = {}
     tv = stored.get("train_views")

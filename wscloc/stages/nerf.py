@@ -34,7 +34,7 @@ from ..nerf.config import DEFAULT_PRESET, NerfConfig, make_config
 from ..nerf.data import load_training_data
 from ..nerf.evaluation import read_test_image, test_view_psnr, trainer_renderer, training_view_psnr
 from ..nerf.trainer import Trainer
-from ..run_dir import CONFIG_JSON, HISTORY_JSON, LABELS_JSON, METRICS_JSON, QUALITY_JSON, RunDir
+from ..run_dir import LABELS_JSON, QUALITY_JSON, RunDir
 
 def main(config: NerfConfig, run: str | Path | RunDir, *, overwrite: bool = False, progress: bool = True,
          log=None) -> dict:
@@ -54,7 +54,7 @@ def main(config: NerfConfig, run: str | Path | RunDir, *, overwrite: bool = Fals
         warnings.simplefilter("ignore", UserWarning)
         tr = Trainer(data, cfg, out_dir=out_dir, device=device, log=log)
     resumed = tr.resume()
-    atomic_write_json(out_dir / CONFIG_JSON, cfg.to_dict())
+    atomic_write_json(run.nerf_config_json, cfg.to_dict())
     n = tr.norm
     log(f"nerf: {len(data.names)} frames, backend {cfg.backend}, preset {cfg.preset}, device {device}; "
         f"scene centre {np.round(n.centre, 3).tolist()}, scale {n.scale:.4g}, near {n.near:.3g}, far {n.far:.3g} "
@@ -73,7 +73,7 @@ def main(config: NerfConfig, run: str | Path | RunDir, *, overwrite: bool = Fals
         tr.train(progress_bar=progress)
     finally:
         tr.close()
-        atomic_write_json(out_dir / HISTORY_JSON, tr.history)
+        atomic_write_json(run.nerf_history_json, tr.history)
     seconds = time.perf_counter() - t0
     metrics = {"steps": tr.step, "resumed": resumed, "train_seconds": seconds, "device": str(device),
                "normalization": tr.norm.to_dict(), "poses": tr.poses.update_size()}
@@ -92,7 +92,7 @@ def main(config: NerfConfig, run: str | Path | RunDir, *, overwrite: bool = Fals
         if "psnr_optimised_mean" in tests:
             msg += f", {tests['psnr_optimised_mean']:.2f} dB after {cfg.test_pose_steps} pose steps"
         log(msg)
-    atomic_write_json(out_dir / METRICS_JSON, metrics)
+    atomic_write_json(run.nerf_metrics_json, metrics)
     return metrics
 
 

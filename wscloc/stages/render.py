@@ -55,7 +55,7 @@ def _render_command(args) -> int:
     if not jobs:
         raise WsclocError("nothing to render: give --frame NAME (a training frame) or --pose FILE")
     default_intr = frames[r.names[0]].intrinsics
-    out = Path(args.out) if args.out else run.stage_dir("nerf") / "renders"
+    out = Path(args.out) if args.out else run.nerf_dir / "renders"
     for stem, c2w, intr, own in jobs:
         intr = intr or default_intr
         if args.width or args.height:

@@ -18,7 +18,6 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields, replace
 
 import numpy as np
-from scipy.interpolate import CubicSpline
 
 from ..errors import WsclocError
 from ..geometry.camera import Intrinsics
@@ -114,6 +113,7 @@ class FrameCapture:
 def capture_schedule(rng: np.random.Generator, n_frames: int, deg: Degradations) -> list[FrameCapture]:
     """Per-frame capture settings of one sequence.  Every random draw happens whether or not
     a degradation is on, so switching one degradation does not change the others."""
+    from scipy.interpolate import CubicSpline  # a second to import; only rendering a dataset needs it
 
     t = np.arange(n_frames, dtype=np.float64)
     knots = np.arange(-2 * deg.exposure_every, n_frames + 2 * deg.exposure_every, deg.exposure_every)
