@@ -15,6 +15,7 @@ import numpy as np
 from .errors import WsclocError
 from .geometry import align_poses_sim3, pose_errors, umeyama
 from .io import read_image, read_json
+from .metrics import MIN_ALIGNMENT_FRAMES
 from .pose.config import RVSConfig
 from .pose.data import load_labels
 from .pose.rvs import VIEWS_FILE, label_units_per_metre, sample_perturbations
@@ -105,7 +106,7 @@ def _ground_truth_to_label_frame(ev: Evaluation):
     (the nerf stage's test-view PSNR leaves those out)."""
     r = ev.renderer
     fit = [f for f in ev.train if f.name in r.index and f.gt_c2w is not None]
-    if not ev.metrics["ground_truth"] or len(fit) < 3:
+    if not ev.metrics["ground_truth"] or len(fit) < MIN_ALIGNMENT_FRAMES:
         return None
     refined = np.stack([r.refined_c2w(f.name) for f in fit])
     try:

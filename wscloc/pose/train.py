@@ -36,7 +36,7 @@ from ..errors import WsclocError
 from ..features import load_features, load_matches
 from ..geometry import pose_errors, umeyama
 from ..io import atomic_write_bytes, atomic_write_json, read_image, read_json
-from ..metrics import alignment_mask, label_status
+from ..metrics import MIN_ALIGNMENT_FRAMES, alignment_mask, label_status
 from ..run_dir import CONFIG_JSON, MODEL_JSON, RunDir, RunFrame
 from . import data
 from .config import NON_SEMANTIC, PoseTrainConfig
@@ -323,7 +323,7 @@ class PoseTrainer:
         fit = alignment_mask(solid)
         units_per_metre, units_source = label_units_per_metre(labels[fit], None if gt is None else gt[fit], cfg.rvs_config)
         label_to_gt = None
-        if gt is not None and fit.sum() >= 3:
+        if gt is not None and fit.sum() >= MIN_ALIGNMENT_FRAMES:
             try:
                 s, R, t = umeyama(labels[fit, :3, 3], gt[fit, :3, 3], with_scale=True)
                 label_to_gt = {"scale": float(s), "rotation": np.asarray(R).tolist(), "translation": np.asarray(t).tolist(),
