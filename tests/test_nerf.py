@@ -24,7 +24,8 @@ from wscloc.nerf.config import NerfConfig, make_config
 from wscloc.nerf.data import TrainingData
 from wscloc.nerf.losses import nerfw_loss
 from wscloc.nerf.render import Rays, camera_rays, render_rays, sample_pdf
-from wscloc.nerf.sampling import TrainingRays, bilinear, compute_normalization, match_table, triangulate_matches
+from wscloc.nerf.sampling import (TrainingRays, bilinear, compute_normalization, match_table, robust_scene_points,
+                                  triangulate_matches)
 from wscloc.metrics import aligned_pose_errors
 from wscloc.nerf.trainer import Trainer, TrainingDiverged
 
@@ -394,7 +395,10 @@ def test_pose_corrections_compose_and_gauge():
     assert not se3.sigma.requires_grad and torch.all(se3.scale() == 1)
     with torch.no_grad():
         right.phi[1] = math.radians(40)
-    with pytest.raises(WsclocError, match="grew without bound"):
+    assert right.check_bounds(0.5, 30.0, 0.7, ["a", "b", "c"]) == {1: "frame 1 (b): rotation correction 69.3 deg (past 30)"}
+    with torch.no_grad():
+        right.phi[2, 0] = float("nan")
+    with pytest.raises(WsclocError, match="frame 2 .c. is not finite"):
         right.check_bounds(0.5, 30.0, 0.7, ["a", "b", "c"])
 
 
@@ -404,7 +408,10 @@ def test_pose_corrections_compose_and_gauge():
 def test_normalization_and_triangulation(scene6):
     K, P, images, points = scene6
     norm = compute_normalization(P, [K.K] * len(P), [(K.width, K.height)] * len(P), points)
-    pn = norm.points_to_normalised(points)
+    # the points in front of some camera lie inside the cube (the wall behind every camera does not count)
+    ahead = robust_scene_points(points, P)
+    assert 0.5 * len(points) < len(ahead) < len(points)
+    pn = norm.points_to_normalised(ahead)
     cn = norm.c2w_to_normalised(P)[:, :3, 3]
     assert np.all(np.abs(np.percentile(pn, [2, 98], axis=0)) <= 1.0) and np.all(np.abs(cn) <= 1.0)
     assert 0 < norm.near < norm.far
@@ -422,6 +429,25 @@ def test_normalization_and_triangulation(scene6):
     assert np.max(err) < 1e-6
     with pytest.raises(WsclocError, match="coincide"):
         compute_normalization(np.stack([np.eye(4)] * 3), [K.K] * 3, [(40, 30)] * 3, None)
+
+
+def test_normalization_ignores_far_outliers_and_points_behind_the_cameras(scene6):
+    K, P, images, points = scene6
+    Ks, sizes = [K.K] * len(P), [(K.width, K.height)] * len(P)
+    clean = compute_normalization(P, Ks, sizes, points)
+    centroid = P[:, :3, 3].mean(0)
+    view = P[0, :3, 2]  # frame 0's optical axis: points along it, in view, a thousand units out
+    far = centroid + 1000.0 * view + np.random.default_rng(0).normal(scale=1.0, size=(max(3, len(points) // 20), 3))
+    mean_view = P[:, :3, 2].mean(0) / np.linalg.norm(P[:, :3, 2].mean(0))  # behind every camera:
+    behind = centroid - 5.0 * mean_view + np.random.default_rng(1).normal(scale=0.1, size=(len(points) // 10, 3))
+    for extra in (far[:1], far, behind):
+        norm = compute_normalization(P, Ks, sizes, np.concatenate([points, extra]))
+        assert np.linalg.norm(norm.centre - clean.centre) < 0.05 * clean.scale
+        assert norm.scale == pytest.approx(clean.scale, rel=0.05)
+        assert norm.far == pytest.approx(clean.far, rel=0.1)
+    # the selection drops exactly the outliers: without it they would stretch the box a hundredfold
+    kept = robust_scene_points(np.concatenate([points, far, behind]), P)
+    assert np.array_equal(kept, robust_scene_points(points, P))
 
 
 def test_ray_batches_keypoints_and_colours(scene6):
@@ -573,11 +599,14 @@ def test_divergence_stops_and_keeps_last_checkpoint(tmp_path):
     assert tr.latest_checkpoint() == good and read_checkpoint(good)[0]["step"] == "4"
 
 
-def test_pose_correction_bound_is_an_error():
+def test_large_pose_corrections_are_logged_and_training_goes_on():
     data = box_data(3, noise=(0.02, 2.0))
-    tr = Trainer(data, _fit_cfg(steps=5, max_rotation_deg=1e-4))
-    with pytest.raises(WsclocError, match="grew without bound"):
-        tr.train()
+    logged = []
+    tr = Trainer(data, _fit_cfg(steps=5, max_rotation_deg=1e-4), log=logged.append)
+    tr.train()
+    assert tr.step == 5 and set(tr.large_corrections) == {0, 1, 2}
+    warnings = [m for m in logged if "large pose correction" in m]
+    assert len(warnings) == 3 and all("training goes on" in m for m in warnings)
 
 
 def test_bad_training_data():

@@ -74,7 +74,7 @@ class NerfConfig:
     epipolar_weight: float = 0.05
     epipolar_huber_px: float = 1.0
     regularization_weight: float = 0.0  # weight of the field's own prior (grid backend: total variation)
-    max_shift: float = 0.5  # limits on the corrections (normalised units / deg / log scale)
+    max_shift: float = 0.5  # corrections past these are logged, once per frame (normalised units / deg / log scale)
     max_rotation_deg: float = 30.0
     max_log_scale: float = 0.7
     seed: int = 0

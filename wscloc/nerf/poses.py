@@ -173,9 +173,12 @@ class PoseCorrections(nn.Module):
                 "rotation_deg_mean": float(ang.mean()), "rotation_deg_max": float(ang.max()),
                 "log_scale_mean": float(sig.mean()), "log_scale_max": float(sig.max())}
 
-    def check_bounds(self, max_shift: float, max_rotation_deg: float, max_log_scale: float, names=None) -> None:
-        """Raise WsclocError when a correction has grown past the limits (or is not finite):
-        the initial labels are too far off, or the pose learning rates are too high."""
+    def check_bounds(self, max_shift: float, max_rotation_deg: float, max_log_scale: float,
+                     names=None) -> dict[int, str]:
+        """Raise WsclocError when a correction is not finite (the optimisation diverged).
+        Corrections past the limits are reported, not refused: labels as poor as the paper's
+        SfM labels (metres, degrees) need large corrections.  Returns {frame index: what grew}
+        for the frames past a limit (the trainer warns once per frame)."""
         with torch.no_grad():
             xi = self.xi()
             if not torch.all(torch.isfinite(xi)):
@@ -184,15 +187,15 @@ class PoseCorrections(nn.Module):
             shift = (self.c2w()[:, :3, 3] - self.init_c2w[:, :3, 3]).norm(dim=-1)
             ang = xi[:, 3:6].norm(dim=-1) * 180.0 / math.pi
             sig = xi[:, 6].abs()
-            for vals, lim, what in ((shift, max_shift, "camera centre moved by {:.3g} normalised units"),
-                                    (ang, max_rotation_deg, "rotation correction reached {:.3g} deg"),
-                                    (sig, max_log_scale, "log-scale correction reached {:.3g}")):
-                if lim is not None and float(vals.max()) > lim:
-                    i = int(torch.argmax(vals))
-                    raise WsclocError(
-                        f"pose correction of frame {self._name(i, names)} grew without bound: "
-                        f"{what.format(float(vals[i]))} (limit {lim:g}); the initial labels may be too far off "
-                        f"or the pose learning rates too high (see --help for the limits and rates)")
+            past: dict[int, str] = {}
+            for vals, lim, what in ((sig, max_log_scale, "log-scale correction {:.3g}"),
+                                    (ang, max_rotation_deg, "rotation correction {:.3g} deg"),
+                                    (shift, max_shift, "camera centre moved {:.3g} normalised units")):
+                if lim is None:
+                    continue
+                for i in torch.nonzero(vals > lim).flatten().tolist():
+                    past[i] = f"frame {self._name(i, names)}: {what.format(float(vals[i]))} (past {lim:g})"
+        return past
 
     @staticmethod
     def _name(i: int, names) -> str:

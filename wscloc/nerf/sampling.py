@@ -122,6 +122,41 @@ def _project(p, K, c2w):
     return np.stack([K[0, 0] * pc[:, 0] / zs + K[0, 2], K[1, 1] * pc[:, 1] / zs + K[1, 2]], -1), z
 
 
+def _in_view(pts: np.ndarray, K: np.ndarray, c2w: np.ndarray, size: tuple[int, int]):
+    """(mask of the points in front of the camera and inside its image, their z-depths)."""
+    w, h = size
+    uv, z = _project(pts, K, c2w)
+    return (z > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] <= w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] <= h - 0.5), z
+
+
+def robust_scene_points(points: np.ndarray, c2w: np.ndarray, max_spread: float = 6.0) -> np.ndarray:
+    """The points (M, 3) that may shape the scene frame: finite, in front of at least one
+    camera, and not far outliers of the distance to the nearest camera.
+
+    A point is a far outlier when that distance exceeds the median by more than ``max_spread``
+    robust standard deviations (1.4826 MAD), and is never kept beyond ten times the median:
+    points triangulated from wrong labels at almost no parallax land arbitrarily far away, and
+    a few of them would otherwise make the volume many times too large."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    c2w = np.asarray(c2w, dtype=np.float64)
+    if len(pts) == 0:
+        return pts
+    # z-depth of every point in every camera: (M, F)
+    z = np.einsum("mfk,fk->mf", pts[:, None, :] - c2w[None, :, :3, 3], c2w[:, :3, 2])
+    pts = pts[(z > 0).any(axis=1)]
+    if len(pts) == 0:
+        return pts
+    centres = np.asarray(c2w, dtype=np.float64)[:, :3, 3]
+    dist = np.full(len(pts), np.inf)
+    for c in centres:  # nearest camera, without an (M, F, 3) array
+        np.minimum(dist, np.linalg.norm(pts - c, axis=1), out=dist)
+    med = float(np.median(dist))
+    mad = 1.4826 * float(np.median(np.abs(dist - med)))
+    cap = min(med + max_spread * mad, 10.0 * med) if med > 0 else np.inf
+    return pts[dist <= max(cap, med)]
+
+
 def compute_normalization(
     c2w: np.ndarray, K: list[np.ndarray], sizes: list[tuple[int, int]], points: np.ndarray | None = None,
     source: str = "points", margin: float = 1.05, near: float | None = None, far: float | None = None,
@@ -129,14 +164,21 @@ def compute_normalization(
     """Normalisation from the cameras (F, 4, 4) and scene points (M, 3) (or None).
 
     centre / scale: the axis-aligned box of the camera centres and the 2-98 % percentile box
-    of the points, grown by ``margin``, mapped to [-1, 1]^3.  near / far: 1st and 99th
-    percentile of the z-depths of the points seen by each camera (inside its image), times 0.5
-    and 1.2; far is capped at the largest distance from a camera to a corner of the cube.
+    of the `robust_scene_points`, grown by ``margin``, mapped to [-1, 1]^3.  near / far: 1st
+    and 99th percentile of the z-depths of those points seen by each camera (inside its
+    image), times 0.5 and 1.2; far is capped at the largest distance from a camera to a corner
+    of the cube.
     """
     centres = np.asarray(c2w, dtype=np.float64)[:, :3, 3]
     if not np.all(np.isfinite(centres)):
         raise WsclocError("initial labels contain non-finite camera positions")
-    pts = None if points is None or len(points) < 20 else np.asarray(points, dtype=np.float64)
+    pts = None
+    if points is not None and len(points) >= 20:
+        pts = robust_scene_points(points, c2w)
+        if len(pts) < 20:
+            warnings.warn(f"only {len(pts)} of {len(points)} scene points are in front of a camera and near one: "
+                          "scene extent guessed from the camera spread", stacklevel=2)
+            pts = None
     if pts is not None:
         lo_p, hi_p = np.percentile(pts, 2, axis=0), np.percentile(pts, 98, axis=0)
         lo, hi = np.minimum(lo_p, centres.min(0)), np.maximum(hi_p, centres.max(0))
@@ -150,7 +192,8 @@ def compute_normalization(
         mid = 0.5 * (centres.max(0) + centres.min(0))
         lo, hi = mid - spread, mid + spread
         source = "cameras"
-        warnings.warn("no scene points for normalisation: scene extent guessed from the camera spread", stacklevel=2)
+        if points is None or len(points) < 20:
+            warnings.warn("no scene points for normalisation: scene extent guessed from the camera spread", stacklevel=2)
     centre = 0.5 * (lo + hi)
     scale = 0.5 * float(np.max(hi - lo)) * margin
     if scale <= 0 or not math.isfinite(scale):
@@ -160,9 +203,8 @@ def compute_normalization(
     far_cap = float(np.max(np.linalg.norm(cn[:, None] - corners[None], axis=-1)))
     if pts is not None:
         depths = []
-        for P, Kk, (w, h) in zip(c2w, K, sizes):
-            uv, z = _project(pts, Kk, P)
-            ok = (z > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] <= w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] <= h - 0.5)
+        for P, Kk, size in zip(c2w, K, sizes):
+            ok, z = _in_view(pts, Kk, P, size)
             depths.append(z[ok] / scale)
         d = np.concatenate(depths) if depths else np.zeros(0)
     else:

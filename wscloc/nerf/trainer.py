@@ -92,6 +92,7 @@ class Trainer:
             self._epi = tuple(torch.from_numpy(a).to(self.device) for a in (fi, fj, xi, xj))
         self._focal = torch.tensor([math.sqrt(k.fx * k.fy) for k in data.intrinsics], dtype=torch.float64,
                                    device=self.device)
+        self.large_corrections: dict[int, str] = {}  # frame index -> the first limit it passed
         self.generator = torch.Generator().manual_seed(cfg.seed)
         self.field_opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr_field)
         pose_groups = [{"params": [self.poses.rho], "lr": cfg.lr_rho, "name": "rho"},
@@ -199,7 +200,11 @@ class Trainer:
             self.poses.apply_gauge()
         if not _all_finite(list(self.model.parameters())):
             self._diverged("a radiance-field parameter became non-finite after the update")
-        self.poses.check_bounds(c.max_shift, c.max_rotation_deg, c.max_log_scale, self.data.names)
+        for i, what in self.poses.check_bounds(c.max_shift, c.max_rotation_deg, c.max_log_scale,
+                                               self.data.names).items():
+            if i not in self.large_corrections:
+                self.large_corrections[i] = what
+                self.log(f"nerf: large pose correction, {what}; the initial label was far off (training goes on)")
 
     @property
     def epipolar_matches(self) -> int:
