@@ -1,0 +1,188 @@
+"""Render-and-match: place an image against a map that can render colour and depth.
+
+From a starting pose, render the map there, match SIFT between the image and the render,
+lift the render's matched keypoints to 3D with its depth, and solve the absolute pose with
+PnP in RANSAC (OpenCV), refined by Levenberg-Marquardt on the inliers.  Repeat from the new
+pose until it stops moving.  The answer carries its evidence (inliers, inlier ratio,
+reprojection error), so a caller can accept it or not.
+
+One component for every caller: the NeRF stage completes the labels of frames SfM did not
+register with it, and localisation can refine a regressor's answer with it.  The map is any
+callable ``render(c2w, intrinsics) -> RenderedView``: a trained WFT-NeRF
+(`wscloc.nerf.api.NerfRenderer`), or an exact synthetic renderer in the tests.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from .features import create_sift, extract_sift, match_descriptors
+from .geometry import so3_log
+from .geometry.camera import Intrinsics, pixels_to_normalised
+
+
+@dataclass
+class RenderedView:
+    """A render at a pose: colour (H, W, 3) float in [0, 1] or uint8, z-depth (H, W) in the
+    map's units, NaN where the map holds nothing."""
+
+    rgb: np.ndarray
+    depth: np.ndarray
+
+
+Render = Callable[[np.ndarray, Intrinsics], RenderedView]
+
+
+@dataclass
+class RenderMatchConfig:
+    """Settings of `render_and_match`."""
+
+    width: int = 160  # render and match at most this wide (the image is area-downsampled to it)
+    iterations: int = 4  # render / match / PnP rounds at most
+    ratio: float = 0.8  # Lowe's ratio test
+    ransac_px: float = 2.0  # PnP RANSAC inlier threshold at the matching resolution
+    min_inliers: int = 25  # a pose with fewer inliers is not accepted
+    min_inlier_ratio: float = 0.3  # ... nor one with a smaller share of the matches
+    max_depth_jump: float = 0.05  # relative depth spread in a keypoint's 3x3 window: an edge, not lifted
+    stop_deg: float = 0.05  # converged when a round turns the pose by less than this ...
+    stop_shift: float = 1e-3  # ... and moves it by less than this fraction of the median depth
+
+
+@dataclass
+class MatchedPose:
+    """The outcome of `render_and_match`: the pose (c2w, the map's frame) and its evidence."""
+
+    c2w: np.ndarray
+    accepted: bool
+    inliers: int = 0
+    matches: int = 0
+    reprojection_px: float = float("nan")  # median over the inliers, at the matching resolution
+    rounds: int = 0
+    reason: str = ""  # why the pose was not accepted ("" when it was)
+    steps: list = field(default_factory=list)  # per round: (rotation deg, shift / median depth)
+
+    @property
+    def inlier_ratio(self) -> float:
+        return self.inliers / self.matches if self.matches else 0.0
+
+    def to_dict(self) -> dict:
+        return {"accepted": self.accepted, "inliers": self.inliers, "matches": self.matches,
+                "inlier_ratio": self.inlier_ratio, "reprojection_px": self.reprojection_px,
+                "rounds": self.rounds, "reason": self.reason}
+
+
+def matching_size(intrinsics: Intrinsics, width: int) -> Intrinsics:
+    """The intrinsics at which to render and match: at most ``width`` pixels wide."""
+    if intrinsics.width <= width:
+        return intrinsics
+    w = int(width)
+    h = max(1, int(round(intrinsics.height * w / intrinsics.width)))
+    return intrinsics.scaled(w, h)
+
+
+def _as_uint8(rgb: np.ndarray) -> np.ndarray:
+    rgb = np.asarray(rgb)
+    if rgb.dtype == np.uint8:
+        return rgb
+    return (np.clip(rgb, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+
+
+def _resized(image: np.ndarray, K: Intrinsics) -> np.ndarray:
+    image = _as_uint8(image)
+    if image.shape[:2] == (K.height, K.width):
+        return image
+    return cv2.resize(image, (K.width, K.height), interpolation=cv2.INTER_AREA)
+
+
+def _lift(view: RenderedView, K: Intrinsics, c2w: np.ndarray, uv: np.ndarray, max_jump: float):
+    """World points (M, 3) of render pixels uv (M, 2) from the rendered depth, and the mask of
+    the pixels that could be lifted (depth known and smooth around the pixel)."""
+    H, W = view.depth.shape
+    u = np.clip(np.round(uv[:, 0]).astype(int), 1, W - 2)
+    v = np.clip(np.round(uv[:, 1]).astype(int), 1, H - 2)
+    win = np.stack([view.depth[v + dv, u + du] for dv in (-1, 0, 1) for du in (-1, 0, 1)], -1)
+    z = view.depth[v, u]
+    ok = np.all(np.isfinite(win), axis=1) & (z > 0)
+    with np.errstate(invalid="ignore"):
+        ok &= (np.nanmax(win, axis=1) - np.nanmin(win, axis=1)) <= max_jump * np.abs(z)
+    xy = pixels_to_normalised(uv, K.K, K.dist)
+    pc = np.concatenate([xy * z[:, None], z[:, None]], 1)
+    return pc @ c2w[:3, :3].T + c2w[:3, 3], ok
+
+
+def _pnp(X: np.ndarray, xy: np.ndarray, f: float, cfg: RenderMatchConfig):
+    """PnP RANSAC + LM on normalised image points; (c2w, inlier mask) or None."""
+    obj = np.ascontiguousarray(X, dtype=np.float64).reshape(-1, 1, 3)
+    img = np.ascontiguousarray(xy, dtype=np.float64).reshape(-1, 1, 2)
+    eye = np.eye(3)
+    ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, eye, None, iterationsCount=1000,
+                                             reprojectionError=cfg.ransac_px / f, confidence=0.9999,
+                                             flags=cv2.SOLVEPNP_EPNP)
+    if not ok or inl is None or len(inl) < 6:
+        return None
+    idx = inl.reshape(-1)
+    rvec, tvec = cv2.solvePnPRefineLM(obj[idx], img[idx], eye, None, rvec, tvec)
+    R, _ = cv2.Rodrigues(rvec)
+    c2w = np.eye(4)
+    c2w[:3, :3] = R.T
+    c2w[:3, 3] = -R.T @ tvec.reshape(3)
+    # inliers and error under the refined pose
+    pc = (X - c2w[:3, 3]) @ c2w[:3, :3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        proj = pc[:, :2] / pc[:, 2:3]
+    err = np.linalg.norm(proj - xy, axis=1) * f
+    mask = (pc[:, 2] > 0) & (err <= cfg.ransac_px)
+    return c2w, mask, err
+
+
+def render_and_match(image: np.ndarray, intrinsics: Intrinsics, c2w0: np.ndarray, render: Render,
+                     cfg: RenderMatchConfig | None = None) -> MatchedPose:
+    """Place ``image`` (H, W, 3), taken with ``intrinsics``, starting from the rigid c2w
+    ``c2w0`` (4, 4) in the map's frame (see the module docstring)."""
+    cfg = cfg or RenderMatchConfig()
+    K = matching_size(intrinsics, cfg.width)
+    f = math.sqrt(K.fx * K.fy)
+    sift = create_sift()
+    query = extract_sift(_resized(image, K), detector=sift)
+    if len(query.xy) < cfg.min_inliers:
+        return MatchedPose(np.asarray(c2w0, np.float64), False, reason=f"only {len(query.xy)} SIFT keypoints in the image")
+    xy_query = pixels_to_normalised(query.xy, K.K, K.dist)
+    c2w = np.asarray(c2w0, dtype=np.float64).copy()
+    best = MatchedPose(c2w.copy(), False, reason="no round ran")
+    for rnd in range(1, cfg.iterations + 1):
+        view = render(c2w, K)
+        rk = extract_sift(_resized(view.rgb, K), detector=sift)
+        m = match_descriptors(query.descriptors, rk.descriptors, ratio=cfg.ratio)
+        if len(m) < cfg.min_inliers:
+            best.reason = best.reason if best.accepted else f"{len(m)} SIFT matches with the render (round {rnd})"
+            break
+        X, ok = _lift(view, K, c2w, rk.xy[m[:, 1]].astype(np.float64), cfg.max_depth_jump)
+        m, X = m[ok], X[ok]
+        if len(m) < cfg.min_inliers:
+            best.reason = best.reason if best.accepted else f"{len(m)} matches with rendered depth (round {rnd})"
+            break
+        solved = _pnp(X, xy_query[m[:, 0]], f, cfg)
+        if solved is None:
+            best.reason = best.reason if best.accepted else f"PnP RANSAC found no pose (round {rnd}, {len(m)} matches)"
+            break
+        new, inl, err = solved
+        n_in = int(inl.sum())
+        rot = math.degrees(float(np.linalg.norm(np.asarray(so3_log(c2w[:3, :3].T @ new[:3, :3])))))
+        depth = float(np.nanmedian(view.depth)) if np.isfinite(view.depth).any() else 1.0
+        shift = float(np.linalg.norm(new[:3, 3] - c2w[:3, 3])) / max(depth, 1e-12)
+        accepted = n_in >= cfg.min_inliers and n_in >= cfg.min_inlier_ratio * len(m)
+        cand = MatchedPose(new, accepted, n_in, len(m), float(np.median(err[inl])) if n_in else float("nan"), rnd,
+                           "" if accepted else f"{n_in} PnP inliers of {len(m)} matches", best.steps + [(rot, shift)])
+        if best.accepted and n_in < best.inliers:  # a worse round: keep the better pose
+            break
+        best = cand
+        c2w = new
+        if rot < cfg.stop_deg and shift < cfg.stop_shift:
+            break
+    best.rounds = max(best.rounds, len(best.steps))
+    return best
