@@ -12,12 +12,11 @@ import pytest
 from wscloc.cli import main
 from wscloc.errors import WsclocError
 from wscloc.geometry.camera import Intrinsics
+from wscloc.geometry.interpolation import interpolate_in_time, interpolate_pose
 from wscloc.io import atomic_write_json, write_image
 from wscloc.run_dir import RunDir, RunFrame
 from wscloc.stages.label import (
     LabelConfig,
-    interpolate_missing,
-    interpolate_pose,
     noisy_poses,
 )
 
@@ -89,7 +88,7 @@ def test_interpolate_missing_frames_in_time_and_at_the_ends():
     frames = [RunFrame(f"f{i}", f"f{i}.png", "s", 10 * i, "train", K_SMALL, [0] * 10) for i in range(6)]
     traj = _trajectory(6)
     known = {f"f{i}": traj[i] for i in (1, 2, 4)}
-    filled = interpolate_missing(frames, known)
+    filled = interpolate_in_time(frames, known)
     assert sorted(filled) == ["f0", "f3", "f5"]
     np.testing.assert_allclose(filled["f0"], traj[1])  # before the first: nearest
     np.testing.assert_allclose(filled["f5"], traj[4])  # after the last: nearest

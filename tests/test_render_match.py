@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
@@ -58,3 +60,58 @@ def test_render_and_match_refuses_when_the_render_shows_something_else(tiny_room
     res = render_and_match(image, K, away, draw, RenderMatchConfig(iterations=2))
     assert not res.accepted and res.reason
     assert res.to_dict()["accepted"] is False
+
+
+class _ExactField:
+    """Stands in for the trained field's renderer: the synthetic room, exact (label frame = world)."""
+
+    def __init__(self, scene):
+        self.scene = scene
+
+    def __call__(self, *args, **kwargs):
+        return self
+
+    def codes_from_histogram(self, histogram, tau=None):
+        return None
+
+    def render(self, c2w, K, codes):
+        rgb, depth = render(self.scene, K, c2w)
+        return SimpleNamespace(rgb=rgb[None], depth=depth[None])
+
+
+def test_completion_places_an_interpolated_frame_and_drops_what_it_cannot(tiny_room, monkeypatch):
+    from wscloc.features import luminance_histogram
+    from wscloc.nerf import completion
+    from wscloc.nerf.config import make_config
+    from wscloc.nerf.data import TrainingData
+    from wscloc.nerf.trainer import Trainer
+    from wscloc.stages.nerf import refined_status
+
+    K = Intrinsics(160, 120, 130.0, 130.0, 79.5, 59.5)
+    truth = tiny_room.trajectory(5, span=0.6)
+    images = [(render(tiny_room.scene, K, P)[0] * 255).round().astype(np.uint8) for P in truth]
+    init = truth.copy()
+    init[2] = _offset(truth[2], np.array([0.1, 0.05, -0.05]), np.array([0.0, 8.0, 3.0]))  # a poor interpolation
+    images[4] = np.full_like(images[4], 128)  # a frame nothing can place: a blank image
+    flags = {f"f{i}": ("interpolated" if i in (2, 4) else "registered") for i in range(5)}
+    data = TrainingData(names=[f"f{i}" for i in range(5)], images=images, intrinsics=[K] * 5, init_c2w=init,
+                        histograms=np.stack([luminance_histogram(im) for im in images]), sequences=["s"] * 5,
+                        time_indices=list(range(0, 50, 10)), flags=flags, points=None)
+    tr = Trainer(data, make_config("tiny", steps=10), tensorboard=False)
+    assert tr.active.tolist() == [True, True, False, True, False]
+    drawn = []
+    sample = tr.rays.sample
+    monkeypatch.setattr(tr.rays, "sample", lambda g, frames, *a: drawn.append(frames.tolist()) or sample(g, frames, *a))
+    tr.train_step()
+    assert drawn == [[0, 1, 3]]  # frames with interpolated labels train nothing until placed
+    monkeypatch.setattr(completion, "NerfRenderer", _ExactField(tiny_room.scene))
+    results = completion.complete_frames(tr)
+    assert results["f2"].accepted and "f2" in tr.placements
+    placed = tr.refined_c2w()[2]
+    assert np.linalg.norm(placed[:3, 3] - truth[2][:3, 3]) < 0.01
+    assert rotation_distance(placed[:3, :3], truth[2][:3, :3], degrees=True) < 0.3
+    assert not results["f4"].accepted and tr.active.tolist() == [True, True, True, True, False]
+    status, dropped = refined_status(tr)
+    assert status == {"f0": "registered", "f1": "registered", "f2": "completed", "f3": "registered"}
+    assert [d["name"] for d in dropped] == ["f4"]
+    assert "not placed by the radiance field: only 0 SIFT keypoints" in dropped[0]["reason"]

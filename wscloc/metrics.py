@@ -7,10 +7,11 @@ Every error summary (label quality, eval's test-split errors, the NeRF trainer's
 translation in ground-truth units, rotation in degrees (docs/CONVENTIONS.md, "Evaluation").
 
 Labels live in the label (SfM) frame: ONE Sim(3), Umeyama on camera centres, maps them to ground
-truth.  It is fitted on the frames `alignment_mask` picks: those whose label was not interpolated
-in time, because an interpolated guess can be far off and would tilt the alignment of all the
-others.  The per-frame label status ("registered", "interpolated", "given") is the one the label
-stage wrote to labels.json (`label_status`).
+truth.  It is fitted on the frames `alignment_mask` picks: those whose label came from SfM or the
+data (`FIT_STATUSES`), because an interpolated guess can be far off and would tilt the alignment
+of all the others.  The per-frame label status ("registered": SfM, "interpolated", "given": the
+data's own or ground truth, "completed": placed by the radiance field) is the one the label and
+NeRF stages wrote to labels.json (`label_status`).
 """
 
 from __future__ import annotations
@@ -27,8 +28,12 @@ from .io import read_json
 from .run_dir import LABELS_JSON
 
 # The status of a label (labels.json): an SfM pose, a pose interpolated in time from registered
-# neighbours, or a pose from the dataset / ground truth.
-STATUSES = ("registered", "interpolated", "given")
+# neighbours, a pose from the dataset / ground truth, or a pose the radiance field placed by
+# render-and-match (refined labels only).
+STATUSES = ("registered", "interpolated", "given", "completed")
+# The statuses whose labels a Sim(3) to ground truth is fitted on: SfM's and the data's own.
+# Interpolated and field-completed labels are measured, never trusted to fix the alignment.
+FIT_STATUSES = ("registered", "given")
 # A Sim(3) has 7 degrees of freedom: 3 non-collinear camera centres fix it.
 MIN_ALIGNMENT_FRAMES = 3
 # Second / first singular value of the fit frames' centred ground-truth centres below which the
@@ -55,7 +60,7 @@ def alignment_mask(solid, min_frames: int = MIN_ALIGNMENT_FRAMES) -> np.ndarray:
 
 
 def label_status(directory: str | Path) -> dict[str, str]:
-    """Frame name -> status ("registered", "interpolated", "given") of the labels in
+    """Frame name -> status (one of `STATUSES`) of the labels in
     ``directory`` (RUN/labels/KIND), from its labels.json; frames it does not list are "given".
 
     A label model without labels.json (a COLMAP model written by other means) gives its
@@ -189,7 +194,7 @@ def label_quality(
         return out
     est = np.stack([np.asarray(label_c2w[n], dtype=np.float64) for n in names])
     gt = np.stack([np.asarray(gt_c2w[n], dtype=np.float64) for n in names])
-    fit = alignment_mask([status[n] != "interpolated" for n in names])
+    fit = alignment_mask([status[n] in FIT_STATUSES for n in names])
     aligned = aligned_pose_errors(est, gt, fit_mask=fit)
     t_err = np.asarray(aligned["trans_err"], dtype=np.float64)
     r_err = np.asarray(aligned["rot_err_deg"], dtype=np.float64)

@@ -64,7 +64,7 @@ def read_checkpoint(path: str | Path) -> tuple[dict, dict[str, torch.Tensor]]:
             tensors = {k: f.get_tensor(k) for k in f.keys()}
     except (SafetensorError, OSError, ValueError, RuntimeError) as e:
         raise WsclocError(f"{path}: corrupt or unreadable checkpoint ({e}); delete it to resume from an older one, "
-                          f"or pass --restart") from None
+                          f"or pass --overwrite") from None
     if meta.get("format") != CHECKPOINT_FORMAT:
         raise WsclocError(f"{path}: not a wscloc NeRF checkpoint (format {meta.get('format')!r}, "
                           f"expected {CHECKPOINT_FORMAT!r})")
@@ -89,6 +89,7 @@ def trainer_tensors(tr: Trainer) -> dict[str, torch.Tensor]:
             for key, val in st.items():
                 out[f"optim.{name}.{pid}.{key}"] = val if isinstance(val, torch.Tensor) else torch.tensor(val)
     out["rng.sample"] = tr.generator.get_state()
+    out["frames.active"] = tr.active.clone()
     return {k: v.detach().cpu().clone().contiguous() for k, v in out.items()}
 
 
@@ -96,7 +97,8 @@ def _metadata(tr: Trainer) -> dict:
     return {"format": CHECKPOINT_FORMAT, "step": str(tr.step),
             "config": json.dumps(tr.cfg.trajectory_dict(), sort_keys=True),
             "frames": json.dumps(list(tr.data.names)),
-            "normalization": json.dumps(tr.norm.to_dict())}
+            "normalization": json.dumps(tr.norm.to_dict()),
+            "placements": json.dumps({"placed": tr.placements, "failed": tr.failed_placements})}
 
 
 def save_trainer(tr: Trainer, nerf_dir: str | Path) -> Path:
@@ -120,10 +122,10 @@ def load_trainer(tr: Trainer, path: str | Path) -> None:
         diff = sorted(k for k in set(saved_cfg) | set(mine) if saved_cfg.get(k) != mine.get(k))
         detail = "; ".join(f"{k}: {saved_cfg.get(k)!r} -> {mine.get(k)!r}" for k in diff[:6])
         raise WsclocError(f"{path}: checkpoint was trained with a different configuration ({detail}); "
-                          f"rerun with the same options or pass --restart to start over")
+                          f"rerun with the same options or pass --overwrite to start over")
     if json.loads(meta.get("frames", "[]")) != list(tr.data.names):
         raise WsclocError(f"{path}: checkpoint was trained on different frames than the run's labels now hold; "
-                          f"pass --restart to start over")
+                          f"pass --overwrite to start over")
     tr.norm = SceneNormalization.from_dict(json.loads(meta["normalization"]))
     try:
         tr.model.load_state_dict(strip_prefix(tensors, "model."), strict=True)
@@ -144,4 +146,9 @@ def load_trainer(tr: Trainer, path: str | Path) -> None:
         except (ValueError, KeyError, RuntimeError) as e:
             raise WsclocError(f"{path}: optimiser state does not match this model ({e})") from None
     tr.generator.set_state(tensors["rng.sample"])
+    if "frames.active" in tensors:
+        tr.active = tensors["frames.active"].bool().clone()
+        placements = json.loads(meta.get("placements", "{}"))
+        tr.placements, tr.failed_placements = placements.get("placed", {}), placements.get("failed", {})
+        tr._build_epipolar()
     tr.step = int(meta["step"])

@@ -17,7 +17,7 @@ from ..features import load_features, load_matches
 from ..formats.colmap import find_model, read_colmap_poses
 from ..geometry.camera import Intrinsics
 from ..io import read_image
-from ..metrics import label_status
+from ..metrics import FIT_STATUSES, label_status
 from ..run_dir import RunDir
 from .sampling import match_pairs, match_table, triangulate_matches
 
@@ -52,10 +52,10 @@ class TrainingData:
     flags: dict = field(default_factory=dict)  # name -> label flags (passed to the refined labels)
     test: list[TestView] = field(default_factory=list)
 
-    def not_interpolated(self) -> np.ndarray:
-        """(F,) bool: frames whose initial label did not come from interpolation, the frames
-        every Sim(3) to ground truth is fitted to."""
-        return np.array([self.flags.get(n, "given") != "interpolated" for n in self.names])
+    def fit_frames(self) -> np.ndarray:
+        """(F,) bool: frames whose initial label came from SfM or the data (not interpolated,
+        not completed by the field): the frames every Sim(3) to ground truth is fitted to."""
+        return np.array([self.flags.get(n, "given") in FIT_STATUSES for n in self.names])
 
     def __post_init__(self) -> None:
         n = len(self.names)

@@ -52,7 +52,7 @@ def test_view_psnr(renderer: NerfRenderer, data: TrainingData, max_views: int, p
     if data.gt_c2w is None or not data.test:
         return None
     refined = renderer.refined_c2w()
-    fit = alignment_mask(data.not_interpolated())
+    fit = alignment_mask(data.fit_frames())
     s, R, t = umeyama(data.gt_c2w[fit, :3, 3], refined[fit, :3, 3], with_scale=True)
     views = data.test
     if 0 < max_views < len(views):

@@ -22,6 +22,7 @@ from tqdm import tqdm
 from ..device import pick_device
 from ..errors import WsclocError
 from . import checkpoint
+from .completion import complete_frames
 from .config import NerfConfig
 from .data import TrainingData
 from .encodings import time_coordinates
@@ -83,13 +84,14 @@ class Trainer:
         kps = None if cfg.uniform_rays else data.keypoints
         parts = None if cfg.uniform_rays else data.partners
         self.rays = TrainingRays(data.images, K, [k.dist for k in data.intrinsics], kps, parts)
-        self._epi = None
-        if cfg.epipolar_weight > 0 and data.match_pairs:
-            fi = np.concatenate([np.full(len(u), i) for i, j, u, v in data.match_pairs])
-            fj = np.concatenate([np.full(len(u), j) for i, j, u, v in data.match_pairs])
-            xi = np.concatenate([self.rays.undistort(i, u) for i, j, u, v in data.match_pairs])
-            xj = np.concatenate([self.rays.undistort(j, v) for i, j, u, v in data.match_pairs])
-            self._epi = tuple(torch.from_numpy(a).to(self.device) for a in (fi, fj, xi, xj))
+        # Frames with an interpolated initial label train nothing until render-and-match places
+        # them (wscloc.nerf.completion): a label tens of degrees off would corrupt the field.
+        self.active = torch.as_tensor(data.fit_frames(), dtype=torch.bool)
+        if int(self.active.sum()) < 2:
+            self.active[:] = True
+        self.placements: dict[str, dict] = {}  # frame name -> render-and-match outcome (placed)
+        self.failed_placements: dict[str, dict] = {}  # frame name -> the last failed try
+        self._build_epipolar()
         self._focal = torch.tensor([math.sqrt(k.fx * k.fy) for k in data.intrinsics], dtype=torch.float64,
                                    device=self.device)
         self.large_corrections: dict[int, str] = {}  # frame index -> the first limit it passed
@@ -105,6 +107,33 @@ class Trainer:
         self._writer = None
         self._tensorboard = tensorboard and self.out_dir is not None
         self.last_checkpoint: Path | None = None
+
+    def _build_epipolar(self) -> None:
+        """The epipolar loss's matches: the verified pairs between active frames."""
+        self._epi = None
+        pairs = [p for p in (self.data.match_pairs or []) if self.active[p[0]] and self.active[p[1]]]
+        if self.cfg.epipolar_weight > 0 and pairs:
+            fi = np.concatenate([np.full(len(u), i) for i, j, u, v in pairs])
+            fj = np.concatenate([np.full(len(u), j) for i, j, u, v in pairs])
+            xi = np.concatenate([self.rays.undistort(i, u) for i, j, u, v in pairs])
+            xj = np.concatenate([self.rays.undistort(j, v) for i, j, u, v in pairs])
+            self._epi = tuple(torch.from_numpy(a).to(self.device) for a in (fi, fj, xi, xj))
+
+    def place_frame(self, i: int, c2w: np.ndarray, outcome: dict) -> None:
+        """Frame i's label becomes the rigid label-frame pose ``c2w`` (its correction starts
+        again from zero) and the frame joins training."""
+        P = torch.as_tensor(self.norm.c2w_to_normalised(np.asarray(c2w, dtype=np.float64)), dtype=torch.float64)
+        with torch.no_grad():
+            self.poses.init_c2w[i] = P.to(self.poses.init_c2w.device)
+            for prm in (self.poses.rho, self.poses.phi, self.poses.sigma):
+                prm[i] = 0.0
+        self.active[i] = True
+        self.placements[self.data.names[i]] = outcome
+        self.failed_placements.pop(self.data.names[i], None)
+        self._build_epipolar()
+
+    def completion_steps(self) -> set[int]:
+        return {int(round(p * self.cfg.steps)) for p in self.cfg.complete_at}
 
     # -- one step ---------------------------------------------------------------------------
     def progress(self, step: int | None = None) -> float:
@@ -135,13 +164,15 @@ class Trainer:
     def train_step(self) -> dict:
         c, p = self.cfg, self.progress()
         self._set_lrs(p)
-        n = self.poses.num_frames
-        if 0 < c.frames_per_step < n:
-            frames = torch.randperm(n, generator=self.generator)[: c.frames_per_step]
+        active = torch.nonzero(self.active).flatten()
+        if 0 < c.frames_per_step < len(active):
+            frames = active[torch.randperm(len(active), generator=self.generator)[: c.frames_per_step]]
         else:
-            frames = torch.arange(n)
+            frames = active
         per_frame = max(1, c.rays_per_step // len(frames))
         batch = self.rays.sample(self.generator, frames, per_frame, 0.0 if c.uniform_rays else c.keypoint_fraction)
+        if batch.partner is not None and not bool(self.active.all()):  # no reprojection into unplaced frames
+            batch.partner = torch.where(self.active[batch.partner.clamp(min=0)], batch.partner, -1)
         c2w_all = self.poses.c2w()
         rays = self.make_rays(batch.frame, batch.xy, c2w_all)
         out = render_rays_auto(self.model.field, rays, c.n_coarse, c.n_fine, progress=p, perturb=True,
@@ -235,13 +266,15 @@ class Trainer:
         t0 = time.perf_counter()
         try:
             while self.step < target:
+                if self.step in self.completion_steps() and not bool(self.active.all()):
+                    complete_frames(self)
                 rec = self.train_step()
                 if self.step % c.log_every == 0 or self.step == target:
                     rec.update({"pose_" + k: v for k, v in self.poses.update_size().items()})
                     rec["seconds"] = time.perf_counter() - t0
                     if self.data.gt_c2w is not None:
                         err = aligned_pose_errors(self.refined_c2w(), self.data.gt_c2w,
-                                                  fit_mask=alignment_mask(self.data.not_interpolated()))["summary"]
+                                                  fit_mask=alignment_mask(self.data.fit_frames()))["summary"]
                         rec["label_median_translation"] = err["trans_median"]
                         rec["label_median_rotation_deg"] = err["rot_median_deg"]
                     self.history.append(rec)

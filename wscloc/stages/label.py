@@ -37,7 +37,8 @@ from ..config import Option, StageCommand, config_from_dict, stage_config
 from ..errors import WsclocError
 from ..features import load_features, load_matches
 from ..formats.colmap import write_colmap_text
-from ..geometry import axis_angle_to_matrix, so3_exp, so3_log
+from ..geometry import axis_angle_to_matrix
+from ..geometry.interpolation import interpolate_in_time
 from ..geometry.camera import Intrinsics
 from ..io import atomic_directory, atomic_write_json
 from ..metrics import format_quality, label_quality
@@ -63,7 +64,9 @@ class LabelConfig:
     refine_intrinsics: bool = False
     require_all: bool = False  # a frame without an SfM pose is an error
     drop_unregistered: bool = False  # drop frames without an SfM pose instead of interpolating
-    min_registered: float = 0.5  # fewer registered kept frames than this fraction is an error
+    # Fewer registered kept frames than this fraction is an error.  Off by default: the frames
+    # SfM leaves out are handed on (interpolated), and the NeRF stage completes or drops them.
+    min_registered: float = 0.0
     keep_sfm: bool = False  # keep COLMAP's database and models in labels/initial/sfm/
     threads: int = -1  # COLMAP threads (-1: all cores); 1 makes SfM reproducible run to run
 
@@ -96,49 +99,6 @@ class LabelConfig:
     @classmethod
     def from_dict(cls, d: dict) -> "LabelConfig":
         return config_from_dict(cls, d, "label config")
-
-
-# -- interpolation in time -------------------------------------------------------------------
-
-def interpolate_pose(c2w_a: np.ndarray, c2w_b: np.ndarray, u: float) -> np.ndarray:
-    """Pose at fraction u in [0, 1] from a to b: centre linear, rotation slerp (geodesic)."""
-    Ra, Rb = c2w_a[:3, :3], c2w_b[:3, :3]
-    out = np.eye(4)
-    out[:3, :3] = Ra @ np.asarray(so3_exp(u * np.asarray(so3_log(Ra.T @ Rb))))
-    out[:3, 3] = (1 - u) * c2w_a[:3, 3] + u * c2w_b[:3, 3]
-    return out
-
-
-def interpolate_missing(frames: list[RunFrame], poses: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """Poses for the frames without one, from the posed frames of the same sequence.
-
-    Between two posed frames: `interpolate_pose` at the time-index fraction.  Before the first
-    or after the last posed frame of a sequence: the nearest posed frame's pose (constant
-    extrapolation; extrapolating motion over a gap of sparse frames overshoots).  A sequence
-    with no posed frame gives nothing (those frames stay without a pose)."""
-    out: dict[str, np.ndarray] = {}
-    by_seq: dict[str, list[RunFrame]] = {}
-    for f in frames:
-        by_seq.setdefault(f.sequence, []).append(f)
-    for seq in by_seq.values():
-        seq.sort(key=lambda f: f.time_index)
-        posed = [f for f in seq if f.name in poses]
-        if not posed:
-            continue
-        times = np.array([f.time_index for f in posed])
-        for f in seq:
-            if f.name in poses:
-                continue
-            k = int(np.searchsorted(times, f.time_index))
-            if k == 0:
-                out[f.name] = np.array(poses[posed[0].name], dtype=np.float64)
-            elif k == len(posed):
-                out[f.name] = np.array(poses[posed[-1].name], dtype=np.float64)
-            else:
-                a, b = posed[k - 1], posed[k]
-                u = (f.time_index - a.time_index) / (b.time_index - a.time_index)
-                out[f.name] = interpolate_pose(poses[a.name], poses[b.name], u)
-    return out
 
 
 # -- controlled noise ------------------------------------------------------------------------
@@ -207,6 +167,10 @@ def _sfm_labels(run: RunDir, frames: list[RunFrame], cfg: LabelConfig, work: Pat
     res = run_sfm(images, run.images_dir, work, cfg.sfm_options(), features=features, matches=matches, log=log)
     n = len(frames)
     need = max(3, math.ceil(cfg.min_registered * n))
+    if len(res.poses) < n:
+        log(f"label: SfM placed {len(res.poses)} of {n} kept frames; the other {n - len(res.poses)} are handed on "
+            f"({'dropped' if cfg.drop_unregistered else 'interpolated in time'}; `wscloc nerf` completes what it can "
+            f"place by rendering and matching)")
     if len(res.poses) < need:
         reasons = "; ".join(f"{k}: {v}" for k, v in list(res.unregistered.items())[:5])
         raise WsclocError(
@@ -284,7 +248,7 @@ def _sfm_labelling(run: RunDir, frames: list[RunFrame], cfg: LabelConfig, tmp: P
                      intrinsics={**{f.name: f.intrinsics for f in frames}, **res.intrinsics},
                      points=res.points_xyz, colors=res.points_rgb, reasons=dict(res.unregistered))
     if lab.reasons and not cfg.drop_unregistered:
-        filled = interpolate_missing(frames, res.poses)
+        filled = interpolate_in_time(frames, res.poses)
         lab.poses.update(filled)
         lab.status.update({n: "interpolated" for n in filled})
     for n, why in lab.reasons.items():
@@ -373,8 +337,8 @@ OPTIONS = (
     Option("--require-all", "require_all", "fail if any kept frame gets no SfM pose", const=True),
     Option("--drop-unregistered", "drop_unregistered",
            "drop kept frames without an SfM pose instead of interpolating their pose in time", const=True),
-    Option("--min-registered", "min_registered", "fail if fewer than this fraction of kept frames register",
-           metavar="FRACTION"),
+    Option("--min-registered", "min_registered", "fail if fewer than this fraction of kept frames register "
+           "(default 0: never; at least 3 always)", metavar="FRACTION"),
     Option("--keep-sfm", "keep_sfm", "keep COLMAP's database and models in labels/initial/sfm/", const=True),
     Option("--threads", "threads", "COLMAP threads (-1: all cores); multi-threaded mapping differs slightly from "
            "run to run, 1 is reproducible"),

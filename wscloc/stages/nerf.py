@@ -102,23 +102,48 @@ def _peak_memory_mb(device: torch.device) -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: kB
 
 
+def refined_status(tr: Trainer) -> tuple[dict[str, str], list[dict]]:
+    """Each kept frame's refined status (its initial one, or "completed" when render-and-match
+    placed it), and the frames dropped: never placed, so never trained on, with the reason."""
+    status, dropped = {}, []
+    for i, n in enumerate(tr.data.names):
+        if n in tr.placements:
+            status[n] = "completed"
+        elif bool(tr.active[i]):
+            status[n] = tr.data.flags.get(n, "given")
+        else:
+            why = tr.failed_placements.get(n, {}).get("reason") or "render-and-match was not tried (complete_at is empty)"
+            dropped.append({"name": n, "reason": f"interpolated label, not placed by the radiance field: {why}"})
+    return status, dropped
+
+
 def write_refined_labels(run: RunDir, tr: Trainer, metrics: dict, log=print) -> None:
     """RUN/labels/refined: COLMAP text model + wscloc.json + labels.json (+ quality.json)."""
     data = tr.data
-    refined = tr.refined_c2w()
-    scales = tr.refined_scales()
+    status, dropped = refined_status(tr)
+    keep = [i for i, n in enumerate(data.names) if n in status]
+    names = [data.names[i] for i in keep]
+    refined = tr.refined_c2w()[keep]
+    scales = tr.refined_scales()[keep]
     with atomic_directory(run.labels_dir("refined"), overwrite=True) as tmp:
-        write_colmap_text(tmp, list(zip(data.names, data.intrinsics, refined)), None,
+        write_colmap_text(tmp, list(zip(names, [data.intrinsics[i] for i in keep], refined)), None,
                           sidecar={"init": "nerf", "refined_from": "initial",
-                                   "sim3_scale": {n: float(s) for n, s in zip(data.names, scales)}})
+                                   "sim3_scale": {n: float(s) for n, s in zip(names, scales)}})
         atomic_write_json(tmp / LABELS_JSON, {
             "init": "nerf", "refined_from": "initial", "steps": tr.step,
-            "frames": [{"name": n, "sequence": s, "time_index": int(t), "status": data.flags.get(n, "given"),
-                        "sim3_scale": float(sc)}
-                       for n, s, t, sc in zip(data.names, data.sequences, data.time_indices, scales)]})
+            "frames": [{"name": data.names[i], "sequence": data.sequences[i], "time_index": int(data.time_indices[i]),
+                        "status": status[data.names[i]], "sim3_scale": float(sc),
+                        **({"placement": tr.placements[data.names[i]]} if data.names[i] in tr.placements else {})}
+                       for i, sc in zip(keep, scales)],
+            "dropped": dropped})
+        counts = {s: sum(1 for v in status.values() if v == s) for s in sorted(set(status.values()))}
+        metrics["label_status"] = {**counts, "dropped": len(dropped)}
+        if tr.placements or dropped:
+            log(f"nerf: {len(tr.placements)} frame(s) SfM left out placed by render-and-match, {len(dropped)} dropped"
+                + (f" (e.g. {dropped[0]['name']}: {dropped[0]['reason']})" if dropped else ""))
         if data.gt_c2w is not None:
             gt = dict(zip(data.names, data.gt_c2w))
-            q = label_quality(dict(zip(data.names, refined)), gt, status=data.flags)
+            q = label_quality(dict(zip(names, refined)), gt, status=status)
             q0 = label_quality(dict(zip(data.names, data.init_c2w)), gt, status=data.flags)
             q["init"] = "nerf"
             q["initial"] = q0.get("errors")
