@@ -609,6 +609,30 @@ def test_large_pose_corrections_are_logged_and_training_goes_on():
     assert len(warnings) == 3 and all("training goes on" in m for m in warnings)
 
 
+def test_sky_background_fills_what_the_volume_leaves_empty():
+    from wscloc.nerf.background import SkyBackground, composite_background
+    from wscloc.nerf.render import RenderOutput
+
+    sky = SkyBackground(appearance_dim=4)
+    dirs = torch.nn.functional.normalize(torch.randn(5, 3), dim=-1)
+    colour = sky(dirs, torch.zeros(5, 4))
+    assert colour.shape == (5, 3) and bool(((colour > 0) & (colour < 1)).all())
+    rgb = torch.full((5, 3), 0.25)
+    opacity = torch.tensor([0.0, 0.25, 0.5, 1.0, 1.0])
+    out = composite_background(RenderOutput(rgb=rgb, depth=torch.zeros(5), opacity=opacity, rgb_static=rgb), colour)
+    assert torch.allclose(out.rgb, rgb + (1 - opacity)[:, None] * colour) and out.rgb_static is out.rgb
+    assert torch.allclose(out.rgb[3:], rgb[3:])  # an opaque ray shows only the field
+    # trained with the field, saved and loaded with it
+    data = box_data(3, noise=(0.0, 0.0))
+    tr = Trainer(data, _fit_cfg(steps=4, background="sky"))
+    before = [p.detach().clone() for p in tr.model.field.background.parameters()]
+    tr.train()
+    assert any(not torch.equal(a, b) for a, b in zip(before, tr.model.field.background.parameters()))
+    assert any(k.startswith("field.background.") for k in tr.model.state_dict())
+    with pytest.raises(WsclocError, match="background must be"):
+        make_config("tiny", background="clouds")
+
+
 def test_bad_training_data():
     K, P, images, points = box_scene(2)
     with pytest.raises(WsclocError, match="at least 2"):

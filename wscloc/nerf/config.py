@@ -11,6 +11,7 @@ from dataclasses import asdict, dataclass, field
 
 from .. import presets
 from ..config import config_from_dict
+from ..errors import WsclocError
 
 # What `wscloc nerf` trains without --preset: the NeRF of the default `wscloc run`.
 DEFAULT_PRESET = "standard"
@@ -33,6 +34,9 @@ class NerfConfig:
     coarse_to_fine: bool = True  # ablation: False = full positional encoding from step 0
     c2f_start: float = 0.1  # BARF: alpha rises 0 -> L over progress 0.1 -> 0.5
     c2f_end: float = 0.5
+    # "sky": a learned colour behind the volume for rays that leave the scene (outdoor scenes
+    # with sky, wscloc.nerf.background); "none": every ray ends on the field's own surfaces.
+    background: str = "none"
     # rays and samples
     n_coarse: int = 64
     n_fine: int = 64
@@ -101,6 +105,10 @@ class NerfConfig:
     # Keys a config.json may hold that no setting reads any more.  They are bookkeeping (never
     # in trajectory_dict, which a resume compares), so dropping them cannot change a run.
     IGNORED = ("eval_every",)
+
+    def __post_init__(self) -> None:
+        if self.background not in ("none", "sky"):
+            raise WsclocError(f"NeRF configuration: background must be 'none' or 'sky', got {self.background!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)

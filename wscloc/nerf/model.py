@@ -11,6 +11,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from .background import SkyBackground
 from .encodings import HistogramEmbedding, TimeEncoding
 from .field import FieldSpec, RadianceField, build_field
 
@@ -68,4 +69,6 @@ def build_model(cfg, histograms: np.ndarray, tau: np.ndarray) -> WFTNeRF:
         c2f_range=(cfg.c2f_start, cfg.c2f_end),
     )
     field = build_field(cfg.backend, spec, cfg.field_options)
+    if cfg.background == "sky":
+        field.background = SkyBackground(appearance.dim)
     return WFTNeRF(field, appearance, transient, time, histograms, tau)

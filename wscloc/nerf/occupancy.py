@@ -58,6 +58,7 @@ import torch
 from torch import nn
 
 from ..errors import WsclocError
+from .background import composite_background
 from .losses import distortion
 from .render import (RenderOutput, Rays, alpha_and_transmittance, rays_for_field, render_rays, static_composite,
                      transient_composite)
@@ -497,10 +498,16 @@ def render_rays_auto(
     schedule advances first (``OccupancyGrid.step``)."""
     occ = getattr(field, "occupancy", None)
     if occ is None:
-        return render_rays(field, rays, n_coarse, n_fine, progress=progress, perturb=perturb, generator=generator,
-                           with_transient=with_transient, beta_min=beta_min, coarse_only=coarse_only,
-                           need_coarse_rgb=need_coarse_rgb)
-    if occ.cfg.auto_update and field.training and torch.is_grad_enabled():
-        occ.step(field, progress)
-    return render_rays_occupancy(field, rays, occ, progress=progress, perturb=perturb, generator=generator,
-                                 with_transient=with_transient, beta_min=beta_min, coarse_only=coarse_only)
+        out = render_rays(field, rays, n_coarse, n_fine, progress=progress, perturb=perturb, generator=generator,
+                          with_transient=with_transient, beta_min=beta_min, coarse_only=coarse_only,
+                          need_coarse_rgb=need_coarse_rgb)
+    else:
+        if occ.cfg.auto_update and field.training and torch.is_grad_enabled():
+            occ.step(field, progress)
+        out = render_rays_occupancy(field, rays, occ, progress=progress, perturb=perturb, generator=generator,
+                                    with_transient=with_transient, beta_min=beta_min, coarse_only=coarse_only)
+    background = getattr(field, "background", None)
+    if background is not None and not coarse_only:
+        d = rays.dirs.to(out.rgb.dtype)
+        composite_background(out, background(d / d.norm(dim=-1, keepdim=True), rays.appearance))
+    return out

@@ -174,6 +174,9 @@ OPTIONS = (
     Option("--near", "near", "near z-depth in normalised scene units (default: derived)", type=float),
     Option("--far", "far", "far z-depth in normalised scene units (default: derived)", type=float),
     Option("--seed", "seed", "random seed", type=int),
+    Option("--background", "background", "sky: a learned colour behind the volume for rays that leave the scene "
+           "(outdoor scenes with sky); none: every ray ends on a surface (default: the preset's)",
+           choices=("none", "sky"), type=str),
     Option("--device", "device", "auto (cuda if available), cpu, cuda, cuda:1 ...", type=str),
     Option("--max-test-views", "test_views", "test views rendered for the test PSNR (0 = all) (default: the "
            "preset's)", type=int),
