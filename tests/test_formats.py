@@ -443,7 +443,7 @@ def test_colmap_bad_model_and_missing_images(tmp_path):
     text = (model / "images.txt").read_text().replace("\n1 1.0 ", "\n1 one ", 1)
     assert "one" in text
     (model / "images.txt").write_text(text)
-    with pytest.raises(WsclocError, match=r"sparse/0: cannot read the COLMAP model"):
+    with pytest.raises(WsclocError, match=r"sparse/0/images.txt:5: 'one' is not a number"):
         load_scene(tmp_path / "p", "colmap")
 
 

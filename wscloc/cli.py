@@ -9,13 +9,15 @@ modules import torch, OpenCV and COLMAP at their top like any other module.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import signal
 import sys
 import threading
 
 from . import __version__
-from .errors import WsclocError
+from .errors import WsclocError, os_error_text
+from .lock import run_lock
 
 # (command, module that registers it, one-line help), in the order of `wscloc --help`.
 COMMANDS = [
@@ -33,6 +35,9 @@ COMMANDS = [
     ("run", "wscloc.stages.run", "all stages: prepare, label, nerf, pose, eval (no DATA: the built-in synthetic scene)"),
 ]
 HELP = {name: text for name, _, text in COMMANDS}
+# Commands that write a run directory (args.run): one at a time per run (`wscloc.lock`).
+# eval, render and localize only read finished outputs (eval replaces RUN/eval atomically).
+RUN_WRITERS = ("prepare", "label", "nerf", "pose", "run")
 
 
 class _OneCommand:
@@ -86,9 +91,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     previous = _sigterm_as_interrupt()
     try:
-        rc = args.func(args)
+        with _write_lock(args):
+            rc = args.func(args)
     except WsclocError as e:
         print(f"wscloc {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # input or output the system refused: the path and its reason, no traceback
+        print(f"wscloc {args.command}: error: {os_error_text(e)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"wscloc {args.command}: interrupted; finished outputs are kept, rerun to resume", file=sys.stderr)
@@ -97,6 +106,14 @@ def main(argv: list[str] | None = None) -> int:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
     return int(rc or 0)
+
+
+def _write_lock(args):
+    """The run's write lock for a command that writes one; nothing for the others."""
+    if args.command not in RUN_WRITERS:
+        return contextlib.nullcontext()
+    return run_lock(args.run, args.command,
+                    note=lambda m: print(f"wscloc {args.command}: note: {m}", file=sys.stderr))
 
 
 def _raise_interrupt(signum, frame):

@@ -31,6 +31,8 @@ Both load with ``numpy.load(..., allow_pickle=False)``; use `load_features` / `l
 
 from __future__ import annotations
 
+import contextlib
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -363,13 +365,21 @@ def _npz_path(run, attr: str, filename: str) -> Path:
     return p  # the file itself
 
 
+@contextlib.contextmanager
 def _open_npz(path: Path):
+    """The open archive; an unreadable file, or an array it holds that is not plain data (an
+    object array would need pickle), is a WsclocError naming it."""
     if not path.is_file():
         raise WsclocError(f"{path}: not found; run `wscloc prepare` first")
     try:
-        return np.load(path, allow_pickle=False)
+        z = np.load(path, allow_pickle=False)
     except Exception as e:  # zipfile.BadZipFile, ValueError, OSError
         raise WsclocError(f"{path}: cannot read ({e}); rerun `wscloc prepare`") from None
+    with z:
+        try:
+            yield z
+        except (ValueError, OSError, zipfile.BadZipFile) as e:
+            raise WsclocError(f"{path}: cannot read ({e}); rerun `wscloc prepare`") from None
 
 
 def load_features(run) -> dict:

@@ -10,15 +10,17 @@ import contextlib
 import io as _io
 import json
 import os
+import posixpath
 import shutil
 import tempfile
+import warnings
 from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from .errors import WsclocError
+from .errors import WsclocError, os_error_text
 
 
 def _umask() -> int:
@@ -32,10 +34,26 @@ _FILE_MODE = 0o666 & ~_umask()
 _DIR_MODE = 0o777 & ~_umask()
 
 
+def _writable_folder(folder: Path, target: Path) -> None:
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise WsclocError(f"{target}: cannot create its folder ({os_error_text(e)})") from None
+
+
+def _temporary(target: Path, make):
+    """``make(prefix=, suffix=, dir=)`` (mkstemp / mkdtemp) beside ``target``; an OS error
+    (a read-only or full folder) names the target, not the temporary name."""
+    try:
+        return make(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    except OSError as e:
+        raise WsclocError(f"{target}: cannot write in {target.parent} ({e.strerror or e})") from None
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    _writable_folder(path.parent, path)
+    fd, tmp = _temporary(path, tempfile.mkstemp)
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
@@ -81,11 +99,14 @@ def atomic_directory(path: str | os.PathLike, overwrite: bool = False) -> Iterat
     path = Path(path)
     if path.exists() and not overwrite and (not path.is_dir() or any(path.iterdir())):
         raise WsclocError(f"{path}: already exists and is not empty (choose another output or remove it)")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    _writable_folder(path.parent, path)
+    tmp = Path(_temporary(path, tempfile.mkdtemp))
     os.chmod(tmp, _DIR_MODE)
     try:
         yield tmp
+        if path.exists() and not overwrite and (not path.is_dir() or any(path.iterdir())):
+            # another process made it meanwhile: keep theirs, do not replace it unasked
+            raise WsclocError(f"{path}: was created by another process while this one was writing it; left as it is")
         if path.exists():
             old = path.with_name(f".{path.name}.old-{os.getpid()}")
             os.replace(path, old)
@@ -98,32 +119,48 @@ def atomic_directory(path: str | os.PathLike, overwrite: bool = False) -> Iterat
         raise
 
 
-def read_image(path: str | os.PathLike) -> np.ndarray:
-    """Read an image as uint8 RGB, shape (H, W, 3).  Grey images are expanded to 3 channels,
-    alpha is dropped.  A missing or unreadable file is a WsclocError naming it."""
+# Larger images are refused from their header, before any pixel is decoded: a few bytes of
+# PNG can claim gigapixels.  PIL's own limit (about 9459 x 9459), far above any camera's frames.
+MAX_IMAGE_PIXELS = int(Image.MAX_IMAGE_PIXELS or 89_478_485)
 
+
+@contextlib.contextmanager
+def open_image(path: str | os.PathLike, what: str = "image") -> Iterator[Image.Image]:
+    """``PIL.Image.open`` with errors naming the file: missing, unreadable, or larger than
+    MAX_IMAGE_PIXELS (refused from the header, before decoding)."""
     path = Path(path)
     try:
-        with Image.open(path) as im:
-            im = im.convert("RGB")
-            return np.asarray(im, dtype=np.uint8).copy()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            im = Image.open(path)
     except FileNotFoundError:
-        raise WsclocError(f"{path}: image not found") from None
-    except (UnidentifiedImageError, OSError, SyntaxError) as e:
-        raise WsclocError(f"{path}: cannot read image ({e})") from None
+        raise WsclocError(f"{path}: {what} not found") from None
+    except Image.DecompressionBombError:
+        raise WsclocError(f"{path}: {what} header claims more than {2 * MAX_IMAGE_PIXELS} pixels; refused") from None
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as e:
+        raise WsclocError(f"{path}: cannot read {what} ({e})") from None
+    with im:
+        w, h = im.size
+        if w * h > MAX_IMAGE_PIXELS:
+            raise WsclocError(f"{path}: {what} is {w}x{h} pixels, more than the {MAX_IMAGE_PIXELS} wscloc decodes; "
+                              "downscale it first")
+        try:
+            yield im
+        except (OSError, SyntaxError, ValueError) as e:  # truncated or corrupt pixel data
+            raise WsclocError(f"{path}: cannot read {what} ({e})") from None
+
+
+def read_image(path: str | os.PathLike) -> np.ndarray:
+    """Read an image as uint8 RGB, shape (H, W, 3).  Grey images are expanded to 3 channels,
+    alpha is dropped.  A missing, unreadable or oversized file is a WsclocError naming it."""
+    with open_image(path) as im:
+        return np.asarray(im.convert("RGB"), dtype=np.uint8).copy()
 
 
 def image_size(path: str | os.PathLike) -> tuple[int, int]:
     """(width, height) of an image, read from its header only."""
-
-    path = Path(path)
-    try:
-        with Image.open(path) as im:
-            return int(im.size[0]), int(im.size[1])
-    except FileNotFoundError:
-        raise WsclocError(f"{path}: image not found") from None
-    except (UnidentifiedImageError, OSError, SyntaxError) as e:
-        raise WsclocError(f"{path}: cannot read image ({e})") from None
+    with open_image(path) as im:
+        return int(im.size[0]), int(im.size[1])
 
 
 def write_image(path: str | os.PathLike, rgb: np.ndarray) -> None:
@@ -146,14 +183,8 @@ def read_depth_png(path: str | os.PathLike, scale: float = 1000.0) -> np.ndarray
     """Read a 16-bit depth PNG (millimetres by default) as float64 metres; 0 and 65535 are
     invalid (7-Scenes convention) and become NaN."""
 
-    path = Path(path)
-    try:
-        with Image.open(path) as im:
-            raw = np.asarray(im).astype(np.int64)
-    except FileNotFoundError:
-        raise WsclocError(f"{path}: depth image not found") from None
-    except OSError as e:
-        raise WsclocError(f"{path}: cannot read depth image ({e})") from None
+    with open_image(path, "depth image") as im:
+        raw = np.asarray(im).astype(np.int64)
     depth = raw.astype(np.float64) / scale
     depth[(raw == 0) | (raw == 65535)] = np.nan
     return depth
@@ -166,3 +197,14 @@ def write_depth_png(path: str | os.PathLike, depth_m: np.ndarray, scale: float =
     out = np.zeros(d.shape, dtype=np.uint16)
     out[valid] = np.round(d[valid]).astype(np.uint16)
     write_image(path, out)
+
+
+def path_inside(root: str | os.PathLike, relative: str, where: str) -> Path:
+    """``root / relative`` for a path a dataset file names; refused (naming ``where``) when it
+    is absolute or climbs out of ``root`` with "..", so a dataset cannot point wscloc at files
+    outside itself."""
+    rel = posixpath.normpath(str(relative).replace("\\", "/"))
+    if rel.startswith("/") or rel == ".." or rel.startswith("../") or (len(rel) > 1 and rel[1] == ":"):
+        raise WsclocError(f"{where}: path {relative!r} leaves the dataset folder {root} "
+                          "(expected a path relative to it, without '..')")
+    return Path(root) / rel

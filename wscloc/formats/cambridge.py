@@ -28,7 +28,7 @@ import numpy as np
 
 from ..errors import WsclocError, where
 from ..geometry.camera import Intrinsics
-from ..io import image_size
+from ..io import image_size, path_inside
 from ..scene import Frame, Scene, assign_time_indices
 from . import common
 from ..geometry.rotations import quat_wxyz_to_matrix
@@ -112,7 +112,7 @@ def read(root: str | Path, poses_as: str | None = None) -> Scene:
             c2w = np.eye(4)
             c2w[:3, :3] = quat_wxyz_to_matrix(q_wxyz / norm).T
             c2w[:3, 3] = centre
-            image_path = root / name
+            image_path = path_inside(root, name, loc)
             if not image_path.is_file():
                 raise WsclocError(f"{loc}: image {image_path} not found")
             w, h = image_size(image_path)

@@ -11,6 +11,10 @@ OPENCV (k1, k2, p1, p2) and FULL_OPENCV with k4 = k5 = k6 = 0 (k1, k2, p1, p2, k
 the centre of the top-left pixel at (0.5, 0.5), we put it at (0, 0): cx_ours = cx_colmap - 0.5
 (likewise cy), and the writer adds the 0.5 back.
 
+A text model is checked line by line before pycolmap reads it (`validate_text_model`), so a
+malformed one is refused naming the file, the line and what was expected; an image name that
+climbs out of the images folder is refused.
+
 Poses in a COLMAP model are ``input_c2w`` (weak labels the user brings) unless the model's
 wscloc.json says "poses": "gt" or the caller passes ``poses_as``.  Every image in the model is
 training data unless wscloc.json lists it under "test".  The sequence of a frame is the folder
@@ -25,9 +29,9 @@ from typing import Iterable
 import numpy as np
 
 from .._pycolmap import import_pycolmap
-from ..errors import WsclocError
+from ..errors import WsclocError, where
 from ..geometry.camera import Intrinsics
-from ..io import atomic_directory, atomic_write_text
+from ..io import atomic_directory, atomic_write_text, path_inside
 from ..scene import Frame, Scene, assign_time_indices, natural_key
 from . import common
 from ..geometry.lie import pose_inverse
@@ -67,12 +71,145 @@ def _find_images(path: Path, model_dir: Path) -> Path | None:
 
 
 def _read_reconstruction(model_dir: Path):
+    if (model_dir / "cameras.txt").is_file():
+        validate_text_model(model_dir)
     pycolmap = import_pycolmap()
 
     try:
         return pycolmap.Reconstruction(str(model_dir))
-    except (ValueError, RuntimeError) as e:
+    except (ValueError, RuntimeError, IndexError, KeyError) as e:  # binary models are not pre-checked
         raise WsclocError(f"{model_dir}: cannot read the COLMAP model ({e})") from None
+
+
+# -- checks of a text model before pycolmap sees it: its own errors name neither file nor line --
+
+# Parameter count of every camera model COLMAP defines; the first six are the ones we read.
+SUPPORTED_MODELS = {"SIMPLE_PINHOLE": 3, "PINHOLE": 4, "SIMPLE_RADIAL": 4, "RADIAL": 5, "OPENCV": 8, "FULL_OPENCV": 12}
+OTHER_COLMAP_MODELS = {"OPENCV_FISHEYE": 8, "FOV": 5, "SIMPLE_RADIAL_FISHEYE": 4, "RADIAL_FISHEYE": 5,
+                       "THIN_PRISM_FISHEYE": 12, "RAD_TAN_THIN_PRISM_FISHEYE": 16, "SIMPLE_DIVISION": 4,
+                       "DIVISION": 5, "SIMPLE_FISHEYE": 3, "FISHEYE": 4}
+_SUPPORTED_TEXT = ", ".join(SUPPORTED_MODELS) + " with k4 = k5 = k6 = 0"
+
+
+def _data_lines(path: Path):
+    """(line number, tokens) of the lines COLMAP reads: not blank, not a comment."""
+    try:
+        text = path.read_text(encoding="utf-8", errors="replace")
+    except OSError as e:
+        raise WsclocError(f"{path}: cannot read ({e.strerror})") from None
+    for lineno, line in enumerate(text.splitlines(), 1):
+        tokens = line.split()
+        if tokens and not tokens[0].startswith("#"):
+            yield lineno, tokens
+
+
+def _ints(tokens: list[str], loc: str, what: str) -> list[int]:
+    out = []
+    for tok in tokens:
+        try:
+            out.append(int(tok))
+        except ValueError:
+            raise WsclocError(f"{loc}: {what} must be an integer, got {tok!r}") from None
+    return out
+
+
+def _check_cameras_txt(path: Path) -> set[int]:
+    ids: set[int] = set()
+    for lineno, tokens in _data_lines(path):
+        loc = where(path, lineno)
+        if len(tokens) < 4:
+            raise WsclocError(f"{loc}: expected 'CAMERA_ID MODEL WIDTH HEIGHT PARAMS...', got {len(tokens)} fields")
+        (cam_id,) = _ints(tokens[:1], loc, "CAMERA_ID")
+        model = tokens[1]
+        if model not in SUPPORTED_MODELS:
+            kind = "a COLMAP camera model wscloc does not read" if model in OTHER_COLMAP_MODELS else "not a COLMAP camera model"
+            raise WsclocError(f"{loc}: camera {cam_id} has model {model} ({kind}); supported: {_SUPPORTED_TEXT} "
+                              "(undistort the images first, e.g. with COLMAP's image_undistorter)")
+        width, height = _ints(tokens[2:4], loc, "WIDTH and HEIGHT")
+        if width < 1 or height < 1:
+            raise WsclocError(f"{loc}: camera {cam_id} is {width}x{height} pixels (expected positive WIDTH and HEIGHT)")
+        n = SUPPORTED_MODELS[model]
+        if len(tokens) - 4 != n:
+            raise WsclocError(f"{loc}: camera model {model} takes {n} parameters, got {len(tokens) - 4}")
+        common.parse_floats(tokens[4:], loc)
+        if cam_id in ids:
+            raise WsclocError(f"{loc}: camera {cam_id} is defined twice")
+        ids.add(cam_id)
+    return ids
+
+
+def _check_points2d(tokens: list[str], loc: str) -> int:
+    if len(tokens) % 3:
+        raise WsclocError(f"{loc}: expected the 2-D points as triples 'X Y POINT3D_ID', got {len(tokens)} values")
+    common.parse_floats([t for k, t in enumerate(tokens) if k % 3 != 2], loc)
+    _ints(tokens[2::3], loc, "POINT3D_ID")
+    return len(tokens) // 3
+
+
+def _check_images_txt(path: Path, cameras: set[int], cameras_path: Path) -> dict[int, int]:
+    """Image id -> number of its 2-D points.  Each image is two lines (the second, its 2-D
+    points, may be blank), as COLMAP writes them."""
+    try:
+        lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
+    except OSError as e:
+        raise WsclocError(f"{path}: cannot read ({e.strerror})") from None
+    images: dict[int, int] = {}
+    names: set[str] = set()
+    k = 0
+    while k < len(lines):
+        tokens = lines[k].split()
+        k += 1
+        if not tokens or tokens[0].startswith("#"):
+            continue
+        loc = where(path, k)
+        if len(tokens) != 10:
+            raise WsclocError(f"{loc}: expected 'IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME' (10 fields, a NAME "
+                              f"without spaces), got {len(tokens)}")
+        image_id, cam_id = _ints([tokens[0], tokens[8]], loc, "IMAGE_ID and CAMERA_ID")
+        q = common.parse_floats(tokens[1:5], loc)
+        common.parse_floats(tokens[5:8], loc)
+        if sum(v * v for v in q) < 1e-12:
+            raise WsclocError(f"{loc}: image {image_id} has the zero quaternion (expected a unit QW QX QY QZ)")
+        if cam_id not in cameras:
+            raise WsclocError(f"{loc}: image {tokens[9]!r} uses CAMERA_ID {cam_id}, which {cameras_path} does not define")
+        if image_id in images or tokens[9] in names:
+            raise WsclocError(f"{loc}: image id {image_id} or name {tokens[9]!r} appears twice")
+        names.add(tokens[9])
+        points = lines[k].split() if k < len(lines) else []
+        images[image_id] = _check_points2d(points, where(path, k + 1))
+        k += 1
+    return images
+
+
+def _check_points3d_txt(path: Path, images: dict[int, int], images_path: Path) -> None:
+    for lineno, tokens in _data_lines(path):
+        loc = where(path, lineno)
+        if len(tokens) < 8 or (len(tokens) - 8) % 2:
+            raise WsclocError(f"{loc}: expected 'POINT3D_ID X Y Z R G B ERROR' and (IMAGE_ID POINT2D_IDX) pairs, "
+                              f"got {len(tokens)} fields")
+        _ints(tokens[:1], loc, "POINT3D_ID")
+        common.parse_floats(tokens[1:4] + tokens[7:8], loc)
+        if any(not 0 <= c <= 255 for c in _ints(tokens[4:7], loc, "R G B")):
+            raise WsclocError(f"{loc}: colour {' '.join(tokens[4:7])} is outside 0-255")
+        track = _ints(tokens[8:], loc, "a track entry")
+        for image_id, idx in zip(track[::2], track[1::2]):
+            if image_id not in images:
+                raise WsclocError(f"{loc}: the track names image {image_id}, which {images_path} does not define")
+            if not 0 <= idx < images[image_id]:
+                raise WsclocError(f"{loc}: the track names 2-D point {idx} of image {image_id}, which has "
+                                  f"{images[image_id]} 2-D points")
+
+
+def validate_text_model(model_dir: Path) -> None:
+    """Check cameras.txt, images.txt and points3D.txt of a text model; a WsclocError names the
+    file, the line and what was expected."""
+    cams, imgs, pts = (model_dir / f"{n}.txt" for n in ("cameras", "images", "points3D"))
+    for path in (imgs, pts):
+        if not path.is_file():
+            raise WsclocError(f"{path}: missing; a COLMAP text model needs cameras.txt, images.txt and points3D.txt "
+                              "(an empty points3D.txt will do)")
+    images = _check_images_txt(imgs, _check_cameras_txt(cams), cams)
+    _check_points3d_txt(pts, images, imgs)
 
 
 def camera_to_intrinsics(camera, where: str) -> Intrinsics:
@@ -99,8 +236,8 @@ def camera_to_intrinsics(camera, where: str) -> Intrinsics:
         dist = tuple(p[4:9])
     else:
         raise WsclocError(
-            f"{where}: camera {camera.camera_id} has model {model} with params {p}; supported: SIMPLE_PINHOLE, "
-            "PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV, FULL_OPENCV with k4 = k5 = k6 = 0 (undistort the images first)"
+            f"{where}: camera {camera.camera_id} has model {model} with params {p}; supported: {_SUPPORTED_TEXT} "
+            "(undistort the images first)"
         )
     if not any(dist):
         dist = ()
@@ -266,7 +403,7 @@ def read(path: str | Path, poses_as: str | None = None, images: str | Path | Non
     test = set(sidecar.get("test", []))
     frames = []
     for name, (intr, c2w) in poses.items():
-        image_path = image_root / name
+        image_path = path_inside(image_root, name, f"{model_dir}: image {name!r}")
         if not image_path.is_file():
             raise WsclocError(f"{model_dir}: image {name!r} of the model is not at {image_path}")
         frame = Frame(

@@ -11,7 +11,8 @@ Layout::
 
 Frames are named ``seq-01/frame-000000.color.png``; the sequence is the folder and the time
 index the frame number.  Without split files every sequence is training data; a sequence
-folder listed in neither split file is left out (``scene.extra["unlisted_sequences"]``).
+folder listed in neither split file is left out (``scene.extra["unlisted_sequences"]``).  In a
+listed sequence, a pose file without its colour image is an error naming the missing image.
 
 Intrinsics are not in the original files: fx = fy = 585, cx = 320, cy = 240 at 640 x 480, taken
 as published, scaled when the images have another size.  ``intrinsics.json`` overrides them::
@@ -46,6 +47,7 @@ INTRINSICS_FILE = "intrinsics.json"
 
 _SEQ_DIR = re.compile(r"^seq-(\d+)$")
 _COLOR = re.compile(r"^frame-(\d+)\.color\.(png|jpg|jpeg)$", re.IGNORECASE)
+_POSE = re.compile(r"^frame-(\d+)\.pose\.txt$")
 _SPLIT_LINE = re.compile(r"^sequence\s*-?\s*(\d+)$", re.IGNORECASE)
 
 
@@ -119,6 +121,20 @@ def read_intrinsics_file(path: Path) -> tuple[Intrinsics, dict[str, Intrinsics]]
     return base, per_frame
 
 
+def _check_every_pose_has_an_image(folder: Path, colour: dict[int, Path]) -> None:
+    """A frame of a listed sequence is its pose file; one without its colour image is a lost
+    frame, refused rather than silently left out."""
+    lost = sorted(p for p in folder.glob("frame-*.pose.txt")
+                  if _POSE.match(p.name) and int(_POSE.match(p.name).group(1)) not in colour)
+    if lost:
+        stem = lost[0].name.split(".pose.")[0]
+        raise WsclocError(
+            f"{folder / (stem + '.color.png')}: image not found, but {lost[0].name} lists the frame "
+            f"({len(lost)} frame{'s' if len(lost) > 1 else ''} of {folder.name} without an image); restore the "
+            "images or remove their pose files"
+        )
+
+
 def read(root: str | Path, poses_as: str | None = None) -> Scene:
     root = Path(root)
     sidecar = common.read_sidecar(root)
@@ -155,6 +171,7 @@ def read(root: str | Path, poses_as: str | None = None) -> Scene:
                 colour[int(m.group(1))] = p
         if not colour:
             raise WsclocError(f"{root / seq}: no frames (expected frame-XXXXXX.color.png or .color.jpg)")
+        _check_every_pose_has_an_image(root / seq, colour)
         for idx in sorted(colour):
             img = colour[idx]
             stem = img.name.split(".color.")[0]

@@ -12,7 +12,8 @@ transforms_train.json / transforms_val.json / transforms_test.json.
   size; intrinsics for another size than the image's are scaled to it.  Like COLMAP, these
   files put the centre of the top-left pixel at (0.5, 0.5): cx_ours = cx - 0.5.  Distortion
   ``k1 k2 p1 p2 [k3]`` (camera_model OPENCV); fisheye models (``k4``) are refused.
-* Images: ``file_path`` relative to the JSON's folder; without a suffix (Blender scenes) .png
+* Images: ``file_path`` relative to the JSON's folder (absolute paths and ones that climb out
+  of it with ``..`` are refused); without a suffix (Blender scenes) .png
   then .jpg are tried.  A frame's name is that path, normalised.
 * Splits: nerfstudio's ``train_filenames`` / ``val_filenames`` / ``test_filenames``.  Validation
   frames are held out, so they count as **test** (never trained on).  With ``train_filenames``
@@ -32,7 +33,7 @@ import numpy as np
 
 from ..errors import WsclocError
 from ..geometry.camera import Intrinsics
-from ..io import atomic_directory, atomic_write_json, image_size, read_json
+from ..io import atomic_directory, atomic_write_json, image_size, path_inside, read_json
 from ..scene import Frame, Scene, assign_time_indices
 from . import common
 
@@ -96,6 +97,7 @@ def _intrinsics(root: dict, frame: dict, size: tuple[int, int], where: str) -> I
 
 
 def _resolve_image(base: Path, file_path: str, where: str) -> tuple[str, Path]:
+    path_inside(base, file_path, where)
     rel = _norm(file_path)
     cands = [rel] if Path(rel).suffix.lower() in common.IMAGE_SUFFIXES else [rel, rel + ".png", rel + ".jpg"]
     for cand in cands:

@@ -10,10 +10,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from PIL import Image, UnidentifiedImageError
+from PIL import Image
 
 from ..errors import WsclocError
 from ..formats.colmap import read_colmap_poses
+from ..io import open_image
 from ..run_dir import RunDir, RunFrame
 from .config import LABEL_KINDS
 
@@ -72,20 +73,15 @@ def read_query_image(path: str | Path, width: int, height: int,
     ``expected_size``: (width, height) of the training images, the reference for the checks."""
 
     path = Path(path)
-    try:
-        with Image.open(path) as im:
-            mode, size = im.mode, im.size
-            if mode not in ("RGB", "RGBA"):
-                channels = len(im.getbands())
-                raise WsclocError(
-                    f"{path}: image has mode {mode} ({channels} channel{'s' if channels != 1 else ''}); "
-                    f"expected an 8-bit RGB colour image like the training images"
-                )
-            rgb = np.asarray(im.convert("RGB"), dtype=np.uint8)
-    except FileNotFoundError:
-        raise WsclocError(f"{path}: image not found") from None
-    except (UnidentifiedImageError, OSError, SyntaxError) as e:
-        raise WsclocError(f"{path}: cannot read image ({e})") from None
+    with open_image(path) as im:
+        mode, size = im.mode, im.size
+        if mode not in ("RGB", "RGBA"):
+            channels = len(im.getbands())
+            raise WsclocError(
+                f"{path}: image has mode {mode} ({channels} channel{'s' if channels != 1 else ''}); "
+                f"expected an 8-bit RGB colour image like the training images"
+            )
+        rgb = np.asarray(im.convert("RGB"), dtype=np.uint8)
     ref_w, ref_h = expected_size if expected_size is not None else (width, height)
     if size != (ref_w, ref_h):
         if abs(size[0] * ref_h - size[1] * ref_w) > 0.01 * size[1] * ref_w:

@@ -178,32 +178,38 @@ class PoseTrainer:
         self._renderer = renderer
 
     # -- set-up ----------------------------------------------------------------------------
-    def _prepare_output(self) -> int:
-        """Check RUN/pose against this configuration; returns the step to resume from (0 for a
-        fresh start, -1 when the same model is already trained)."""
+    def _resume_step(self) -> int:
+        """Check RUN/pose against this configuration, writing nothing; returns the step to
+        resume from (0 for a fresh start, -1 when the same model is already trained)."""
         cfg_path = self.out / CONFIG_JSON
+        has_state = (self.out / MODEL_JSON).is_file() or (self.out / "checkpoint.json").is_file()
+        if self.overwrite or not (cfg_path.is_file() and has_state):
+            return 0
+        old = read_json(cfg_path)
+        new = self.config.to_dict()
+        diff = sorted(k for k in set(old) | set(new) if k not in NON_SEMANTIC and old.get(k) != new.get(k))
+        if diff:
+            raise WsclocError(
+                f"{self.out}: holds a pose model trained with another configuration (differs in: "
+                f"{', '.join(diff)}); pass --overwrite to start over"
+            )
+        if (self.out / MODEL_JSON).is_file():
+            return -1
+        if (self.out / "checkpoint.json").is_file() and (self.out / "checkpoint_state.pt").is_file():
+            return int(read_json(self.out / "checkpoint.json").get("step", 0))
+        return 0
+
+    def _prepare_output(self, start: int) -> None:
+        """Only once every input has loaded: clear this model's files (--overwrite), create
+        RUN/pose and write its config."""
         if self.overwrite and self.out.exists():
             # only this model's own files: RUN/pose/ also holds the named models' folders
             for entry in OWN_ENTRIES:
                 for p in self.out.glob(entry):
                     shutil.rmtree(p) if p.is_dir() else p.unlink()
-        has_state = (self.out / MODEL_JSON).is_file() or (self.out / "checkpoint.json").is_file()
-        if cfg_path.is_file() and has_state:
-            old = read_json(cfg_path)
-            new = self.config.to_dict()
-            diff = sorted(k for k in set(old) | set(new) if k not in NON_SEMANTIC and old.get(k) != new.get(k))
-            if diff:
-                raise WsclocError(
-                    f"{self.out}: holds a pose model trained with another configuration (differs in: "
-                    f"{', '.join(diff)}); pass --overwrite to start over"
-                )
-            if (self.out / MODEL_JSON).is_file():
-                return -1
-            if (self.out / "checkpoint.json").is_file() and (self.out / "checkpoint_state.pt").is_file():
-                return int(read_json(self.out / "checkpoint.json").get("step", 0))
-        self.out.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(cfg_path, self.config.to_dict())
-        return 0
+        if start == 0:
+            self.out.mkdir(parents=True, exist_ok=True)
+            atomic_write_json(self.out / CONFIG_JSON, self.config.to_dict())
 
     def _frames_and_labels(self) -> tuple[list[RunFrame], np.ndarray, np.ndarray]:
         """Kept training frames with a label, their labels (N, 4, 4), and which of them were
@@ -247,17 +253,20 @@ class PoseTrainer:
     # -- training --------------------------------------------------------------------------
     def train(self) -> dict:
         cfg = self.config
-        start = self._prepare_output()
+        start = self._resume_step()
         if start < 0:
             self.log(f"pose: {self.out / 'model.json'} is already trained with this configuration "
                      f"(pass --overwrite to train again)")
             return read_json(self.out / MODEL_JSON)
         t_start = time.time()
         torch.manual_seed(cfg.seed)
+        # every precondition (labels, images, matches, the radiance field, a resumable
+        # checkpoint) is loaded before anything is created under RUN/pose
         st = self._setup()
         if start > 0:
             self._resume(st.model, st.optimizer)
             self.log(f"pose: resuming from step {start}")
+        self._prepare_output(start)
 
         writer = SummaryWriter(str(self.out / "tensorboard"))
         bar = None
@@ -421,15 +430,30 @@ class PoseTrainer:
             c2w_pred = st.model.raw_to_c2w(raw[-2 * n:])
             terms = self._interframe(c2w_pred[:n], c2w_pred[n:], chosen, st.train_frames, st.scale, prng)
             loss = loss + terms.total.to(loss.dtype)
-        st.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        if cfg.grad_clip > 0:
-            torch.nn.utils.clip_grad_norm_(st.model.parameters(), cfg.grad_clip)
-        st.optimizer.step()
         value = float(loss.detach())
         if not math.isfinite(value):
-            raise RuntimeError(f"pose: loss became {value} at step {step}; lower the learning rate")
+            self._diverged("loss", value, step)
+        st.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        # an infinite clip bound clips nothing but still measures the gradient
+        grad_norm = float(torch.nn.utils.clip_grad_norm_(
+            st.model.parameters(), cfg.grad_clip if cfg.grad_clip > 0 else math.inf))
+        if not math.isfinite(grad_norm):
+            self._diverged("gradient norm", grad_norm, step)
+        st.optimizer.step()
         return value, float(pose_loss.detach()), terms, lr
+
+    def _diverged(self, what: str, value: float, step: int) -> None:
+        """Stop before a non-finite value reaches the weights, a checkpoint or the model."""
+        last = self.out / "checkpoint.json"
+        if last.is_file():
+            good = f"the last good checkpoint is {self.out / 'checkpoint.safetensors'} (step {read_json(last).get('step')})"
+        else:
+            good = "no checkpoint was saved before it"
+        raise WsclocError(
+            f"{self.out}: pose training diverged: the {what} became {value} at step {step}; {good}. With the same "
+            "settings it diverges again: train again with a lower --lr and --overwrite"
+        )
 
     def _finish(self, st: "_Setup", last_val: dict, history: list, seconds: float | None) -> dict:
         cfg = self.config
@@ -493,8 +517,13 @@ class PoseTrainer:
     def _resume(self, model: PoseRegressor, optimizer: torch.optim.Optimizer) -> None:
         saved, _ = load_model(self.out, device=self.device, stem="checkpoint")
         model.load_state_dict(saved.state_dict())
-        state = torch.load(self.out / "checkpoint_state.pt", map_location=self.device, weights_only=True)
-        optimizer.load_state_dict(state["optimizer"])
+        path = self.out / "checkpoint_state.pt"
+        try:  # weights_only: a checkpoint is data, never code to run
+            state = torch.load(path, map_location=self.device, weights_only=True)
+            optimizer.load_state_dict(state["optimizer"])
+        except Exception as e:  # pickle errors, truncated files, another optimiser's state
+            raise WsclocError(f"{path}: cannot resume from it ({type(e).__name__}: {str(e).splitlines()[0]}); "
+                              "pass --overwrite to train again") from None
         # the dropout masks of an interrupted run continue exactly where they stopped
         torch.set_rng_state(state["torch_rng"].cpu())
         if "cuda_rng" in state and torch.cuda.is_available():
