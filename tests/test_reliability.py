@@ -12,10 +12,12 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
 import socket
 import struct
 import subprocess
 import sys
+import time
 import zlib
 from pathlib import Path
 
@@ -537,3 +539,112 @@ def test_a_nan_stops_pose_training_naming_the_last_good_checkpoint(tiny_room, tm
     assert not (out / "model.json").exists()
     weights, _ = models.load_model(out, stem="checkpoint")
     assert all(torch.isfinite(v).all() for v in weights.state_dict().values())
+
+
+def test_the_next_writer_removes_what_a_killed_one_left_and_spares_a_live_ones(tmp_path):
+    run = tmp_path / "run"
+    (run / "labels").mkdir(parents=True)
+    dead, live = _dead_pid(), os.getppid()
+    leftovers = [tmp_path / f".run.{dead}.abcd_123.tmp", run / "labels" / f".initial.{dead}.x1y2z3ab.tmp",
+                 run / "labels" / f".initial.old-{dead}", run / f".run.json.{dead}.qwertyui.tmp"]
+    kept = [run / "labels" / f".initial.{live}.abcdefgh.tmp", run / "labels" / "initial", run / ".hidden.tmp"]
+    for p in leftovers[:3] + kept[:2]:
+        p.mkdir()
+        (p / "inside.txt").write_text("x")
+    leftovers[3].write_text("{")
+    kept[2].write_text("mine")
+    notes = []
+    with lock.run_lock(run, "label", note=notes.append):
+        assert not any(p.exists() for p in leftovers) and all(p.exists() for p in kept)
+    assert len(notes) == 1 and notes[0].startswith(f"removed 4 partial file(s) an interrupted command left in {run}")
+
+
+# -- crash and resume: SIGKILL at seeded moments, rerun, compare with an uninterrupted run ---------
+
+# Stage outputs are bit-exact run to run except the measured durations.
+_DURATION_KEYS = {"seconds", "train_seconds"}
+
+
+def _without_durations(obj):
+    if isinstance(obj, dict):
+        return {k: _without_durations(v) for k, v in obj.items() if k not in _DURATION_KEYS}
+    if isinstance(obj, list):
+        return [_without_durations(v) for v in obj]
+    return obj
+
+
+def _contents(run: Path) -> dict[str, object]:
+    out = {}
+    for p in sorted(run.rglob("*")):
+        if p.is_file():
+            rel = str(p.relative_to(run))
+            out[rel] = _without_durations(json.loads(p.read_text())) if p.suffix == ".json" else p.read_bytes()
+    return out
+
+
+def _wscloc(argv: list[str]) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    return subprocess.Popen([sys.executable, "-m", "wscloc.cli", *argv], env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def _partial_files(folder: Path) -> list[Path]:
+    return [p for p in folder.rglob("*") if p.name.endswith((".tmp", ".wscloc-lock")) or ".old-" in p.name]
+
+
+def _kill_and_resume(tmp_path: Path, make_run, argv, finished, seed: int, kills: int = 2) -> None:
+    """Run ``argv`` on a run ``make_run(folder)`` builds, uninterrupted; then ``kills`` times:
+    on a fresh run, SIGKILL it at a seeded moment within the uninterrupted run's duration,
+    rerun it unless ``finished(run)``, and compare."""
+    ref = make_run(tmp_path / "ref")
+    start = time.monotonic()
+    p = _wscloc(argv(ref))
+    _, err = p.communicate(timeout=300)
+    assert p.returncode == 0, err
+    duration = time.monotonic() - start
+    expected = _contents(ref)
+    rng = np.random.default_rng(seed)
+    for k in range(kills):
+        run = make_run(tmp_path / f"killed{k}")
+        p = _wscloc(argv(run))
+        try:
+            p.wait(timeout=rng.uniform(0.3, 1.0) * duration)
+        except subprocess.TimeoutExpired:
+            p.kill()  # SIGKILL: no handler runs, nothing is cleaned up
+        p.communicate(timeout=60)
+        if not finished(run):
+            p = _wscloc(argv(run))
+            _, err = p.communicate(timeout=300)
+            assert p.returncode == 0, err
+        assert _partial_files(run.parent) == []
+        assert _contents(run) == expected
+
+
+@pytest.mark.fault_injection
+def test_prepare_killed_at_random_moments_resumes_to_the_same_run(tiny_run, tmp_path):
+    data = tiny_run.parent / "data"
+
+    def make_run(folder: Path) -> Path:
+        folder.mkdir()
+        return folder / "run"
+
+    def finished(run: Path) -> bool:
+        return (run / "prepare" / "frames.json").is_file()
+
+    _kill_and_resume(tmp_path, make_run, lambda run: ["prepare", str(data), str(run), "--pairs", "adjacent",
+                                                      "--quiet"], finished, seed=1)
+
+
+@pytest.mark.fault_injection
+def test_label_killed_at_random_moments_resumes_to_the_same_labels(tiny_run, tmp_path):
+    """COLMAP on one thread is deterministic, so the labels are compared bit for bit."""
+    def make_run(folder: Path) -> Path:
+        folder.mkdir()
+        shutil.copytree(tiny_run, folder / "run")
+        return folder / "run"
+
+    def finished(run: Path) -> bool:
+        return (run / "labels" / "initial" / "labels.json").is_file()
+
+    _kill_and_resume(tmp_path, make_run, lambda run: ["label", str(run), "--threads", "1", "--quiet"], finished,
+                     seed=2)

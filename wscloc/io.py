@@ -1,7 +1,9 @@
 """File I/O shared by every stage: atomic writes and image reading with clear errors.
 
 Every output is written to a temporary name beside its destination and renamed into place,
-so an interrupted command never leaves a half-written file (or directory) behind.
+so an interrupted command never leaves a half-written file (or directory) in its place; the
+temporary names carry the writer's pid, so the next writer of the run removes what a killed
+one left (`wscloc.lock.remove_leftovers`).
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 from .errors import WsclocError, os_error_text
+from .lock import old_name, temporary_prefix
 
 
 def _umask() -> int:
@@ -45,7 +48,7 @@ def _temporary(target: Path, make):
     """``make(prefix=, suffix=, dir=)`` (mkstemp / mkdtemp) beside ``target``; an OS error
     (a read-only or full folder) names the target, not the temporary name."""
     try:
-        return make(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+        return make(prefix=temporary_prefix(target.name), suffix=".tmp", dir=target.parent)
     except OSError as e:
         raise WsclocError(f"{target}: cannot write in {target.parent} ({e.strerror or e})") from None
 
@@ -108,7 +111,7 @@ def atomic_directory(path: str | os.PathLike, overwrite: bool = False) -> Iterat
             # another process made it meanwhile: keep theirs, do not replace it unasked
             raise WsclocError(f"{path}: was created by another process while this one was writing it; left as it is")
         if path.exists():
-            old = path.with_name(f".{path.name}.old-{os.getpid()}")
+            old = path.with_name(old_name(path.name))
             os.replace(path, old)
             os.replace(tmp, path)
             shutil.rmtree(old, ignore_errors=True)

@@ -10,6 +10,10 @@ A second writer is refused with a message naming the holder.  A lock left by a p
 died (same host, pid gone: a SIGKILL, a power cut) is taken over with a note.  A lock from
 another host cannot be checked and is refused; the message says how to remove it.
 
+The temporary names of atomic writes (`wscloc.io`) carry their writer's pid, so whoever takes
+the lock removes what an interrupted writer left in and beside RUN (temporary files and
+folders, an old folder set aside during a swap) and leaves a live reader's alone.
+
 Readers (``eval``, ``render``, ``localize``, ``info``) take no lock: every stage writes its
 outputs atomically with a marker file last, so a reader sees finished outputs only.  Eval
 replaces RUN/eval as one folder, so it too can run beside a writer.
@@ -20,12 +24,57 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
+import shutil
 import socket
 import time
 from pathlib import Path
 from typing import Callable, Iterator
 
 from .errors import WsclocError
+
+
+# ".NAME.PID.XXXXXXXX.tmp" (io's temporaries) and ".NAME.old-PID" (a folder set aside in a swap)
+_LEFTOVER = re.compile(r"^\..+\.(\d+)\.[A-Za-z0-9_]+\.tmp$|^\..+\.old-(\d+)$")
+
+
+def temporary_prefix(name: str) -> str:
+    """The prefix of a temporary beside ``name``: it names this process."""
+    return f".{name}.{os.getpid()}."
+
+
+def old_name(name: str) -> str:
+    """The name a folder is set aside under while its replacement is renamed into place."""
+    return f".{name}.old-{os.getpid()}"
+
+
+def _leftover_of_dead_writer(name: str) -> bool:
+    m = _LEFTOVER.match(name)
+    if not m:
+        return False
+    pid = int(m.group(1) or m.group(2))
+    return pid != os.getpid() and not _alive(pid)
+
+
+def remove_leftovers(run: str | os.PathLike) -> list[Path]:
+    """Remove the temporaries and set-aside folders of dead writers in and beside ``run``;
+    returns what was removed."""
+    run = Path(os.path.abspath(run))
+    found = []
+    if run.parent.is_dir():
+        found += [p for p in run.parent.iterdir() if p.name.startswith(f".{run.name}.") and _leftover_of_dead_writer(p.name)]
+    for folder, dirs, files in os.walk(run):
+        for name in [*dirs, *files]:
+            if name.startswith(".") and _leftover_of_dead_writer(name):
+                found.append(Path(folder) / name)
+        dirs[:] = [d for d in dirs if not _leftover_of_dead_writer(d)]
+    for p in found:
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            with contextlib.suppress(FileNotFoundError):
+                p.unlink()
+    return found
 
 
 def lock_path(run: str | os.PathLike) -> Path:
@@ -54,11 +103,11 @@ def _read_holder(path: Path) -> dict | None:
     return holder if isinstance(holder, dict) else {}
 
 
-def _create(path: Path, record: dict) -> bool:
+def _create(path: Path, run: Path, record: dict) -> bool:
     """Create ``path`` holding ``record`` unless it exists; True when this call made it.  The
     content is written first under a temporary name and hard-linked into place, so the lock
     never exists half-written."""
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    tmp = path.with_name(f"{temporary_prefix(run.name)}lock.tmp")
     try:
         tmp.write_text(json.dumps(record) + "\n", encoding="utf-8")
         os.link(tmp, path)
@@ -104,7 +153,11 @@ def acquire(run: str | os.PathLike, command: str, note: Callable[[str], None] | 
     except OSError as e:
         raise WsclocError(f"{path.parent}: cannot create the folder of the run ({e.strerror or e})") from None
     for _ in range(3):  # a holder may finish between our create and our read
-        if _create(path, record):
+        if _create(path, Path(os.path.abspath(run)), record):
+            removed = remove_leftovers(run)
+            if removed and note:
+                note(f"removed {len(removed)} partial file(s) an interrupted command left in {run}: "
+                     + ", ".join(p.name for p in removed[:3]) + (" ..." if len(removed) > 3 else ""))
             return path
         holder = _read_holder(path)
         if holder is None:
