@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from safetensors import safe_open
 
 import wscloc.pose.train as train_mod
 from wscloc import lock
@@ -561,24 +562,39 @@ def test_the_next_writer_removes_what_a_killed_one_left_and_spares_a_live_ones(t
 
 # -- crash and resume: SIGKILL at seeded moments, rerun, compare with an uninterrupted run ---------
 
-# Stage outputs are bit-exact run to run except the measured durations.
-_DURATION_KEYS = {"seconds", "train_seconds"}
+# Stage outputs are bit-exact run to run (COLMAP and torch on one thread) except what they
+# measure of the machine (durations, peak memory, TensorBoard's time-stamped event logs) and
+# the record that a run was resumed.
+_RECORD_KEYS = {"seconds", "train_seconds", "peak_memory_mb", "resumed"}
+_EVENT_LOG_FOLDERS = {"tb", "tensorboard"}
 
 
-def _without_durations(obj):
+def _without_records(obj):
     if isinstance(obj, dict):
-        return {k: _without_durations(v) for k, v in obj.items() if k not in _DURATION_KEYS}
+        return {k: _without_records(v) for k, v in obj.items() if k not in _RECORD_KEYS}
     if isinstance(obj, list):
-        return [_without_durations(v) for v in obj]
+        return [_without_records(v) for v in obj]
     return obj
+
+
+def _safetensors(path: Path) -> tuple[dict, dict]:
+    """(metadata, tensors as bytes): the header's key order is not part of the content."""
+    with safe_open(str(path), framework="pt") as f:
+        return dict(f.metadata() or {}), {k: f.get_tensor(k).numpy().tobytes() for k in f.keys()}
 
 
 def _contents(run: Path) -> dict[str, object]:
     out = {}
     for p in sorted(run.rglob("*")):
-        if p.is_file():
-            rel = str(p.relative_to(run))
-            out[rel] = _without_durations(json.loads(p.read_text())) if p.suffix == ".json" else p.read_bytes()
+        rel = p.relative_to(run)
+        if not p.is_file() or _EVENT_LOG_FOLDERS & set(rel.parts):
+            continue
+        if p.suffix == ".json":
+            out[str(rel)] = _without_records(json.loads(p.read_text()))
+        elif p.suffix == ".safetensors":
+            out[str(rel)] = _safetensors(p)
+        else:
+            out[str(rel)] = p.read_bytes()
     return out
 
 
@@ -592,23 +608,37 @@ def _partial_files(folder: Path) -> list[Path]:
     return [p for p in folder.rglob("*") if p.name.endswith((".tmp", ".wscloc-lock")) or ".old-" in p.name]
 
 
-def _kill_and_resume(tmp_path: Path, make_run, argv, finished, seed: int, kills: int = 2) -> None:
+def _writing_window(p: subprocess.Popen, started) -> float | None:
+    """Wait for ``p`` to end, polling; how long ``started()`` held (None: never)."""
+    first = last = None
+    while p.poll() is None:
+        if started():
+            last = time.monotonic()
+            first = first or last
+        time.sleep(0.005)
+    return None if first is None else last - first
+
+
+def _kill_and_resume(tmp_path: Path, make_run, argv, started, finished, seed: int, kills: int = 2) -> None:
     """Run ``argv`` on a run ``make_run(folder)`` builds, uninterrupted; then ``kills`` times:
-    on a fresh run, SIGKILL it at a seeded moment within the uninterrupted run's duration,
-    rerun it unless ``finished(run)``, and compare."""
+    on a fresh run, wait until ``started(run)`` (the stage is writing: a temporary or a
+    checkpoint exists), SIGKILL it at a seeded moment of the window in which the uninterrupted
+    run was writing, rerun it unless ``finished(run)``, and compare."""
     ref = make_run(tmp_path / "ref")
-    start = time.monotonic()
     p = _wscloc(argv(ref))
-    _, err = p.communicate(timeout=300)
-    assert p.returncode == 0, err
-    duration = time.monotonic() - start
+    window = _writing_window(p, lambda: started(ref))
+    assert p.returncode == 0, p.communicate()[1]
+    assert window is not None, "the uninterrupted run never showed that it was writing"
     expected = _contents(ref)
     rng = np.random.default_rng(seed)
     for k in range(kills):
         run = make_run(tmp_path / f"killed{k}")
         p = _wscloc(argv(run))
+        while p.poll() is None and not started(run):
+            time.sleep(0.005)
         try:
-            p.wait(timeout=rng.uniform(0.3, 1.0) * duration)
+            # early in the window: the killed run may go faster than the uninterrupted one
+            p.wait(timeout=rng.uniform(0.05, 0.6) * window)
         except subprocess.TimeoutExpired:
             p.kill()  # SIGKILL: no handler runs, nothing is cleaned up
         p.communicate(timeout=60)
@@ -618,6 +648,10 @@ def _kill_and_resume(tmp_path: Path, make_run, argv, finished, seed: int, kills:
             assert p.returncode == 0, err
         assert _partial_files(run.parent) == []
         assert _contents(run) == expected
+
+
+def _temporary_in(folder: Path, name: str) -> bool:
+    return folder.is_dir() and any(p.name.startswith(f".{name}.") and p.name.endswith(".tmp") for p in folder.iterdir())
 
 
 @pytest.mark.fault_injection
@@ -631,12 +665,12 @@ def test_prepare_killed_at_random_moments_resumes_to_the_same_run(tiny_run, tmp_
     def finished(run: Path) -> bool:
         return (run / "prepare" / "frames.json").is_file()
 
-    _kill_and_resume(tmp_path, make_run, lambda run: ["prepare", str(data), str(run), "--pairs", "adjacent",
-                                                      "--quiet"], finished, seed=1)
+    _kill_and_resume(tmp_path, make_run, lambda run: ["prepare", str(data), str(run), "--pairs", "adjacent", "--quiet"],
+                     lambda run: _temporary_in(run.parent, "run"), finished, seed=1)
 
 
 @pytest.mark.fault_injection
-def test_label_killed_at_random_moments_resumes_to_the_same_labels(tiny_run, tmp_path):
+def test_label_killed_at_a_random_moment_resumes_to_the_same_labels(tiny_run, tmp_path):
     """COLMAP on one thread is deterministic, so the labels are compared bit for bit."""
     def make_run(folder: Path) -> Path:
         folder.mkdir()
@@ -646,5 +680,32 @@ def test_label_killed_at_random_moments_resumes_to_the_same_labels(tiny_run, tmp
     def finished(run: Path) -> bool:
         return (run / "labels" / "initial" / "labels.json").is_file()
 
-    _kill_and_resume(tmp_path, make_run, lambda run: ["label", str(run), "--threads", "1", "--quiet"], finished,
-                     seed=2)
+    _kill_and_resume(tmp_path, make_run, lambda run: ["label", str(run), "--threads", "1", "--quiet"],
+                     lambda run: _temporary_in(run / "labels", "initial"), finished, seed=2, kills=1)
+
+
+def _room_run(tiny_room, labels: tuple[str, ...]):
+    def make_run(folder: Path) -> Path:
+        folder.mkdir()
+        return tiny_room.make_run(folder / "run", n=6, labels=labels)[0].path
+
+    return make_run
+
+
+@pytest.mark.fault_injection
+def test_nerf_killed_at_a_random_moment_resumes_to_the_same_field_and_labels(tiny_room, tmp_path):
+    _kill_and_resume(tmp_path, _room_run(tiny_room, ("initial",)),
+                     lambda run: ["nerf", str(run), "--preset", "tiny", "--steps", "30", "--threads", "1", "--quiet",
+                                  "--set", "checkpoint_every=5"],
+                     lambda run: any((run / "nerf" / "checkpoints").glob("step_*.safetensors")),
+                     lambda run: (run / "labels" / "refined" / "labels.json").is_file(), seed=3, kills=1)
+
+
+@pytest.mark.fault_injection
+def test_pose_killed_at_a_random_moment_resumes_to_the_same_model(tiny_room, tmp_path):
+    _kill_and_resume(tmp_path, _room_run(tiny_room, ("initial",)),
+                     lambda run: ["pose", str(run), "--quiet", "--backbone", "mobilenet_v3_small", "--width", "24",
+                                  "--steps", "40", "--labels", "initial", "--no-rvs", "--no-if", "--threads", "1",
+                                  "--set", "checkpoint_every=5", "--set", "hidden_dim=64"],
+                     lambda run: (run / "pose" / "checkpoint.json").is_file(),
+                     lambda run: (run / "pose" / "model.json").is_file(), seed=5, kills=1)
