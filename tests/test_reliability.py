@@ -30,7 +30,8 @@ import wscloc.pose.train as train_mod
 from wscloc import lock
 from wscloc.cli import main
 from wscloc.errors import WsclocError
-from wscloc.io import MAX_IMAGE_PIXELS, atomic_write_json, image_size, read_image, write_image
+from wscloc.features import load_features
+from wscloc.io import MAX_IMAGE_PIXELS, atomic_directory, atomic_write_json, image_size, read_image, write_image
 from wscloc.nerf.checkpoint import checkpoint_path
 from wscloc.nerf.config import make_config
 from wscloc.pose import models
@@ -386,8 +387,6 @@ def test_pickle_bearing_weights_and_checkpoints_are_refused_without_running_them
 
 
 def test_npz_with_object_arrays_is_refused(tiny_room, tmp_path, capsys):
-    from wscloc.features import load_features
-
     run, _ = tiny_room.make_run(tmp_path / "run", n=3, labels=("initial",))
     marker = tmp_path / "marker.txt"
     np.savez(run.features_npz, names=np.array([_RunsCode(marker)], dtype=object))
@@ -402,6 +401,16 @@ def test_json_configs_are_data(tmp_path, capsys):
     (data / "intrinsics.json").write_text('{\n"width": __import__("os").system("touch pwned")}\n')
     _prepare_refused(capsys, tmp_path, data, r"intrinsics\.json:2: invalid JSON")
     assert not (tmp_path / "pwned").exists() and not Path("pwned").exists()
+
+
+def test_a_folder_another_process_created_meanwhile_is_not_replaced(tmp_path):
+    out = tmp_path / "out"
+    with pytest.raises(WsclocError, match=r"out: was created by another process while this one was writing it"):
+        with atomic_directory(out) as tmp:
+            (tmp / "mine.txt").write_text("mine")
+            out.mkdir()
+            (out / "theirs.txt").write_text("theirs")
+    assert [p.name for p in out.iterdir()] == ["theirs.txt"] and [p.name for p in tmp_path.iterdir()] == ["out"]
 
 
 # -- one writer per run ----------------------------------------------------------------------------

@@ -123,7 +123,8 @@ def atomic_directory(path: str | os.PathLike, overwrite: bool = False) -> Iterat
 
 
 # Larger images are refused from their header, before any pixel is decoded: a few bytes of
-# PNG can claim gigapixels.  PIL's own limit (about 9459 x 9459), far above any camera's frames.
+# PNG can claim gigapixels.  PIL's own limit (about 89 megapixels), above the video and phone
+# frames these datasets hold; larger photos are downscaled first.
 MAX_IMAGE_PIXELS = int(Image.MAX_IMAGE_PIXELS or 89_478_485)
 
 
