@@ -114,7 +114,7 @@ def one_row(work: Path, name: str, every: int, labels: str, nerf_args: list[str]
     base = work / "runs" / f"{name}-every{every}"
     if not (base / "prepare" / "frames.json").is_file():
         shutil.rmtree(base, ignore_errors=True)
-        wscloc("prepare", str(dataset(work, name)), str(base), "--every", str(every))
+        wscloc("prepare", str(dataset(work, name)), str(base), "--every", str(every), "--quiet")
     run = work / "runs" / f"{name}-every{every}-{labels}"
     done = run / "suite.json"
     if done.is_file():

@@ -36,7 +36,7 @@ from ..errors import WsclocError
 from ..features import load_features, load_matches
 from ..geometry import pose_errors, umeyama
 from ..io import atomic_write_bytes, atomic_write_json, read_image, read_json
-from ..metrics import MIN_ALIGNMENT_FRAMES, alignment_mask, label_status
+from ..metrics import FIT_STATUSES, MIN_ALIGNMENT_FRAMES, alignment_mask, label_status
 from ..run_dir import CONFIG_JSON, MODEL_JSON, RunDir, RunFrame
 from . import data
 from .config import NON_SEMANTIC, PoseTrainConfig
@@ -231,7 +231,7 @@ class PoseTrainer:
             else:
                 kept.append(f)
                 poses.append(c2w)
-                solid.append(not interp)
+                solid.append(status.get(f.name, "given") in FIT_STATUSES)
         if missing:
             self.log(f"pose: {len(missing)} of {len(frames)} kept frames have no {cfg.labels} label "
                      f"(not registered), left out: {', '.join(missing[:5])}{' ...' if len(missing) > 5 else ''}")
