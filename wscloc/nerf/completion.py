@@ -77,6 +77,7 @@ def complete_frames(tr: "Trainer") -> dict[str, MatchedPose]:
                        f"({best.inliers} inliers of {best.matches}, {best.reprojection_px:.2f} px)")
             else:
                 tr.failed_placements[d.names[i]] = outcome
+                tr.log(f"nerf: {d.names[i]} not placed at step {tr.step}: {best.reason}")
     finally:
         tr.model.train(was_training)
     return results
