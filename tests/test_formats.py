@@ -541,6 +541,83 @@ def test_folder_takes_every_image_suffix_and_skips_other_files(tmp_path):
     assert {(f.intrinsics.width, f.intrinsics.height) for f in scene.frames} == {(16, 12)}
 
 
+def _jpeg_with_exif(path: Path, w: int, h: int, **tags) -> Path:
+    from PIL import Image
+
+    exif = Image.Exif()
+    sub = exif.get_ifd(0x8769)
+    for tag, value in tags.items():
+        sub[{"focal_35mm": 0xA405, "focal_mm": 0x920A, "plane_x_res": 0xA20E, "plane_unit": 0xA210,
+             "exif_width": 0xA002}[tag]] = value
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(np.full((h, w, 3), 120, np.uint8)).save(path, format="JPEG", exif=exif)
+    return path
+
+
+def test_exif_focal_length_gives_the_intrinsics(tmp_path):
+    from PIL.TiffImagePlugin import IFDRational
+
+    from wscloc.formats.folder import exif_focal_px
+
+    # 35 mm equivalent: f_px = f35 * image diagonal / full-frame diagonal (43.27 mm)
+    a = _jpeg_with_exif(tmp_path / "shots" / "a.jpg", 40, 30, focal_35mm=26)
+    fx, how = exif_focal_px(a)
+    assert fx == pytest.approx(26 * 50 / math.hypot(36, 24)) and "35 mm" in how
+    # focal length in mm times the focal plane resolution (pixels per cm here) of the width
+    # the camera wrote (80 px), this copy being half that size
+    b = _jpeg_with_exif(tmp_path / "other" / "b.jpg", 40, 30, focal_mm=IFDRational(4, 1), plane_x_res=IFDRational(500, 1),
+                        plane_unit=3, exif_width=80)
+    assert exif_focal_px(b)[0] == pytest.approx(4 * 50 / 2)
+    assert exif_focal_px(_image(tmp_path / "plain.jpg", 40, 30)) is None
+    scene = load_scene(tmp_path / "shots")
+    assert scene.frames[0].intrinsics.fx == pytest.approx(fx) and scene.extra["intrinsics_guessed"] is False
+    assert "EXIF" in scene.extra["intrinsics"]
+    # explicit values win over EXIF; without either the 60 degree guess is marked as a guess
+    assert load_scene(tmp_path / "shots", focal_px=33.0).frames[0].intrinsics.fx == 33.0
+    assert load_scene(tmp_path / "shots", fov_deg=90).frames[0].intrinsics.fx == pytest.approx(20.0)
+    plain = load_scene(tmp_path, "folder", fov_deg=None)
+    assert plain.extra["intrinsics_guessed"] is True and "of 3 images" in plain.extra["intrinsics"]
+
+
+def _write_video(path: Path, n: int, fps: float, w: int = 40, h: int = 30) -> Path:
+    import cv2
+
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+    assert writer.isOpened(), "OpenCV cannot write mp4v here"
+    for i in range(n):
+        frame = np.zeros((h, w, 3), np.uint8)
+        frame[:, : 1 + i % w] = 200  # a bar that grows frame by frame
+        writer.write(frame)
+    writer.release()
+    return path
+
+
+def test_video_frames_with_their_timestamps(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("WSCLOC_CACHE", str(tmp_path / "cache"))
+    clip = _write_video(tmp_path / "walk.mp4", 23, 10.0)
+    assert detect_format(clip) == "video"
+    scene = load_scene(clip, fps=5)  # every 2nd of 23 frames at 10 fps
+    assert [f.name for f in scene.frames] == [f"frame-{k:06d}.png" for k in range(0, 23, 2)]
+    assert [f.time_index for f in scene.frames] == list(range(0, 23, 2))
+    assert scene.extra["timestamps_s"] == pytest.approx([k / 10 for k in range(0, 23, 2)])
+    assert {f.sequence for f in scene.frames} == {"walk"} and all(f.split == "train" for f in scene.frames)
+    assert scene.frames[0].intrinsics.width == 40 and scene.extra["intrinsics_guessed"] is True
+    from wscloc.io import read_image
+
+    bar = [int((read_image(f.image_path)[15, :, 0] > 100).sum()) for f in scene.frames[:3]]
+    assert bar == [1, 3, 5]  # the decoded frames are those frames, in order
+    assert len(load_scene(clip).frames) == 23  # about 100 frames by default: all of a short clip
+    assert len(load_scene(clip, num_frames=8).frames) == 8  # every 3rd: 0, 3, ..., 21
+    assert len(load_scene(clip, max_frames=4).frames) == 4
+    assert load_scene(clip, focal_px=30.0).frames[0].intrinsics.fx == 30.0
+    assert main(["info", str(clip), "--fps", "5"]) == 0
+    out = capsys.readouterr().out
+    assert "format video, 12 frames" in out and "23 frames at 10 fps" in out
+    (tmp_path / "broken.mp4").write_bytes(b"not a video")
+    with pytest.raises(WsclocError, match="broken.mp4"):
+        load_scene(tmp_path / "broken.mp4")
+
+
 def test_hloc_files_round_trip_and_name_their_bad_lines(tmp_path):
     from wscloc.formats.hloc import format_hloc_line, read_hloc
 

@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import WsclocError
-from .scenes import load_scene, write_scene
+from .scenes import READERS, load_scene, write_scene
 
-READ_FORMATS = ("transforms", "cambridge", "7scenes", "colmap", "folder")
+READ_FORMATS = tuple(READERS)
 WRITE_FORMATS = ("colmap", "transforms", "7scenes")
 
 
@@ -24,11 +24,13 @@ def _add_input_options(p: argparse.ArgumentParser) -> None:
         help="treat the dataset's poses as ground truth (gt) or as input weak labels (input); default: gt for "
         "7scenes/cambridge, input for colmap/transforms unless the files say otherwise",
     )
-    p.add_argument(
-        "--fov-deg",
-        type=float,
-        help="folder format: horizontal field of view used to guess the intrinsics (default 60)",
-    )
+    p.add_argument("--fov-deg", type=float,
+                   help="photos / video: horizontal field of view in degrees (default: EXIF focal, else 60)")
+    p.add_argument("--focal-px", type=float, help="photos / video: focal length in pixels (fx = fy)")
+    p.add_argument("--fps", type=float, help="video: frames kept per second of video")
+    p.add_argument("--num-frames", type=int,
+                   help="video: keep about this many frames spread over the clip (default 100; ignored with --fps)")
+    p.add_argument("--max-frames", type=int, help="video: keep at most this many frames (from the start)")
 
 
 def register(sub) -> None:
@@ -36,7 +38,7 @@ def register(sub) -> None:
         "info",
         description="Print the splits, sequences, image sizes, intrinsics and pose extent of a dataset.",
     )
-    p.add_argument("data", metavar="DATA", help="dataset folder (or a transforms.json file)")
+    p.add_argument("data", metavar="DATA", help="dataset folder, a transforms.json file or a video file")
     _add_input_options(p)
     p.set_defaults(func=run_info)
 
@@ -45,7 +47,7 @@ def register(sub) -> None:
         description="Convert DATA to another format at OUT (which must not exist or be empty). Images are "
         "copied; the output appears only when complete.",
     )
-    p.add_argument("data", metavar="DATA", help="dataset folder (or a transforms.json file)")
+    p.add_argument("data", metavar="DATA", help="dataset folder, a transforms.json file or a video file")
     p.add_argument("out", metavar="OUT", help="output folder (must not exist or be empty)")
     p.add_argument("--to", required=True, choices=WRITE_FORMATS, help="output format")
     _add_input_options(p)
@@ -53,7 +55,8 @@ def register(sub) -> None:
 
 
 def _load(args):
-    return load_scene(args.data, args.format, poses_as=args.poses_as, fov_deg=args.fov_deg)
+    return load_scene(args.data, args.format, poses_as=args.poses_as, fov_deg=args.fov_deg, focal_px=args.focal_px,
+                      fps=args.fps, num_frames=args.num_frames, max_frames=args.max_frames)
 
 
 def run_convert(args) -> int:
@@ -119,7 +122,12 @@ def describe(scene) -> str:
     if extra.get("unposed_images"):
         lines.append(f"  {extra['unposed_images']} images of the COLMAP model have no pose and are left out")
     if "intrinsics" in extra:
-        lines.append(f"  intrinsics {extra['intrinsics']}")
+        lines.append(f"  intrinsics {extra['intrinsics']}" + ("; the label stage lets SfM refine them"
+                                                              if extra.get("intrinsics_guessed") else ""))
+    if "video" in extra:
+        v = extra["video"]
+        lines.append(f"  video: {v['frames']} frames at {v['fps']:.4g} fps, 1 in {v['stride']} kept "
+                     f"(decoded into {v['frames_dir']})")
     return "\n".join(lines)
 
 

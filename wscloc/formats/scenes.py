@@ -7,6 +7,7 @@ Formats (name: what it reads; details in each module and in docs/FORMATS.md):
 * ``7scenes``: Microsoft 7-Scenes (seq-XX/frame-XXXXXX.{color,depth,pose}, split files)
 * ``colmap``: a COLMAP model, text or binary (DIR/images + DIR/sparse/0, or a model folder)
 * ``folder``: a plain folder of images, no poses
+* ``video``: a video file (.mp4, .mov, ...), frames decoded at a chosen rate, no poses
 
 `detect_format` tries them in that order.  Writers: ``colmap``, ``transforms``, ``7scenes``.
 """
@@ -17,7 +18,7 @@ from pathlib import Path
 
 from ..errors import WsclocError
 from ..scene import Scene
-from . import cambridge, colmap, folder, sevenscenes, transforms
+from . import cambridge, colmap, folder, sevenscenes, transforms, video
 
 # Detection order: the most specific marker files first, a bare folder of images last.
 READERS = {
@@ -26,13 +27,15 @@ READERS = {
     "7scenes": sevenscenes,
     "colmap": colmap,
     "folder": folder,
+    "video": video,
 }
 WRITERS = {"colmap": colmap.write, "transforms": transforms.write, "7scenes": sevenscenes.write}
 
 _LOOKED_FOR = (
     "transforms.json or transforms_train.json (transforms), dataset_train.txt / dataset_test.txt (cambridge), "
     "TrainSplit.txt / TestSplit.txt or seq-XX/frame-*.pose.txt (7scenes), cameras and images .txt/.bin in the "
-    "folder, sparse/0, sparse or sparse/* (colmap), image files (folder)"
+    "folder, sparse/0, sparse or sparse/* (colmap), image files (folder), a video file "
+    f"({', '.join(video.VIDEO_SUFFIXES)}) (video)"
 )
 
 
@@ -54,14 +57,20 @@ def load_scene(
     poses_as: str | None = None,
     intrinsics=None,
     fov_deg: float | None = None,
+    focal_px: float | None = None,
     images: str | Path | None = None,
+    fps: float | None = None,
+    num_frames: int | None = None,
+    max_frames: int | None = None,
 ) -> Scene:
     """Read the dataset at ``path`` as a Scene.
 
     fmt: one of READERS, or None to detect it.  poses_as: "gt" or "input" to say what the
     dataset's poses are (defaults: gt for 7scenes / cambridge, input for colmap / transforms,
-    unless our writers' marker says otherwise).  intrinsics / fov_deg: folder format only.
-    images: the images folder of a COLMAP model (colmap only; found automatically otherwise).
+    unless our writers' marker says otherwise).  intrinsics / fov_deg / focal_px: folder and
+    video formats only (see `folder.choose_intrinsics`).  images: the images folder of a COLMAP
+    model (colmap only; found automatically otherwise).  fps / num_frames / max_frames: video
+    only (frames per second kept, or about this many over the clip; at most max_frames).
     """
     path = Path(path)
     if not path.exists():
@@ -70,10 +79,15 @@ def load_scene(
         fmt = detect_format(path)
     if fmt not in READERS:
         raise WsclocError(f"unknown format {fmt!r}; expected one of {', '.join(READERS)}")
-    if fmt != "transforms" and not path.is_dir():
+    if fmt not in ("transforms", "video") and not path.is_dir():
         raise WsclocError(f"{path}: expected a folder for format {fmt}")
+    if fmt == "video":
+        if not path.is_file():
+            raise WsclocError(f"{path}: expected a video file for format video")
+        return video.read(path, poses_as, intrinsics=intrinsics, fov_deg=fov_deg, focal_px=focal_px, fps=fps,
+                          num_frames=num_frames, max_frames=max_frames)
     if fmt == "folder":
-        return folder.read(path, poses_as, intrinsics=intrinsics, fov_deg=fov_deg)
+        return folder.read(path, poses_as, intrinsics=intrinsics, fov_deg=fov_deg, focal_px=focal_px)
     if fmt == "colmap":
         return colmap.read(path, poses_as, images=images)
     return READERS[fmt].read(path, poses_as)
