@@ -475,6 +475,28 @@ def test_usac_failure_falls_back_to_ransac(monkeypatch):
     assert len(res.matches) >= 100 and np.median(err) < 0.5
 
 
+def test_evaluation_split_of_data_without_a_test_split(small_scene):
+    from dataclasses import replace
+
+    from wscloc.stages.prepare import with_evaluation_split
+
+    no_test = replace(small_scene, frames=small_scene.train)  # seq-01: 7 frames, seq-02: 5
+    def held_out(scene):
+        return {(f.sequence, f.time_index) for f in scene.test}
+
+    scene, how = with_evaluation_split(no_test, 2, 1)  # the frame between each pair of kept frames
+    assert held_out(scene) == {("seq-01", 1), ("seq-01", 3), ("seq-01", 5), ("seq-02", 1), ("seq-02", 3)}
+    assert {(f.sequence, f.time_index) for f in scene.train} == {("seq-01", t) for t in (0, 2, 4, 6)} | {
+        ("seq-02", t) for t in (0, 2, 4)}
+    assert "5 frames never trained on" in how
+    scene, _ = with_evaluation_split(no_test, 3, 2)  # gaps 0-3, 3-6 ...: the middle of the 1st, 3rd ...
+    assert held_out(scene) == {("seq-01", 1), ("seq-02", 1)}
+    scene, how = with_evaluation_split(no_test, 1, 1)
+    assert not scene.test and how.startswith("none (every frame is kept")
+    scene, how = with_evaluation_split(small_scene, 2, 1)  # a dataset's own test split stays as it is
+    assert [f.name for f in scene.test] == [f.name for f in small_scene.test] and how == "the dataset's test split"
+
+
 def test_cli_on_an_image_folder_uses_the_fundamental_matrix(tmp_path, capsys):
     scene = _plane_scene(tmp_path / "frames", lengths=(4,), n_test=0, size=(160, 120))
     data = scene.root / "seq-01"  # a plain folder of images: intrinsics are guessed
@@ -484,7 +506,13 @@ def test_cli_on_an_image_folder_uses_the_fundamental_matrix(tmp_path, capsys):
     assert "kept 2 training frames" in out and "fundamental matrix" in out
     summary = json.loads((run / "prepare" / "summary.json").read_text())
     assert summary["geometry"] == "fundamental" and summary["matches_per_pair"]["min"] >= 30
-    assert [f["time_index"] for f in _frames_json(run)] == [0, 2]
+    # no test split in a folder: the frames between kept ones are held out for evaluation
+    assert [(f["time_index"], f["split"]) for f in _frames_json(run)] == [(0, "train"), (2, "train"), (1, "test"),
+                                                                       (3, "test")]
+    assert summary["test_split"].startswith("held out") and summary["intrinsics_guessed"] is True
+    assert "evaluation split: held out" in out and "SfM refine" in out
+    meta = json.loads((run / "run.json").read_text())  # the run remembers its data
+    assert meta["data"] == str(data.resolve()) and meta["data_fingerprint"]["files"] == 4
     # Bad input through the CLI: exit status 2 with the message, run left as it was.
     before = _snapshot(run)
     assert main(["prepare", str(data), str(run), "--quiet"]) == 2

@@ -2,7 +2,8 @@
 
 Layout (each stage owns its folder and writes it atomically)::
 
-    RUN/run.json                     format version, wscloc version, the dataset it came from
+    RUN/run.json                     format version, wscloc version, the dataset it came from and
+                                     its fingerprint (`dataset_fingerprint`)
     RUN/prepare/config.json          the configuration `prepare` ran with
     RUN/prepare/frames.json          kept training frames + full test split (see RunFrame)
     RUN/prepare/images/NAME.png      images at the working resolution
@@ -18,6 +19,7 @@ misread.
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -42,6 +44,22 @@ METRICS_JSON = "metrics.json"
 HISTORY_JSON = "history.json"
 MODEL_JSON = "model.json"  # a pose model's metadata, written last: the model is finished
 LABEL_KINDS = ("initial", "refined")
+
+
+def dataset_fingerprint(path: str | Path) -> dict:
+    """What identifies a dataset without reading it: its files (relative paths, hidden ones
+    left out) and their sizes, as a count, a total and a SHA-1 over the sorted list.  A file
+    (a video, a transforms.json) is its own one-file list; for transforms.json the images
+    beside it are listed too."""
+    path = Path(path)
+    root = path.parent if path.is_file() and path.suffix.lower() == ".json" else path
+    if root.is_file():
+        entries = [(root.name, root.stat().st_size)]
+    else:
+        entries = sorted((p.relative_to(root).as_posix(), p.stat().st_size) for p in root.rglob("*")
+                         if p.is_file() and not any(q.startswith(".") for q in p.relative_to(root).parts))
+    digest = hashlib.sha1("".join(f"{name}\t{size}\n" for name, size in entries).encode()).hexdigest()
+    return {"files": len(entries), "bytes": int(sum(size for _, size in entries)), "sha1": digest}
 
 
 @dataclass
@@ -183,11 +201,31 @@ class RunDir:
 
     # -- metadata ------------------------------------------------------------------------
     @staticmethod
-    def write_run_json(directory: Path, data: str) -> None:
-        atomic_write_json(
-            Path(directory) / RUN_JSON,
-            {"format_version": RUN_FORMAT_VERSION, "wscloc_version": __version__, "data": str(data)},
-        )
+    def write_run_json(directory: Path, data: str, fingerprint: dict | None = None) -> None:
+        meta = {"format_version": RUN_FORMAT_VERSION, "wscloc_version": __version__, "data": str(data)}
+        if fingerprint is not None:
+            meta["data_fingerprint"] = fingerprint
+        atomic_write_json(Path(directory) / RUN_JSON, meta)
+
+    def check_same_data(self, data: str | Path) -> None:
+        """Refuse to continue this run on another dataset than the one it was prepared from
+        (its path and fingerprint in run.json), naming both and suggesting a new RUN."""
+        meta = self.check()
+        old, new = meta.get("data"), str(Path(data).resolve())
+        had = meta.get("data_fingerprint")
+        same = dataset_fingerprint(data) == had if had is not None else old == new
+        if not same:
+            what = "" if old != new else " (its files changed since)"
+            raise WsclocError(
+                f"{self.path} was prepared from {old}{what}, not from {new}: a run holds one dataset. Choose a "
+                f"new RUN for this dataset (e.g. `wscloc run {data} {Path(new).stem or 'data'}-run`), or remove "
+                f"{self.path}"
+            )
+
+    def intrinsics_guessed(self) -> bool:
+        """Whether `prepare` guessed the frames' intrinsics (no calibration, EXIF or given focal)."""
+        path = self.prepare_summary_json
+        return path.is_file() and bool(read_json(path).get("intrinsics_guessed", False))
 
     def check(self) -> dict:
         """Validate that this is a run directory of our format version; return run.json."""

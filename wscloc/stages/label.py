@@ -28,7 +28,7 @@ import shutil
 import sys
 import tempfile
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -60,7 +60,7 @@ class LabelConfig:
     # sfm
     sfm_preset: str = "sparse"
     sfm_features: str = "colmap"
-    refine_intrinsics: bool = False
+    refine_intrinsics: bool | None = None  # None: refine when prepare guessed the intrinsics
     require_all: bool = False  # a frame without an SfM pose is an error
     drop_unregistered: bool = False  # drop frames without an SfM pose instead of interpolating
     min_registered: float = 0.5  # fewer registered kept frames than this fraction is an error
@@ -235,7 +235,7 @@ def main(config: LabelConfig, run: str | Path | RunDir, *, overwrite: bool = Fal
     if run.finished("label") and not overwrite:
         raise WsclocError(f"{run.labels_json('initial')}: the run is labelled already; pass --overwrite to label "
                           f"it again (the nerf and pose stages built on these labels must then be rerun)")
-    cfg = config
+    cfg = config if config.refine_intrinsics is not None else replace(config, refine_intrinsics=run.intrinsics_guessed())
     out_dir = run.labels_dir("initial")
     t_start = time.perf_counter()
     labels_root_existed = out_dir.parent.exists()
@@ -369,7 +369,8 @@ OPTIONS = (
            "COLMAP's own defaults (the baseline)", choices=("sparse", "colmap-defaults")),
     Option("--sfm-features", "sfm_features", "colmap: COLMAP's SIFT; prepare: import prepare's SIFT features and "
            "matches", choices=("colmap", "prepare")),
-    Option("--refine-intrinsics", "refine_intrinsics", "let bundle adjustment refine the intrinsics", const=True),
+    Option("--refine-intrinsics", "refine_intrinsics", "let bundle adjustment refine the intrinsics (default: when "
+           "prepare guessed them)", const=True),
     Option("--require-all", "require_all", "fail if any kept frame gets no SfM pose", const=True),
     Option("--drop-unregistered", "drop_unregistered",
            "drop kept frames without an SfM pose instead of interpolating their pose in time", const=True),

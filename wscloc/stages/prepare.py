@@ -4,7 +4,8 @@ From a dataset (any format `wscloc.formats.load_scene` reads) it writes, atomica
 directory (layout in `wscloc.run_dir`):
 
 * the kept training frames (every K-th frame of each training sequence, the first included,
-  `wscloc.scene.subsample`) and the whole test split, resized with ``cv2.INTER_AREA`` to the
+  `wscloc.scene.subsample`) and the whole test split (a dataset without one, such as a
+  folder of photos or a video, gets a held-out one: `with_evaluation_split`), resized with ``cv2.INTER_AREA`` to the
   working resolution, as PNG in RUN/prepare/images/, with their intrinsics scaled to match;
 * RUN/prepare/frames.json: one `RunFrame` per frame -- training frames first, then test
   frames, each split by sequence (in the dataset's order) and time -- keeping each frame's
@@ -35,7 +36,7 @@ import os
 import re
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -57,7 +58,7 @@ from ..features import (
 from ..formats import load_scene
 from ..formats.common import IMAGE_SUFFIXES
 from ..io import atomic_directory, atomic_write_json, image_size, read_image, read_json
-from ..run_dir import CONFIG_JSON, RUN_JSON, SUMMARY_JSON, RunDir, RunFrame
+from ..run_dir import CONFIG_JSON, RUN_JSON, SUMMARY_JSON, RunDir, RunFrame, dataset_fingerprint
 from ..scene import Frame, Scene, subsample
 
 PAIR_MODES = ("auto", "adjacent", "all")
@@ -74,6 +75,16 @@ class PrepareConfig:
     downscale: float | None = None  # working size = dataset size / downscale
     max_width: int = 320  # default rule: downscale only images wider than this
     format: str | None = None  # dataset format for load_scene; None detects it
+    # photos / video without a calibration: a field of view or a focal length (else EXIF, else a guess)
+    fov_deg: float | None = None  # horizontal field of view, degrees
+    focal_px: float | None = None  # fx = fy in pixels at the dataset's image size
+    # video: frames kept per second, or about num_frames over the clip; at most max_frames
+    fps: float | None = None
+    num_frames: int | None = None
+    max_frames: int | None = None
+    # A dataset without a test split: the frame midway between two kept frames of a sequence,
+    # in every K-th such gap, is held out as the evaluation split (0: none).
+    holdout_every: int = 1
     threads: int = 0  # OpenCV threads; 0 = every CPU core of this process
     pairs: str = "auto"  # adjacent | all | auto (all when at most all_pairs_max_frames are kept)
     all_pairs_max_frames: int = 80
@@ -106,6 +117,9 @@ class PrepareConfig:
             raise WsclocError(f"--threads must be >= 0 (0 = all cores), got {self.threads}")
         if self.other_pairs_min_inliers < 0:
             raise WsclocError(f"other_pairs_min_inliers must be >= 0, got {self.other_pairs_min_inliers}")
+        if isinstance(self.holdout_every, bool) or not isinstance(self.holdout_every, (int, np.integer)) \
+                or self.holdout_every < 0:
+            raise WsclocError(f"--holdout-every must be an integer >= 0, got {self.holdout_every!r}")
         if self.pairs not in PAIR_MODES:
             raise WsclocError(f"--pairs must be one of {', '.join(PAIR_MODES)}, got {self.pairs!r}")
 
@@ -126,6 +140,13 @@ class PrepareConfig:
         if width <= self.max_width:
             return int(width), int(height)
         return int(self.max_width), max(1, round(height * self.max_width / width))
+
+    def load_scene(self) -> Scene:
+        """The dataset at ``data``, read with this config's format and input options."""
+        if not self.data:
+            raise WsclocError("prepare: no dataset given (PrepareConfig.data)")
+        return load_scene(self.data, self.format, fov_deg=self.fov_deg, focal_px=self.focal_px, fps=self.fps,
+                          num_frames=self.num_frames, max_frames=self.max_frames)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -160,10 +181,36 @@ def safe_image_names(names: list[str]) -> list[str]:
 
 
 def intrinsics_known(scene: Scene) -> bool:
-    """False when the reader guessed the intrinsics (the folder format without a calibration
-    marks ``scene.extra["intrinsics"] = "guessed ..."``): then matches are verified with a
-    fundamental matrix, which does not depend on them."""
-    return not str((scene.extra or {}).get("intrinsics", "")).startswith("guessed")
+    """False when the reader guessed the intrinsics (a folder of photos or a video without a
+    calibration, EXIF or --fov-deg / --focal-px marks ``scene.extra["intrinsics_guessed"]``):
+    then matches are verified with a fundamental matrix, which does not depend on them."""
+    return not (scene.extra or {}).get("intrinsics_guessed", False)
+
+
+def with_evaluation_split(scene: Scene, every: int, holdout_every: int) -> tuple[Scene, str]:
+    """The kept training frames (`subsample`) and the evaluation split, with what that split is.
+
+    A dataset's own test split is kept whole.  Without one, the frame midway between two kept
+    frames of a training sequence (position ``every // 2`` of the gap), in every
+    ``holdout_every``-th gap, becomes a test frame: frames the training never sees, from the
+    same capture."""
+    kept = subsample(scene, every)
+    if scene.test:
+        return kept, "the dataset's test split"
+    if every < 2 or holdout_every < 1:
+        why = "every frame is kept" if every < 2 else "--holdout-every 0"
+        return kept, f"none ({why}; the dataset has no test split)"
+    held: list[Frame] = []
+    for seq in scene.sequences("train").values():
+        held += [replace(f, split="test") for k, f in enumerate(seq)
+                 if k % every == every // 2 and (k // every) % holdout_every == 0]
+    if not held:
+        return kept, "none (no frame lies between two kept frames)"
+    names = {f.name for f in held}
+    frames = [f for f in kept.frames if f.name not in names] + held
+    gap = "each gap" if holdout_every == 1 else f"every {holdout_every}th gap"
+    return replace(kept, frames=frames), (f"held out: the frame midway between two kept frames in {gap} "
+                                          f"({len(held)} frames never trained on)")
 
 
 def _ordered(scene: Scene) -> tuple[list[Frame], list[Frame]]:
@@ -226,7 +273,7 @@ def main(config: PrepareConfig, run: str | Path | RunDir, *, overwrite: bool = F
     data_path = Path(config.data)
     run_path = run.path if isinstance(run, RunDir) else Path(run)
     _check_run_path(run_path, data_path, overwrite)  # before loading: fail fast
-    scene = load_scene(data_path, config.format)
+    scene = config.load_scene()
     prepare_scene(scene, run_path, config, data=str(data_path.resolve()), overwrite=overwrite, progress=progress,
                   verbose=verbose)
     return read_json(RunDir(run_path).prepare_summary_json)
@@ -242,7 +289,7 @@ def prepare_scene(
     run_path = Path(run_path)
     _check_run_path(run_path, Path(data) if data else None, overwrite)
 
-    kept_scene = subsample(scene, config.every)
+    kept_scene, test_split = with_evaluation_split(scene, config.every, config.holdout_every)
     train, test = _ordered(kept_scene)
     warnings: list[str] = []
     all_train = scene.sequences("train")
@@ -272,13 +319,15 @@ def prepare_scene(
                     f"at {w}x{h}): try a larger working size, a smaller --every or a lower --contrast-threshold"
                 )
             summary.update(
-                data=data, source_format=scene.source_format, warnings=warnings,
+                data=data, source_format=scene.source_format, warnings=warnings, test_split=test_split,
+                intrinsics=(scene.extra or {}).get("intrinsics", "from the dataset"),
+                intrinsics_guessed=bool((scene.extra or {}).get("intrinsics_guessed", False)),
                 kept_per_sequence=kept_per_seq, test_frames=len(test),
                 test_per_sequence={s: len(fr) for s, fr in kept_scene.sequences("test").items()},
             )
             atomic_write_json(tmp / "prepare" / CONFIG_JSON, config.to_dict())
             atomic_write_json(tmp / "prepare" / SUMMARY_JSON, summary)
-            RunDir.write_run_json(tmp, data)
+            RunDir.write_run_json(tmp, data, dataset_fingerprint(data) if data and Path(data).exists() else None)
     finally:
         cv2.setNumThreads(old_threads)
     if verbose:
@@ -409,6 +458,11 @@ def format_summary(s: dict) -> str:
         lines.append(f"other pairs: {s['other_pairs_matched']} of {s['other_pairs_tried']} kept (at least "
                      f"{s.get('other_pairs_min_inliers', 30)} verified matches{extra}), "
                      f"{s['cross_sequence_pairs_matched']} of them across sequences")
+    if s.get("test_split"):
+        lines.append(f"evaluation split: {s['test_split']}")
+    if s.get("intrinsics_guessed"):
+        lines.append(f"intrinsics {s['intrinsics']}: the label stage lets SfM refine them (give --fov-deg or "
+                     f"--focal-px if you know them)")
     sec = s["seconds"]
     lines.append(f"time: images {sec['images']:.1f} s, SIFT {sec['sift']:.1f} s, matching {sec['matching']:.1f} s")
     return "\n".join(lines)
@@ -419,6 +473,16 @@ def format_summary(s: dict) -> str:
 OPTIONS = (
     Option("--every", "every", "keep every K-th training frame of each sequence (5 / 10 = 20 / 10 %)", metavar="K"),
     Option("--format", "format", "dataset format (default: detect)"),
+    Option("--fov-deg", "fov_deg", "photos / video: horizontal field of view in degrees (default: EXIF focal, "
+           "else a guess of 60 that SfM then refines)", type=float, metavar="DEG"),
+    Option("--focal-px", "focal_px", "photos / video: focal length in pixels at the dataset's size (fx = fy)",
+           type=float, metavar="PX"),
+    Option("--fps", "fps", "video: frames kept per second of video", type=float),
+    Option("--num-frames", "num_frames", "video: keep about N frames spread over the clip (default 100; not with "
+           "--fps)", type=int, metavar="N"),
+    Option("--max-frames", "max_frames", "video: keep at most N frames", type=int, metavar="N"),
+    Option("--holdout-every", "holdout_every", "data without a test split: hold out the frame midway between two "
+           "kept frames in every K-th gap for evaluation (0: none)", metavar="K"),
     Option("--width", "width", "working width in pixels (alone: keep the aspect ratio)", type=int),
     Option("--height", "height", "working height in pixels (alone: keep the aspect ratio)", type=int),
     Option("--downscale", "downscale", "working size = dataset size / F", type=float, metavar="F"),
