@@ -35,7 +35,7 @@ def _test_preset(monkeypatch):
 
 
 def opts(run, **kw) -> RunOptions:
-    return RunOptions(run=str(run), preset="test", init="noisy", device="cpu", progress=False, **kw)
+    return RunOptions(run=None if run is None else str(run), preset="test", init="noisy", device="cpu", progress=False, **kw)
 
 
 def assert_test_errors_follow_from_the_predictions(run, metrics) -> None:
@@ -111,6 +111,48 @@ def test_run_interrupted_stage_resumes_and_keeps_finished_ones(tiny_preset_run, 
     assert refined.stat().st_mtime_ns == mtime  # the NeRF stage was not redone
     assert set(metrics["models"]) == {"pose/baseline", "pose/wscloc"}
     assert_test_errors_follow_from_the_predictions(run, metrics)
+
+
+def test_run_on_data_without_a_test_split_reports_held_out_frames_and_keeps_its_data(tiny_preset_run, tmp_path,
+                                                                                       capsys, monkeypatch):
+    from wscloc.formats import load_scene, write_scene
+    from wscloc.scene import Scene
+
+    # the tiny dataset's training frames alone, as a COLMAP project (ground-truth poses, no test split)
+    tiny = load_scene(tiny_preset_run.parent / "data")
+    project = tmp_path / "my_scene"
+    write_scene(Scene(frames=tiny.train, source_format="7scenes"), project, "colmap")
+    monkeypatch.chdir(tmp_path)
+    metrics = run_all(opts(None, data=str(project)))  # no RUN: named after the dataset
+    run = tmp_path / "my_scene-run"
+    assert (run / "eval" / "report.html").is_file() and not (tmp_path / "wscloc-run").exists()
+    held = RunDir(run).frames("test")
+    assert held and metrics["test_frames"] == len(held) and metrics["test_split"].startswith("held out")
+    assert not {f.name for f in held} & {f.name for f in RunDir(run).frames("train")}
+    assert_test_errors_follow_from_the_predictions(run, metrics)  # held-out frames keep their ground truth
+    assert "evaluation frames: held out" in capsys.readouterr().out
+
+    # the same RUN on other data: refused before any work, naming both datasets
+    other = tiny_preset_run.parent / "data"
+    with pytest.raises(WsclocError, match="prepared from .*my_scene.*not from .*data.*new RUN") as e:
+        run_all(opts(run, data=str(other)))
+    assert "wscloc run" in str(e.value)
+    # the same data again: every stage is skipped
+    run_all(opts(run, data=str(project)))
+    assert "run: nerf: complete, skipped" in capsys.readouterr().err
+
+
+def test_default_run_name_follows_the_dataset(tmp_path):
+    from wscloc.stages.run import default_run_name
+
+    (tmp_path / "kitchen photos").mkdir()
+    (tmp_path / "clip.mp4").write_bytes(b"")
+    (tmp_path / "lab").mkdir()
+    (tmp_path / "lab" / "transforms.json").write_text("{}")
+    assert default_run_name(None) == default_run_name("builtin") == "wscloc-run"
+    assert default_run_name(str(tmp_path / "kitchen photos")) == "kitchen_photos-run"
+    assert default_run_name(str(tmp_path / "clip.mp4")) == "clip-run"
+    assert default_run_name(str(tmp_path / "lab" / "transforms.json")) == "lab-run"
 
 
 def test_run_bad_input_stops_before_any_work(tmp_path):

@@ -16,14 +16,14 @@ for the same ``--preset``, so running the stages one by one gives the same run.
 
 from __future__ import annotations
 
+import re
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..config import apply_torch_threads, with_overrides
 from ..errors import WsclocError
-from ..formats import load_scene
 from ..io import read_json
 from ..pose.config import PoseTrainConfig
 from ..pose.models import model_class
@@ -58,12 +58,29 @@ def pose_run_name(model: str, run: str) -> str:
     return run if model == "posenet" else f"{model}-{run}"
 
 
+DEFAULT_RUN = "wscloc-run"  # the built-in scene's run; a dataset's default run is named after it
+# `prepare` settings `wscloc run` takes from its own flags; a finished run must have used them
+PREPARE_FLAGS = ("every", "fov_deg", "focal_px", "fps", "num_frames", "max_frames", "holdout_every")
+
+
+def default_run_name(data: str | None) -> str:
+    """RUN when none is given: wscloc-run for the built-in scene, else NAME-run after the
+    dataset (its folder, the video's file name, a transforms.json's folder), so the demo and
+    a user's scene never share a run directory."""
+    if data is None or data == BUILTIN:
+        return DEFAULT_RUN
+    p = Path(data).expanduser().resolve()
+    name = p.parent.name if p.is_file() and p.suffix.lower() == ".json" else (p.stem if p.is_file() else p.name)
+    return f"{re.sub(r'[^A-Za-z0-9._-]+', '_', name).strip('._') or 'data'}-run"
+
+
 @dataclass
 class RunOptions:
     data: str | None = None
-    run: str = "wscloc-run"
+    run: str | None = None  # None: default_run_name(data)
     preset: str = "standard"
     every: int | None = None
+    prepare: dict = field(default_factory=dict)  # other prepare settings given as flags (PREPARE_FLAGS)
     init: str = "sfm"
     models: tuple[str, ...] = ("posenet",)
     backbone: str | None = None  # None: the preset's (PoseNet) or the model's default
@@ -92,12 +109,12 @@ def builtin_scene_path(run: Path) -> Path:
     return run.with_name(run.name + ".scene")
 
 
-def check_data(data: Path) -> None:
+def check_data(data: Path, prepare_cfg: PrepareConfig | None = None) -> None:
     """Fail before any work when DATA cannot be read (unknown format, missing files)."""
     if not data.exists():
         raise WsclocError(f"{data}: dataset not found (for the built-in scene in a chosen run directory: "
                           f"`wscloc run builtin RUN`)")
-    scene = load_scene(data)
+    scene = with_overrides(prepare_cfg or PrepareConfig(), {"data": str(data)}).load_scene()
     if not scene.train:
         raise WsclocError(f"{data}: the dataset has no training frames")
 
@@ -106,11 +123,15 @@ def run_all(opts: RunOptions) -> dict:
     preset("run", opts.preset)  # an unknown preset stops here, before any work
     for model in opts.models:  # so does an unknown model name
         model_class(model)
-    run_path = Path(opts.run)
+    run_path = Path(opts.run or default_run_name(opts.data))
     run = RunDir(run_path)
     prepare_cfg = PrepareConfig(**stage_preset("prepare", opts.preset))
-    if opts.every:
-        prepare_cfg = with_overrides(prepare_cfg, {"every": opts.every})
+    flags = {k: v for k, v in {**opts.prepare, "every": opts.every}.items() if v is not None}
+    unknown = sorted(set(flags) - set(PREPARE_FLAGS))
+    if unknown:
+        raise WsclocError(f"run: prepare settings {', '.join(unknown)} are not run flags; known: {', '.join(PREPARE_FLAGS)}")
+    if flags:
+        prepare_cfg = with_overrides(prepare_cfg, flags)
     timings: dict[str, float] = {}
 
     if opts.data is None or opts.data == BUILTIN:
@@ -118,18 +139,21 @@ def run_all(opts: RunOptions) -> dict:
         _stage("synth", (data / "synth.json").is_file(), lambda: _synth(data, opts), timings)
     else:
         data = Path(opts.data)
-    if not run.finished("prepare"):
-        check_data(data)  # before any work: an unreadable DATA stops here
+    if run.finished("prepare"):
+        run.check_same_data(data)  # a rerun on other data must not reuse this run's results
+    else:
+        check_data(data, prepare_cfg)  # before any work: an unreadable DATA stops here
     prepare_cfg = with_overrides(prepare_cfg, {"data": str(data)})
 
     def prepared() -> bool:
         if not run.finished("prepare"):
             return False
-        run.check()
-        had = read_json(run.prepare_config_json).get("every")
-        if had != prepare_cfg.every:
-            raise WsclocError(f"{run_path} was prepared with --every {had}, not {prepare_cfg.every}; "
-                              f"use another RUN directory")
+        had = read_json(run.prepare_config_json)
+        for key in PREPARE_FLAGS:
+            if key in had and had[key] != getattr(prepare_cfg, key):
+                flag = "--" + key.replace("_", "-")
+                raise WsclocError(f"{run_path} was prepared with {flag} {had[key]}, not {getattr(prepare_cfg, key)}; "
+                                  f"use another RUN directory")
         return True
 
     _stage("prepare", prepared(), lambda: prepare_main(prepare_cfg, run, progress=opts.progress), timings)
@@ -145,6 +169,10 @@ def run_all(opts: RunOptions) -> dict:
     result: dict = {}
     _stage("eval", False, lambda: result.update(metrics=_eval(run)), timings)
     metrics = result["metrics"]
+    if metrics.get("failed"):
+        timings["total"] = sum(timings.values())
+        _log(f"run: finished without a report: {metrics['failed']}")
+        return metrics
     timings["total"] = sum(timings.values())
     print(summary_table(metrics, timings))
     return metrics
@@ -173,7 +201,15 @@ def _pose(run: RunDir, model: str, name: str, switches: dict, opts: RunOptions) 
 
 
 def _eval(run: RunDir) -> dict:
-    return eval_main(EvalConfig(), run)
+    """The evaluation; once the models are trained a failure here must not fail the run: it is
+    reported with the command that redoes it, and the trained models stay usable."""
+    try:
+        return eval_main(EvalConfig(), run)
+    except WsclocError as e:
+        _log(f"run: eval: {e}")
+        return {"failed": f"the evaluation stopped ({e}); the trained models are in {run.path / 'pose'} and "
+                          f"`wscloc localize {run.path} PHOTO --out FILE` uses them; retry the report with "
+                          f"`wscloc eval {run.path}`"}
 
 
 def summary_table(metrics: dict, timings: dict) -> str:
@@ -186,6 +222,7 @@ def _command(args) -> int:
     apply_torch_threads(args)
     opts = RunOptions(
         data=args.data, run=args.run, preset=args.preset, every=args.every, init=args.init,
+        prepare={k: getattr(args, k) for k in PREPARE_FLAGS if k != "every"},
         models=tuple(args.model), backbone=args.backbone,
         seed=args.seed, device=args.device, progress=not args.quiet,
     )
@@ -205,10 +242,22 @@ def register(sub) -> None:
         ),
     )
     p.add_argument("data", metavar="DATA", nargs="?", default=None,
-                   help=f"dataset, or '{BUILTIN}' for the built-in synthetic scene (the default)")
-    p.add_argument("run", metavar="RUN", nargs="?", default="wscloc-run", help="run directory (default: wscloc-run)")
+                   help=f"dataset (folder, COLMAP project, transforms.json or video file), or '{BUILTIN}' for the built-in synthetic scene (the default)")
+    p.add_argument("run", metavar="RUN", nargs="?", default=None,
+                   help=f"run directory (default: {DEFAULT_RUN} for the built-in scene, NAME-run for a dataset NAME)")
     p.add_argument("--preset", choices=preset_names("run"), default="standard", help="stage settings (default: standard)")
     p.add_argument("--every", type=int, default=None, metavar="K", help="keep every K-th training frame (default 10)")
+    p.add_argument("--fov-deg", type=float, default=None, metavar="DEG",
+                   help="photos / video: horizontal field of view (default: EXIF focal, else a 60 degree guess that "
+                        "SfM refines)")
+    p.add_argument("--focal-px", type=float, default=None, metavar="PX", help="photos / video: focal length in pixels")
+    p.add_argument("--fps", type=float, default=None, help="video: frames kept per second of video")
+    p.add_argument("--num-frames", type=int, default=None, metavar="N",
+                   help="video: keep about N frames over the clip (default 100)")
+    p.add_argument("--max-frames", type=int, default=None, metavar="N", help="video: keep at most N frames")
+    p.add_argument("--holdout-every", type=int, default=None, metavar="K",
+                   help="data without a test split: hold out the frame midway between kept frames in every K-th gap "
+                        "(default 1; 0: none)")
     p.add_argument("--init", choices=("sfm", "input", "gt", "noisy"), default="sfm",
                    help="initial labels (default: sfm, COLMAP on the kept frames)")
     p.add_argument("--model", nargs="+", default=["posenet"], metavar="MODEL",
