@@ -161,6 +161,38 @@ def test_metrics_match_an_independent_computation(complete_run):
     assert "nearest kept frame" in text
 
 
+def test_localize_uses_the_runs_main_model_and_skips_depth_maps(complete_run, tmp_path, capsys):
+    from wscloc.cli import main
+    from wscloc.io import write_image
+    from wscloc.pose.localize import localize_run
+
+    run, metrics = complete_run
+    copy = tmp_path / "run"
+    shutil.copytree(run.path, copy)
+    folder = tmp_path / "seq-01"  # colour frames and 16-bit depth maps side by side, as 7-Scenes has them
+    frame = run.frames("test")[0]
+    folder.mkdir()
+    shutil.copy(run.image_path(frame), folder / "frame-000000.color.png")
+    write_image(folder / "frame-000000.depth.png", np.full((30, 40), 1200, np.uint16))
+    # the model the evaluation measured better by default, without --name
+    best = metrics["best"]
+    assert best in ("pose/baseline", "pose/wscloc")
+    loc = localize_run(copy, [folder], tmp_path / "a.txt")
+    assert loc.model_dir == best and loc.skipped == 1 and [Path(n).name for n in loc.names] == ["frame-000000.color.png"]
+    pred = read_hloc_ref(copy / "eval" / metrics["models"][best]["predictions"])
+    assert np.allclose(read_hloc_ref(tmp_path / "a.txt")[str(folder / "frame-000000.color.png")], pred[frame.name],
+                       atol=1e-9)
+    # without an evaluation: the WSCLoc model
+    shutil.rmtree(copy / "eval")
+    assert localize_run(copy, [folder], tmp_path / "b.txt").model_dir == "pose/wscloc"
+    # the command line: exit 0, says what it skipped and which model it used; a wrong name lists the models
+    assert main(["localize", str(copy), str(folder), "--out", str(tmp_path / "c.txt")]) == 0
+    err = capsys.readouterr().err
+    assert "skipped 1 files" in err and "from pose/wscloc" in err
+    assert main(["localize", str(copy), str(folder), "--out", str(tmp_path / "d.txt"), "--name", "nosuch"]) == 2
+    assert "found pose/baseline, pose/wscloc" in capsys.readouterr().err
+
+
 def test_pose_models_are_found_generically_and_can_be_chosen(complete_run, tmp_path):
     run, _ = complete_run
     copy = tmp_path / "run"
@@ -277,6 +309,38 @@ def test_without_ground_truth_it_reports_what_it_can(complete_run, tmp_path):
     # no cached synthetic views for the baseline: views rendered at perturbed poses instead
     assert "synthetic_views.png" in m["report"]["figures"]
     assert "no ground-truth poses" in (copy / "eval" / "report.html").read_text()
+
+
+def test_without_evaluation_frames_it_still_writes_a_report(complete_run, tmp_path):
+    run, _ = complete_run
+    copy = tmp_path / "run"
+    shutil.copytree(run.path, copy, ignore=shutil.ignore_patterns("eval"))
+    fj = copy / "prepare" / "frames.json"
+    frames = json.loads(fj.read_text())
+    frames["frames"] = [f for f in frames["frames"] if f["split"] == "train"]
+    fj.write_text(json.dumps(frames))
+    m = eval_main(EvalConfig(**FAST), copy, log=lambda s: None)
+    assert m["test_frames"] == 0 and m["best"] is None and set(m["models"]) == {"pose/baseline", "pose/wscloc"}
+    assert any("no evaluation frames" in n for n in m["notes"])
+    assert (copy / "eval" / "predictions.txt").read_text() == ""
+    assert "no evaluation frames" in (copy / "eval" / "report.html").read_text()
+
+
+def test_the_summary_says_plainly_when_the_baseline_beats_wscloc(complete_run):
+    from wscloc.report import comparison
+
+    _, metrics = complete_run
+    m = json.loads(json.dumps(metrics))
+    base, ws = m["models"]["pose/baseline"], m["models"]["pose/wscloc"]
+    base["errors"].update(trans_median=1.46, rot_median_deg=10.0)
+    ws["errors"].update(trans_median=1.87, rot_median_deg=12.0)
+    m["best"] = "pose/baseline"
+    text = format_summary(m)
+    assert "The baseline beats WSCLoc on this run" in text and "1.46" in text and "1.87" in text
+    assert "`wscloc localize` uses pose/baseline" in text and "label frame" in text
+    ws["errors"].update(trans_median=1.0)
+    m["best"] = "pose/wscloc"
+    assert comparison(m).startswith("WSCLoc beats the baseline") and "localize" not in comparison(m)
 
 
 # -- the report -------------------------------------------------------------------------------

@@ -350,9 +350,41 @@ def _html_table(head, rows) -> str:
     return f"<table><thead><tr>{th}</tr></thead><tbody>{body}</tbody></table>"
 
 
+def comparison(m: dict) -> str | None:
+    """Plain sentences on which model did better on this run (median translation error): each
+    WSCLoc model against the baseline of the same regressor, else the best one (metrics.json's
+    "best"); None when nothing was measured."""
+    models, best = m.get("models", {}), m.get("best")
+    if best is None:
+        return None
+    measured = {name: v for name, v in models.items() if v.get("errors")}
+    out = []
+    for wn, w in measured.items():
+        base = [(bn, b) for bn, b in measured.items() if b.get("kind") == "baseline" and b.get("model") == w.get("model")]
+        if w.get("kind") != "wscloc" or not base:
+            continue
+        bn, b = base[0]
+        ew, eb = w["errors"], b["errors"]
+        pair = (f"{eb['trans_median']:.3g} / {eb['rot_median_deg']:.3g}° for {b['title']} ({bn}) against "
+                f"{ew['trans_median']:.3g} / {ew['rot_median_deg']:.3g}° for {w['title']} ({wn})")
+        if eb["trans_median"] < ew["trans_median"]:
+            out.append(f"The baseline beats WSCLoc on this run: median error {pair}.")
+        else:
+            out.append(f"WSCLoc beats the baseline on this run: median error {pair}.")
+    if not out:
+        out.append(f"Best on this run: {models[best]['title']} ({best}).")
+    if best != m.get("main"):
+        out.append(f"`wscloc localize` uses {best} by default (the better one); predictions.txt holds {m.get('main')}, "
+                   f"the others are in predictions_NAME.txt.")
+    return " ".join(out)
+
+
 def headline(m: dict) -> list[str]:
     """Two or three sentences a reader wants first."""
     out = []
+    split = m.get("test_split")
+    if split and split != "the dataset's test split":
+        out.append(f"Evaluation frames: {split}.")
     main = m.get("models", {}).get(m.get("main"), {})
     e = main.get("errors")
     if e:
@@ -371,6 +403,9 @@ def headline(m: dict) -> list[str]:
     te = ((m.get("psnr") or {}).get("test_views") or {}).get("psnr_mean")
     if te is not None:
         out.append(f"WFT-NeRF test-view PSNR {te:.2f} dB.")
+    verdict = comparison(m)
+    if verdict:
+        out.append(verdict)
     return out
 
 
@@ -436,7 +471,8 @@ def write_report(directory: str | Path, d: ReportData) -> dict:
         md += [f"## {heading}", "", _md_table(head, rows), ""] + ([f"_{foot}_", ""] if foot else [])
     for file, heading, caption, _ in figures:
         md += [f"## {heading}", "", f"![{heading}]({file})", "", f"_{caption}_", ""]
-    md += ["Predictions (hloc format, world-to-camera in the label frame): "
+    md += ["Predictions (hloc format, world-to-camera in the label frame: arbitrary SfM units unless mapped by the "
+           "Sim(3) in their .json): "
            + ", ".join(f"`{v['predictions']}`" for v in m.get("models", {}).values()) + "; all numbers: `metrics.json`.", ""]
     atomic_write_text(directory / "report.md", "\n".join(md))
 
@@ -453,7 +489,8 @@ def write_report(directory: str | Path, d: ReportData) -> dict:
         uri = "data:image/png;base64," + base64.b64encode(png).decode("ascii")
         parts.append(f"<h2>{e(heading)}</h2><figure><img src='{uri}' alt='{e(heading)}'>"
                      f"<figcaption>{e(caption)}</figcaption></figure>")
-    parts.append("<p class='foot'>Predictions (hloc format, world-to-camera in the label frame): "
+    parts.append("<p class='foot'>Predictions (hloc format, world-to-camera in the label frame: arbitrary SfM units "
+                 "unless mapped by the Sim(3) in their .json): "
                  + ", ".join(f"<code>{e(v['predictions'])}</code>" for v in m.get("models", {}).values())
                  + "; every number: <code>metrics.json</code>.</p></body></html>")
     atomic_write_text(directory / "report.html", "\n".join(parts))

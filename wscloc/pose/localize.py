@@ -24,6 +24,7 @@ from typing import Sequence
 
 import numpy as np
 import torch
+from PIL import Image, UnidentifiedImageError
 
 from ..device import pick_device
 from ..errors import WsclocError
@@ -34,24 +35,44 @@ from ..run_dir import RunDir
 from ..scene import natural_key
 from . import data
 from .models import PoseRegressor, load_model
+from .run_models import main_model
+
+# PIL modes of colour images; others (I;16 depth maps, L masks) are not queries
+COLOUR_MODES = ("RGB", "RGBA")
 
 
-def expand_images(inputs: Sequence[str | Path]) -> list[Path]:
-    """Image files from paths and directories (a directory gives its images in natural order)."""
+def expand_images(inputs: Sequence[str | Path]) -> tuple[list[Path], int]:
+    """Image files from paths and directories, and how many files of the directories were
+    skipped.  A directory gives its colour images in natural order; other files there (16-bit
+    depth maps, grey masks, anything PIL cannot open) are skipped, so a dataset folder such as
+    7-Scenes' (colour and depth side by side) can be given whole.  A file named explicitly is
+    always taken (and refused later when it is not a colour image)."""
     out: list[Path] = []
+    skipped = 0
     for item in inputs:
         p = Path(item)
         if p.is_dir():
             found = sorted((q for q in p.iterdir() if q.is_file() and q.suffix.lower() in IMAGE_SUFFIXES),
                            key=lambda q: natural_key(q.name))
-            if not found:
-                raise WsclocError(f"{p}: directory holds no images ({', '.join(IMAGE_SUFFIXES)})")
-            out += found
+            colour = [q for q in found if _is_colour(q)]
+            skipped += len(found) - len(colour)
+            if not colour:
+                raise WsclocError(f"{p}: directory holds no colour images ({', '.join(IMAGE_SUFFIXES)}; "
+                                  f"{len(found)} other image files skipped)")
+            out += colour
         else:
             out.append(p)
     if not out:
         raise WsclocError("no images to localize (give image files or directories)")
-    return out
+    return out, skipped
+
+
+def _is_colour(path: Path) -> bool:
+    try:
+        with Image.open(path) as im:
+            return im.mode in COLOUR_MODES
+    except (UnidentifiedImageError, OSError, SyntaxError):
+        return False
 
 
 @dataclass
@@ -59,6 +80,8 @@ class Localization:
     names: list[str]
     c2w: np.ndarray  # (N, 4, 4) float64, label frame
     meta: dict  # model.json of the regressor
+    skipped: int = 0  # files of the given directories that are not colour images
+    model_dir: str = ""  # the model, relative to RUN (when it came from a run)
 
 
 class Localizer:
@@ -73,19 +96,22 @@ class Localizer:
 
     @classmethod
     def from_run(cls, run: str | Path | RunDir, device: str | None = None, name: str | None = None) -> "Localizer":
+        """The run's model ``name`` (RUN/NAME or RUN/pose/NAME), by default its main one
+        (`wscloc.pose.run_models.main_model`)."""
         run = run if isinstance(run, RunDir) else RunDir(run)
         run.check()
         dev = pick_device(device)
-        model, meta = load_model(run.pose_dir(name), device=dev)
+        chosen = main_model(run, name)
+        model, meta = load_model(chosen.path, device=dev)
         frames = run.frames("train")
-        meta = dict(meta)
+        meta = dict(meta, model_dir=chosen.name)
         if frames and not meta.get("source_size"):
             meta["source_size"] = [frames[0].intrinsics.width, frames[0].intrinsics.height]
         return cls(model, meta, dev)
 
     @torch.inference_mode()
     def localize(self, images: Sequence[str | Path], batch_size: int = 32) -> Localization:
-        paths = expand_images(images)
+        paths, skipped = expand_images(images)
         names = [str(p) for p in paths]
         for n in names:
             if any(c.isspace() for c in n):
@@ -106,7 +132,7 @@ class Localizer:
                 f"{len(resized)} of {len(paths)} images are not {w}x{h} like the training images and were resized "
                 f"(same aspect ratio), e.g. {resized[0]}", stacklevel=2,
             )
-        return Localization(names, np.concatenate(out), self.meta)
+        return Localization(names, np.concatenate(out), self.meta, skipped, self.meta.get("model_dir", ""))
 
 
 def write_hloc(path: str | Path, names: Sequence[str], c2w: np.ndarray, note: dict | None = None) -> None:
@@ -128,9 +154,12 @@ def note_path(path: str | Path) -> Path:
 def localization_note(meta: dict, run: RunDir | None = None) -> dict:
     note = {
         "format": "name qw qx qy qz tx ty tz: world-to-camera (cam_from_world), quaternion wxyz",
-        "frame": f"the frame of the {meta.get('labels', '?')} labels the regressor was trained on",
+        "frame": f"the frame of the {meta.get('labels', '?')} labels the regressor was trained on (SfM labels: "
+                 f"arbitrary units; label_to_ground_truth_sim3 maps them to ground truth when it is known)",
         "model": meta.get("model", {}).get("name"),
     }
+    if meta.get("model_dir"):
+        note["model_dir"] = meta["model_dir"]
     if run is not None:
         note["run"] = str(run.path)
     sim3 = meta.get("label_to_gt")
@@ -144,8 +173,8 @@ def localization_note(meta: dict, run: RunDir | None = None) -> dict:
 
 def localize_run(run: str | Path | RunDir, images: Sequence[str | Path], out: str | Path, batch_size: int = 32,
                  device: str | None = None, name: str | None = None) -> Localization:
-    """Localize ``images`` with RUN's trained regressor (RUN/pose/, or RUN/pose/NAME/) and write
-    ``out`` (+ out.json)."""
+    """Localize ``images`` with RUN's main trained regressor (or the one called ``name``: RUN/NAME
+    or RUN/pose/NAME/) and write ``out`` (+ out.json)."""
     run = run if isinstance(run, RunDir) else RunDir(run)
     if not images:
         raise WsclocError("no images to localize (give image files or directories)")

@@ -71,14 +71,13 @@ from ..nerf.evaluation import read_test_image, test_view_psnr
 from ..pose.data import load_labels
 from ..pose.localize import Localizer, localization_note, write_hloc
 from ..pose.models import load_model
-from ..report import write_report
+from ..pose.run_models import PoseModel, best_model, find_pose_models, pick_main, resolve_model
+from ..report import comparison, write_report
 from ..report_data import report_data
-from ..run_dir import CONFIG_JSON, METRICS_JSON, MODEL_JSON, RunDir, RunFrame
+from ..run_dir import METRICS_JSON, RunDir, RunFrame
 
 # (translation in ground-truth units, rotation in degrees): the usual relocalization buckets
 DEFAULT_THRESHOLDS: tuple[tuple[float, float], ...] = ((0.05, 5.0), (0.25, 2.0), (0.5, 5.0), (5.0, 10.0))
-# directories of RUN that belong to other stages: never searched for pose models
-_NOT_POSE = {"prepare", "labels", "nerf", "eval"}
 
 
 @dataclass
@@ -112,128 +111,6 @@ class EvalConfig:
 
 
 # -- the run's stages and pose models ----------------------------------------------------------
-
-
-@dataclass
-class PoseModel:
-    """A finished model of the pose stage found in the run."""
-
-    name: str  # directory relative to RUN, "/"-separated
-    path: Path
-    config: dict  # config.json (PoseTrainConfig)
-    meta: dict  # model.json
-
-    @property
-    def labels(self) -> str:
-        return str(self.config.get("labels", self.meta.get("labels", "?")))
-
-    @property
-    def rvs(self) -> bool:
-        return bool(self.config.get("rvs", False))
-
-    @property
-    def interframe(self) -> bool:
-        return bool(self.config.get("interframe", False))
-
-    @property
-    def is_wscloc(self) -> bool:
-        return self.labels == "refined" and self.rvs and self.interframe
-
-    @property
-    def is_baseline(self) -> bool:
-        return self.labels == "initial" and not self.rvs and not self.interframe
-
-    @property
-    def architecture(self) -> str:
-        m = self.meta.get("model", {})
-        return {"posenet": "PoseNet", "dfnet": "DFNet"}.get(m.get("name"), str(m.get("name", "?")))
-
-    @property
-    def kind(self) -> str:
-        if self.is_wscloc:
-            return "wscloc"
-        if self.is_baseline:
-            return "baseline"
-        return "variant"
-
-    def title(self) -> str:
-        """e.g. 'WSCLoc (PoseNet)', 'PoseNet on initial labels', 'PoseNet, refined labels, RVS, no IF'."""
-        a = self.architecture
-        if self.is_wscloc:
-            return f"WSCLoc ({a})"
-        if self.is_baseline:
-            return f"{a} on initial labels"
-        return f"{a}, {self.labels} labels, {'RVS' if self.rvs else 'no RVS'}, {'IF' if self.interframe else 'no IF'}"
-
-    def file_stem(self) -> str:
-        """Name for predictions_<stem>.txt: the directory without a leading "pose/"."""
-        short = self.name[len("pose/"):] if self.name.startswith("pose/") else self.name
-        return re.sub(r"[^A-Za-z0-9._-]+", "_", short)
-
-    def summary(self) -> dict:
-        m = self.meta.get("model", {})
-        return {
-            "dir": self.name, "title": self.title(), "kind": self.kind, "model": m.get("name"),
-            "backbone": m.get("backbone"), "labels": self.labels, "rvs": self.rvs, "interframe": self.interframe,
-            "steps": self.config.get("steps"), "input_size": self.meta.get("input_size"),
-            "train_frames": len(self.meta.get("train_frames") or []), "val_frames": len(self.meta.get("val_frames") or []),
-            "synthetic_views": self.meta.get("synthetic_views"), "interframe_pairs": self.meta.get("interframe_pairs"),
-            "train_seconds": self.meta.get("train_seconds"),
-        }
-
-
-def _is_pose_dir(d: Path) -> bool:
-    return (d / MODEL_JSON).is_file() and (d / "model.safetensors").is_file() and (d / CONFIG_JSON).is_file()
-
-
-def _candidate_dirs(run: RunDir) -> list[Path]:
-    out = []
-    for d in sorted(p for p in run.path.iterdir() if p.is_dir() and not p.name.startswith(".")):
-        if d.name in _NOT_POSE:
-            continue
-        out.append(d)
-        out += sorted(p for p in d.iterdir() if p.is_dir() and not p.name.startswith("."))
-    return out
-
-
-def find_pose_models(run: RunDir) -> tuple[list[PoseModel], list[str]]:
-    """Finished pose models under RUN (depth 1 and 2) and the names of unfinished ones (a
-    checkpoint without model.json: training was interrupted)."""
-    models, unfinished = [], []
-    for d in _candidate_dirs(run):
-        name = d.relative_to(run.path).as_posix()
-        if _is_pose_dir(d):
-            meta, cfg = read_json(d / MODEL_JSON), read_json(d / CONFIG_JSON)
-            if not isinstance(meta, dict) or "model" not in meta:
-                raise WsclocError(f"{d / 'model.json'}: not a wscloc pose model description (no 'model' entry)")
-            if not isinstance(cfg, dict) or "labels" not in cfg:
-                raise WsclocError(f"{d / 'config.json'}: not a wscloc pose configuration (no 'labels' entry)")
-            models.append(PoseModel(name, d, cfg, meta))
-        elif (d / "checkpoint.json").is_file() and (d / CONFIG_JSON).is_file():
-            unfinished.append(name)
-    return sorted(models, key=lambda m: m.name), sorted(unfinished)
-
-
-def resolve_model(models: list[PoseModel], name: str, what: str = "--pose") -> PoseModel:
-    """The model called ``name``: its directory relative to RUN, or NAME of RUN/pose/NAME/
-    (the ``--name`` given to `wscloc pose`)."""
-    for cand in (name.strip("/"), f"pose/{name.strip('/')}"):
-        for m in models:
-            if m.name == cand:
-                return m
-    raise WsclocError(f"{what} {name!r}: no finished pose model of that name; found {', '.join(m.name for m in models)}")
-
-
-def pick_main(models: list[PoseModel], main: str | None = None) -> PoseModel:
-    """The model written to predictions.txt (see the module docstring)."""
-    if main is not None:
-        return resolve_model(models, main, "--main")
-    wscloc = [m for m in models if m.is_wscloc]
-    pool = wscloc or models
-    for m in pool:
-        if m.name == "pose":
-            return m
-    return pool[0]
 
 
 def check_stages(run: RunDir, partial: bool = False) -> dict:
@@ -344,6 +221,12 @@ class Evaluation:
         return self.models[0]
 
     @property
+    def test_split(self) -> str:
+        """What the evaluation frames are (prepare's summary says)."""
+        path = self.run.prepare_summary_json
+        return (read_json(path).get("test_split") if path.is_file() else None) or "the dataset's test split"
+
+    @property
     def gt_train(self) -> bool:
         return bool(self.train) and all(f.gt_c2w is not None for f in self.train)
 
@@ -365,6 +248,7 @@ def main(config: EvalConfig, run: str | Path | RunDir, *, overwrite: bool = True
     _label_metrics(ev)
     for m in ev.models:
         _model_metrics(ev, m, log)
+    ev.metrics["best"] = best_model(ev.metrics["models"])
     if ev.nerf:
         ev.renderer = NerfRenderer.load(ev.run, device=str(ev.device))
         ev.metrics["psnr"] = _psnr(ev.run, ev.renderer, ev.cfg, log)
@@ -391,8 +275,6 @@ def _setup(run: RunDir, cfg: EvalConfig) -> Evaluation:
     if len(set(stems)) < len(stems):  # e.g. RUN/baseline and RUN/pose/baseline: use full paths
         stems = [re.sub(r"[^A-Za-z0-9._-]+", "_", m.name) for m in models]
     test = [f for f in frames if f.split == "test"]
-    if not test:
-        raise WsclocError(f"{run.frames_json}: the run has no test frames; nothing to evaluate")
     return Evaluation(run, cfg, [f for f in frames if f.split == "train"], test, models,
                       {m.name: st for m, st in zip(models, stems)}, pick_device(cfg.device), stages["nerf"],
                       stages["unfinished"])
@@ -402,13 +284,20 @@ def _notes(ev: Evaluation) -> list[str]:
     """What the evaluation could not measure, and why."""
     notes: list[str] = []
     test, test_gt, gt_train, run = ev.test, ev.test_gt, ev.gt_train, ev.run
-    if not gt_train or not test_gt:
+    if test and (not gt_train or not test_gt):
         notes.append("The dataset has no ground-truth poses" + ("" if not gt_train and not test_gt else
                      " for the training frames" if not gt_train else " for the test frames")
                      + ": no pose errors, thresholds or label quality; predictions are in the label frame.")
     elif len(test_gt) < len(test):
         notes.append(f"{len(test) - len(test_gt)} of {len(test)} test frames have no ground truth: "
                      f"errors are over the other {len(test_gt)}.")
+    if not test:
+        notes.append("The run has no evaluation frames (every frame was kept for training and the dataset has no "
+                     "test split): nothing to predict or measure. Prepare with --every K > 1 to hold out the frames "
+                     "between kept ones.")
+    elif not test_gt:
+        notes.append(f"The {len(test)} evaluation frames ({ev.test_split}) have no ground truth: their predictions "
+                     f"are written, without errors.")
     for u in ev.unfinished:
         notes.append(f"{u}: pose training was interrupted (checkpoint, no model.json); not evaluated. "
                      f"Resume it with `wscloc pose {run.path}`.")
@@ -424,7 +313,9 @@ def _metrics_head(ev: Evaluation, notes: list[str]) -> dict:
     return {
         "run": str(ev.run.path.resolve()),
         "data": read_json(ev.run.run_json).get("data"),
-        "units": "ground-truth units (metres for 7-Scenes, Cambridge and the built-in scene); rotations in degrees",
+        "units": "errors in ground-truth units (metres for 7-Scenes, Cambridge and the built-in scene), rotations "
+                 "in degrees; predictions in the label frame (SfM: arbitrary units) unless mapped by their Sim(3)",
+        "test_split": ev.test_split,
         "protocol": "each model's predictions are mapped to ground truth by ONE Sim(3): Umeyama on the camera "
                     "centres of the labels it was trained on (its training frames) vs their ground truth; test "
                     "predictions never enter the alignment",
@@ -467,6 +358,11 @@ def _model_metrics(ev: Evaluation, m: PoseModel, log) -> None:
 
     if m.labels not in ev.label_sets:
         ev.label_sets[m.labels] = load_labels(ev.run, m.labels)
+    entry = {**m.summary(), "predictions": "predictions.txt" if m is ev.main else f"predictions_{ev.stem_of[m.name]}.txt"}
+    ev.metrics["models"][m.name] = entry
+    if not ev.test:
+        ev.predictions[m.name] = np.zeros((0, 4, 4))
+        return
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         loc = _localizer(m, ev.device, ev.train).localize([ev.run.image_path(f) for f in ev.test],
@@ -474,7 +370,6 @@ def _model_metrics(ev: Evaluation, m: PoseModel, log) -> None:
     for w in caught:
         log(f"eval: {m.name}: {w.message}")
     ev.predictions[m.name] = loc.c2w
-    entry = {**m.summary(), "predictions": "predictions.txt" if m is ev.main else f"predictions_{ev.stem_of[m.name]}.txt"}
     if ev.gt_train and ev.test_gt:
         interp = {n for n, st in label_status(ev.run.labels_dir(m.labels)).items() if st == "interpolated"}
         s, R, t, fit = label_to_gt_sim3(m, ev.label_sets[m.labels], {f.name: f for f in ev.train}, interp)
@@ -482,7 +377,6 @@ def _model_metrics(ev: Evaluation, m: PoseModel, log) -> None:
         entry["alignment"] = {"scale": s, "rotation": R.tolist(), "translation": t.tolist(), "fit_frames": len(fit),
                               "from": f"Umeyama on the {m.labels} labels of {len(fit)} training frames"}
         ev.aligned_pred[m.name] = np.asarray(align_poses_sim3(loc.c2w, s, R, t))
-    ev.metrics["models"][m.name] = entry
     if "errors" in entry:
         e = entry["errors"]
         log(f"eval: {m.name} ({m.title()}): median {e['trans_median']:.4g} / {e['rot_median_deg']:.3g} deg, "
@@ -591,6 +485,12 @@ def format_summary(metrics: dict) -> str:
     p = metrics.get("psnr") or {}
     if p.get("test_views", {}).get("psnr_mean") is not None:
         lines.append(f"test-view PSNR of WFT-NeRF: {p['test_views']['psnr_mean']:.2f} dB on {p['test_views']['views']} views")
+    verdict = comparison(metrics)
+    if verdict:
+        lines.append(verdict)
+    if metrics.get("test_frames"):
+        lines.append(f"evaluation frames: {metrics.get('test_split')}; predictions (world-to-camera) are in the label "
+                     f"frame, arbitrary SfM units unless the predictions' .json gives a Sim(3) to ground truth")
     for n in metrics.get("notes", []):
         lines.append(f"note: {n}")
     if metrics.get("report"):

@@ -18,8 +18,12 @@ def _localize(args) -> int:
     for w in caught:
         print(f"wscloc localize: warning: {w.message}", file=sys.stderr)
     sim3 = loc.meta.get("label_to_gt")
-    print(f"wscloc localize: {len(loc.names)} poses (world-to-camera, {loc.meta.get('labels', '?')} label frame) "
-          f"-> {args.out}; notes in {note_path(args.out)}", file=sys.stderr)
+    if loc.skipped:
+        print(f"wscloc localize: skipped {loc.skipped} files of the given folders that are not colour images "
+              f"(depth maps, masks)", file=sys.stderr)
+    print(f"wscloc localize: {len(loc.names)} poses from {loc.model_dir} (world-to-camera, in the frame of its "
+          f"{loc.meta.get('labels', '?')} labels: arbitrary SfM units unless mapped) -> {args.out}; notes in "
+          f"{note_path(args.out)}", file=sys.stderr)
     if sim3:
         print(f"wscloc localize: label frame -> ground truth: Sim(3) with scale {sim3['scale']:.6g} "
               f"(see {note_path(args.out)})", file=sys.stderr)
@@ -35,10 +39,13 @@ def register(sub) -> None:
             "training images, else refused."
         ),
     )
-    q.add_argument("run", metavar="RUN", help="run directory with a trained pose model (RUN/pose/)")
-    q.add_argument("images", metavar="IMAGES", nargs="*", help="image files or directories of images")
+    q.add_argument("run", metavar="RUN", help="run directory with a trained pose model (what `wscloc run` made)")
+    q.add_argument("images", metavar="IMAGES", nargs="*",
+                   help="image files or directories of images (files there that are not colour images are skipped)")
     q.add_argument("--out", required=True, metavar="FILE", help="output file (hloc format)")
     q.add_argument("--batch-size", type=int, default=32)
-    q.add_argument("--name", default=None, help="the pose model in RUN/pose/NAME/ (default RUN/pose/)")
+    q.add_argument("--name", default=None,
+                   help="the pose model, RUN/pose/NAME/ or RUN/NAME/ (default: the run's main one: the model its "
+                        "evaluation measured better, else the WSCLoc one)")
     q.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
     q.set_defaults(func=_localize)
