@@ -319,7 +319,13 @@ def test_without_evaluation_frames_it_still_writes_a_report(complete_run, tmp_pa
     frames = json.loads(fj.read_text())
     frames["frames"] = [f for f in frames["frames"] if f["split"] == "train"]
     fj.write_text(json.dumps(frames))
+    # intrinsics that prepare guessed, and the label stage refined: the report says so
+    (copy / "prepare" / "summary.json").write_text(json.dumps(
+        {"intrinsics": "guessed from a 60 degree field of view", "intrinsics_guessed": True}))
+    cfg = copy / "labels" / "initial" / "config.json"
+    cfg.write_text(json.dumps({**(json.loads(cfg.read_text()) if cfg.is_file() else {}), "refine_intrinsics": True}))
     m = eval_main(EvalConfig(**FAST), copy, log=lambda s: None)
+    assert any("guessed from a 60 degree" in n and "SfM refined them" in n for n in m["notes"])
     assert m["test_frames"] == 0 and m["best"] is None and set(m["models"]) == {"pose/baseline", "pose/wscloc"}
     assert any("no evaluation frames" in n for n in m["notes"])
     assert (copy / "eval" / "predictions.txt").read_text() == ""

@@ -1,17 +1,16 @@
 """The run directory: everything one run produced, with the configuration it ran with.
 
-Layout (each stage owns its folder and writes it atomically)::
+Layout (each stage owns its folder, writes it atomically and its marker file last; every
+file is described in docs/RUN_DIR.md)::
 
     RUN/run.json                     format version, wscloc version, the dataset it came from and
                                      its fingerprint (`dataset_fingerprint`)
-    RUN/prepare/config.json          the configuration `prepare` ran with
-    RUN/prepare/frames.json          kept training frames + full test split (see RunFrame)
-    RUN/prepare/images/NAME.png      images at the working resolution
-    RUN/prepare/features.npz         SIFT keypoints per kept training frame
-    RUN/prepare/matches.npz          verified matches between kept frames (adjacent ones flagged)
-    RUN/labels/initial/              COLMAP text model of the weak labels + quality.json
-    RUN/labels/refined/              COLMAP text model written by `nerf`
-    RUN/nerf/, RUN/pose/, RUN/eval/  later stages
+    RUN/prepare/                     config.json, summary.json, frames.json (see RunFrame),
+                                     images/NAME.png, features.npz, matches.npz
+    RUN/labels/initial/, refined/    COLMAP text model of the labels, labels.json, quality.json
+    RUN/nerf/                        config.json, checkpoints/, metrics.json, history.json
+    RUN/pose/NAME/                   one pose model: config.json, model.safetensors, model.json
+    RUN/eval/                        metrics.json, predictions*.txt, report.md, report.html
 
 A run made by a different format version is refused with a clear message rather than
 misread.

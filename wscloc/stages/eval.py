@@ -298,6 +298,13 @@ def _notes(ev: Evaluation) -> list[str]:
     elif not test_gt:
         notes.append(f"The {len(test)} evaluation frames ({ev.test_split}) have no ground truth: their predictions "
                      f"are written, without errors.")
+    summary = read_json(run.prepare_summary_json) if run.prepare_summary_json.is_file() else {}
+    if summary.get("intrinsics_guessed"):
+        label_cfg = run.labels_config_json("initial")
+        refined = label_cfg.is_file() and read_json(label_cfg).get("refine_intrinsics")
+        notes.append(f"The intrinsics were not known: {summary.get('intrinsics')}; "
+                     + ("SfM refined them (labels/initial/cameras.txt)." if refined else "they were kept fixed.")
+                     + " Give --focal-px or --fov-deg to prepare when you know them.")
     for u in ev.unfinished:
         notes.append(f"{u}: pose training was interrupted (checkpoint, no model.json); not evaluated. "
                      f"Resume it with `wscloc pose {run.path}`.")
