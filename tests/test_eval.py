@@ -287,15 +287,20 @@ def test_missing_stages_say_which_stage_to_run(complete_run, tmp_path, capsys):
     assert (baseline_only / "eval" / "report.html").is_file()
 
 
-def test_without_ground_truth_it_reports_what_it_can(complete_run, tmp_path):
-    run, _ = complete_run
+def _copy_with_frames(run, tmp_path, edit) -> Path:
+    """A copy of the run without its evaluation, its frames.json list passed through ``edit``."""
     copy = tmp_path / "run"
     shutil.copytree(run.path, copy, ignore=shutil.ignore_patterns("eval"))
     fj = copy / "prepare" / "frames.json"
     frames = json.loads(fj.read_text())
-    for f in frames["frames"]:
-        f["gt_c2w"] = None
+    frames["frames"] = edit(frames["frames"])
     fj.write_text(json.dumps(frames))
+    return copy
+
+
+def test_without_ground_truth_it_reports_what_it_can(complete_run, tmp_path):
+    run, _ = complete_run
+    copy = _copy_with_frames(run, tmp_path, lambda frames: [{**f, "gt_c2w": None} for f in frames])
     nerf_metrics = copy / "nerf" / "metrics.json"  # a dataset without ground truth has no test-view PSNR
     nm = json.loads(nerf_metrics.read_text())
     del nm["test_views"]
@@ -313,12 +318,7 @@ def test_without_ground_truth_it_reports_what_it_can(complete_run, tmp_path):
 
 def test_without_evaluation_frames_it_still_writes_a_report(complete_run, tmp_path):
     run, _ = complete_run
-    copy = tmp_path / "run"
-    shutil.copytree(run.path, copy, ignore=shutil.ignore_patterns("eval"))
-    fj = copy / "prepare" / "frames.json"
-    frames = json.loads(fj.read_text())
-    frames["frames"] = [f for f in frames["frames"] if f["split"] == "train"]
-    fj.write_text(json.dumps(frames))
+    copy = _copy_with_frames(run, tmp_path, lambda frames: [f for f in frames if f["split"] == "train"])
     # intrinsics that prepare guessed, and the label stage refined: the report says so
     (copy / "prepare" / "summary.json").write_text(json.dumps(
         {"intrinsics": "guessed from a 60 degree field of view", "intrinsics_guessed": True}))
