@@ -182,6 +182,13 @@ def test_localize_uses_the_runs_main_model_and_skips_depth_maps(complete_run, tm
     pred = read_hloc_ref(copy / "eval" / metrics["models"][best]["predictions"])
     assert np.allclose(read_hloc_ref(tmp_path / "a.txt")[str(folder / "frame-000000.color.png")], pred[frame.name],
                        atol=1e-9)
+    # with ground truth, the same poses in metres beside them (the model's training Sim(3))
+    sim3 = json.loads((copy / best / "model.json").read_text())["label_to_gt"]
+    metres = read_hloc_ref(tmp_path / "a_gt.txt")[str(folder / "frame-000000.color.png")]
+    label = read_hloc_ref(tmp_path / "a.txt")[str(folder / "frame-000000.color.png")]
+    s, R, t = sim3["scale"], np.asarray(sim3["rotation"]), np.asarray(sim3["translation"])
+    assert np.allclose(metres[:3, 3], s * R @ label[:3, 3] + t, atol=1e-6)
+    assert np.allclose(metres[:3, :3], R @ label[:3, :3], atol=1e-6)
     # without an evaluation: the WSCLoc model
     shutil.rmtree(copy / "eval")
     assert localize_run(copy, [folder], tmp_path / "b.txt").model_dir == "pose/wscloc"

@@ -8,7 +8,8 @@ with (q, t) the world-to-camera pose (cam_from_world; q unit, w >= 0) in the *la
 (the frame of the labels the regressor was trained on).  Beside it, FILE.json says which
 frame that is and, when the kept training frames had ground truth, the Sim(3) from the label
 frame to ground truth (x_gt = s R x + t, Umeyama on the training frames' camera centres),
-so users can map the poses to metres.  Names are the image paths as given.
+so users can map the poses to metres; `localize_run` then also writes FILE_gt.EXT, the same
+poses in ground-truth units.  Names are the image paths as given.
 
 Query images (see `data.read_query_image`): RGB or RGBA; another size with the training
 aspect ratio is resized with a warning; grey images, other channel layouts and other aspect
@@ -30,6 +31,7 @@ from ..device import pick_device
 from ..errors import WsclocError
 from ..formats.common import IMAGE_SUFFIXES
 from ..formats.hloc import format_hloc_line
+from ..geometry import align_poses_sim3
 from ..io import atomic_write_json, atomic_write_text
 from ..run_dir import RunDir
 from ..scene import natural_key
@@ -180,4 +182,15 @@ def localize_run(run: str | Path | RunDir, images: Sequence[str | Path], out: st
         raise WsclocError("no images to localize (give image files or directories)")
     loc = Localizer.from_run(run, device=device, name=name).localize(images, batch_size=batch_size)
     write_hloc(out, loc.names, loc.c2w, localization_note(loc.meta, run))
+    sim3 = loc.meta.get("label_to_gt")
+    if sim3:  # the same poses in ground-truth units (metres), beside the label-frame file
+        gt = align_poses_sim3(loc.c2w, sim3["scale"], np.asarray(sim3["rotation"]), np.asarray(sim3["translation"]))
+        write_hloc(ground_truth_path(out), loc.names, np.asarray(gt),
+                   {**localization_note(loc.meta, run), "frame": "ground truth (metres), through label_to_ground_truth_sim3"})
     return loc
+
+
+def ground_truth_path(path: str | Path) -> Path:
+    """FILE_gt.EXT: the poses of FILE mapped to ground-truth units (written when the Sim(3) is known)."""
+    path = Path(path)
+    return path.with_name(f"{path.stem}_gt{path.suffix}")

@@ -6,7 +6,7 @@ from __future__ import annotations
 import sys
 import warnings
 
-from ..pose.localize import localize_run, note_path
+from ..pose.localize import ground_truth_path, localize_run, note_path
 
 
 def _localize(args) -> int:
@@ -26,7 +26,8 @@ def _localize(args) -> int:
           f"{note_path(args.out)}", file=sys.stderr)
     if sim3:
         print(f"wscloc localize: label frame -> ground truth: Sim(3) with scale {sim3['scale']:.6g} "
-              f"(see {note_path(args.out)})", file=sys.stderr)
+              f"(see {note_path(args.out)}); the poses in ground-truth units (metres) -> "
+              f"{ground_truth_path(args.out)}", file=sys.stderr)
     return 0
 
 
