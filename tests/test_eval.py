@@ -339,6 +339,47 @@ def test_without_evaluation_frames_it_still_writes_a_report(complete_run, tmp_pa
     assert "no evaluation frames" in (copy / "eval" / "report.html").read_text()
 
 
+def test_a_dense_sfm_reference_stands_in_for_missing_ground_truth(complete_run, tmp_path, monkeypatch):
+    from wscloc import dense_reference
+    from wscloc.sfm import SfmResult
+
+    run, metrics = complete_run
+    truth = {f.name: f for f in run.frames()}
+    copy = _copy_with_frames(run, tmp_path, lambda frames: [{**f, "gt_c2w": None} for f in frames])
+    # the reference: ground truth in another similarity frame (scale 2.5), one test frame unregistered
+    s, R, t = 2.5, Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix(), np.array([1.0, -2.0, 0.5])
+    missing = run.frames("test")[-1].name
+    built = []
+
+    def fake_sfm(images, image_dir, work, options, log=None, **kw):
+        built.append(options.preset)
+        poses = {}
+        for im in images:
+            if im.name != missing:
+                c2w = np.eye(4)
+                c2w[:3, :3], c2w[:3, 3] = R @ truth[im.name].gt_c2w[:3, :3], s * R @ truth[im.name].gt_c2w[:3, 3] + t
+                poses[im.name] = c2w
+        return SfmResult(poses, {im.name: im.intrinsics for im in images}, np.zeros((0, 3)), np.zeros((0, 3), np.uint8),
+                         np.zeros(0), {missing: "not registered"})
+
+    monkeypatch.setattr(dense_reference, "run_sfm", fake_sfm)
+    m = eval_main(EvalConfig(pose=["baseline"], reference="dense", **FAST), copy, log=lambda s: None)
+    assert built == ["colmap-defaults"] and (copy / "reference" / "dense" / "reference.json").is_file()
+    assert m["reference"]["registered"] == len(truth) - 1 and m["test_frames_with_gt"] == 2
+    assert any("dense-SfM reference, not ground truth" in n for n in m["notes"])
+    # the errors are the ground-truth ones in the reference's units: translations x 2.5
+    got = {p["name"]: p for p in m["models"]["pose/baseline"]["per_frame"]}
+    want = {p["name"]: p for p in metrics["models"]["pose/baseline"]["per_frame"]}
+    assert set(got) == set(want) - {missing}
+    for name, p in got.items():
+        assert p["translation"] == pytest.approx(s * want[name]["translation"], rel=1e-6)
+        assert p["rotation_deg"] == pytest.approx(want[name]["rotation_deg"], abs=1e-6)
+    assert "ref. units" in (copy / "eval" / "report.html").read_text()
+    # built once: a second evaluation reuses it
+    eval_main(EvalConfig(pose=["baseline"], reference="dense", **FAST), copy, log=lambda s: None)
+    assert built == ["colmap-defaults"]
+
+
 def test_the_summary_says_plainly_when_the_baseline_beats_wscloc(complete_run):
     from wscloc.report import comparison
 

@@ -267,14 +267,20 @@ def _coverage_note(cov: dict | None) -> str:
             f"{cov['retrieval_deg']:.3g}° (ground truth).")
 
 
+def _unit(m: dict) -> str:
+    """The unit of translation errors: metres, or the dense-SfM reference's own units."""
+    return "ref. units" if m.get("reference") else "m"
+
+
 def tables(m: dict) -> list[tuple[str, list[str], list[list[str]], str]]:
     """(heading, header, rows, footnote) of every table in the report."""
     out = []
     models = m.get("models", {})
     th = m.get("thresholds", [])
+    u = _unit(m)
     if any(v.get("errors") for v in models.values()):
-        head = ["model", "dir", "median t (m)", "median r (deg)", "mean t (m)", "mean r (deg)"] + \
-               [f"< {t:g} m, {r:g}°" for t, r in th]
+        head = ["model", "dir", f"median t ({u})", "median r (deg)", f"mean t ({u})", "mean r (deg)"] + \
+               [f"< {t:g} {u}, {r:g}°" for t, r in th]
         rows = []
         for name, v in models.items():
             e = v.get("errors") or {}
@@ -282,9 +288,10 @@ def tables(m: dict) -> list[tuple[str, list[str], list[list[str]], str]]:
                   for t in v.get("thresholds", [])] or ["-"] * len(th)
             rows.append([v["title"] + (" (main)" if name == m.get("main") else ""), name, _f(e.get("trans_median"), ".4g"),
                          _f(e.get("rot_median_deg"), ".3g"), _f(e.get("trans_mean"), ".4g"), _f(e.get("rot_mean_deg"), ".3g")] + fr)
+        truth = "the dense-SfM reference" if m.get("reference") else "ground truth"
         out.append(("Test split: pose errors", head, rows,
-                    f"{m.get('test_frames_with_gt')} of {m.get('test_frames')} test frames with ground truth. Translation "
-                    f"in ground-truth units (metres for 7-Scenes, Cambridge and the built-in scene). Each model's label "
+                    f"{m.get('test_frames_with_gt')} of {m.get('test_frames')} test frames with {truth}. Translation "
+                    f"in {truth} units (metres for 7-Scenes, Cambridge and the built-in scene). Each model's label "
                     f"frame is mapped to ground truth by one Sim(3) fitted to its training labels only. Threshold "
                     f"columns: fraction of test frames under both limits." + _coverage_note(m.get("test_coverage"))))
     lab = m.get("labels", {})
@@ -387,13 +394,14 @@ def headline(m: dict) -> list[str]:
         out.append(f"Evaluation frames: {split}.")
     main = m.get("models", {}).get(m.get("main"), {})
     e = main.get("errors")
+    u = _unit(m)
     if e:
-        out.append(f"{main['title']}: median error {e['trans_median']:.3g} m / {e['rot_median_deg']:.3g}° on "
-                   f"{e['count']} test frames (mean {e['trans_mean']:.3g} m / {e['rot_mean_deg']:.3g}°).")
+        out.append(f"{main['title']}: median error {e['trans_median']:.3g} {u} / {e['rot_median_deg']:.3g}° on "
+                   f"{e['count']} test frames (mean {e['trans_mean']:.3g} {u} / {e['rot_mean_deg']:.3g}°).")
     base = [v for k, v in m.get("models", {}).items() if k != m.get("main") and v.get("kind") == "baseline" and v.get("errors")]
     if base:
         b = base[0]["errors"]
-        out.append(f"{base[0]['title']} (baseline): {b['trans_median']:.3g} m / {b['rot_median_deg']:.3g}°.")
+        out.append(f"{base[0]['title']} (baseline): {b['trans_median']:.3g} {u} / {b['rot_median_deg']:.3g}°.")
     lab = m.get("labels", {})
     e0 = (lab.get("initial") or {}).get("errors")
     e1 = (lab.get("refined") or {}).get("errors")

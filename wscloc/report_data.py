@@ -70,7 +70,8 @@ def _trajectories(ev: Evaluation, d: ReportData) -> None:
     seq_of = {f.name: f.sequence for f in ev.train}
     order = sorted(ev.train, key=lambda f: (f.sequence, f.time_index))
     if gt_ok:
-        d.train_positions["ground truth"] = (np.stack([f.gt_c2w[:3, 3] for f in order]), [f.sequence for f in order])
+        known = [f for f in order if f.gt_c2w is not None]  # a dense-SfM reference may miss a few
+        d.train_positions["ground truth"] = (np.stack([f.gt_c2w[:3, 3] for f in known]), [f.sequence for f in known])
     for kind in ("initial", "refined"):
         labels = ev.label_sets.get(kind)
         if labels is None:

@@ -11,6 +11,7 @@ file is described in docs/RUN_DIR.md)::
     RUN/nerf/                        config.json, checkpoints/, metrics.json, history.json
     RUN/pose/NAME/                   one pose model: config.json, model.safetensors, model.json
     RUN/eval/                        metrics.json, predictions*.txt, report.md, report.html
+    RUN/reference/dense/             a dense-SfM reference, on request (`wscloc eval --reference dense`)
 
 A run made by a different format version is refused with a clear message rather than
 misread.
@@ -183,6 +184,10 @@ class RunDir:
     @property
     def eval_dir(self) -> Path:
         return self.path / "eval"
+
+    def reference_dir(self, kind: str) -> Path:
+        """RUN/reference/KIND/: a reference model eval builds on request (`wscloc.dense_reference`)."""
+        return self.path / "reference" / kind
 
     def finished(self, stage: str, name: str | None = None) -> bool:
         """Whether ``stage`` has finished: each stage writes its outputs atomically and this

@@ -17,7 +17,7 @@ from ..io import read_json
 from ..run_dir import CONFIG_JSON, METRICS_JSON, MODEL_JSON, RunDir
 
 # directories of RUN that belong to other stages: never searched for pose models
-_NOT_POSE = {"prepare", "labels", "nerf", "eval"}
+_NOT_POSE = {"prepare", "labels", "nerf", "eval", "reference"}
 
 
 @dataclass

@@ -50,6 +50,7 @@ import numpy as np
 import torch
 
 from ..config import Option, StageCommand, add_torch_threads, apply_torch_threads, stage_config
+from ..dense_reference import REFERENCES, build_dense_reference, reference_summary, with_reference
 from ..device import pick_device
 from ..errors import WsclocError
 from ..formats.colmap import find_model, read_colmap_poses
@@ -96,6 +97,9 @@ class EvalConfig:
     render_width: int = 160  # renders at most this wide (working resolution when smaller)
     max_psnr_views: int = 20  # when the nerf stage left no test PSNR: test views rendered for it (0: all)
     seed: int = 0  # perturbations of the synthetic views rendered when none are cached
+    # what the predictions are compared with: None, the dataset's ground truth; "dense", a
+    # dense-SfM reference of every frame of the run, built once (`wscloc.dense_reference`)
+    reference: str | None = None
 
     def __post_init__(self) -> None:
         self.thresholds = tuple((float(t), float(r)) for t, r in self.thresholds)
@@ -105,6 +109,8 @@ class EvalConfig:
         for name in ("batch_size", "render_width"):
             if getattr(self, name) < 1:
                 raise WsclocError(f"{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        if self.reference is not None and self.reference not in REFERENCES:
+            raise WsclocError(f"--reference must be one of {', '.join(REFERENCES)}, got {self.reference!r}")
         for name in ("render_frames", "synthetic_views", "max_psnr_views"):
             if getattr(self, name) < 0:
                 raise WsclocError(f"{name.replace('_', '-')} must be >= 0, got {getattr(self, name)}")
@@ -209,6 +215,7 @@ class Evaluation:
     device: object  # torch.device
     nerf: bool  # the run has a finished radiance field
     unfinished: list[str]  # pose models whose training was interrupted
+    reference: dict | None = None  # what stands in for ground truth (reference.json), None: the dataset's
     metrics: dict = field(default_factory=dict)  # the metrics.json content so far
     quality: dict = field(default_factory=dict)  # label kind -> label_quality (None: not measurable)
     label_sets: dict = field(default_factory=dict)  # label kind -> frame name -> c2w
@@ -228,7 +235,8 @@ class Evaluation:
 
     @property
     def gt_train(self) -> bool:
-        return bool(self.train) and all(f.gt_c2w is not None for f in self.train)
+        """Enough training frames with ground truth (or reference poses) for the Sim(3)."""
+        return sum(f.gt_c2w is not None for f in self.train) >= MIN_ALIGNMENT_FRAMES
 
     @property
     def test_gt(self) -> list[RunFrame]:
@@ -243,7 +251,7 @@ def main(config: EvalConfig, run: str | Path | RunDir, *, overwrite: bool = True
     nothing to keep (``overwrite`` and ``progress`` are the stage signature's)."""
     log = log or (lambda s: print(s, file=sys.stderr))
     t0 = time.perf_counter()
-    ev = _setup(run if isinstance(run, RunDir) else RunDir(run), config)
+    ev = _setup(run if isinstance(run, RunDir) else RunDir(run), config, log)
     ev.metrics = _metrics_head(ev, _notes(ev))
     _label_metrics(ev)
     for m in ev.models:
@@ -261,7 +269,7 @@ def main(config: EvalConfig, run: str | Path | RunDir, *, overwrite: bool = True
     return _jsonable(ev.metrics)
 
 
-def _setup(run: RunDir, cfg: EvalConfig) -> Evaluation:
+def _setup(run: RunDir, cfg: EvalConfig, log) -> Evaluation:
     """The run's frames and the pose models to evaluate, the main one first."""
     stages = check_stages(run, partial=cfg.partial)
     frames: list[RunFrame] = stages["frames"]
@@ -274,10 +282,15 @@ def _setup(run: RunDir, cfg: EvalConfig) -> Evaluation:
     stems = [m.file_stem() for m in models]
     if len(set(stems)) < len(stems):  # e.g. RUN/baseline and RUN/pose/baseline: use full paths
         stems = [re.sub(r"[^A-Za-z0-9._-]+", "_", m.name) for m in models]
+    reference = None
+    if cfg.reference is not None:
+        frames = with_reference(frames, build_dense_reference(run, log))
+        reference = {**reference_summary(run, cfg.reference),
+                     "units": "the dense-SfM reference's own units (arbitrary), not metres"}
     test = [f for f in frames if f.split == "test"]
     return Evaluation(run, cfg, [f for f in frames if f.split == "train"], test, models,
                       {m.name: st for m, st in zip(models, stems)}, pick_device(cfg.device), stages["nerf"],
-                      stages["unfinished"])
+                      stages["unfinished"], reference=reference)
 
 
 def _notes(ev: Evaluation) -> list[str]:
@@ -298,6 +311,10 @@ def _notes(ev: Evaluation) -> list[str]:
     elif not test_gt:
         notes.append(f"The {len(test)} evaluation frames ({ev.test_split}) have no ground truth: their predictions "
                      f"are written, without errors.")
+    if ev.reference:
+        r = ev.reference
+        notes.append(f"Errors are against a dense-SfM reference, not ground truth: {r['how']}, {r['registered']} of "
+                     f"{r['frames']} frames registered; translations in its own arbitrary units, not metres.")
     summary = read_json(run.prepare_summary_json) if run.prepare_summary_json.is_file() else {}
     if summary.get("intrinsics_guessed"):
         label_cfg = run.labels_config_json("initial")
@@ -332,8 +349,10 @@ def _metrics_head(ev: Evaluation, notes: list[str]) -> dict:
         "device": str(ev.device),
         # how far the test views are from the kept training frames (ground truth): what an
         # absolute pose regressor, which interpolates its training poses, can reach
-        "test_coverage": split_coverage(np.stack([f.gt_c2w for f in test_gt]), np.stack([f.gt_c2w for f in ev.train]))
+        "test_coverage": split_coverage(np.stack([f.gt_c2w for f in test_gt]),
+                                        np.stack([f.gt_c2w for f in ev.train if f.gt_c2w is not None]))
         if gt_train and test_gt else None,
+        "reference": ev.reference,
     }
 
 
@@ -531,6 +550,8 @@ OPTIONS = (
            metavar="N"),
     Option("--synthetic-views", "synthetic_views", "synthetic views shown in the report (0: none)", metavar="N"),
     Option("--render-width", "render_width", "report renders at most this wide", metavar="PX"),
+    Option("--reference", "reference", "compare with a dense-SfM reference of every frame of the run (COLMAP "
+           "defaults, built once into RUN/reference/dense/) instead of ground truth", choices=REFERENCES),
     Option("--batch-size", "batch_size", "regressor inference batch"),
     Option("--device", "device", "torch device (default: cuda when available, else cpu)", type=str),
 )

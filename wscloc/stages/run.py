@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..config import apply_torch_threads, with_overrides
+from ..dense_reference import REFERENCES
 from ..errors import WsclocError
 from ..io import read_json
 from ..pose.config import PoseTrainConfig
@@ -87,6 +88,7 @@ class RunOptions:
     seed: int = 0
     device: str | None = None
     progress: bool = True
+    reference: str | None = None  # eval's --reference (dense: a dense-SfM reference)
 
 
 def _log(msg: str) -> None:
@@ -167,7 +169,7 @@ def run_all(opts: RunOptions) -> dict:
                    lambda model=model, name=name, switches=switches: _pose(run, model, name, switches, opts),
                    timings)
     result: dict = {}
-    _stage("eval", False, lambda: result.update(metrics=_eval(run)), timings)
+    _stage("eval", False, lambda: result.update(metrics=_eval(run, opts.reference)), timings)
     metrics = result["metrics"]
     if metrics.get("failed"):
         timings["total"] = sum(timings.values())
@@ -200,11 +202,18 @@ def _pose(run: RunDir, model: str, name: str, switches: dict, opts: RunOptions) 
     pose_main(cfg, run, log=_log, progress=opts.progress)
 
 
-def _eval(run: RunDir) -> dict:
+def _eval(run: RunDir, reference: str | None = None) -> dict:
     """The evaluation; once the models are trained a failure here must not fail the run: it is
-    reported with the command that redoes it, and the trained models stay usable."""
+    reported with the command that redoes it, and the trained models stay usable.  A reference
+    that cannot be built leaves the evaluation without it."""
     try:
-        return eval_main(EvalConfig(), run)
+        try:
+            return eval_main(EvalConfig(reference=reference), run)
+        except WsclocError as e:
+            if reference is None:
+                raise
+            _log(f"run: eval: no {reference} reference ({e}); evaluating without it")
+            return eval_main(EvalConfig(), run)
     except WsclocError as e:
         _log(f"run: eval: {e}")
         return {"failed": f"the evaluation stopped ({e}); the trained models are in {run.path / 'pose'} and "
@@ -224,7 +233,7 @@ def _command(args) -> int:
         data=args.data, run=args.run, preset=args.preset, every=args.every, init=args.init,
         prepare={k: getattr(args, k) for k in PREPARE_FLAGS if k != "every"},
         models=tuple(args.model), backbone=args.backbone,
-        seed=args.seed, device=args.device, progress=not args.quiet,
+        seed=args.seed, device=args.device, progress=not args.quiet, reference=args.reference,
     )
     run_all(opts)
     return 0
@@ -265,6 +274,9 @@ def register(sub) -> None:
                         "train as RUN/pose/MODEL-baseline and RUN/pose/MODEL-wscloc")
     p.add_argument("--backbone", default=None,
                    help="backbone of the pose regressor(s) (default: the preset's for PoseNet, the model's own otherwise)")
+    p.add_argument("--reference", choices=REFERENCES, default=None,
+                   help="evaluate against a dense-SfM reference of every frame of the run (data without ground "
+                        "truth: a photo folder, a video), built once into RUN/reference/dense/")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
     p.add_argument("--threads", type=int, default=0,
