@@ -375,6 +375,7 @@ def test_a_dense_sfm_reference_stands_in_for_missing_ground_truth(complete_run, 
         assert p["translation"] == pytest.approx(s * want[name]["translation"], rel=1e-6)
         assert p["rotation_deg"] == pytest.approx(want[name]["rotation_deg"], abs=1e-6)
     assert "ref. units" in (copy / "eval" / "report.html").read_text()
+    assert "frames with the dense-SfM reference" in format_summary(m)
     # built once: a second evaluation reuses it
     eval_main(EvalConfig(pose=["baseline"], reference="dense", **FAST), copy, log=lambda s: None)
     assert built == ["colmap-defaults"]

@@ -500,8 +500,9 @@ def format_summary(metrics: dict) -> str:
         th = " ".join(f"{t:g}/{r:g}" for t, r in metrics.get("thresholds", []))
         head = ("model", "dir", "med t", "med r(deg)", "mean t", "mean r", f"under {th}")
         widths = [max(len(str(r[i])) for r in [head, *rows]) for i in range(len(head))]
+        truth = "the dense-SfM reference" if metrics.get("reference") else "ground truth"
         lines.append(f"test split ({metrics.get('test_frames_with_gt', 0)} of {metrics.get('test_frames')} frames with "
-                     f"ground truth; translation in ground-truth units):")
+                     f"{truth}; translation in {truth} units):")
         for r in [head, *rows]:
             lines.append("  " + "  ".join(str(c).ljust(w) for c, w in zip(r, widths)))
     cov = metrics.get("test_coverage")
