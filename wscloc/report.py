@@ -259,11 +259,11 @@ def _yes(v) -> str:
     return "yes" if v else "no"
 
 
-def _coverage_note(cov: dict | None) -> str:
+def _coverage_note(cov: dict | None, u: str = "m") -> str:
     if not cov:
         return ""
-    return (f" Test views are a median {cov['nearest_m']:.3g} m / {cov['nearest_deg']:.3g}° from the nearest kept "
-            f"training frame; the best kept pose as the answer scores {cov['retrieval_m']:.3g} m / "
+    return (f" Test views are a median {cov['nearest_m']:.3g} {u} / {cov['nearest_deg']:.3g}° from the nearest kept "
+            f"training frame; the best kept pose as the answer scores {cov['retrieval_m']:.3g} {u} / "
             f"{cov['retrieval_deg']:.3g}° (ground truth).")
 
 
@@ -291,9 +291,10 @@ def tables(m: dict) -> list[tuple[str, list[str], list[list[str]], str]]:
         truth = "the dense-SfM reference" if m.get("reference") else "ground truth"
         out.append(("Test split: pose errors", head, rows,
                     f"{m.get('test_frames_with_gt')} of {m.get('test_frames')} test frames with {truth}. Translation "
-                    f"in {truth} units (metres for 7-Scenes, Cambridge and the built-in scene). Each model's label "
-                    f"frame is mapped to ground truth by one Sim(3) fitted to its training labels only. Threshold "
-                    f"columns: fraction of test frames under both limits." + _coverage_note(m.get("test_coverage"))))
+                    f"in {truth} units" + ("" if m.get("reference") else " (metres for 7-Scenes, Cambridge and the "
+                                           "built-in scene)") + ". Each model's label "
+                    f"frame is mapped to {truth} by one Sim(3) fitted to its training labels only. Threshold "
+                    f"columns: fraction of test frames under both limits." + _coverage_note(m.get("test_coverage"), u)))
     lab = m.get("labels", {})
     if lab.get("initial") or lab.get("refined"):
         rows = []
@@ -306,11 +307,12 @@ def tables(m: dict) -> list[tuple[str, list[str], list[list[str]], str]]:
             rows.append([src, f"{q.get('labelled')}/{q.get('frames')}", _f(e.get("trans_median"), ".4g"),
                          _f(e.get("trans_mean"), ".4g"), _f(e.get("rot_median_deg"), ".3g"),
                          _f(e.get("rot_mean_deg"), ".3g"), _f((q.get("alignment") or {}).get("scale"), ".4g")])
-        note = "Labels of the kept training frames after one Sim(3) alignment to ground truth (fitted on registered / given frames)."
+        truth = "the dense-SfM reference" if m.get("reference") else "ground truth"
+        note = f"Labels of the kept training frames after one Sim(3) alignment to {truth} (fitted on registered / given frames)."
         notes = [q.get("note") for q in (lab.get("initial"), lab.get("refined")) if q and q.get("note")]
         if notes:
             note += " Note: " + notes[0]
-        out.append(("Label quality before and after WFT-NeRF", ["labels", "frames", "median t (m)", "mean t (m)",
+        out.append(("Label quality before and after WFT-NeRF", ["labels", "frames", f"median t ({u})", f"mean t ({u})",
                                                                "median r (deg)", "mean r (deg)", "Sim(3) scale"], rows, note))
     p = m.get("psnr") or {}
     if p:
@@ -406,8 +408,8 @@ def headline(m: dict) -> list[str]:
     e0 = (lab.get("initial") or {}).get("errors")
     e1 = (lab.get("refined") or {}).get("errors")
     if e0 and e1:
-        out.append(f"Label error (median): {e0['trans_median']:.3g} m / {e0['rot_median_deg']:.3g}° initial → "
-                   f"{e1['trans_median']:.3g} m / {e1['rot_median_deg']:.3g}° after WFT-NeRF.")
+        out.append(f"Label error (median): {e0['trans_median']:.3g} {u} / {e0['rot_median_deg']:.3g}° initial → "
+                   f"{e1['trans_median']:.3g} {u} / {e1['rot_median_deg']:.3g}° after WFT-NeRF.")
     te = ((m.get("psnr") or {}).get("test_views") or {}).get("psnr_mean")
     if te is not None:
         out.append(f"WFT-NeRF test-view PSNR {te:.2f} dB.")
