@@ -66,9 +66,13 @@ class Log:
         self.earlier: list[dict] = []
 
     def all_commands(self) -> list[dict]:
-        """Earlier invocations' commands on the same WORK, then this one's (a command run again
-        mostly reuses finished stages, so both times stay listed)."""
-        return self.earlier + self.commands
+        """Each command run on this WORK once, with the longest of its times: the invocation that
+        ran its stages (a command run again mostly reuses finished stages)."""
+        longest: dict[str, dict] = {}
+        for c in self.earlier + self.commands:
+            if c["command"] not in longest or c["seconds"] > longest[c["command"]]["seconds"]:
+                longest[c["command"]] = c
+        return list(longest.values())
 
     def sh(self, cmd: list[str], what: str) -> float:
         shown = shlex.join(["wscloc", *cmd[3:]] if cmd[:3] == wscloc() else cmd)
@@ -335,7 +339,8 @@ def results_markdown(args, work: Path, everies, metrics, nerf_metrics, nerf_abla
               f"`run{sparse}/eval/metrics.json` (models[pose/posenet-refined], pose/posenet-rvs, pose/posenet-if, pose/wscloc).", ""]
 
     # run times
-    L += ["## Run times", "", "| what | command | seconds |", "| --- | --- | --- |"]
+    L += ["## Run times", "", "Wall time of the invocation that ran each command's stages (later invocations reuse "
+          "them).", "", "| what | command | seconds |", "| --- | --- | --- |"]
     for c in log.all_commands():
         L.append(f"| {c['what']} | `{c['command'].replace(str(work), 'WORK')}` | {c['seconds']:.0f} |")
     if not log.all_commands():
