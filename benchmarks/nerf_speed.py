@@ -522,17 +522,14 @@ def _flat(v, digits=4) -> str:
 
 
 def docs_section(res: dict) -> str:
-    """The nerf_speed section of docs/BENCHMARKS.md: command, machine, the side-by-side summary
-    and every cheap-win measurement as recorded in the JSON."""
+    """The nerf_speed section of docs/BENCHMARKS.md: command, machine and the side-by-side
+    summary (the cheap wins and the rest stay in the JSON; the prose below the section reads them)."""
     m = res["machine"]
     lines = ["## Stage 3 speed: fast grid backend vs the paper-faithful MLP (`benchmarks/nerf_speed.py`)", "",
              f"Command: `{res['command'].replace(res['run'], 'RUN')} --update-docs` (RUN: the built-in `room` scene, "
-             "`prepare --every 10`, `label --init noisy --noise-t 0.1 --noise-r 5`), commit "
-             f"{res.get('commit', '?')}, {res['wall_seconds'] / 60:.0f} min in all.", "",
+             "`prepare --every 10`, `label --init noisy --noise-t 0.1 --noise-r 5`), "
+             f"{res['wall_seconds'] / 60:.0f} min in all; every measurement is in its JSON.", "",
              f"Machine: {_flat(m)}.", "", "```", summary(res), "```"]
-    if "wins" in res:
-        lines += ["", "Cheap wins, each timed on the same trained state of the fast backend (from the JSON):", ""]
-        lines += [f"* {k}: {_flat(v)}" for k, v in res["wins"].items()]
     return "\n".join(lines) + "\n"
 
 
