@@ -161,6 +161,45 @@ def test_metrics_match_an_independent_computation(complete_run):
     assert "nearest kept frame" in text
 
 
+def test_localize_uses_the_runs_main_model_and_skips_depth_maps(complete_run, tmp_path, capsys):
+    from wscloc.cli import main
+    from wscloc.io import write_image
+    from wscloc.pose.localize import localize_run
+
+    run, metrics = complete_run
+    copy = tmp_path / "run"
+    shutil.copytree(run.path, copy)
+    folder = tmp_path / "seq-01"  # colour frames and 16-bit depth maps side by side, as 7-Scenes has them
+    frame = run.frames("test")[0]
+    folder.mkdir()
+    shutil.copy(run.image_path(frame), folder / "frame-000000.color.png")
+    write_image(folder / "frame-000000.depth.png", np.full((30, 40), 1200, np.uint16))
+    # the model the evaluation measured better by default, without --name
+    best = metrics["best"]
+    assert best in ("pose/baseline", "pose/wscloc")
+    loc = localize_run(copy, [folder], tmp_path / "a.txt")
+    assert loc.model_dir == best and loc.skipped == 1 and [Path(n).name for n in loc.names] == ["frame-000000.color.png"]
+    pred = read_hloc_ref(copy / "eval" / metrics["models"][best]["predictions"])
+    assert np.allclose(read_hloc_ref(tmp_path / "a.txt")[str(folder / "frame-000000.color.png")], pred[frame.name],
+                       atol=1e-9)
+    # with ground truth, the same poses in metres beside them (the model's training Sim(3))
+    sim3 = json.loads((copy / best / "model.json").read_text())["label_to_gt"]
+    metres = read_hloc_ref(tmp_path / "a_gt.txt")[str(folder / "frame-000000.color.png")]
+    label = read_hloc_ref(tmp_path / "a.txt")[str(folder / "frame-000000.color.png")]
+    s, R, t = sim3["scale"], np.asarray(sim3["rotation"]), np.asarray(sim3["translation"])
+    assert np.allclose(metres[:3, 3], s * R @ label[:3, 3] + t, atol=1e-6)
+    assert np.allclose(metres[:3, :3], R @ label[:3, :3], atol=1e-6)
+    # without an evaluation: the WSCLoc model
+    shutil.rmtree(copy / "eval")
+    assert localize_run(copy, [folder], tmp_path / "b.txt").model_dir == "pose/wscloc"
+    # the command line: exit 0, says what it skipped and which model it used; a wrong name lists the models
+    assert main(["localize", str(copy), str(folder), "--out", str(tmp_path / "c.txt")]) == 0
+    err = capsys.readouterr().err
+    assert "skipped 1 files" in err and "from pose/wscloc" in err
+    assert main(["localize", str(copy), str(folder), "--out", str(tmp_path / "d.txt"), "--name", "nosuch"]) == 2
+    assert "found pose/baseline, pose/wscloc" in capsys.readouterr().err
+
+
 def test_pose_models_are_found_generically_and_can_be_chosen(complete_run, tmp_path):
     run, _ = complete_run
     copy = tmp_path / "run"
@@ -255,15 +294,20 @@ def test_missing_stages_say_which_stage_to_run(complete_run, tmp_path, capsys):
     assert (baseline_only / "eval" / "report.html").is_file()
 
 
-def test_without_ground_truth_it_reports_what_it_can(complete_run, tmp_path):
-    run, _ = complete_run
+def _copy_with_frames(run, tmp_path, edit) -> Path:
+    """A copy of the run without its evaluation, its frames.json list passed through ``edit``."""
     copy = tmp_path / "run"
     shutil.copytree(run.path, copy, ignore=shutil.ignore_patterns("eval"))
     fj = copy / "prepare" / "frames.json"
     frames = json.loads(fj.read_text())
-    for f in frames["frames"]:
-        f["gt_c2w"] = None
+    frames["frames"] = edit(frames["frames"])
     fj.write_text(json.dumps(frames))
+    return copy
+
+
+def test_without_ground_truth_it_reports_what_it_can(complete_run, tmp_path):
+    run, _ = complete_run
+    copy = _copy_with_frames(run, tmp_path, lambda frames: [{**f, "gt_c2w": None} for f in frames])
     nerf_metrics = copy / "nerf" / "metrics.json"  # a dataset without ground truth has no test-view PSNR
     nm = json.loads(nerf_metrics.read_text())
     del nm["test_views"]
@@ -277,6 +321,81 @@ def test_without_ground_truth_it_reports_what_it_can(complete_run, tmp_path):
     # no cached synthetic views for the baseline: views rendered at perturbed poses instead
     assert "synthetic_views.png" in m["report"]["figures"]
     assert "no ground-truth poses" in (copy / "eval" / "report.html").read_text()
+
+
+def test_without_evaluation_frames_it_still_writes_a_report(complete_run, tmp_path):
+    run, _ = complete_run
+    copy = _copy_with_frames(run, tmp_path, lambda frames: [f for f in frames if f["split"] == "train"])
+    # intrinsics that prepare guessed, and the label stage refined: the report says so
+    (copy / "prepare" / "summary.json").write_text(json.dumps(
+        {"intrinsics": "guessed from a 60 degree field of view", "intrinsics_guessed": True}))
+    cfg = copy / "labels" / "initial" / "config.json"
+    cfg.write_text(json.dumps({**(json.loads(cfg.read_text()) if cfg.is_file() else {}), "refine_intrinsics": True}))
+    m = eval_main(EvalConfig(**FAST), copy, log=lambda s: None)
+    assert any("guessed from a 60 degree" in n and "SfM refined them" in n for n in m["notes"])
+    assert m["test_frames"] == 0 and m["best"] is None and set(m["models"]) == {"pose/baseline", "pose/wscloc"}
+    assert any("no evaluation frames" in n for n in m["notes"])
+    assert (copy / "eval" / "predictions.txt").read_text() == ""
+    assert "no evaluation frames" in (copy / "eval" / "report.html").read_text()
+
+
+def test_a_dense_sfm_reference_stands_in_for_missing_ground_truth(complete_run, tmp_path, monkeypatch):
+    from wscloc import dense_reference
+    from wscloc.sfm import SfmResult
+
+    run, metrics = complete_run
+    truth = {f.name: f for f in run.frames()}
+    copy = _copy_with_frames(run, tmp_path, lambda frames: [{**f, "gt_c2w": None} for f in frames])
+    # the reference: ground truth in another similarity frame (scale 2.5), one test frame unregistered
+    s, R, t = 2.5, Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix(), np.array([1.0, -2.0, 0.5])
+    missing = run.frames("test")[-1].name
+    built = []
+
+    def fake_sfm(images, image_dir, work, options, log=None, **kw):
+        built.append(options.preset)
+        poses = {}
+        for im in images:
+            if im.name != missing:
+                c2w = np.eye(4)
+                c2w[:3, :3], c2w[:3, 3] = R @ truth[im.name].gt_c2w[:3, :3], s * R @ truth[im.name].gt_c2w[:3, 3] + t
+                poses[im.name] = c2w
+        return SfmResult(poses, {im.name: im.intrinsics for im in images}, np.zeros((0, 3)), np.zeros((0, 3), np.uint8),
+                         np.zeros(0), {missing: "not registered"})
+
+    monkeypatch.setattr(dense_reference, "run_sfm", fake_sfm)
+    m = eval_main(EvalConfig(pose=["baseline"], reference="dense", **FAST), copy, log=lambda s: None)
+    assert built == ["colmap-defaults"] and (copy / "reference" / "dense" / "reference.json").is_file()
+    assert m["reference"]["registered"] == len(truth) - 1 and m["test_frames_with_gt"] == 2
+    assert any("dense-SfM reference, not ground truth" in n for n in m["notes"])
+    # the errors are the ground-truth ones in the reference's units: translations x 2.5
+    got = {p["name"]: p for p in m["models"]["pose/baseline"]["per_frame"]}
+    want = {p["name"]: p for p in metrics["models"]["pose/baseline"]["per_frame"]}
+    assert set(got) == set(want) - {missing}
+    for name, p in got.items():
+        assert p["translation"] == pytest.approx(s * want[name]["translation"], rel=1e-6)
+        assert p["rotation_deg"] == pytest.approx(want[name]["rotation_deg"], abs=1e-6)
+    assert "ref. units" in (copy / "eval" / "report.html").read_text()
+    assert "frames with the dense-SfM reference" in format_summary(m)
+    # built once: a second evaluation reuses it
+    eval_main(EvalConfig(pose=["baseline"], reference="dense", **FAST), copy, log=lambda s: None)
+    assert built == ["colmap-defaults"]
+
+
+def test_the_summary_says_plainly_when_the_baseline_beats_wscloc(complete_run):
+    from wscloc.report import comparison
+
+    _, metrics = complete_run
+    m = json.loads(json.dumps(metrics))
+    base, ws = m["models"]["pose/baseline"], m["models"]["pose/wscloc"]
+    base["errors"].update(trans_median=1.46, rot_median_deg=10.0)
+    ws["errors"].update(trans_median=1.87, rot_median_deg=12.0)
+    m["best"] = "pose/baseline"
+    text = format_summary(m)
+    assert "The baseline beats WSCLoc on this run" in text and "1.46" in text and "1.87" in text
+    assert "`wscloc localize` uses pose/baseline" in text and "label frame" in text
+    ws["errors"].update(trans_median=1.0)
+    m["best"] = "pose/wscloc"
+    assert comparison(m).startswith("WSCLoc beats the baseline") and "localize" not in comparison(m)
 
 
 # -- the report -------------------------------------------------------------------------------

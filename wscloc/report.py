@@ -259,12 +259,17 @@ def _yes(v) -> str:
     return "yes" if v else "no"
 
 
-def _coverage_note(cov: dict | None) -> str:
+def _coverage_note(cov: dict | None, u: str = "m") -> str:
     if not cov:
         return ""
-    return (f" Test views are a median {cov['nearest_m']:.3g} m / {cov['nearest_deg']:.3g}° from the nearest kept "
-            f"training frame; the best kept pose as the answer scores {cov['retrieval_m']:.3g} m / "
+    return (f" Test views are a median {cov['nearest_m']:.3g} {u} / {cov['nearest_deg']:.3g}° from the nearest kept "
+            f"training frame; the best kept pose as the answer scores {cov['retrieval_m']:.3g} {u} / "
             f"{cov['retrieval_deg']:.3g}° (ground truth).")
+
+
+def _unit(m: dict) -> str:
+    """The unit of translation errors: metres, or the dense-SfM reference's own units."""
+    return "ref. units" if m.get("reference") else "m"
 
 
 def tables(m: dict) -> list[tuple[str, list[str], list[list[str]], str]]:
@@ -272,9 +277,10 @@ def tables(m: dict) -> list[tuple[str, list[str], list[list[str]], str]]:
     out = []
     models = m.get("models", {})
     th = m.get("thresholds", [])
+    u = _unit(m)
     if any(v.get("errors") for v in models.values()):
-        head = ["model", "dir", "median t (m)", "median r (deg)", "mean t (m)", "mean r (deg)"] + \
-               [f"< {t:g} m, {r:g}°" for t, r in th]
+        head = ["model", "dir", f"median t ({u})", "median r (deg)", f"mean t ({u})", "mean r (deg)"] + \
+               [f"< {t:g} {u}, {r:g}°" for t, r in th]
         rows = []
         for name, v in models.items():
             e = v.get("errors") or {}
@@ -282,11 +288,13 @@ def tables(m: dict) -> list[tuple[str, list[str], list[list[str]], str]]:
                   for t in v.get("thresholds", [])] or ["-"] * len(th)
             rows.append([v["title"] + (" (main)" if name == m.get("main") else ""), name, _f(e.get("trans_median"), ".4g"),
                          _f(e.get("rot_median_deg"), ".3g"), _f(e.get("trans_mean"), ".4g"), _f(e.get("rot_mean_deg"), ".3g")] + fr)
+        truth = "the dense-SfM reference" if m.get("reference") else "ground truth"
         out.append(("Test split: pose errors", head, rows,
-                    f"{m.get('test_frames_with_gt')} of {m.get('test_frames')} test frames with ground truth. Translation "
-                    f"in ground-truth units (metres for 7-Scenes, Cambridge and the built-in scene). Each model's label "
-                    f"frame is mapped to ground truth by one Sim(3) fitted to its training labels only. Threshold "
-                    f"columns: fraction of test frames under both limits." + _coverage_note(m.get("test_coverage"))))
+                    f"{m.get('test_frames_with_gt')} of {m.get('test_frames')} test frames with {truth}. Translation "
+                    f"in {truth} units" + ("" if m.get("reference") else " (metres for 7-Scenes, Cambridge and the "
+                                           "built-in scene)") + ". Each model's label "
+                    f"frame is mapped to {truth} by one Sim(3) fitted to its training labels only. Threshold "
+                    f"columns: fraction of test frames under both limits." + _coverage_note(m.get("test_coverage"), u)))
     lab = m.get("labels", {})
     if lab.get("initial") or lab.get("refined"):
         rows = []
@@ -299,11 +307,12 @@ def tables(m: dict) -> list[tuple[str, list[str], list[list[str]], str]]:
             rows.append([src, f"{q.get('labelled')}/{q.get('frames')}", _f(e.get("trans_median"), ".4g"),
                          _f(e.get("trans_mean"), ".4g"), _f(e.get("rot_median_deg"), ".3g"),
                          _f(e.get("rot_mean_deg"), ".3g"), _f((q.get("alignment") or {}).get("scale"), ".4g")])
-        note = "Labels of the kept training frames after one Sim(3) alignment to ground truth (fitted on registered / given frames)."
+        truth = "the dense-SfM reference" if m.get("reference") else "ground truth"
+        note = f"Labels of the kept training frames after one Sim(3) alignment to {truth} (fitted on registered / given frames)."
         notes = [q.get("note") for q in (lab.get("initial"), lab.get("refined")) if q and q.get("note")]
         if notes:
             note += " Note: " + notes[0]
-        out.append(("Label quality before and after WFT-NeRF", ["labels", "frames", "median t (m)", "mean t (m)",
+        out.append(("Label quality before and after WFT-NeRF", ["labels", "frames", f"median t ({u})", f"mean t ({u})",
                                                                "median r (deg)", "mean r (deg)", "Sim(3) scale"], rows, note))
     p = m.get("psnr") or {}
     if p:
@@ -350,27 +359,63 @@ def _html_table(head, rows) -> str:
     return f"<table><thead><tr>{th}</tr></thead><tbody>{body}</tbody></table>"
 
 
+def comparison(m: dict) -> str | None:
+    """Plain sentences on which model did better on this run (median translation error): each
+    WSCLoc model against the baseline of the same regressor, else the best one (metrics.json's
+    "best"); None when nothing was measured."""
+    models, best = m.get("models", {}), m.get("best")
+    if best is None:
+        return None
+    measured = {name: v for name, v in models.items() if v.get("errors")}
+    out = []
+    for wn, w in measured.items():
+        base = [(bn, b) for bn, b in measured.items() if b.get("kind") == "baseline" and b.get("model") == w.get("model")]
+        if w.get("kind") != "wscloc" or not base:
+            continue
+        bn, b = base[0]
+        ew, eb = w["errors"], b["errors"]
+        pair = (f"{eb['trans_median']:.3g} / {eb['rot_median_deg']:.3g}° for {b['title']} ({bn}) against "
+                f"{ew['trans_median']:.3g} / {ew['rot_median_deg']:.3g}° for {w['title']} ({wn})")
+        if eb["trans_median"] < ew["trans_median"]:
+            out.append(f"The baseline beats WSCLoc on this run: median error {pair}.")
+        else:
+            out.append(f"WSCLoc beats the baseline on this run: median error {pair}.")
+    if not out:
+        out.append(f"Best on this run: {models[best]['title']} ({best}).")
+    if best != m.get("main"):
+        out.append(f"`wscloc localize` uses {best} by default (the better one); predictions.txt holds {m.get('main')}, "
+                   f"the others are in predictions_NAME.txt.")
+    return " ".join(out)
+
+
 def headline(m: dict) -> list[str]:
     """Two or three sentences a reader wants first."""
     out = []
+    split = m.get("test_split")
+    if split and split != "the dataset's test split":
+        out.append(f"Evaluation frames: {split}.")
     main = m.get("models", {}).get(m.get("main"), {})
     e = main.get("errors")
+    u = _unit(m)
     if e:
-        out.append(f"{main['title']}: median error {e['trans_median']:.3g} m / {e['rot_median_deg']:.3g}° on "
-                   f"{e['count']} test frames (mean {e['trans_mean']:.3g} m / {e['rot_mean_deg']:.3g}°).")
+        out.append(f"{main['title']}: median error {e['trans_median']:.3g} {u} / {e['rot_median_deg']:.3g}° on "
+                   f"{e['count']} test frames (mean {e['trans_mean']:.3g} {u} / {e['rot_mean_deg']:.3g}°).")
     base = [v for k, v in m.get("models", {}).items() if k != m.get("main") and v.get("kind") == "baseline" and v.get("errors")]
     if base:
         b = base[0]["errors"]
-        out.append(f"{base[0]['title']} (baseline): {b['trans_median']:.3g} m / {b['rot_median_deg']:.3g}°.")
+        out.append(f"{base[0]['title']} (baseline): {b['trans_median']:.3g} {u} / {b['rot_median_deg']:.3g}°.")
     lab = m.get("labels", {})
     e0 = (lab.get("initial") or {}).get("errors")
     e1 = (lab.get("refined") or {}).get("errors")
     if e0 and e1:
-        out.append(f"Label error (median): {e0['trans_median']:.3g} m / {e0['rot_median_deg']:.3g}° initial → "
-                   f"{e1['trans_median']:.3g} m / {e1['rot_median_deg']:.3g}° after WFT-NeRF.")
+        out.append(f"Label error (median): {e0['trans_median']:.3g} {u} / {e0['rot_median_deg']:.3g}° initial → "
+                   f"{e1['trans_median']:.3g} {u} / {e1['rot_median_deg']:.3g}° after WFT-NeRF.")
     te = ((m.get("psnr") or {}).get("test_views") or {}).get("psnr_mean")
     if te is not None:
         out.append(f"WFT-NeRF test-view PSNR {te:.2f} dB.")
+    verdict = comparison(m)
+    if verdict:
+        out.append(verdict)
     return out
 
 
@@ -436,7 +481,8 @@ def write_report(directory: str | Path, d: ReportData) -> dict:
         md += [f"## {heading}", "", _md_table(head, rows), ""] + ([f"_{foot}_", ""] if foot else [])
     for file, heading, caption, _ in figures:
         md += [f"## {heading}", "", f"![{heading}]({file})", "", f"_{caption}_", ""]
-    md += ["Predictions (hloc format, world-to-camera in the label frame): "
+    md += ["Predictions (hloc format, world-to-camera in the label frame: arbitrary SfM units unless mapped by the "
+           "Sim(3) in their .json): "
            + ", ".join(f"`{v['predictions']}`" for v in m.get("models", {}).values()) + "; all numbers: `metrics.json`.", ""]
     atomic_write_text(directory / "report.md", "\n".join(md))
 
@@ -453,7 +499,8 @@ def write_report(directory: str | Path, d: ReportData) -> dict:
         uri = "data:image/png;base64," + base64.b64encode(png).decode("ascii")
         parts.append(f"<h2>{e(heading)}</h2><figure><img src='{uri}' alt='{e(heading)}'>"
                      f"<figcaption>{e(caption)}</figcaption></figure>")
-    parts.append("<p class='foot'>Predictions (hloc format, world-to-camera in the label frame): "
+    parts.append("<p class='foot'>Predictions (hloc format, world-to-camera in the label frame: arbitrary SfM units "
+                 "unless mapped by the Sim(3) in their .json): "
                  + ", ".join(f"<code>{e(v['predictions'])}</code>" for v in m.get("models", {}).values())
                  + "; every number: <code>metrics.json</code>.</p></body></html>")
     atomic_write_text(directory / "report.html", "\n".join(parts))
