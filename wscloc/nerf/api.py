@@ -71,9 +71,11 @@ def pixel_xy(intr: Intrinsics, uv: np.ndarray) -> np.ndarray:
 def render_xy(model: WFTNeRF, cfg, c2w_n: torch.Tensor, xy: torch.Tensor, scale: torch.Tensor, near: float,
               far: float, app: torch.Tensor, trn: torch.Tensor, tim: torch.Tensor, *, with_transient: bool = False,
               coarse_only: bool = False, chunk: int = 4096, perturb: bool = False,
-              generator: torch.Generator | None = None) -> RenderOutput:
+              generator: torch.Generator | None = None, progress: float | None = None) -> RenderOutput:
     """Render rays of ONE camera: c2w_n (4, 4) sim(3) normalised, xy (M, 2), scale () sim(3)
-    scale, codes app (A,), trn (T,), tim (E,).  Chunked; gradients flow when enabled."""
+    scale, codes app (A,), trn (T,), tim (E,).  Chunked; gradients flow when enabled.
+    ``progress``: the training progress whose coarse-to-fine encoding to use (None: a trained
+    field's, every frequency)."""
     dev = c2w_n.device
     outs = []
     m = xy.shape[0]
@@ -83,7 +85,7 @@ def render_xy(model: WFTNeRF, cfg, c2w_n: torch.Tensor, xy: torch.Tensor, scale:
         o, d = camera_rays(c2w_n.expand(r, 4, 4), sub)
         rays = Rays(o, d, scale.expand(r), torch.full((r,), near, device=dev), torch.full((r,), far, device=dev),
                     app.expand(r, -1), trn.expand(r, -1), tim.expand(r, -1))
-        outs.append(render_rays_auto(model.field, rays, cfg.n_coarse, cfg.n_fine, progress=None, perturb=perturb,
+        outs.append(render_rays_auto(model.field, rays, cfg.n_coarse, cfg.n_fine, progress=progress, perturb=perturb,
                                      generator=generator, with_transient=with_transient and cfg.transient,
                                      beta_min=cfg.beta_min, coarse_only=coarse_only, need_coarse_rgb=False))
     if len(outs) == 1:
@@ -121,6 +123,9 @@ class NerfRenderer:
         self.index = {n: i for i, n in enumerate(self.names)}
         self.sequences = sequences
         self.time_indices = time_indices
+        # A field still in training renders with the coarse-to-fine encoding of its progress:
+        # the frequencies it has not reached yet are untrained.
+        self.progress: float | None = None
 
     # -- loading --------------------------------------------------------------------------
     @classmethod
@@ -232,7 +237,7 @@ class NerfRenderer:
                 out = render_xy(self.model, self.cfg, rigid_to_normalised(Pi, self.norm, self.device), xy,
                                 torch.ones((), dtype=torch.float64, device=self.device), self.norm.near, self.norm.far,
                                 app, trn, tim, with_transient=with_transient, coarse_only=coarse_only,
-                                chunk=chunk or self.cfg.render_chunk)
+                                chunk=chunk or self.cfg.render_chunk, progress=self.progress)
                 rgbs.append(out.rgb.float().clamp(0, 1).reshape(H, W, 3).cpu().numpy())
                 acc = out.opacity.float().reshape(H, W).cpu().numpy()
                 d = out.depth.double().reshape(H, W).cpu().numpy() * self.norm.scale
@@ -257,7 +262,7 @@ class NerfRenderer:
             app, trn, tim = self._encode(codes_list[i])
             r = render_xy(self.model, self.cfg, Pn[i], xy, torch.ones((), dtype=torch.float64, device=self.device),
                           self.norm.near, self.norm.far, app, trn, tim, coarse_only=coarse_only,
-                          chunk=self.cfg.render_chunk)
+                          chunk=self.cfg.render_chunk, progress=self.progress)
             d = r.depth * self.norm.scale
             nan = torch.full_like(d, float("nan"))
             out.append(torch.where(r.opacity >= min_opacity, d, nan))

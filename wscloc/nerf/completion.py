@@ -47,6 +47,7 @@ def complete_frames(tr: "Trainer") -> dict[str, MatchedPose]:
     d = tr.data
     renderer = NerfRenderer(tr.model, tr.poses, tr.norm, tr.cfg, d.names, tr.device, d.sequences, d.time_indices,
                             freeze=False)
+    renderer.progress = tr.progress()
     cfg = RenderMatchConfig(width=tr.cfg.complete_width)
     refined = tr.refined_c2w()
     results: dict[str, MatchedPose] = {}

@@ -57,6 +57,7 @@ from ..formats.colmap import find_model, read_colmap_poses
 from ..geometry import align_poses_sim3, pose_errors, umeyama
 from ..io import atomic_directory, atomic_write_json, read_json
 from ..metrics import (
+    FIT_STATUSES,
     MIN_ALIGNMENT_FRAMES,
     alignment_mask,
     label_quality,
@@ -397,7 +398,8 @@ def _model_metrics(ev: Evaluation, m: PoseModel, log) -> None:
         log(f"eval: {m.name}: {w.message}")
     ev.predictions[m.name] = loc.c2w
     if ev.gt_train and ev.test_gt:
-        interp = {n for n, st in label_status(ev.run.labels_dir(m.labels)).items() if st == "interpolated"}
+        # interpolated and field-completed labels do not fix the Sim(3) (wscloc.metrics)
+        interp = {n for n, st in label_status(ev.run.labels_dir(m.labels)).items() if st not in FIT_STATUSES}
         s, R, t, fit = label_to_gt_sim3(m, ev.label_sets[m.labels], {f.name: f for f in ev.train}, interp)
         entry.update(_test_errors(loc.c2w, ev.test, s, R, t, ev.cfg.thresholds))
         entry["alignment"] = {"scale": s, "rotation": R.tolist(), "translation": t.tolist(), "fit_frames": len(fit),
