@@ -354,3 +354,177 @@ def test_cli_switches_and_config_file(tmp_path, capsys):
     rc = main(["synth", str(tmp_path / "o"), "--preset", "tiny", "--config", str(conf)])
     assert rc == 2 and "unknown key" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+# -- the street and object scenes ---------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def street_dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("street") / "data"
+    assert main(["synth", str(out), "--preset", "street-tiny", "--quiet"]) == 0
+    return out, preset_config("street-tiny", 0)
+
+
+@pytest.fixture(scope="module")
+def object_dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("object") / "data"
+    assert main(["synth", str(out), "--preset", "object-tiny", "--quiet"]) == 0
+    return out, preset_config("object-tiny", 0)
+
+
+def _frames(root, cfg):
+    """(sequence index from 0, frame, rgb, depth, pose) of every frame of a dataset."""
+    for s in range(cfg.sequences):
+        for i in range(cfg.frames):
+            rgb, depth, pose = _read_frame(root, s + 1, i)
+            yield s, i, rgb, depth, pose
+
+
+def _surface_distance(boxes, points):
+    """(N,) distance of each point (N, 3) to the nearest box surface."""
+    best = np.full(len(points), np.inf)
+    for box in boxes:
+        q = np.abs((points - box.centre) @ box.rotation) - box.half
+        outside = np.linalg.norm(np.maximum(q, 0.0), axis=1)
+        inside = -np.max(q, axis=1)
+        best = np.minimum(best, np.where(np.all(q <= 0, axis=1), inside, outside))
+    return best
+
+
+def _depth_points(depth, pose, K):
+    """World points (N, 3) of the pixels with valid depth."""
+    ok = np.isfinite(depth).reshape(-1)
+    o, d = pixel_to_ray(pixel_grid(K.width, K.height).reshape(-1, 2)[ok], K.K, pose)
+    return o + depth.reshape(-1)[ok, None] * d
+
+
+@pytest.mark.parametrize("which", ["street", "object"])
+def test_new_scenes_have_the_layout_and_exact_poses(which, street_dataset, object_dataset):
+    """Every valid depth pixel, lifted with its frame's stored pose, lies on a surface of the
+    scene (the transients placed for that frame); with the pose 3 cm off, most do not."""
+    root, cfg = street_dataset if which == "street" else object_dataset
+    assert (root / "TrainSplit.txt").read_text().split() == ["sequence1", "sequence2"]
+    assert (root / "TestSplit.txt").read_text().split() == ["sequence3"]
+    assert json.loads((root / "synth.json").read_text())["scene"]["layout"] == which
+    assert Intrinsics.from_dict(json.loads((root / "intrinsics.json").read_text())) == cfg.intrinsics
+    scene, K = make_scene(cfg.preset, cfg.seed, textures=False), cfg.intrinsics
+    for s, i, _rgb, depth, pose in _frames(root, cfg):
+        boxes = scene.at_time(s, i).objects + ([scene.room] if scene.enclosed else [])
+        gap = _surface_distance(boxes, _depth_points(depth, pose, K))
+        assert np.all(gap < 2e-3), (s, i, gap.max())  # millimetre depth quantisation
+        shifted = pose.copy()
+        shifted[:3, 3] += [0.03, -0.02, 0.01]
+        assert np.mean(_surface_distance(boxes, _depth_points(depth, shifted, K)) > 2e-3) > 0.5, (s, i)
+
+
+def test_street_has_sky_far_depths_and_walks_along_the_street(street_dataset):
+    root, cfg = street_dataset
+    scene = make_scene(cfg.preset, cfg.seed, textures=False)
+    sky_fractions = []
+    for s, i, rgb, depth, pose in _frames(root, cfg):
+        _, exact = render(scene.at_time(s, i), cfg.intrinsics, pose, with_rgb=False)
+        sky = ~np.isfinite(exact)
+        # The sky: nothing hit, in the upper part of the image, blue, invalid in the depth
+        # image, as is what lies past the 16-bit millimetre range.
+        sky_fractions.append(sky.mean())
+        assert sky[: cfg.height // 3].sum() >= 3 * sky[-cfg.height // 3:].sum()
+        inner = sky[1:-1, 1:-1] & sky[:-2, 1:-1] & sky[2:, 1:-1] & sky[1:-1, :-2] & sky[1:-1, 2:]  # not mixed by AA
+        assert np.all(rgb[1:-1, 1:-1][inner][:, 2] > rgb[1:-1, 1:-1][inner][:, 0] + 0.05)
+        far = np.where(sky, np.inf, exact) > 65.535
+        np.testing.assert_array_equal(np.isfinite(depth), ~far)
+        np.testing.assert_allclose(depth[~far], exact[~far], atol=5e-4)
+    assert np.mean(np.array(sky_fractions) > 0.01) > 0.6 and 0.03 < np.mean(sky_fractions) < 0.5, sky_fractions
+    # The full preset's walks: along the street at a walking pace, on lanes of their own,
+    # seeing from a couple of metres to the street's far end.
+    full = preset_config("street", 0)
+    scene = make_scene("street", 0, textures=False)
+    walks = [p.frame_poses() for p in make_paths(scene, full)]
+    depths = []
+    for s, P in enumerate(walks):
+        for i in range(0, full.frames, 10):
+            _, exact = render(scene.at_time(s, i), cfg.intrinsics, P[i], with_rgb=False)
+            depths.append(exact[np.isfinite(exact)])
+        kept = P[::10, :3, 3]
+        spacing = np.linalg.norm(np.diff(kept, axis=0), axis=1)
+        assert 1.0 < np.median(spacing) < 2.0, spacing
+        assert kept[-1, 0] - kept[0, 0] > 25.0  # forwards along the street (x)
+    depths = np.concatenate(depths)
+    assert depths.min() < 3.0 and np.percentile(depths, 99) > 60.0, (depths.min(), np.percentile(depths, 99))
+    lanes = [np.median(P[:, 1, 3]) for P in walks]
+    heights = [np.median(P[:, 2, 3]) for P in walks]
+    assert min(abs(a - b) for k, a in enumerate(lanes) for b in lanes[k + 1:]) > 1.0
+    assert len({round(h, 1) for h in heights}) == 3
+
+
+def test_street_transients_come_go_and_move(street_dataset):
+    root, cfg = street_dataset
+    scene = make_scene(cfg.preset, cfg.seed, textures=False)
+    mover = next(m for m in scene.movers if m.sequence == 0 and m.end - m.start > 1.0)
+    t0, t1 = mover.start + 0.25, mover.end - 0.25
+    a, b = scene.at_time(0, t0), scene.at_time(0, t1)
+    assert mover.box in a.object_indices and mover.box in b.object_indices
+    np.testing.assert_allclose(b.boxes[mover.box].centre[:2] - a.boxes[mover.box].centre[:2],
+                               mover.velocity * (t1 - t0))
+    assert mover.box not in scene.at_time(0, mover.end + 1.0).object_indices
+    assert mover.box not in scene.at_time(1, t0).object_indices  # another walk: not there
+    # Seen from 6 m away: there at t0, gone after its end, the street behind it instead.
+    centre = a.boxes[mover.box].centre
+    c2w = _look_at(centre + [0.0, 6.0, 0.6], centre)
+    K = Intrinsics(40, 30, 36.0, 36.0, 19.5, 14.5)
+    _, with_it = render(a, K, c2w, with_rgb=False)
+    _, without = render(scene.at_time(0, mover.end + 1.0), K, c2w, with_rgb=False)
+    assert with_it[15, 20] == pytest.approx(6.0 - a.boxes[mover.box].half[1], abs=0.05)
+    assert not np.isclose(without[15, 20], with_it[15, 20])
+    # No transient ever comes within half a metre of a walk's camera.
+    walks = make_paths(scene, cfg)
+    for s, path in enumerate(walks):
+        for i, pose in enumerate(path.frame_poses()):
+            at = scene.at_time(s, i)
+            assert not any(at.boxes[m.box].contains(pose[None, :3, 3], 0.5)[0] for m in scene.movers
+                           if m.box in at.object_indices)
+    # The dataset's frames see transients in some frames and not in others: the stored depth
+    # differs from the street's without them there only.
+    seen = []
+    for s, i, _rgb, depth, pose in _frames(root, cfg):
+        _, empty = render(scene, cfg.intrinsics, pose, with_rgb=False)
+        stored = np.where(np.isfinite(depth), depth, 0.0)
+        seen.append(np.abs(stored - np.where(empty < 65.535, empty, 0.0)).max() > 0.01)
+    assert 0 < sum(seen) < len(seen), seen
+
+
+def test_object_views_look_at_the_object(object_dataset):
+    root, cfg = object_dataset
+    scene = make_scene(cfg.preset, cfg.seed, textures=False)
+    centre = np.asarray(scene.info["object_centre"])
+    K = cfg.intrinsics
+    elevations, azimuths = [[] for _ in range(cfg.sequences)], [[] for _ in range(cfg.sequences)]
+    for s, _i, _rgb, depth, pose in _frames(root, cfg):
+        uv, z = project(centre[None], K.K, pose)
+        assert z[0] > 0 and np.all(np.abs(uv[0] - [K.cx, K.cy]) < [0.25 * K.width, 0.25 * K.height])
+        # What the centre's pixel sees is the object (within its size of the centre), not the studio.
+        u, v = np.round(uv[0]).astype(int)
+        assert abs(depth[v, u] - z[0]) < 0.3
+        offset = pose[:3, 3] - centre
+        elevations[s].append(np.degrees(np.arcsin(offset[2] / np.linalg.norm(offset))))
+        azimuths[s].append(np.arctan2(offset[1], offset[0]))
+    med = [np.median(e) for e in elevations]
+    assert min(abs(a - b) for k, a in enumerate(med) for b in med[k + 1:]) > 8.0  # rings at distinct elevations
+    for az in azimuths:  # each ring goes all the way round
+        steps = np.diff(np.unwrap(az))
+        assert np.all(steps > 0) and np.sum(steps) == pytest.approx(2 * np.pi * (cfg.frames - 1) / cfg.frames, rel=0.05)
+
+
+def test_run_builtin_scene_option(tmp_path):
+    from wscloc.stages.run import RunOptions, run_all
+
+    scene_dir = tmp_path / "r.scene"
+    scene_dir.mkdir()
+    (scene_dir / "synth.json").write_text(json.dumps({"config": {"preset": "room"}}))
+    with pytest.raises(WsclocError, match="holds the built-in scene 'room', not 'street'"):
+        run_all(RunOptions(data="builtin", run=str(tmp_path / "r"), scene="street"))
+    with pytest.raises(WsclocError, match="names a built-in scene"):
+        run_all(RunOptions(data=str(tmp_path), run=str(tmp_path / "r2"), scene="object"))
+    args = build_parser().parse_args(["run", "builtin", "x", "--scene", "street"])
+    assert args.scene == "street"
+    assert build_parser().parse_args(["run"]).scene is None  # the room, as before

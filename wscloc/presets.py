@@ -77,12 +77,38 @@ PRESETS: dict[str, dict[str, dict]] = {
         # About 7-Scenes scale: a 5 m room, 4 training + 2 test sequences of 80 frames at
         # 320 x 240, with every capture degradation on, as in real handheld captures.
         "room": dict(preset="room"),
+        # Cambridge Landmarks scale: a 60-80 m street, 2 training walks and a test walk of 170
+        # frames (30 m) at a walking pace (18 cm a frame: 1.8 m between frames kept at every
+        # 10th), with every degradation on (4 renders a blurred frame).
+        "street": dict(preset="street", sequences=3, frames=170, test_sequences=[3], step_m=0.18,
+                       degradations=dict(blur_samples=4)),
+        # DTU / Middlebury: 2 training rings and a test ring of 48 views round one object, from a
+        # gantry: no motion blur or rolling shutter, exposure drift and sensor noise kept.
+        "object": dict(preset="object", sequences=3, frames=48, test_sequences=[3],
+                       degradations=dict(motion_blur=False, rolling_shutter=False)),
+        # For tests: 40 x 30 pixels, a handful of clean frames of each.
+        "street-tiny": dict(preset="street-tiny", width=40, height=30, sequences=3, frames=6, test_sequences=[3],
+                            step_m=0.5, degradations=dict(motion_blur=False, exposure=False, noise=False,
+                                                          rolling_shutter=False)),
+        "object-tiny": dict(preset="object-tiny", width=40, height=30, sequences=3, frames=8, test_sequences=[3],
+                            degradations=dict(motion_blur=False, exposure=False, noise=False, rolling_shutter=False)),
     },
     "scene": {
         "tiny": dict(room_size=((3.8, 4.2), (3.4, 3.8), (2.3, 2.5)), n_central=2, n_peripheral=2, texel_m=0.02,
                      posters_per_wall=(5, 8)),
         "room": dict(room_size=((4.8, 5.4), (4.0, 4.6), (2.5, 2.8)), n_central=3, n_peripheral=5, texel_m=0.005,
                      posters_per_wall=(12, 18)),
+        # The other layouts name their builder (wscloc.synth.street, wscloc.synth.object_scene).
+        "street": dict(layout="street", length_m=(60.0, 80.0), width_m=(12.0, 16.0), texel_m=0.03,
+                       ground_texel_m=0.04, far_texel_m=0.1, pedestrians=6, carts=2, transient_frames=170.0,
+                       walks=3),
+        "street-tiny": dict(layout="street", length_m=(60.0, 80.0), width_m=(12.0, 16.0), texel_m=0.15,
+                            ground_texel_m=0.2, far_texel_m=0.4, pedestrians=6, carts=1, transient_frames=6.0,
+                            walks=3),
+        "object": dict(layout="object", studio_size=(6.0, 6.0, 3.2), table_size=(1.0, 1.0, 0.75), parts=(3, 5),
+                       object_texel_m=0.002, table_texel_m=0.004, studio_texel_m=0.02),
+        "object-tiny": dict(layout="object", studio_size=(6.0, 6.0, 3.2), table_size=(1.0, 1.0, 0.75), parts=(3, 5),
+                            object_texel_m=0.01, table_texel_m=0.02, studio_texel_m=0.1),
     },
 }
 

@@ -1,7 +1,8 @@
-"""`wscloc run [DATA] [RUN] [--preset quick|standard|paper]`: every stage in order.
+"""`wscloc run [DATA] [RUN] [--preset quick|standard|paper] [--scene NAME]`: every stage in order.
 
 prepare -> label -> nerf -> pose (baseline and WSCLoc) -> eval.  With no DATA the built-in
-synthetic `room` scene is generated first (beside RUN, as ``RUN.scene/``).
+synthetic scene (`room`, or the synth preset ``--scene`` names: `street`, `object`) is
+generated first (beside RUN, as ``RUN.scene/``).
 
 A stage whose outputs are complete is skipped: every stage writes its outputs atomically and
 its last file marks it finished (prepare: ``prepare/frames.json``; label:
@@ -70,6 +71,7 @@ class RunOptions:
     seed: int = 0
     device: str | None = None
     progress: bool = True
+    scene: str | None = None  # the built-in scene's synth preset; None: the run preset's (room)
 
 
 def _log(msg: str) -> None:
@@ -115,7 +117,10 @@ def run_all(opts: RunOptions) -> dict:
 
     if opts.data is None or opts.data == BUILTIN:
         data = builtin_scene_path(run_path)
-        _stage("synth", (data / "synth.json").is_file(), lambda: _synth(data, opts), timings)
+        _stage("synth", _synthesized(data, opts), lambda: _synth(data, opts), timings)
+    elif opts.scene:
+        raise WsclocError(f"--scene {opts.scene} names a built-in scene, but DATA is {opts.data}; "
+                          f"use `wscloc run {BUILTIN} RUN --scene {opts.scene}`")
     else:
         data = Path(opts.data)
     if not run.finished("prepare"):
@@ -150,8 +155,23 @@ def run_all(opts: RunOptions) -> dict:
     return metrics
 
 
+def _builtin_preset(opts: RunOptions) -> str:
+    return opts.scene or preset("run", opts.preset).get("synth", "room")
+
+
+def _synthesized(data: Path, opts: RunOptions) -> bool:
+    """Whether the built-in scene is there already; one made from another preset is an error."""
+    if not (data / "synth.json").is_file():
+        return False
+    had = read_json(data / "synth.json").get("config", {}).get("preset")
+    want = preset_config(_builtin_preset(opts)).preset
+    if had != want:
+        raise WsclocError(f"{data} holds the built-in scene {had!r}, not {want!r}; use another RUN directory")
+    return True
+
+
 def _synth(out: Path, opts: RunOptions) -> None:
-    synthesize(out, preset_config(preset("run", opts.preset).get("synth", "room"), opts.seed), progress=opts.progress)
+    synthesize(out, preset_config(_builtin_preset(opts), opts.seed), progress=opts.progress)
 
 
 def _nerf(run: RunDir, opts: RunOptions) -> None:
@@ -187,7 +207,7 @@ def _command(args) -> int:
     opts = RunOptions(
         data=args.data, run=args.run, preset=args.preset, every=args.every, init=args.init,
         models=tuple(args.model), backbone=args.backbone,
-        seed=args.seed, device=args.device, progress=not args.quiet,
+        seed=args.seed, device=args.device, progress=not args.quiet, scene=args.scene,
     )
     run_all(opts)
     return 0
@@ -216,6 +236,8 @@ def register(sub) -> None:
                         "train as RUN/pose/MODEL-baseline and RUN/pose/MODEL-wscloc")
     p.add_argument("--backbone", default=None,
                    help="backbone of the pose regressor(s) (default: the preset's for PoseNet, the model's own otherwise)")
+    p.add_argument("--scene", choices=preset_names("synth"), default=None,
+                   help="the built-in synthetic scene, when DATA is builtin or left out (default: room)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
     p.add_argument("--threads", type=int, default=0,

@@ -12,9 +12,10 @@ from .degrade import SWITCHES
 from .generate import preset_config, synthesize
 
 HELP = """\
-Render the built-in synthetic scene: a textured box room (real photographs from
+Render a built-in synthetic scene: a textured box room (real photographs from
 scikit-image as textures) with textured boxes inside, seen along handheld-like camera
-paths, with exact camera-to-world poses and depth.  Output in the 7-Scenes layout:
+paths, a street walked along, or an object seen from rings of views, with exact
+camera-to-world poses and depth.  Output in the 7-Scenes layout:
 OUT/seq-NN/frame-NNNNNN.{color.png,depth.png,pose.txt}, TrainSplit.txt, TestSplit.txt,
 intrinsics.json, synth.json.
 
@@ -24,11 +25,19 @@ presets:
          with 8-14 boxes, 6 sequences x 80 frames (train 1, 2, 4, 6; test 3, 5), about 4 cm
          and 1.5-2 degrees of motion per frame, with every capture degradation on; about
          150 s of CPU time (about 80 s on 2 idle cores)
+  street 320 x 240 pixels, a 60-80 m street with facades, sky (depth 0), sunlight and
+         shadows, pedestrians and carts passing; 2 training walks and a test walk
+         (sequence 3) of 170 frames at a walking pace (18 cm a frame), on lanes of their own,
+         depths 2-100 m, with every capture degradation on
+  object 320 x 240 pixels, an object of 3-5 stacked textured boxes on a table in a plain
+         studio; 2 training rings and a test ring (sequence 3) of 48 views at elevations of
+         20, 45 and 32 degrees, all looking at it; exposure drift and noise only
+  street-tiny, object-tiny   40 x 30 pixels, a handful of clean frames: for tests
 
-degradations (defaults: on for room, off for tiny): motion blur (mean of sub-frame renders
-over a per-frame exposure time along the path), exposure (per-frame gain, gamma and white
-balance drifting like auto-exposure), noise (shot + read noise before 8-bit quantisation),
-rolling shutter (one pose per image row, top row first).  The stored pose and depth are
+degradations (defaults: on for room and street, off for the tiny presets): motion blur
+(mean of sub-frame renders over a per-frame exposure time along the path), exposure
+(per-frame gain, gamma and white balance drifting like auto-exposure), noise (shot + read
+noise before 8-bit quantisation), rolling shutter (one pose per image row, top row first).  The stored pose and depth are
 always those of the nominal instant (exposure centre, middle row).
 
 Settings apply in this order: the preset, then --config, then --degrade/--no-degrade, then

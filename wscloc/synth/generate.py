@@ -6,7 +6,7 @@
     OUT/synth.json                    preset, seed, full configuration, per-frame capture log
     OUT/TrainSplit.txt, TestSplit.txt "sequenceN" lines
     OUT/seq-01/frame-000000.color.png RGB uint8
-    OUT/seq-01/frame-000000.depth.png uint16 millimetres, 0 = invalid (nominal pose, no blur)
+    OUT/seq-01/frame-000000.depth.png uint16 millimetres, 0 = invalid: sky, or past 65.535 m (nominal pose, no blur)
     OUT/seq-01/frame-000000.pose.txt  4x4 camera-to-world (OpenCV axes), 7-Scenes style text
 
 The output directory is written atomically (a temporary directory renamed into place) and
@@ -28,7 +28,9 @@ from ..errors import WsclocError
 from ..geometry.camera import Intrinsics
 from ..io import atomic_directory, atomic_write_json, atomic_write_text, write_depth_png, write_image
 from .degrade import Degradations, capture_frame, capture_schedule
+from .object_scene import make_rings
 from .scene import SynthScene, make_scene
+from .street import make_walks
 from .trajectories import PathStyle, Revisit, Trajectory, make_revisit, make_trajectory, path_stats
 
 SYNTH_FORMAT_VERSION = 1
@@ -127,7 +129,12 @@ def make_paths(scene: SynthScene, cfg: SynthConfig) -> list[Trajectory | Revisit
     (training paths taken in turn, in an order drawn from the seed), some centimetres off and
     a few degrees turned, as 7-Scenes' test sequences go over the places the training
     sequences saw: a regressor is asked about the region it was trained on, not about views
-    no training frame came near."""
+    no training frame came near.  The street's walks and the object's rings are their own
+    scenes' paths (``street.make_walks``, ``object_scene.make_rings``)."""
+    if scene.layout == "street":
+        return make_walks(scene, cfg)
+    if scene.layout == "object":
+        return make_rings(scene, cfg)
     rng = np.random.default_rng([cfg.seed, 0x7A7E])
     style = PathStyle(step_m=cfg.step_m)
     train = cfg.train_sequences
@@ -161,7 +168,7 @@ def _init_worker(scene, cfg, paths, schedules) -> None:
 def _capture(task: tuple[int, int]):
     s, i = task
     st = _WORKER_STATE
-    return capture_frame(st["scene"], st["cfg"].intrinsics, st["paths"][s], i, st["schedules"][s][i],
+    return capture_frame(st["scene"].at_time(s, i), st["cfg"].intrinsics, st["paths"][s], i, st["schedules"][s][i],
                          st["cfg"].degradations)
 
 

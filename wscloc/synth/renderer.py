@@ -10,7 +10,8 @@ alias), then shaded by a view-independent light.
 
     rgb, depth = render(scene, intrinsics, c2w)   # (H, W, 3) float32 in [0, 1], (H, W) metres
 
-Depth is z-depth in the camera (OpenCV z), NaN where a ray hits nothing (never inside the room).
+Depth is z-depth in the camera (OpenCV z), NaN where a ray hits nothing (never inside the room;
+the sky of an open scene).
 """
 
 from __future__ import annotations
@@ -59,19 +60,23 @@ def trace(scene: SynthScene, origins: np.ndarray, dirs: np.ndarray,
           windows: list[tuple[int, np.ndarray | None]] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Nearest hit of rays ``origins + t * dirs`` (each (N, 3)).
 
-    ``windows``: (box index >= 1, ray indices) for the objects that may be hit (from
-    ``object_windows``, or None for all rays); all objects against all rays when None.  The room is
-    always traced against every ray.
+    ``windows``: (box index, ray indices) for the objects that may be hit (from
+    ``object_windows``, or None for all rays); all objects against all rays when None.  The room
+    (in an enclosed scene) is always traced against every ray.
 
     Returns (t (N,) float64, inf where nothing is hit; face (N,) int64, -1 where nothing is
     hit).  With directions of unit camera z (``pixel_to_ray``), t is the z-depth.
     """
     origins = np.ascontiguousarray(origins, dtype=np.float64)
     dirs = np.ascontiguousarray(dirs, dtype=np.float64)
-    t, face = _hit_box(scene.room, origins, dirs)
-    face = np.where(np.isfinite(t), face, -1)
+    if scene.enclosed:
+        t, face = _hit_box(scene.room, origins, dirs)
+        face = np.where(np.isfinite(t), face, -1)
+    else:
+        t = np.full(len(origins), np.inf)
+        face = np.full(len(origins), -1, np.int64)
     if windows is None:
-        windows = [(b, None) for b in range(1, len(scene.boxes))]
+        windows = [(b, None) for b in scene.object_indices]
     for b, rays in windows:
         if rays is None:
             tb, fb = _hit_box(scene.boxes[b], origins, dirs)
@@ -103,7 +108,8 @@ def object_windows(scene: SynthScene, intrinsics: Intrinsics, c2w: np.ndarray,
     """
     K = intrinsics
     W, H = K.width, K.height
-    objects = scene.objects
+    indices = scene.object_indices
+    objects = [scene.boxes[b] for b in indices]
     if not objects:
         return []
     poses = np.asarray(c2w, dtype=np.float64).reshape(-1, 4, 4)
@@ -144,7 +150,7 @@ def object_windows(scene: SynthScene, intrinsics: Intrinsics, c2w: np.ndarray,
             continue
         rows = np.arange(v0, v1 + 1)
         cols = np.arange(u0, u1 + 1)
-        out.append((i + 1, (rows[:, None] * W + cols[None, :]).reshape(-1)))
+        out.append((indices[i], (rows[:, None] * W + cols[None, :]).reshape(-1)))
     return out
 
 
@@ -181,17 +187,17 @@ def _bilinear(atlas, face, level, s, t) -> np.ndarray:
 
 def shade(scene: SynthScene, origins: np.ndarray, dirs: np.ndarray, t: np.ndarray, face: np.ndarray,
           pixel_angle: float, lod_bias: float = -0.5) -> np.ndarray:
-    """Colour (N, 3) float32 of the hits ``(t, face)`` of rays (origins, dirs), black where
-    nothing is hit.  ``pixel_angle`` is 1 / focal (radians per pixel at the centre); it sets
+    """Colour (N, 3) float32 of the hits ``(t, face)`` of rays (origins, dirs), the
+    ``background`` where nothing is hit.  ``pixel_angle`` is 1 / focal (radians per pixel at the centre); it sets
     the texture footprint: a pixel covers t / (f sqrt|n . d|) metres of surface (for d with
     unit camera z).  ``lod_bias`` < 0 picks a sharper mip level (the caller averages several
     sub-pixel samples)."""
-    N = len(t)
     ok = face >= 0
     all_ok = bool(ok.all())
     if not all_ok:
+        out = background(scene, dirs)
         if not ok.any():
-            return np.zeros((N, 3), np.float32)
+            return out
         origins, dirs, t, face = origins[ok], dirs[ok], t[ok], face[ok]
     p = origins + t[:, None] * dirs
     ft = np.take(scene.shading_table, face, axis=0)
@@ -218,9 +224,20 @@ def shade(scene: SynthScene, origins: np.ndarray, dirs: np.ndarray, t: np.ndarra
     np.clip(albedo, 0.0, 1.0, out=albedo)
     if all_ok:
         return albedo
-    out = np.zeros((N, 3), np.float32)
     out[ok] = albedo
     return out
+
+
+def background(scene: SynthScene, dirs: np.ndarray) -> np.ndarray:
+    """Colour (N, 3) float32 of rays (N, 3) that hit nothing: black, or the scene's sky, a
+    gradient from its horizon colour to its zenith colour with the ray's elevation (at
+    infinity, so the same in every view)."""
+    if scene.sky is None:
+        return np.zeros((len(dirs), 3), np.float32)
+    horizon, zenith = (np.asarray(c, dtype=np.float32) for c in scene.sky)
+    up = dirs[:, 2] / np.linalg.norm(dirs, axis=1)
+    w = np.sqrt(np.clip(up, 0.0, 1.0)).astype(np.float32)[:, None]
+    return horizon + (zenith - horizon) * w
 
 
 def _rays(intrinsics: Intrinsics, c2w: np.ndarray, offset=(0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:

@@ -14,7 +14,7 @@ surface point has the same colour in every view: exact photo-consistency for tes
 from __future__ import annotations
 
 import colorsys
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 
 import numpy as np
@@ -74,6 +74,23 @@ class Box:
         }
 
 
+@dataclass(frozen=True)
+class Mover:
+    """A transient: box ``box`` of the scene, seen only by sequence ``sequence`` between frame
+    times ``start`` and ``end``, moving from where it was built at ``velocity`` (2,) metres
+    per frame along the ground."""
+
+    box: int
+    sequence: int
+    start: float
+    end: float
+    velocity: np.ndarray
+
+    def to_dict(self, box: Box) -> dict:
+        return {**box.to_dict(), "sequence": self.sequence, "frames": [round(self.start, 3), round(self.end, 3)],
+                "velocity_m_per_frame": [round(float(x), 6) for x in self.velocity]}
+
+
 @dataclass
 class TextureAtlas:
     """All face textures and their mip levels packed into one array for vectorised lookup.
@@ -117,6 +134,12 @@ class SynthScene:
     camera_height: tuple[float, float] = (1.05, 1.65)
     look_region: float = 0.3  # look-at targets within this fraction of the half extents
     info: dict = field(default_factory=dict)
+    layout: str = "room"  # which scene builder made it: room, street or object
+    # False: boxes[0] is an ordinary box and rays that miss every box see the sky.
+    enclosed: bool = True
+    sky: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None  # (horizon, zenith) RGB
+    movers: tuple[Mover, ...] = ()  # transient boxes, placed per frame by ``at_time``
+    absent: frozenset[int] = frozenset()  # box indices neither traced nor seen (transients off stage)
 
     @cached_property
     def shading_table(self) -> np.ndarray:
@@ -129,28 +152,66 @@ class SynthScene:
 
     @property
     def room(self) -> Box:
+        if not self.enclosed:
+            raise WsclocError(f"the {self.layout!r} scene is open: it has no room")
         return self.boxes[0]
 
     @property
+    def object_indices(self) -> list[int]:
+        """Indices into ``boxes`` of the boxes seen from outside that are on stage now."""
+        return [b for b in range(1 if self.enclosed else 0, len(self.boxes)) if b not in self.absent]
+
+    @property
     def objects(self) -> list[Box]:
-        return self.boxes[1:]
+        return [self.boxes[b] for b in self.object_indices]
+
+    def at_time(self, sequence: int, time: float) -> "SynthScene":
+        """The scene as sequence ``sequence`` (0-based) sees it at frame time ``time``: each
+        transient of that sequence on stage at its place along its straight track, every other
+        transient absent.  A scene without transients is returned as it is."""
+        if not self.movers:
+            return self
+        boxes = list(self.boxes)
+        origin = self.face_origin.copy()
+        absent = set()
+        for m in self.movers:
+            on = m.sequence == sequence % self.info["mover_sequences"] and m.start <= time <= m.end
+            if not on:
+                absent.add(m.box)
+                continue
+            shift = np.array([*(m.velocity * (time - m.start)), 0.0])
+            box = self.boxes[m.box]
+            boxes[m.box] = Box(box.centre + shift, box.rotation, box.half, box.inside, box.name)
+            origin[6 * m.box:6 * m.box + 6] += shift
+        return replace(self, boxes=boxes, face_origin=origin, absent=frozenset(absent))
 
     def is_free(self, points: np.ndarray, margin: float = 0.3) -> np.ndarray:
-        """(N,) bool: points (N, 3) at least ``margin`` metres inside the room and away from
-        every box."""
+        """(N,) bool: points (N, 3) at least ``margin`` metres inside the room (if there is
+        one) and away from every box on stage."""
         pts = np.atleast_2d(np.asarray(points, dtype=np.float64))
-        room = self.room
-        free = np.all(np.abs((pts - room.centre) @ room.rotation) <= room.half - margin, axis=-1)
+        if self.enclosed:
+            room = self.room
+            free = np.all(np.abs((pts - room.centre) @ room.rotation) <= room.half - margin, axis=-1)
+        else:
+            free = np.ones(len(pts), bool)
         for box in self.objects:
             free &= ~box.contains(pts, margin)
         return free
 
     def to_dict(self) -> dict:
+        if self.layout == "room":
+            return {
+                "room_size": [round(float(2 * x), 6) for x in self.room.half],
+                "objects": [b.to_dict() for b in self.objects],
+                "light_position": [round(float(x), 6) for x in self.light_position],
+                "textures": self.info.get("textures", {}),
+            }
+        static = [b for i, b in enumerate(self.boxes) if i not in {m.box for m in self.movers}]
         return {
-            "room_size": [round(float(2 * x), 6) for x in self.room.half],
-            "objects": [b.to_dict() for b in self.objects],
-            "light_position": [round(float(x), 6) for x in self.light_position],
-            "textures": self.info.get("textures", {}),
+            "layout": self.layout,
+            "boxes": [b.to_dict() for b in static],
+            "transients": [m.to_dict(self.boxes[m.box]) for m in self.movers],
+            **{k: v for k, v in self.info.items() if k != "mover_sequences"},
         }
 
 
@@ -468,10 +529,20 @@ def _place_boxes(rng: np.random.Generator, spec: ScenePreset, room_half: np.ndar
 
 
 def make_scene(preset: str = "room", seed: int = 0, textures: bool = True) -> SynthScene:
-    """Build the scene of ``preset`` ("tiny" or "room") for ``seed``: geometry, textures and
-    light.  Deterministic: the same arguments give the same scene.  ``textures=False`` gives
-    the same geometry and light with flat grey surfaces, fast (for geometry-only uses)."""
-    spec = ScenePreset(**presets.preset("scene", preset))
+    """Build the scene of ``preset`` (a ``scene`` preset: "tiny", "room", "street", "object",
+    ...) for ``seed``: geometry, textures and light.  Deterministic: the same arguments give
+    the same scene.  ``textures=False`` gives the same geometry and light with flat grey
+    surfaces, fast (for geometry-only uses)."""
+    spec = presets.preset("scene", preset)
+    layout = spec.pop("layout", "room")
+    if layout not in LAYOUTS:
+        raise WsclocError(f"scene preset {preset!r}: unknown layout {layout!r}; known: {', '.join(LAYOUTS)}")
+    return LAYOUTS[layout](preset, seed, spec, textures)
+
+
+def _make_room(preset: str, seed: int, spec: dict, textures: bool) -> SynthScene:
+    """The box room of the module doc."""
+    spec = ScenePreset(**spec)
     rng = np.random.default_rng([int(seed), 0x5CE7E])
     size = np.array([rng.uniform(lo, hi) for lo, hi in spec.room_size])
     room_half = size / 2
@@ -511,3 +582,13 @@ def make_scene(preset: str = "room", seed: int = 0, textures: bool = True) -> Sy
         face_size=fsize, face_normal=normal, atlas=_build_atlas(images, texel),
         light_position=light, camera_ring=ring, info={"textures": usage},
     )
+
+
+# Scene builders by the ``layout`` of a scene preset: (preset name, seed, the preset's other
+# keys, textures) -> SynthScene.  The street and object modules, which build on this one, add
+# theirs when the package is imported.
+LAYOUTS: dict = {"room": _make_room}
+
+
+def register_layout(name: str, builder) -> None:
+    LAYOUTS[name] = builder
