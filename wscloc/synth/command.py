@@ -37,8 +37,9 @@ presets:
 degradations (defaults: on for room and street, off for the tiny presets): motion blur
 (mean of sub-frame renders over a per-frame exposure time along the path), exposure
 (per-frame gain, gamma and white balance drifting like auto-exposure), noise (shot + read
-noise before 8-bit quantisation), rolling shutter (one pose per image row, top row first).  The stored pose and depth are
-always those of the nominal instant (exposure centre, middle row).
+noise before 8-bit quantisation), rolling shutter (one pose per image row, top row
+first).  The stored pose and depth are always those of the nominal instant (exposure
+centre, middle row).
 
 Settings apply in this order: the preset, then --config, then --degrade/--no-degrade, then
 the single-degradation switches and the other options.  The same settings give the same bytes.

@@ -18,8 +18,8 @@ import numpy as np
 
 from ..errors import WsclocError
 from .scene import (
-    Box, SynthScene, _build_atlas, _box_faces, _material_texture, _paste_posters, _photo_pieces, _yaw_rotation,
-    register_layout,
+    Box, SynthScene, _box_faces, _material_texture, _paste_posters, _photo_pieces, _yaw_rotation, assemble_scene,
+    register_layout, unseen_face,
 )
 from .trajectories import Trajectory, _noise_spline
 
@@ -71,17 +71,18 @@ def make_object_scene(name: str, seed: int, spec: dict, textures: bool = True) -
     top = max(p.centre[2] + p.half[2] for p in parts)
     centre = np.array([0.0, 0.0, (2 * table_half[2] + top) / 2])
     pieces = _photo_pieces(rng) if textures else []
-    images, texel, usage, face_rows = [], [], {}, []
+    images, texel, usage = [], [], {}
     for b, box in enumerate(boxes):
         for f, face in enumerate(_box_faces(box)):
-            face_rows.append(face)
             size = face[3]
             if not textures or (not box.inside and f == 4):  # bottoms stand on something: never seen
-                images.append(np.full((1, 1, 3), 0.5, np.float32))
-                texel.append(float(max(size)))
+                tex, coarse = unseen_face(size)
+                images.append(tex)
+                texel.append(coarse)
                 continue
             tx = spec.studio_texel_m if box.inside else spec.table_texel_m if box is table else spec.object_texel_m
-            tex, material = _material_texture(rng, max(2, int(np.ceil(size[0] / tx))), max(2, int(np.ceil(size[1] / tx))), tx)
+            w, h = (max(2, int(np.ceil(x / tx))) for x in size)
+            tex, material = _material_texture(rng, w, h, tx)
             used = [material]
             if box.inside:  # a plain backdrop: the object, not the studio, should carry the views
                 tex = 0.75 * tex.mean((0, 1)) + 0.25 * tex
@@ -92,13 +93,11 @@ def make_object_scene(name: str, seed: int, spec: dict, textures: bool = True) -
             images.append(tex)
             texel.append(tx)
             usage[f"{box.name}#{b}.face{f}"] = used
-    origin, u, v, fsize, normal = (np.array(x, dtype=np.float64) for x in zip(*face_rows))
-    return SynthScene(
-        preset=name, seed=int(seed), boxes=boxes, face_origin=origin, face_u=u, face_v=v, face_size=fsize,
-        face_normal=normal, atlas=_build_atlas(images, texel), light_position=np.array([0.3, -0.2, 2 * half[2] - 0.3]),
+    return assemble_scene(
+        name, seed, boxes, images, texel, light_position=np.array([0.3, -0.2, 2 * half[2] - 0.3]),
         light_falloff_m=2.5, layout="object",
-        info={"object_centre": [round(float(x), 6) for x in centre], "object_height_m": round(float(top - 2 * table_half[2]), 6),
-              "textures": usage},
+        info={"object_centre": [round(float(x), 6) for x in centre],
+              "object_height_m": round(float(top - 2 * table_half[2]), 6), "textures": usage},
     )
 
 

@@ -553,14 +553,13 @@ def _make_room(preset: str, seed: int, spec: dict, textures: bool) -> SynthScene
 
     pieces = _photo_pieces(rng) if textures else []
     images, texel, usage = [], [], {}
-    face_rows = []
     for b, box in enumerate(boxes):
         for f, (origin, u, v, fsize, normal) in enumerate(_box_faces(box)):
-            face_rows.append((origin, u, v, fsize, normal))
             # A box's bottom rests on the floor or on a box: never seen.
             if not textures or (not box.inside and f == 4):
-                images.append(np.full((1, 1, 3), 0.5, np.float32))
-                texel.append(float(max(fsize)))
+                tex, coarse = unseen_face(fsize)
+                images.append(tex)
+                texel.append(coarse)
                 continue
             w = max(2, int(np.ceil(fsize[0] / spec.texel_m)))
             h = max(2, int(np.ceil(fsize[1] / spec.texel_m)))
@@ -576,12 +575,24 @@ def _make_room(preset: str, seed: int, spec: dict, textures: bool) -> SynthScene
             images.append(tex)
             texel.append(spec.texel_m)
 
-    origin, u, v, fsize, normal = (np.array(x, dtype=np.float64) for x in zip(*face_rows))
-    return SynthScene(
-        preset=preset, seed=int(seed), boxes=boxes, face_origin=origin, face_u=u, face_v=v,
-        face_size=fsize, face_normal=normal, atlas=_build_atlas(images, texel),
-        light_position=light, camera_ring=ring, info={"textures": usage},
-    )
+    return assemble_scene(preset, seed, boxes, images, texel, light_position=light, camera_ring=ring,
+                          info={"textures": usage})
+
+
+def unseen_face(size) -> tuple[np.ndarray, float]:
+    """(texture, texel size) of a face no camera sees (or any face, untextured): one grey
+    texel over the whole face."""
+    return np.full((1, 1, 3), 0.5, np.float32), float(max(size))
+
+
+def assemble_scene(preset: str, seed: int, boxes: list[Box], images: list[np.ndarray], texel: list[float],
+                   **fields) -> SynthScene:
+    """The SynthScene of ``boxes`` whose faces (6 a box, in ``_box_faces`` order) have the
+    textures ``images`` with level-0 texel sizes ``texel``; ``fields``: its other fields."""
+    rows = [face for box in boxes for face in _box_faces(box)]
+    origin, u, v, fsize, normal = (np.array(x, dtype=np.float64) for x in zip(*rows))
+    return SynthScene(preset=preset, seed=int(seed), boxes=boxes, face_origin=origin, face_u=u, face_v=v,
+                      face_size=fsize, face_normal=normal, atlas=_build_atlas(images, texel), **fields)
 
 
 # Scene builders by the ``layout`` of a scene preset: (preset name, seed, the preset's other

@@ -23,12 +23,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .. import presets
 from ..errors import WsclocError
 from .renderer import _hit_box
 from .scene import (
-    Box, Mover, SynthScene, _build_atlas, _box_faces, _material_texture, _paste_posters, _photo_pieces,
-    _random_tint, _yaw_rotation, register_layout,
+    Box, Mover, SynthScene, _box_faces, _material_texture, _paste_posters, _photo_pieces, _random_tint,
+    _yaw_rotation, assemble_scene, register_layout, unseen_face,
 )
 from .trajectories import Trajectory, _noise_spline
 
@@ -128,7 +127,8 @@ def _movers(rng, spec: StreetPreset, first_box: int, hw: float, hl: float, lanes
         lane = lanes[walk % len(lanes)]
         for k in range(spec.pedestrians + spec.carts):
             cart = k >= spec.pedestrians
-            size = rng.uniform([1.6, 1.0, 1.2], [2.4, 1.4, 1.7]) if cart else rng.uniform([0.35, 0.3, 1.55], [0.6, 0.45, 1.9])
+            lo, hi = ([1.6, 1.0, 1.2], [2.4, 1.4, 1.7]) if cart else ([0.35, 0.3, 1.55], [0.6, 0.45, 1.9])
+            size = rng.uniform(lo, hi)
             for _attempt in range(100):
                 y = rng.uniform(-hw + 0.5 + size[1] / 2, hw - 0.5 - size[1] / 2)
                 if abs(y - lane) > LANE_CLEARANCE_M + size[1] / 2:
@@ -137,7 +137,8 @@ def _movers(rng, spec: StreetPreset, first_box: int, hw: float, hl: float, lanes
             duration = rng.uniform(0.3, 0.6) * spec.transient_frames
             start = rng.uniform(-0.2 * spec.transient_frames, spec.transient_frames - 0.5 * duration)
             x = rng.uniform(-0.8 * hl, 0.8 * hl)
-            boxes.append(Box(np.array([x, y, size[2] / 2]), np.eye(3), size / 2, False, "cart" if cart else "pedestrian"))
+            boxes.append(Box(np.array([x, y, size[2] / 2]), np.eye(3), size / 2, False,
+                             "cart" if cart else "pedestrian"))
             movers.append(Mover(first_box + len(movers), walk, float(start), float(start + duration),
                                 np.array([rng.choice([-1.0, 1.0]) * speed, 0.0])))
     return boxes, tuple(movers)
@@ -162,7 +163,8 @@ def _facade_texture(rng, width_m: float, height_m: float, texel_m: float, pieces
             y1, x1 = y0 + px(win_h), x0 + px(win_w)
             tex[y0:y1, x0:x1] = frame_colour
             b = max(1, px(0.07))
-            glass = rng.uniform(0.05, 0.45) * np.array([0.8, 0.9, 1.0]) * np.linspace(1.2, 0.8, max(y1 - y0 - 2 * b, 1))[:, None, None]
+            shade = np.linspace(1.2, 0.8, max(y1 - y0 - 2 * b, 1))[:, None, None]  # brighter at the top
+            glass = rng.uniform(0.05, 0.45) * np.array([0.8, 0.9, 1.0]) * shade
             tex[y0 + b:y1 - b, x0 + b:x1 - b] = glass
             if rng.uniform() < 0.5:  # a curtain drawn part way down
                 drop = int(rng.uniform(0.15, 0.6) * (y1 - y0 - 2 * b))
@@ -224,12 +226,11 @@ def make_street(name: str, seed: int, spec: dict, textures: bool = True) -> Synt
     boxes = [b for b, _f, _t in static] + mover_boxes
     sun = _sun_direction(rng)
     pieces = _photo_pieces(rng) if textures else []
-    images, texel, usage, face_rows = [], [], {}, []
+    images, texel, usage = [], [], {}
     for b, box in enumerate(boxes):
         front, front_texel = (static[b][1], static[b][2]) if b < len(static) else (-1, spec.texel_m)
         mover = b >= len(static)
         for f, face in enumerate(_box_faces(box)):
-            face_rows.append(face)
             size = face[3]
             # Faces nobody sees: a box's bottom, the backs and roofs of the buildings, the sides
             # of the ground slabs.  A building's sides show where its neighbour is lower.
@@ -237,8 +238,9 @@ def make_street(name: str, seed: int, spec: dict, textures: bool = True) -> Synt
             hidden = f == 4 or (building and f != front and (f >= 4 or f // 2 == front // 2)) \
                 or (front == 5 and f != 5)
             if not textures or hidden:
-                images.append(np.full((1, 1, 3), 0.5, np.float32))
-                texel.append(float(max(size)))
+                tex, coarse = unseen_face(size)
+                images.append(tex)
+                texel.append(coarse)
                 continue
             face_texel = front_texel if f == front or not building else 2 * front_texel
             if building:
@@ -252,10 +254,8 @@ def make_street(name: str, seed: int, spec: dict, textures: bool = True) -> Synt
             images.append(_bake_sunlight(tex, face, face_texel, None if mover else boxes[:len(static)], sun))
             texel.append(face_texel)
             usage[f"{box.name}#{b}.face{f}"] = used
-    origin, u, v, fsize, normal = (np.array(x, dtype=np.float64) for x in zip(*face_rows))
-    return SynthScene(
-        preset=name, seed=int(seed), boxes=boxes, face_origin=origin, face_u=u, face_v=v, face_size=fsize,
-        face_normal=normal, atlas=_build_atlas(images, texel), light_position=sun * 1e6, ambient=1.0,
+    return assemble_scene(
+        name, seed, boxes, images, texel, light_position=sun * 1e6, ambient=1.0,
         light_gain=0.0, layout="street", enclosed=False, sky=SKY, movers=movers,
         absent=frozenset(m.box for m in movers),
         info={"street_length_m": round(2 * hl, 3), "street_width_m": round(2 * hw, 3),
