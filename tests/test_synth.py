@@ -424,6 +424,8 @@ def test_street_has_sky_far_depths_and_walks_along_the_street(street_dataset):
     sky_fractions = []
     for s, i, rgb, depth, pose in _frames(root, cfg):
         _, exact = render(scene.at_time(s, i), cfg.intrinsics, pose, with_rgb=False)
+        t_all, _ = trace(scene.at_time(s, i), *_rays(cfg.intrinsics, pose))  # every box against every ray
+        np.testing.assert_array_equal(np.nan_to_num(exact.reshape(-1), nan=np.inf), t_all)
         sky = ~np.isfinite(exact)
         # The sky: nothing hit, in the upper part of the image, blue, invalid in the depth
         # image, as is what lies past the 16-bit millimetre range.
