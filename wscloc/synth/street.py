@@ -26,8 +26,8 @@ import numpy as np
 from ..errors import WsclocError
 from .renderer import _hit_box
 from .scene import (
-    Box, Mover, SynthScene, _box_faces, _material_texture, _paste_posters, _photo_pieces, _random_tint,
-    _yaw_rotation, assemble_scene, register_layout, unseen_face,
+    PHOTOS, Box, Mover, SynthScene, _box_faces, _image, _material_texture, _paste_posters, _photo_pieces,
+    _random_tint, _resize, _yaw_rotation, assemble_scene, register_layout, unseen_face,
 )
 from .trajectories import Trajectory, _noise_spline
 
@@ -52,9 +52,13 @@ class StreetPreset:
 
 
 # The walks' lanes: lateral position as a fraction of the half width (negative: the right
-# side), camera height, and the heading's mean turn to the left of the street's direction
-# (towards the nearer facade: the walker looks at the buildings).
-LANES = ((-0.7, 1.60, -20.0), (0.62, 1.75, 20.0), (-0.1, 1.50, -6.0), (0.25, 1.65, 6.0))
+# side), camera height, and the heading's mean turn to the left of the street's direction.
+# Every walk looks ahead and somewhat right, so that all of them see the right-hand facades
+# (the first from a couple of metres) and SfM can join the walks into one model.
+LANES = ((-0.7, 1.60, -18.0), (0.6, 1.75, -10.0), (-0.1, 1.50, -14.0), (0.25, 1.65, -6.0))
+# A material image (bricks, gravel, ...) covers a few metres, so that its grain is coarse
+# enough to be seen from the street.
+MATERIAL_TILE_M = (1.5, 4.0)
 LANE_CLEARANCE_M = 1.8  # transients and street furniture stay this far from a lane's centre
 
 
@@ -148,7 +152,7 @@ def _facade_texture(rng, width_m: float, height_m: float, texel_m: float, pieces
     """A facade: a material, floors of windows and, with ``shops``, shop fronts of photograph
     pieces on the ground floor.  Row 0 is the top of the facade."""
     w, h = max(2, int(np.ceil(width_m / texel_m))), max(2, int(np.ceil(height_m / texel_m)))
-    tex, material = _material_texture(rng, w, h, texel_m)
+    tex, material = _material_texture(rng, w, h, texel_m, MATERIAL_TILE_M)
     px = lambda m: int(round(m / texel_m))  # noqa: E731
     ground_floor = rng.uniform(3.6, 4.5)
     floor = rng.uniform(2.8, 3.4)
@@ -163,9 +167,13 @@ def _facade_texture(rng, width_m: float, height_m: float, texel_m: float, pieces
             y1, x1 = y0 + px(win_h), x0 + px(win_w)
             tex[y0:y1, x0:x1] = frame_colour
             b = max(1, px(0.07))
-            shade = np.linspace(1.2, 0.8, max(y1 - y0 - 2 * b, 1))[:, None, None]  # brighter at the top
-            glass = rng.uniform(0.05, 0.45) * np.array([0.8, 0.9, 1.0]) * shade
-            tex[y0 + b:y1 - b, x0 + b:x1 - b] = glass
+            gh, gw = tex[y0 + b:y1 - b, x0 + b:x1 - b].shape[:2]
+            if gh < 2 or gw < 2:
+                continue
+            # Behind the glass, a dimmed view of a random stretch of a photograph: every window
+            # differs from the next, as the rooms behind real windows do.
+            inside = _photo_crop(rng, gw, gh) * rng.uniform(0.25, 0.6)
+            tex[y0 + b:y1 - b, x0 + b:x1 - b] = inside * np.array([0.85, 0.92, 1.0]) + rng.uniform(0.0, 0.12)
             if rng.uniform() < 0.5:  # a curtain drawn part way down
                 drop = int(rng.uniform(0.15, 0.6) * (y1 - y0 - 2 * b))
                 tex[y0 + b:y0 + b + drop, x0 + b:x1 - b] = _random_tint(rng, (0.1, 0.5)) * rng.uniform(0.5, 0.9)
@@ -174,7 +182,21 @@ def _facade_texture(rng, width_m: float, height_m: float, texel_m: float, pieces
     if shops:
         band = tex[h - px(ground_floor - 0.3):h - px(0.3)]  # a view: the posters land in ``tex``
         used = _paste_posters(rng, band, texel_m, int(np.ceil(width_m / 3.0)), pieces, (1.4, 3.5))
+        upper = tex[:h - px(ground_floor)]  # signs and hoardings between the windows
+        used += _paste_posters(rng, upper, texel_m, int(np.ceil(width_m / 6.0)), pieces, (0.8, 2.0))
     return tex, [material] + used
+
+
+def _photo_crop(rng, width: int, height: int) -> np.ndarray:
+    """(height, width, 3) a random stretch of a random photograph, resampled."""
+    name = PHOTOS[int(rng.integers(len(PHOTOS)))][0]
+    img = _image(name)
+    h, w = img.shape[:2]
+    ch = int(rng.uniform(0.2, 0.5) * h)
+    cw = min(w, max(2, int(ch * width / height)))
+    y, x = int(rng.integers(0, h - ch + 1)), int(rng.integers(0, w - cw + 1))
+    crop = _resize(img[y:y + ch, x:x + cw], width, height)
+    return crop[..., None] * _random_tint(rng, (0.0, 0.3)) if crop.ndim == 2 else crop
 
 
 def _sun_direction(rng) -> np.ndarray:
@@ -248,7 +270,8 @@ def make_street(name: str, seed: int, spec: dict, textures: bool = True) -> Synt
                                             shops=f == front and front_texel == spec.texel_m)
             else:
                 tex, material = _material_texture(rng, max(2, int(np.ceil(size[0] / face_texel))),
-                                                  max(2, int(np.ceil(size[1] / face_texel))), face_texel)
+                                                  max(2, int(np.ceil(size[1] / face_texel))), face_texel,
+                                                  MATERIAL_TILE_M)
                 used = [material] + (_paste_posters(rng, tex, face_texel, 1, pieces, (0.3, 0.8 * min(size)))
                                      if min(size) > 0.4 and front != 5 else [])
             images.append(_bake_sunlight(tex, face, face_texel, None if mover else boxes[:len(static)], sun))
@@ -291,7 +314,7 @@ def make_walks(scene: SynthScene, cfg) -> list[Trajectory]:
             ys = hw * y_frac + np.clip(rng.normal(0, 0.2, len(knots)).cumsum() * 0.5, -0.4, 0.4)
             zs = height + rng.normal(0, 0.03, len(knots))
             position = CubicSpline(knots, np.stack([xs, ys, zs], 1))
-            yaw = np.radians(turn + _noise_spline(rng, 0, cfg.frames - 1, 24.0, 18.0, 1)(knots))
+            yaw = np.radians(turn + _noise_spline(rng, 0, cfg.frames - 1, 24.0, 12.0, 1)(knots))
             pitch = np.radians(rng.uniform(2.0, 8.0, len(knots)))  # a little upwards: the facades rise
             ahead = np.stack([np.cos(yaw), np.sin(yaw), np.tan(pitch)], 1) * 15.0
             target = CubicSpline(knots, np.stack([xs, ys, zs], 1) + ahead)
