@@ -89,7 +89,8 @@ def _row(rng, x0, x1, y_line, side, heights, name) -> list[Box]:
 
 
 def _street_geometry(rng, spec: StreetPreset):
-    """Static boxes, the half width, the half length and each box's front face and texel."""
+    """(box, front face or -1 for none, texel size of the front) of every static box, then
+    the street's half width and half length and the lanes' y."""
     L, W = rng.uniform(*spec.length_m), rng.uniform(*spec.width_m)
     hl, hw = L / 2, W / 2
     square = sorted(rng.uniform(-0.3, 0.3, 1) * hl + np.array([-0.2, 0.2]) * L)  # the square's x extent
