@@ -59,6 +59,7 @@ LANES = ((-0.7, 1.60, -18.0), (0.6, 1.75, -10.0), (-0.1, 1.50, -14.0), (0.25, 1.
 # A material image (bricks, gravel, ...) covers a few metres, so that its grain is coarse
 # enough to be seen from the street.
 MATERIAL_TILE_M = (1.5, 4.0)
+WINDOW_GRID = 12  # each photograph gives 12 x 12 window views
 LANE_CLEARANCE_M = 1.8  # transients and street furniture stay this far from a lane's centre
 
 
@@ -149,9 +150,10 @@ def _movers(rng, spec: StreetPreset, first_box: int, hw: float, hl: float, lanes
     return boxes, tuple(movers)
 
 
-def _facade_texture(rng, width_m: float, height_m: float, texel_m: float, pieces, shops: bool):
-    """A facade: a material, floors of windows and, with ``shops``, shop fronts of photograph
-    pieces on the ground floor.  Row 0 is the top of the facade."""
+def _facade_texture(rng, width_m: float, height_m: float, texel_m: float, pieces, views, shops: bool):
+    """A facade: a material, floors of windows (showing cells consumed from ``views``) and,
+    with ``shops``, shop fronts and signs of photograph pieces (consumed from ``pieces``).
+    Row 0 is the top of the facade."""
     w, h = max(2, int(np.ceil(width_m / texel_m))), max(2, int(np.ceil(height_m / texel_m)))
     tex, material = _material_texture(rng, w, h, texel_m, MATERIAL_TILE_M)
     px = lambda m: int(round(m / texel_m))  # noqa: E731
@@ -171,10 +173,14 @@ def _facade_texture(rng, width_m: float, height_m: float, texel_m: float, pieces
             gh, gw = tex[y0 + b:y1 - b, x0 + b:x1 - b].shape[:2]
             if gh < 2 or gw < 2:
                 continue
-            # Behind the glass, a dimmed view of a random stretch of a photograph: every window
-            # differs from the next, as the rooms behind real windows do.
-            inside = _photo_crop(rng, gw, gh) * rng.uniform(0.25, 0.6)
-            tex[y0 + b:y1 - b, x0 + b:x1 - b] = inside * np.array([0.85, 0.92, 1.0]) + rng.uniform(0.0, 0.12)
+            # Behind the glass, a dimmed piece of a photograph: every window differs from the
+            # next, as the rooms behind real windows do.  Plain glass once the pieces run out.
+            inside = np.full((gh, gw, 3), rng.uniform(0.1, 0.5), np.float32)
+            if views:
+                inside = _resize(views.pop(), gw, gh)
+                inside = inside[..., None] * _random_tint(rng, (0.0, 0.3)) if inside.ndim == 2 else inside
+            dim = rng.uniform(0.25, 0.6) * np.array([0.85, 0.92, 1.0])
+            tex[y0 + b:y1 - b, x0 + b:x1 - b] = inside * dim + rng.uniform(0.0, 0.12)
             if rng.uniform() < 0.5:  # a curtain drawn part way down
                 drop = int(rng.uniform(0.15, 0.6) * (y1 - y0 - 2 * b))
                 tex[y0 + b:y0 + b + drop, x0 + b:x1 - b] = _random_tint(rng, (0.1, 0.5)) * rng.uniform(0.5, 0.9)
@@ -188,16 +194,16 @@ def _facade_texture(rng, width_m: float, height_m: float, texel_m: float, pieces
     return tex, [material] + used
 
 
-def _photo_crop(rng, width: int, height: int) -> np.ndarray:
-    """(height, width, 3) a random stretch of a random photograph, resampled."""
-    name = PHOTOS[int(rng.integers(len(PHOTOS)))][0]
-    img = _image(name)
-    h, w = img.shape[:2]
-    ch = int(rng.uniform(0.2, 0.5) * h)
-    cw = min(w, max(2, int(ch * width / height)))
-    y, x = int(rng.integers(0, h - ch + 1)), int(rng.integers(0, w - cw + 1))
-    crop = _resize(img[y:y + ch, x:x + cw], width, height)
-    return crop[..., None] * _random_tint(rng, (0.0, 0.3)) if crop.ndim == 2 else crop
+def _window_views(rng) -> list[np.ndarray]:
+    """Every photograph cut into a fine grid of cells, shuffled, to be consumed from the end:
+    each window shows a cell no other window shows, so no two windows look alike to SIFT."""
+    cells = []
+    for name, _rows, _cols in PHOTOS:
+        img = _image(name)
+        h, w = img.shape[:2]
+        n = WINDOW_GRID
+        cells += [img[r * h // n:(r + 1) * h // n, c * w // n:(c + 1) * w // n] for r in range(n) for c in range(n)]
+    return [cells[i] for i in rng.permutation(len(cells))]
 
 
 def _sun_direction(rng) -> np.ndarray:
@@ -249,6 +255,7 @@ def make_street(name: str, seed: int, spec: dict, textures: bool = True) -> Synt
     boxes = [b for b, _f, _t in static] + mover_boxes
     sun = _sun_direction(rng)
     pieces = _photo_pieces(rng) if textures else []
+    views = _window_views(rng) if textures else []
     images, texel, usage = [], [], {}
     for b, box in enumerate(boxes):
         front, front_texel = (static[b][1], static[b][2]) if b < len(static) else (-1, spec.texel_m)
@@ -267,7 +274,7 @@ def make_street(name: str, seed: int, spec: dict, textures: bool = True) -> Synt
                 continue
             face_texel = front_texel if f == front or not building else 2 * front_texel
             if building:
-                tex, used = _facade_texture(rng, size[0], size[1], face_texel, pieces,
+                tex, used = _facade_texture(rng, size[0], size[1], face_texel, pieces, views,
                                             shops=f == front and front_texel == spec.texel_m)
             else:
                 tex, material = _material_texture(rng, max(2, int(np.ceil(size[0] / face_texel))),
