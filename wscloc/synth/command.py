@@ -27,8 +27,8 @@ presets:
          150 s of CPU time (about 80 s on 2 idle cores)
   street 320 x 240 pixels, a 60-80 m street with facades, sky (depth 0), sunlight and
          shadows, pedestrians and carts passing; 2 training walks and a test walk
-         (sequence 3) of 170 frames at a walking pace (18 cm a frame), on lanes of their own,
-         depths 2-100 m, with every capture degradation on
+         (sequence 3, between the two) of 170 frames at a walking pace (18 cm a frame), on
+         lanes 1.5-3 m apart, depths 2-100 m, with every capture degradation on
   object 320 x 240 pixels, an object of 3-5 stacked textured boxes on a table in a plain
          studio; 2 training rings and a test ring (sequence 3) of 48 views at elevations of
          20, 45 and 32 degrees, all looking at it; exposure drift and noise only

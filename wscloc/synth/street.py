@@ -53,9 +53,10 @@ class StreetPreset:
 
 # The walks' lanes: lateral position as a fraction of the half width (negative: the right
 # side), camera height, and the heading's mean turn to the left of the street's direction.
-# Every walk looks ahead and somewhat right, so that all of them see the right-hand facades
-# (the first from a couple of metres) and SfM can join the walks into one model.
-LANES = ((-0.7, 1.60, -18.0), (0.6, 1.75, -10.0), (-0.1, 1.50, -14.0), (0.25, 1.65, -6.0))
+# The lanes lie 1.5-3 m apart and every walk looks ahead and somewhat right, at the right-hand
+# facades (the first walk from a couple of metres), so that the walks see the same places
+# from nearby: SfM can join them into one model and the test walk goes between them.
+LANES = ((-0.6, 1.60, -16.0), (-0.15, 1.75, -12.0), (-0.38, 1.50, -14.0), (0.1, 1.65, -10.0))
 # A material image (bricks, gravel, ...) covers a few metres, so that its grain is coarse
 # enough to be seen from the street.
 MATERIAL_TILE_M = (1.5, 4.0)
