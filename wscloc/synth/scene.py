@@ -303,15 +303,13 @@ def _photo_pieces(rng: np.random.Generator) -> list[tuple[str, np.ndarray]]:
     return mirrored + originals  # consumed from the end
 
 
-def _material_texture(rng: np.random.Generator, width: int, height: int, texel_m: float,
-                      tile_m: tuple[float, float] = (0.35, 0.9)) -> tuple[np.ndarray, str]:
-    """(height, width, 3) tinted, mirror-tiled material under a smooth colour field; one
-    material image covers a square of side drawn from ``tile_m`` (metres)."""
+def _material_texture(rng: np.random.Generator, width: int, height: int, texel_m: float) -> tuple[np.ndarray, str]:
+    """(height, width, 3) tinted, mirror-tiled material under a smooth colour field."""
     name = MATERIALS[int(rng.integers(len(MATERIALS)))]
     base = _image(name)
     if base.ndim == 3:
         base = base.mean(-1)
-    tile_m = rng.uniform(*tile_m)  # physical size of one material image
+    tile_m = rng.uniform(0.35, 0.9)  # physical size of one material image
     tw = max(4, int(round(tile_m / texel_m)))
     th = max(4, int(round(tw * base.shape[0] / base.shape[1])))
     tile = _resize(base, tw, th)

@@ -57,9 +57,6 @@ class StreetPreset:
 # facades (the first walk from a couple of metres), so that the walks see the same places
 # from nearby: SfM can join them into one model and the test walk goes between them.
 LANES = ((-0.6, 1.60, -16.0), (-0.15, 1.75, -12.0), (-0.38, 1.50, -14.0), (0.1, 1.65, -10.0))
-# A material image (bricks, gravel, ...) covers a few metres, so that its grain is coarse
-# enough to be seen from the street.
-MATERIAL_TILE_M = (1.5, 4.0)
 WINDOW_GRID = 12  # each photograph gives 12 x 12 window views
 LANE_CLEARANCE_M = 1.8  # transients and street furniture stay this far from a lane's centre
 
@@ -156,7 +153,7 @@ def _facade_texture(rng, width_m: float, height_m: float, texel_m: float, pieces
     with ``shops``, shop fronts and signs of photograph pieces (consumed from ``pieces``).
     Row 0 is the top of the facade."""
     w, h = max(2, int(np.ceil(width_m / texel_m))), max(2, int(np.ceil(height_m / texel_m)))
-    tex, material = _material_texture(rng, w, h, texel_m, MATERIAL_TILE_M)
+    tex, material = _material_texture(rng, w, h, texel_m)
     px = lambda m: int(round(m / texel_m))  # noqa: E731
     ground_floor = rng.uniform(3.6, 4.5)
     floor = rng.uniform(2.8, 3.4)
@@ -279,8 +276,7 @@ def make_street(name: str, seed: int, spec: dict, textures: bool = True) -> Synt
                                             shops=f == front and front_texel == spec.texel_m)
             else:
                 tex, material = _material_texture(rng, max(2, int(np.ceil(size[0] / face_texel))),
-                                                  max(2, int(np.ceil(size[1] / face_texel))), face_texel,
-                                                  MATERIAL_TILE_M)
+                                                  max(2, int(np.ceil(size[1] / face_texel))), face_texel)
                 used = [material] + (_paste_posters(rng, tex, face_texel, 1, pieces, (0.3, 0.8 * min(size)))
                                      if min(size) > 0.4 and front != 5 else [])
             images.append(_bake_sunlight(tex, face, face_texel, None if mover else boxes[:len(static)], sun))
