@@ -1,7 +1,8 @@
-"""`wscloc run [DATA] [RUN] [--preset quick|standard|paper]`: every stage in order.
+"""`wscloc run [DATA] [RUN] [--preset quick|standard|paper] [--scene NAME]`: every stage in order.
 
 prepare -> label -> nerf -> pose (baseline and WSCLoc) -> eval.  With no DATA the built-in
-synthetic `room` scene is generated first (beside RUN, as ``RUN.scene/``).
+synthetic scene (`room`, or the synth preset ``--scene`` names: `street`, `object`) is
+generated first (beside RUN, as ``RUN.scene/``).
 
 A stage whose outputs are complete is skipped: every stage writes its outputs atomically and
 its last file marks it finished (prepare: ``prepare/frames.json``; label:
@@ -89,6 +90,7 @@ class RunOptions:
     device: str | None = None
     progress: bool = True
     reference: str | None = None  # eval's --reference (dense: a dense-SfM reference)
+    scene: str | None = None  # the built-in scene's synth preset; None: the run preset's (room)
 
 
 def _log(msg: str) -> None:
@@ -138,7 +140,10 @@ def run_all(opts: RunOptions) -> dict:
 
     if opts.data is None or opts.data == BUILTIN:
         data = builtin_scene_path(run_path)
-        _stage("synth", (data / "synth.json").is_file(), lambda: _synth(data, opts), timings)
+        _stage("synth", _synthesized(data, opts), lambda: _synth(data, opts), timings)
+    elif opts.scene:
+        raise WsclocError(f"--scene {opts.scene} names a built-in scene, but DATA is {opts.data}; "
+                          f"use `wscloc run {BUILTIN} RUN --scene {opts.scene}`")
     else:
         data = Path(opts.data)
     if run.finished("prepare"):
@@ -180,8 +185,23 @@ def run_all(opts: RunOptions) -> dict:
     return metrics
 
 
+def _builtin_preset(opts: RunOptions) -> str:
+    return opts.scene or preset("run", opts.preset).get("synth", "room")
+
+
+def _synthesized(data: Path, opts: RunOptions) -> bool:
+    """Whether the built-in scene is there already; one made from another preset is an error."""
+    if not (data / "synth.json").is_file():
+        return False
+    had = read_json(data / "synth.json").get("config", {}).get("preset")
+    want = preset_config(_builtin_preset(opts)).preset
+    if had != want:
+        raise WsclocError(f"{data} holds the built-in scene {had!r}, not {want!r}; use another RUN directory")
+    return True
+
+
 def _synth(out: Path, opts: RunOptions) -> None:
-    synthesize(out, preset_config(preset("run", opts.preset).get("synth", "room"), opts.seed), progress=opts.progress)
+    synthesize(out, preset_config(_builtin_preset(opts), opts.seed), progress=opts.progress)
 
 
 def _nerf(run: RunDir, opts: RunOptions) -> None:
@@ -234,6 +254,7 @@ def _command(args) -> int:
         prepare={k: getattr(args, k) for k in PREPARE_FLAGS if k != "every"},
         models=tuple(args.model), backbone=args.backbone,
         seed=args.seed, device=args.device, progress=not args.quiet, reference=args.reference,
+        scene=args.scene,
     )
     run_all(opts)
     return 0
@@ -277,6 +298,8 @@ def register(sub) -> None:
     p.add_argument("--reference", choices=REFERENCES, default=None,
                    help="evaluate against a dense-SfM reference of every frame of the run (data without ground "
                         "truth: a photo folder, a video), built once into RUN/reference/dense/")
+    p.add_argument("--scene", choices=preset_names("synth"), default=None,
+                   help="the built-in synthetic scene, when DATA is builtin or left out (default: room)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
     p.add_argument("--threads", type=int, default=0,
