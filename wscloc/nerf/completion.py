@@ -27,7 +27,7 @@ if TYPE_CHECKING:  # the trainer imports this module
 
 def _starts(tr: "Trainer", i: int, refined: np.ndarray) -> list[np.ndarray]:
     """Starting poses for frame i: time interpolation between placed frames, then the placed
-    frames of its sequence nearest in time (at most two)."""
+    frame of its sequence nearest in time (each start costs renders of the field)."""
     d = tr.data
     placed = {d.names[j]: refined[j] for j in range(len(d.names)) if tr.active[j]}
     frames = [SimpleNamespace(name=n, sequence=s, time_index=t) for n, s, t in zip(d.names, d.sequences, d.time_indices)]
@@ -37,7 +37,7 @@ def _starts(tr: "Trainer", i: int, refined: np.ndarray) -> list[np.ndarray]:
         out.append(guess[d.names[i]])
     same = [j for j in range(len(d.names)) if tr.active[j] and d.sequences[j] == d.sequences[i]]
     same.sort(key=lambda j: abs(d.time_indices[j] - d.time_indices[i]))
-    out.extend(refined[j] for j in same[:2])
+    out.extend(refined[j] for j in same[:1])
     return out
 
 
@@ -48,7 +48,7 @@ def complete_frames(tr: "Trainer") -> dict[str, MatchedPose]:
     renderer = NerfRenderer(tr.model, tr.poses, tr.norm, tr.cfg, d.names, tr.device, d.sequences, d.time_indices,
                             freeze=False)
     renderer.progress = tr.progress()
-    cfg = RenderMatchConfig(width=tr.cfg.complete_width)
+    cfg = RenderMatchConfig(width=tr.cfg.complete_width, min_inliers=tr.cfg.complete_min_inliers)
     refined = tr.refined_c2w()
     results: dict[str, MatchedPose] = {}
     was_training = tr.model.training

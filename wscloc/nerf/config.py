@@ -79,11 +79,13 @@ class NerfConfig:
     epipolar_huber_px: float = 1.0
     regularization_weight: float = 0.0  # weight of the field's own prior (grid backend: total variation)
     # Frames whose initial label was interpolated (SfM did not register them) train no rays
-    # until render-and-match places them; it is tried at these fractions of training.  A frame
-    # still unplaced at the end is dropped from the refined labels, with the reason.  []: never
-    # tried (they stay out of training and are dropped).
-    complete_at: list = field(default_factory=lambda: [0.4, 0.7])
-    complete_width: int = 160  # render-and-match works at most this wide
+    # until render-and-match places them; it is tried at these fractions of training, once
+    # the coarse-to-fine encoding is complete (earlier renders are too blurred for SIFT).  A
+    # frame still unplaced at the end is dropped from the refined labels, with the reason.
+    # []: never tried (they stay out of training and are dropped).
+    complete_at: list = field(default_factory=lambda: [0.7])
+    complete_width: int = 320  # render-and-match works at most this wide
+    complete_min_inliers: int = 15  # PnP inliers a placement needs
     max_shift: float = 0.5  # corrections past these are logged, once per frame (normalised units / deg / log scale)
     max_rotation_deg: float = 30.0
     max_log_scale: float = 0.7
