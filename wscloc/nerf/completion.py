@@ -6,7 +6,7 @@ off; it trains nothing (`Trainer.active`).  At the fractions of training in
 field at the frame's best guess, match SIFT between the real image and the render, lift the
 matches by the rendered depth, solve PnP.  The guesses are the frame's time interpolation
 between the refined poses of the placed frames of its sequence, then the nearest placed
-frames in time.  An accepted pose becomes the frame's label and the frame joins training, so
+frame in time.  An accepted pose becomes the frame's label and the frame joins training, so
 a later round can place frames further out along the sequence from it.
 """
 
