@@ -15,6 +15,7 @@ from wscloc.formats.colmap import write_colmap_text
 from wscloc.geometry.camera import Intrinsics
 from wscloc.metrics import (
     MIN_ALIGNMENT_FRAMES,
+    FIT_STATUSES,
     STATUSES,
     aligned_pose_errors,
     alignment_mask,
@@ -236,7 +237,8 @@ def test_quality_counts_notes_and_formatting():
     assert q["alignment"]["conditioning"] < 0.1 and "nearly collinear" in q["note"]
     text = format_quality(label_quality(gt, gt), units="m")
     assert "5/5 kept frames labelled (0 registered, 0 interpolated, 5 given)" in text and "median 0.0000 m" in text
-    assert set(STATUSES) == {"registered", "interpolated", "given"}
+    assert set(STATUSES) == {"registered", "interpolated", "given", "completed"}
+    assert set(FIT_STATUSES) == {"registered", "given"}  # the labels a Sim(3) to ground truth rests on
     with pytest.raises(WsclocError, match="no ground truth for 1 labelled frame"):
         label_quality({"nope": gt["f0"]}, gt)
 
