@@ -14,8 +14,8 @@ from wscloc.errors import WsclocError
 from wscloc.formats.colmap import write_colmap_text
 from wscloc.geometry.camera import Intrinsics
 from wscloc.metrics import (
-    MIN_ALIGNMENT_FRAMES,
     FIT_STATUSES,
+    MIN_ALIGNMENT_FRAMES,
     STATUSES,
     aligned_pose_errors,
     alignment_mask,
