@@ -26,7 +26,6 @@ from __future__ import annotations
 import math
 import shutil
 import sys
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -238,7 +237,9 @@ class _Labelling:
 
 def _sfm_labelling(run: RunDir, frames: list[RunFrame], cfg: LabelConfig, tmp: Path, log) -> _Labelling:
     """SfM poses; the frames SfM did not register interpolated in time (or dropped)."""
-    work = tmp / "sfm" if cfg.keep_sfm else Path(tempfile.mkdtemp(prefix="wscloc-sfm-"))
+    # Inside the stage's temporary folder even when not kept: a killed label run leaves it
+    # where the next writer of the run cleans up (not in /tmp).
+    work = tmp / "sfm"
     try:
         res = _sfm_labels(run, frames, cfg, work, log)
     finally:
