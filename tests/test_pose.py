@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -35,7 +36,7 @@ from wscloc.formats.hloc import read_hloc
 from wscloc.pose.localize import Localizer, localize_run, note_path, write_hloc
 from wscloc.pose.renderer import Renderer, load_renderer
 from wscloc.pose.rvs import ViewSynthesizer, label_units_per_metre, sample_perturbations
-from wscloc.pose.train import load_pairs, validation_indices
+from wscloc.pose.train import PoseTrainer, load_pairs, validation_indices
 from wscloc.stages.pose import main as pose_main
 from wscloc.stages.eval import PoseModel, label_to_gt_sim3
 from wscloc.synth.renderer import render
@@ -418,17 +419,26 @@ def test_wscloc_training_with_synthesis_and_interframe_loss_resumes_exactly(tiny
 
     # the same training interrupted after its first checkpoint, then resumed
     run_b, _ = tiny_room.make_run(tmp_path / "b", n=10)
-    real_save = train_mod._save_state
+    real_save = train_mod.save_model
 
-    def save_then_stop(*args):
-        real_save(*args)
-        raise KeyboardInterrupt
+    def save_then_stop(*args, **kwargs):  # checkpoint.json is the checkpoint's last write
+        real_save(*args, **kwargs)
+        if kwargs.get("stem") == "checkpoint":
+            raise KeyboardInterrupt
 
-    monkeypatch.setattr(train_mod, "_save_state", save_then_stop)
+    monkeypatch.setattr(train_mod, "save_model", save_then_stop)
     with pytest.raises(KeyboardInterrupt):
         pose_main(cfg, run_b, renderer=tiny_room.renderer(), progress=False, log=lambda m: None)
-    monkeypatch.setattr(train_mod, "_save_state", real_save)
+    monkeypatch.setattr(train_mod, "save_model", real_save)
     assert not (run_b.stage_dir("pose") / "model.json").exists()
+    # a checkpoint torn by a kill (its state from another step than checkpoint.json) is not resumed
+    torn = tmp_path / "torn"
+    shutil.copytree(run_b.path, torn)
+    state = torch.load(torn / "pose" / "checkpoint_state.pt", weights_only=True)
+    torch.save({**state, "step": 0}, torn / "pose" / "checkpoint_state.pt")
+    torn_logs = []
+    assert PoseTrainer(torn, cfg, renderer=tiny_room.renderer(), log=torn_logs.append)._resume_step() == 0
+    assert any("cut off while being written" in m for m in torn_logs)
     logs = []
     pose_main(cfg, run_b, renderer=tiny_room.renderer(), progress=False, log=logs.append)
     assert any("resuming from step 3" in m for m in logs)

@@ -156,6 +156,15 @@ def _save_state(path: Path, optimizer: torch.optim.Optimizer, step: int) -> None
     atomic_write_bytes(path, buf.getvalue())
 
 
+def _state_step(path: Path) -> int | None:
+    """The step ``_save_state`` recorded in ``path``; None when it cannot be read (the resume
+    then refuses the file with its reason)."""
+    try:  # weights_only: a checkpoint is data, never code to run
+        return int(torch.load(path, map_location="cpu", weights_only=True)["step"])
+    except Exception:  # a truncated or foreign file: the resume proper names the problem
+        return None
+
+
 class PoseTrainer:
     """Train a regressor on a run (see the module docstring).  ``renderer``: the frozen
     radiance field; None loads the run's (only when view synthesis or the inter-frame loss is
@@ -196,7 +205,12 @@ class PoseTrainer:
         if (self.out / MODEL_JSON).is_file():
             return -1
         if (self.out / "checkpoint.json").is_file() and (self.out / "checkpoint_state.pt").is_file():
-            return int(read_json(self.out / "checkpoint.json").get("step", 0))
+            step = int(read_json(self.out / "checkpoint.json").get("step", 0))
+            saved = _state_step(self.out / "checkpoint_state.pt")
+            if saved is not None and saved != step:
+                self.log(f"pose: {self.out}: the checkpoint was cut off while being written; training starts over")
+                return 0
+            return step
         return 0
 
     def _prepare_output(self, start: int) -> None:
@@ -291,8 +305,10 @@ class PoseTrainer:
                     writer.add_scalar(f"val/{k}", v, step)
                 history.append({"step": done, **last_val})
             if done % cfg.checkpoint_every == 0 and done < cfg.steps:
-                save_model(self.out, st.model, {"step": done}, stem="checkpoint")
+                # optimiser / RNG state first and checkpoint.json last: a kill in between leaves
+                # checkpoint.json and the state at different steps, which _resume_step discards
                 _save_state(self.out / "checkpoint_state.pt", st.optimizer, done)
+                save_model(self.out, st.model, {"step": done}, stem="checkpoint")
             if bar is not None:
                 post = {"loss": f"{loss:.4f}"}
                 if terms is not None:
