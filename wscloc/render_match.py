@@ -108,8 +108,8 @@ def _lift(view: RenderedView, K: Intrinsics, c2w: np.ndarray, uv: np.ndarray, ma
     win = np.stack([view.depth[v + dv, u + du] for dv in (-1, 0, 1) for du in (-1, 0, 1)], -1)
     z = view.depth[v, u]
     ok = np.all(np.isfinite(win), axis=1) & (z > 0)
-    with np.errstate(invalid="ignore"):
-        ok &= (np.nanmax(win, axis=1) - np.nanmin(win, axis=1)) <= max_jump * np.abs(z)
+    spread = np.where(ok[:, None], win, 0.0)  # only windows whose depths are all known count
+    ok &= (spread.max(axis=1) - spread.min(axis=1)) <= max_jump * np.abs(np.where(ok, z, 0.0))
     xy = pixels_to_normalised(uv, K.K, K.dist)
     pc = np.concatenate([xy * z[:, None], z[:, None]], 1)
     return pc @ c2w[:3, :3].T + c2w[:3, 3], ok
