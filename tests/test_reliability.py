@@ -367,18 +367,19 @@ def test_pickle_bearing_weights_and_checkpoints_are_refused_without_running_them
     run, _ = tiny_room.make_run(tmp_path / "run", n=4, labels=("initial",))
     cfg = PoseTrainConfig(labels="initial", rvs=False, interframe=False, input_width=24, steps=4, checkpoint_every=2,
                           val_fraction=0.0, **SMALL)
-    real_save = train_mod._save_state
+    real_save = train_mod.save_model
 
-    def save_then_stop(*args):
-        real_save(*args)
-        raise KeyboardInterrupt
+    def save_then_stop(*args, **kwargs):  # checkpoint.json is the checkpoint's last write
+        real_save(*args, **kwargs)
+        if kwargs.get("stem") == "checkpoint":
+            raise KeyboardInterrupt
 
-    train_mod._save_state = save_then_stop
+    train_mod.save_model = save_then_stop
     try:
         with pytest.raises(KeyboardInterrupt):
             pose_main(cfg, run, progress=False, log=lambda m: None)
     finally:
-        train_mod._save_state = real_save
+        train_mod.save_model = real_save
     state = run.stage_dir("pose") / "checkpoint_state.pt"
     _pickle_bomb(state, marker)
     with pytest.raises(WsclocError, match=r"checkpoint_state\.pt: cannot resume from it \(UnpicklingError.*--overwrite"):
