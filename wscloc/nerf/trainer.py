@@ -264,9 +264,10 @@ class Trainer:
         if progress_bar and self.step < target:
             bar = tqdm(total=target, initial=self.step, desc="wscloc nerf", unit="step", dynamic_ncols=True)
         t0 = time.perf_counter()
+        completion_steps = self.completion_steps()
         try:
             while self.step < target:
-                if self.step in self.completion_steps() and not bool(self.active.all()):
+                if self.step in completion_steps and not bool(self.active.all()):
                     complete_frames(self)
                 rec = self.train_step()
                 if self.step % c.log_every == 0 or self.step == target:
