@@ -184,5 +184,4 @@ def render_and_match(image: np.ndarray, intrinsics: Intrinsics, c2w0: np.ndarray
         c2w = new
         if rot < cfg.stop_deg and shift < cfg.stop_shift:
             break
-    best.rounds = max(best.rounds, len(best.steps))
     return best
