@@ -23,7 +23,7 @@ import numpy as np
 from .errors import WsclocError
 from .formats.colmap import find_model, read_colmap_flags
 from .geometry import _backend as B
-from .geometry.align import align_poses_sim3, pose_errors, umeyama
+from .geometry.align import align_poses_sim3, consistent_frames, pose_errors, umeyama
 from .io import read_json
 from .run_dir import LABELS_JSON
 
@@ -36,6 +36,11 @@ STATUSES = ("registered", "interpolated", "given", "completed")
 FIT_STATUSES = ("registered", "given")
 # A Sim(3) has 7 degrees of freedom: 3 non-collinear camera centres fix it.
 MIN_ALIGNMENT_FRAMES = 3
+# The robust fit's tolerance for a frame to count as consistent: a share of the scene's radius
+# (median distance of the cameras from their centroid) and an angle.  Only gross misplacement
+# fails it (a block of frames on the wrong side of an object), not noisy labels.
+CONSISTENT_RADIUS_SHARE = 0.25
+CONSISTENT_DEG = 30.0
 # Second / first singular value of the fit frames' centred ground-truth centres below which the
 # alignment's rotation about the line of the path is poorly determined.
 _COLLINEAR_NOTE_BELOW = 0.1
@@ -207,6 +212,7 @@ def label_quality(
     out["alignment"] = {"fit_frames": int(fit.sum()), "conditioning": conditioning, "scale": float(s),
                         "rotation": np.asarray(R).tolist(), "translation": np.asarray(t).tolist()}
     out["errors"] = aligned["summary"]
+    out["robust"] = _robust_quality(est, gt, fit, names)
     registered = np.array([status[n] == "registered" for n in names])
     if registered.any() and not registered.all():
         out["errors_registered"] = summarize_errors(t_err[registered], r_err[registered])
@@ -215,6 +221,19 @@ def label_quality(
         for n, te, re in zip(names, t_err, r_err)
     ]
     return out
+
+
+def _robust_quality(est: np.ndarray, gt: np.ndarray, fit: np.ndarray, names: list[str]) -> dict:
+    """The errors after one Sim(3) fitted robustly (`consistent_frames`) on the fit frames, and
+    which frames it found inconsistent with the rest."""
+    centres = gt[fit, :3, 3]
+    radius = float(np.median(np.linalg.norm(centres - centres.mean(0), axis=1)))
+    ok = np.zeros(len(names), bool)
+    ok[np.flatnonzero(fit)] = consistent_frames(est[fit], gt[fit], CONSISTENT_RADIUS_SHARE * radius, CONSISTENT_DEG)
+    robust = aligned_pose_errors(est, gt, fit_mask=ok) if ok.sum() >= MIN_ALIGNMENT_FRAMES else None
+    return {"fit_frames": int(ok.sum()), "errors": robust["summary"] if robust else None,
+            "inconsistent": [n for n, f, k in zip(names, fit, ok) if f and not k],
+            "tolerance": {"translation": CONSISTENT_RADIUS_SHARE * radius, "rotation_deg": CONSISTENT_DEG}}
 
 
 def _alignment_conditioning(centres: np.ndarray) -> float:
@@ -237,6 +256,12 @@ def format_quality(q: dict, units: str = "m") -> str:
     if "errors_registered" in q:
         r = q["errors_registered"]
         line += f"\n  registered only: median {r['trans_median']:.4f} {units} / {r['rot_median_deg']:.3f} deg"
+    robust = q.get("robust") or {}
+    if robust.get("inconsistent") and robust.get("errors"):
+        r = robust["errors"]
+        line += (f"\n  {len(robust['inconsistent'])} of {q['alignment']['fit_frames']} frames do not fit one Sim(3) "
+                 f"with the rest; fitted to the {robust['fit_frames']} that do: median {r['trans_median']:.4f} "
+                 f"{units} / {r['rot_median_deg']:.3f} deg")
     if "note" in q:
         line += f"\n  note: {q['note']}"
     return line

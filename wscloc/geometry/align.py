@@ -98,3 +98,47 @@ def pose_errors(est_c2w, gt_c2w):
     trans = xp.sqrt((d * d).sum(-1))
     rot = rotation_distance(gt[..., :3, :3], est[..., :3, :3], degrees=True)
     return trans, rot
+
+
+def consistent_frames(est_c2w, gt_c2w, max_trans: float, max_rot_deg: float, hypotheses: int = 300,
+                      seed: int = 0) -> np.ndarray:
+    """(N,) bool: the largest set of poses that ONE similarity maps onto ground truth within
+    ``max_trans`` (ground-truth units) and ``max_rot_deg``; RANSAC over triples of camera
+    centres, then a refit on the winning set.
+
+    For labels (or a reference) in which a part of the poses is consistent and the rest is
+    placed wrongly as a block, the least-squares fit on all of them fits neither; this one
+    fits the larger part.  All True when no triple gives a sound similarity."""
+    est = np.asarray(B.to_numpy(est_c2w), dtype=np.float64)
+    gt = np.asarray(B.to_numpy(gt_c2w), dtype=np.float64)
+    n = len(est)
+    everything = np.ones(n, bool)
+    if n < 3:
+        return everything
+    rng = np.random.default_rng(seed)
+    triples = np.array([rng.choice(n, 3, replace=False) for _ in range(hypotheses)])
+    src, dst = est[triples, :3, 3], gt[triples, :3, 3]
+
+    def spread(p):  # second / first singular value of each centred triple
+        sv = np.linalg.svd(p - p.mean(-2, keepdims=True), compute_uv=False)
+        return sv[:, 1] / np.maximum(sv[:, 0], np.finfo(np.float64).tiny)
+
+    sound = (spread(src) > 1e-3) & (spread(dst) > 1e-3)
+    if not sound.any():
+        return everything
+
+    def within(s, R, t):
+        trans, rot = pose_errors(align_poses_sim3(est[None], s, R, t), gt[None])
+        return (trans < max_trans) & (rot < max_rot_deg)
+
+    s, R, t = umeyama(src[sound], dst[sound])
+    votes = within(s[:, None], R[:, None], t[:, None])
+    best = votes[np.argmax(votes.sum(1))]
+    if best.sum() < 3:
+        return everything
+    try:
+        s, R, t = umeyama(est[best, :3, 3], gt[best, :3, 3])
+    except WsclocError:  # the winning set is degenerate: keep the triple's verdict
+        return best
+    refit = within(s, R, t)[0]
+    return refit if refit.sum() >= best.sum() else best

@@ -39,6 +39,7 @@ from ..formats.colmap import write_colmap_text
 from ..geometry import axis_angle_to_matrix
 from ..geometry.interpolation import interpolate_in_time
 from ..geometry.camera import Intrinsics
+from ..geometry.continuity import untrusted_frames
 from ..io import atomic_directory, atomic_write_json
 from ..metrics import format_quality, label_quality
 from ..run_dir import CONFIG_JSON, LABELS_JSON, QUALITY_JSON, RunDir, RunFrame
@@ -245,11 +246,17 @@ def _sfm_labelling(run: RunDir, frames: list[RunFrame], cfg: LabelConfig, tmp: P
     finally:
         if not cfg.keep_sfm:
             shutil.rmtree(work, ignore_errors=True)
-    lab = _Labelling(poses=dict(res.poses), status={n: "registered" for n in res.poses},
+    poses, reasons = dict(res.poses), dict(res.unregistered)
+    # The self-check: SfM poses off the capture's continuous path are withdrawn, and handed on
+    # like the frames SfM did not register.
+    for n, why in untrusted_frames(frames, poses).items():
+        del poses[n]
+        reasons[n] = f"SfM pose not trusted: {why}"
+    lab = _Labelling(poses=poses, status={n: "registered" for n in poses},
                      intrinsics={**{f.name: f.intrinsics for f in frames}, **res.intrinsics},
-                     points=res.points_xyz, colors=res.points_rgb, reasons=dict(res.unregistered))
+                     points=res.points_xyz, colors=res.points_rgb, reasons=reasons)
     if lab.reasons and not cfg.drop_unregistered:
-        filled = interpolate_in_time(frames, res.poses)
+        filled = interpolate_in_time(frames, poses)
         lab.poses.update(filled)
         lab.status.update({n: "interpolated" for n in filled})
     for n, why in lab.reasons.items():
@@ -265,7 +272,8 @@ def _sfm_labelling(run: RunDir, frames: list[RunFrame], cfg: LabelConfig, tmp: P
         "seconds": res.seconds,
     }
     for n, why in lab.reasons.items():
-        log(f"label: {n}: not registered: {why}" + (" -> interpolated" if lab.status.get(n) == "interpolated" else " -> dropped"))
+        said = why if n in res.poses else f"not registered: {why}"
+        log(f"label: {n}: {said}" + (" -> interpolated" if lab.status.get(n) == "interpolated" else " -> dropped"))
     return lab
 
 
