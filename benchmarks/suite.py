@@ -110,12 +110,24 @@ def _read(path: Path):
     return json.loads(path.read_text()) if path.is_file() else None
 
 
-def one_row(work: Path, name: str, every: int, labels: str, nerf_args: list[str]) -> dict:
+def _robust(q: dict | None) -> dict:
+    """The robust-fit summary of a quality.json: how many frames fit one Sim(3), and the errors
+    of all frames after that fit."""
+    rob = (q or {}).get("robust") or {}
+    e = rob.get("errors")
+    if not e:
+        return {}
+    return {"consistent": rob["fit_frames"], "of": q["alignment"]["fit_frames"],
+            "t_med": e["trans_median"], "r_med": e["rot_median_deg"]}
+
+
+def one_row(work: Path, name: str, every: int, labels: str, nerf_args: list[str] | None) -> dict:
+    """One suite row; ``nerf_args`` None measures the initial labels alone."""
     base = work / "runs" / f"{name}-every{every}"
     if not (base / "prepare" / "frames.json").is_file():
         shutil.rmtree(base, ignore_errors=True)
         wscloc("prepare", str(dataset(work, name)), str(base), "--every", str(every), "--quiet")
-    run = work / "runs" / f"{name}-every{every}-{labels}"
+    run = work / "runs" / (f"{name}-every{every}-{labels}" + ("-labels-only" if nerf_args is None else ""))
     done = run / "suite.json"
     if done.is_file():
         return json.loads(done.read_text())
@@ -139,16 +151,18 @@ def one_row(work: Path, name: str, every: int, labels: str, nerf_args: list[str]
         return row
     row["label_seconds"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    try:
-        wscloc("nerf", str(run), "--quiet", *nerf_args)
-    except subprocess.CalledProcessError as e:
-        row.update(error=f"nerf failed ({e.returncode})", nerf_seconds=time.perf_counter() - t0)
-        return row
-    row["nerf_seconds"] = time.perf_counter() - t0
+    if nerf_args is not None:
+        try:
+            wscloc("nerf", str(run), "--quiet", *nerf_args)
+        except subprocess.CalledProcessError as e:
+            row.update(error=f"nerf failed ({e.returncode})", nerf_seconds=time.perf_counter() - t0)
+            return row
+        row["nerf_seconds"] = time.perf_counter() - t0
     q0 = _read(run / "labels" / "initial" / "quality.json")
     q1 = _read(run / "labels" / "refined" / "quality.json")
     p0, p1 = (q0 or {}).get("per_frame"), (q1 or {}).get("per_frame")
     row["initial"], row["refined"] = _errors(p0), _errors(p1)
+    row["initial_robust"], row["refined_robust"] = _robust(q0), _robust(q1)
     if q0:
         row["frames"] = q0.get("frames")
         row["registered"] = q0.get("registered", 0)
@@ -172,15 +186,21 @@ def _e(e: dict) -> str:
     return f"{e['t_med']:.3f} / {e['r_med']:.2f} ({e['t_p90']:.3f} / {e['r_p90']:.1f})"
 
 
+def _r(e: dict) -> str:
+    if not e:
+        return "-"
+    return f"{e['consistent']}/{e['of']}: {e['t_med']:.3f} / {e['r_med']:.2f}"
+
+
 def table(rows: list[dict]) -> str:
     lines = ["| dataset | kept | labels | frames: reg. / interp. -> completed / dropped | initial median t / R (p90) "
              "| refined median t / R (p90) | SfM-registered only: initial -> refined | SfM left out, refined "
-             "| label + nerf (s) |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "| robust fit, initial -> refined | label + nerf (s) |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         kept = f"{100 // r['every']} %"
         if "error" in r:
-            lines.append(f"| {r['dataset']} | {kept} | {r['labels']} | {r['error']} | | | | | |")
+            lines.append(f"| {r['dataset']} | {kept} | {r['labels']} | {r['error']} | | | | | | |")
             continue
         counts = (f"{r.get('registered', 0)} / {r.get('interpolated', 0)} -> {r.get('completed', 0)} / "
                   f"{r.get('dropped', 0)}" if r["labels"] == "sfm" else f"{r.get('frames', '-')} given")
@@ -188,8 +208,9 @@ def table(rows: list[dict]) -> str:
                if r["labels"] == "sfm" else "")
         left = _e(r.get("refined_left_out", {})) if r["labels"] == "sfm" else ""
         secs = f"{r.get('label_seconds', 0):.0f} + {r.get('nerf_seconds', 0):.0f}"
+        rob = f"{_r(r.get('initial_robust', {}))} -> {_r(r.get('refined_robust', {}))}"
         lines.append(f"| {r['dataset']} | {kept} | {r['labels']} | {counts} | {_e(r.get('initial', {}))} | "
-                     f"{_e(r.get('refined', {}))} | {reg} | {left} | {secs} |")
+                     f"{_e(r.get('refined', {}))} | {reg} | {left} | {rob} | {secs} |")
     return "\n".join(lines)
 
 
@@ -201,7 +222,11 @@ Command: `{cmd}`, on {machine()}. Errors after one Sim(3) alignment of each labe
 ground-truth units (metres on the synthetic scenes), rotation in degrees. "frames" counts the kept
 frames SfM registered and interpolated, and what the NeRF stage did with the interpolated ones
 (placed by render-and-match, or dropped from the refined labels). Noise levels: low = 0.1 m / 5 deg,
-high = 0.3 m / 15 deg (rings: 5 % / 15 % of the ring radius).
+high = 0.3 m / 15 deg (rings: 5 % / 15 % of the ring radius). "robust fit": how many of the fit
+frames one Sim(3) maps onto ground truth within a quarter of the scene radius and 30 deg (RANSAC,
+`wscloc.geometry.align.consistent_frames`), and the median errors of all frames after that fit; it
+differs from the plain fit only where a block of frames (of the labels, or of a reference) is placed
+grossly wrong.
 
 {md}
 """
@@ -214,6 +239,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--every", nargs="+", type=int, default=[10, 5], help="keep rates (every K-th frame)")
     ap.add_argument("--labels", nargs="+", default=list(LABELS), choices=LABELS)
     ap.add_argument("--nerf-preset", default="standard", help="the NeRF the rows train (a run or NeRF preset)")
+    ap.add_argument("--labels-only", action="store_true", help="measure the initial labels, train no NeRF")
     ap.add_argument("--update-docs", action="store_true", help="write the table into docs/BENCHMARKS.md")
     args = ap.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "2")
@@ -227,7 +253,8 @@ def main(argv: list[str] | None = None) -> int:
         for every in args.every:
             for labels in args.labels:
                 print(f"[{name} every {every}] {labels} ...", flush=True)
-                rows.append(one_row(args.work, name, every, labels, ["--preset", args.nerf_preset]))
+                nerf_args = None if args.labels_only else ["--preset", args.nerf_preset]
+                rows.append(one_row(args.work, name, every, labels, nerf_args))
                 print("    " + table(rows[-1:]).splitlines()[-1], flush=True)
     md = table(rows)
     print(md)
