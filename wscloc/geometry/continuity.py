@@ -9,7 +9,9 @@ largest jump-free stretch of its sequence.
 
 A jump is judged against the sequence's own motion (its median turn and stride per time step),
 so a slow walk and a fast orbit are treated alike.  A turn must also exceed an absolute angle,
-so a hand-held capture that turns quickly but smoothly is not flagged.
+so a hand-held capture that turns quickly but smoothly is not flagged.  A sequence that turns
+more than `MAX_MEDIAN_TURN_DEG` per step is not judged: between views that far apart a wrongly
+placed stretch looks like ordinary motion, and an unordered photo collection has no path.
 """
 
 from __future__ import annotations
@@ -20,14 +22,16 @@ import numpy as np
 
 from .rotations import rotation_distance
 
-# A turn between neighbouring frames counts as a jump only beyond this many degrees ...
-MIN_JUMP_TURN_DEG = 90.0
-# ... and beyond this many times the sequence's median turn per time step.
+# A turn between neighbouring frames counts as a jump beyond this many times the sequence's
+# median turn per time step, and beyond this many degrees in any case.
 TURN_RATIO = 4.0
+MIN_JUMP_TURN_DEG = 45.0
 # A stride (camera-centre step per time step) this many times the median one is a jump.
 STRIDE_RATIO = 10.0
-# Too few steps give no sound median motion: such sequences are not checked.
+# Too few steps give no sound median motion; a sequence that turns more than this per step is
+# too coarse (or unordered) to judge: a stretch on the wrong side looks like ordinary motion.
 MIN_STEPS = 4
+MAX_MEDIAN_TURN_DEG = 30.0
 
 
 @dataclass(frozen=True)
@@ -70,13 +74,13 @@ def _step(a: np.ndarray, b: np.ndarray, gap: float) -> tuple[float, float]:
 
 def _jump(turn: float, stride: float, gap: float, usual: _Motion) -> tuple[bool, float]:
     ratio = stride / usual.stride if usual.stride > 0 else 0.0
-    sharp = turn > MIN_JUMP_TURN_DEG and turn / max(gap, 1e-9) > TURN_RATIO * usual.turn
+    sharp = turn > max(MIN_JUMP_TURN_DEG, TURN_RATIO * usual.turn * gap)
     return sharp or ratio > STRIDE_RATIO, ratio
 
 
 def _posed(seq: list, poses: dict[str, np.ndarray]):
     """The posed frames of a sequence, their poses, and the sequence's usual motion (None
-    when too few steps give no sound median)."""
+    when the sequence cannot be judged: too few steps, or too coarse)."""
     posed = [f for f in seq if f.name in poses]
     if len(posed) < MIN_STEPS + 1:
         return posed, None, None
@@ -84,7 +88,7 @@ def _posed(seq: list, poses: dict[str, np.ndarray]):
     steps = [_step(c2w[i], c2w[i + 1], posed[i + 1].time_index - posed[i].time_index) for i in range(len(posed) - 1)]
     gaps = np.maximum(np.diff([float(f.time_index) for f in posed]), 1e-9)
     usual = _Motion(float(np.median(np.array([t for t, _ in steps]) / gaps)), float(np.median([s for _, s in steps])))
-    return posed, c2w, usual
+    return posed, c2w, (usual if usual.turn <= MAX_MEDIAN_TURN_DEG else None)
 
 
 def _sequence_breaks(seq: list, poses: dict[str, np.ndarray]) -> list[PoseBreak]:
