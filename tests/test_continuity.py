@@ -143,3 +143,25 @@ def test_label_stage_withdraws_untrusted_sfm_poses(tmp_path, monkeypatch):
     # interpolated between the good neighbours, so far better than the flipped poses were
     per = {e["name"]: e for e in q["per_frame"]}
     assert max(per[n]["rotation_deg"] for n in flipped) < 20
+
+
+def test_a_dense_reference_leaves_out_its_own_untrusted_poses(tmp_path, monkeypatch):
+    from wscloc import dense_reference
+
+    run = RunDir(make_run(tmp_path, n=16))
+    frames = run.frames()
+    orbit = _orbit(16)
+    poses = {f.name: (_flipped(p) if i >= 11 else p) for i, (f, p) in enumerate(zip(frames, orbit))}
+
+    def fake_sfm(images, *args, **kwargs):
+        return SfmResult(poses=poses, intrinsics={im.name: im.intrinsics for im in images},
+                         points_xyz=np.zeros((0, 3)), points_rgb=np.zeros((0, 3), np.uint8),
+                         points_error=np.zeros(0), unregistered={})
+
+    monkeypatch.setattr(dense_reference, "run_sfm", fake_sfm)
+    said = []
+    ref = dense_reference.build_dense_reference(run, said.append)
+    flipped = {f.name for f in frames[11:]}
+    assert set(ref) == {f.name for f in frames} - flipped
+    assert set(dense_reference.reference_summary(run, "dense")["untrusted"]) == flipped
+    assert sum("not used" in s for s in said) == len(flipped)
