@@ -199,3 +199,15 @@ def test_each_stage_command_builds_the_config_run_uses(preset):
             assert captured["cfg"] == pose_config(model, preset, POSE_RUNS["wscloc"], name="wscloc", seed=0)
     finally:
         pose_stage.main = original
+
+
+def test_the_field_background_is_sky_for_the_built_in_street_and_the_users_choice_otherwise():
+    from wscloc.stages.run import RunOptions, _background
+
+    assert _background(RunOptions(scene="street")) == "sky"
+    assert _background(RunOptions(data="builtin", scene="street-tiny")) == "sky"
+    assert _background(RunOptions(scene="street", background="none")) == "none"
+    assert _background(RunOptions()) is None  # room: enclosed
+    assert _background(RunOptions(scene="object")) is None
+    assert _background(RunOptions(data="photos/")) is None
+    assert _background(RunOptions(data="photos/", background="sky")) == "sky"

@@ -91,6 +91,7 @@ class RunOptions:
     progress: bool = True
     reference: str | None = None  # eval's --reference (dense: a dense-SfM reference)
     scene: str | None = None  # the built-in scene's synth preset; None: the run preset's (room)
+    background: str | None = None  # the field's background; None: sky for an open built-in scene, else none
 
 
 def _log(msg: str) -> None:
@@ -204,8 +205,18 @@ def _synth(out: Path, opts: RunOptions) -> None:
     synthesize(out, preset_config(_builtin_preset(opts), opts.seed), progress=opts.progress)
 
 
+def _background(opts: RunOptions) -> str | None:
+    """The field's background: the user's, or sky for an open built-in scene (a street: rays
+    that leave the volume see the sky, which no density can stand for)."""
+    if opts.background or opts.data not in (None, BUILTIN):
+        return opts.background
+    return "sky" if preset_config(_builtin_preset(opts)).layout == "street" else None
+
+
 def _nerf(run: RunDir, opts: RunOptions) -> None:
     overrides = {"seed": opts.seed, **({"device": opts.device} if opts.device else {})}
+    if _background(opts):
+        overrides["background"] = _background(opts)
     nerf_main(make_config(opts.preset, **overrides), run, progress=opts.progress, log=_log)
 
 
@@ -254,7 +265,7 @@ def _command(args) -> int:
         prepare={k: getattr(args, k) for k in PREPARE_FLAGS if k != "every"},
         models=tuple(args.model), backbone=args.backbone,
         seed=args.seed, device=args.device, progress=not args.quiet, reference=args.reference,
-        scene=args.scene,
+        scene=args.scene, background=args.background,
     )
     run_all(opts)
     return 0
@@ -300,6 +311,9 @@ def register(sub) -> None:
                         "truth: a photo folder, a video), built once into RUN/reference/dense/")
     p.add_argument("--scene", choices=preset_names("synth"), default=None,
                    help="the built-in synthetic scene, when DATA is builtin or left out (default: room)")
+    p.add_argument("--background", choices=("none", "sky"), default=None,
+                   help="the radiance field's background: sky, a learned colour behind the volume, for outdoor "
+                        "scenes (default: sky for the built-in street, else none)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
     p.add_argument("--threads", type=int, default=0,
