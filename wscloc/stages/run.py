@@ -210,7 +210,8 @@ def _background(opts: RunOptions) -> str | None:
     that leave the volume see the sky, which no density can stand for)."""
     if opts.background or opts.data not in (None, BUILTIN):
         return opts.background
-    return "sky" if preset_config(_builtin_preset(opts)).layout == "street" else None
+    scene = preset("scene", preset_config(_builtin_preset(opts)).preset)
+    return "sky" if scene.get("layout") == "street" else None
 
 
 def _nerf(run: RunDir, opts: RunOptions) -> None:
