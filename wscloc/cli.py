@@ -11,7 +11,9 @@ from __future__ import annotations
 import argparse
 import contextlib
 import importlib
+import os
 import signal
+import subprocess
 import sys
 import threading
 
@@ -38,6 +40,8 @@ HELP = {name: text for name, _, text in COMMANDS}
 # Commands that write a run directory (args.run): one at a time per run (`wscloc.lock`).
 # eval, render and localize only read finished outputs (eval replaces RUN/eval atomically).
 RUN_WRITERS = ("prepare", "label", "nerf", "pose", "run")
+# Commands that train data-parallel under torchrun (`wscloc.distributed`, their --nproc).
+PARALLEL_TRAINERS = ("nerf", "pose")
 
 
 class _OneCommand:
@@ -89,6 +93,12 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1 and args.command not in PARALLEL_TRAINERS:
+        print(f"wscloc {args.command}: error: under torchrun only {' and '.join(PARALLEL_TRAINERS)} train in "
+              f"parallel; run {args.command} as one process", file=sys.stderr)
+        return 2
+    if getattr(args, "nproc", 1) > 1 and "WORLD_SIZE" not in os.environ:
+        return _launch_torchrun(argv, args.nproc)
     previous = _sigterm_as_interrupt()
     try:
         with _write_lock(args):
@@ -108,9 +118,22 @@ def main(argv: list[str] | None = None) -> int:
     return int(rc or 0)
 
 
+def _launch_torchrun(argv: list[str], nproc: int) -> int:
+    """The command again as ``nproc`` processes on this machine under torchrun; its exit status."""
+    rest = [a for k, a in enumerate(argv) if a != "--nproc" and not a.startswith("--nproc=")
+            and not (k > 0 and argv[k - 1] == "--nproc")]
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",
+           "-m", "wscloc", *rest]
+    try:
+        return subprocess.call(cmd)
+    except KeyboardInterrupt:  # torchrun passes the interrupt on to the processes it started
+        return 130
+
+
 def _write_lock(args):
-    """The run's write lock for a command that writes one; nothing for the others."""
-    if args.command not in RUN_WRITERS:
+    """The run's write lock for a command that writes one (under torchrun: rank 0's); nothing
+    for the others."""
+    if args.command not in RUN_WRITERS or os.environ.get("RANK", "0") != "0":
         return contextlib.nullcontext()
     return run_lock(args.run, args.command,
                     note=lambda m: print(f"wscloc {args.command}: note: {m}", file=sys.stderr))

@@ -178,6 +178,14 @@ def add_torch_threads(parser: argparse.ArgumentParser) -> None:
                         help="torch CPU threads (0 = torch's default; use 1 when other jobs share the cores)")
 
 
+def add_training_processes(parser: argparse.ArgumentParser) -> None:
+    """``--threads N`` and ``--nproc N`` of the stages that train data-parallel (`wscloc.distributed`)."""
+    add_torch_threads(parser)
+    parser.add_argument("--nproc", type=int, default=1,
+                        help="train with N processes on this machine (one per GPU; gloo on CPUs): starts the "
+                             "command under torchrun (default: 1, one process)")
+
+
 def apply_torch_threads(args: argparse.Namespace) -> None:
     if getattr(args, "threads", 0):
         import torch  # only the stages that compute with torch get here; the parser stays light

@@ -9,6 +9,7 @@ Use :class:`Trainer` with a :class:`~wscloc.nerf.data.TrainingData` (from a run 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from pathlib import Path
@@ -16,9 +17,11 @@ from typing import Callable
 
 import numpy as np
 import torch
+from torch import nn
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
+from .. import distributed
 from ..device import pick_device
 from ..errors import WsclocError
 from . import checkpoint
@@ -32,7 +35,7 @@ from .model import WFTNeRF, build_model
 from .occupancy import render_rays_auto
 from .poses import PoseCorrections
 from .render import Rays, camera_rays
-from .sampling import SceneNormalization, TrainingRays, compute_normalization
+from .sampling import RayBatch, SceneNormalization, TrainingRays, compute_normalization
 
 
 class TrainingDiverged(WsclocError):
@@ -48,6 +51,23 @@ def _all_finite(tensors: list[torch.Tensor]) -> bool:
         return True
     with torch.no_grad():
         return bool(torch.isfinite(torch.stack([t.detach().sum(dtype=torch.float64) for t in tensors])).all())
+
+
+class _JointModules(nn.Module):
+    """The field and the pose corrections as one module, so that DistributedDataParallel
+    averages the gradients of both; its forward runs the given loss function."""
+
+    def __init__(self, model: nn.Module, poses: nn.Module):
+        super().__init__()
+        self.model, self.poses = model, poses
+
+    def forward(self, loss_fn: Callable, *args):
+        return loss_fn(*args)
+
+
+def _rank_share(batch: RayBatch) -> RayBatch:
+    """This rank's rays of the global batch (all of it in a single process)."""
+    return RayBatch(*(distributed.shard(getattr(batch, f.name)) for f in dataclasses.fields(batch)))
 
 
 def _lr(progress: float, start: float, end: float) -> float:
@@ -68,7 +88,7 @@ class Trainer:
                  device: str | torch.device | None = None, normalization: SceneNormalization | None = None,
                  log: Callable[[str], None] | None = None, tensorboard: bool = True):
         self.data, self.cfg = data, cfg
-        self.device = pick_device(cfg.device) if device is None else torch.device(device)
+        self.device = distributed.start(pick_device(cfg.device) if device is None else torch.device(device))
         self.out_dir = Path(out_dir) if out_dir is not None else None
         self.log = log or (lambda s: None)
         K = [k.K for k in data.intrinsics]
@@ -105,7 +125,10 @@ class Trainer:
         self.step = 0
         self.history: list[dict] = []
         self._writer = None
-        self._tensorboard = tensorboard and self.out_dir is not None
+        self._tensorboard = tensorboard and self.out_dir is not None and distributed.is_main()
+        # several ranks: each renders its share of the batch, DDP averages the gradients
+        self._forward = distributed.data_parallel(_JointModules(self.model, self.poses), self.device,
+                                                  find_unused_parameters=True)
         self.last_checkpoint: Path | None = None
 
     def _build_epipolar(self) -> None:
@@ -173,10 +196,32 @@ class Trainer:
         batch = self.rays.sample(self.generator, frames, per_frame, 0.0 if c.uniform_rays else c.keypoint_fraction)
         if batch.partner is not None and not bool(self.active.all()):  # no reprojection into unplaced frames
             batch.partner = torch.where(self.active[batch.partner.clamp(min=0)], batch.partner, -1)
+        loss, terms, out, target = self._forward(self._losses, _rank_share(batch), p)
+        if not torch.isfinite(loss):
+            bad = [k for k, v in terms.items() if not torch.isfinite(v)]
+            self._diverged(f"the loss is {float(loss.detach())} (non-finite terms: {', '.join(bad)})")
+        self._update(loss, frames, p)
+        self.step += 1
+        rec = {"step": self.step, "loss": float(loss.detach()), "psnr": psnr(out.rgb, target)}
+        rec.update({k: float(v.detach()) for k, v in terms.items() if k != "total"})
+        if out.rgb_coarse is not None:
+            rec["psnr_coarse"] = psnr(out.rgb_coarse, target)
+        return rec
+
+    def _jitter_generator(self) -> torch.Generator:
+        """The generator of this step's sample positions along the rays of this rank: seeded by
+        (seed, step, rank), so a checkpoint holds no state of it and a resume with another
+        number of ranks draws what an uninterrupted run with that number would."""
+        seed = np.random.SeedSequence([self.cfg.seed, self.step, distributed.rank()]).generate_state(1)[0]
+        return torch.Generator().manual_seed(int(seed))
+
+    def _losses(self, batch: RayBatch, p: float):
+        """(loss, its terms, the render, the target colours) of a batch of rays."""
+        c = self.cfg
         c2w_all = self.poses.c2w()
         rays = self.make_rays(batch.frame, batch.xy, c2w_all)
         out = render_rays_auto(self.model.field, rays, c.n_coarse, c.n_fine, progress=p, perturb=True,
-                               generator=self.generator, with_transient=c.transient, beta_min=c.beta_min)
+                               generator=self._jitter_generator(), with_transient=c.transient, beta_min=c.beta_min)
         target = batch.rgb.to(self.device)
         terms = nerfw_loss(out, target, coarse_weight=c.coarse_weight, transient_weight=c.transient_weight)
         loss = terms["total"]
@@ -194,16 +239,7 @@ class Trainer:
             loss = loss + terms["regularization"]
         if c.prior_weight > 0:  # the "prior" gauge's regulariser; with "mean" a pull toward the labels
             loss = loss + c.prior_weight * self.poses.prior().to(loss.dtype)
-        if not torch.isfinite(loss):
-            bad = [k for k, v in terms.items() if not torch.isfinite(v)]
-            self._diverged(f"the loss is {float(loss.detach())} (non-finite terms: {', '.join(bad)})")
-        self._update(loss, frames, p)
-        self.step += 1
-        rec = {"step": self.step, "loss": float(loss.detach()), "psnr": psnr(out.rgb, target)}
-        rec.update({k: float(v.detach()) for k, v in terms.items() if k != "total"})
-        if out.rgb_coarse is not None:
-            rec["psnr_coarse"] = psnr(out.rgb_coarse, target)
-        return rec
+        return loss, terms, out, target
 
     def _update(self, loss: torch.Tensor, frames: torch.Tensor, p: float) -> None:
         """One optimiser step of the field and, once pose updates have begun, of the
@@ -271,6 +307,7 @@ class Trainer:
                     complete_frames(self)
                 rec = self.train_step()
                 if self.step % c.log_every == 0 or self.step == target:
+                    rec = distributed.mean_record(rec)  # the global batch's loss, not this rank's share
                     rec.update({"pose_" + k: v for k, v in self.poses.update_size().items()})
                     rec["seconds"] = time.perf_counter() - t0
                     if self.data.gt_c2w is not None:
@@ -319,8 +356,10 @@ class Trainer:
 
     # -- checkpoints (the format: wscloc.nerf.checkpoint) -------------------------------------
     def save_checkpoint(self) -> Path:
+        """Rank 0 writes the checkpoint (the ranks hold the same state); the others wait for it."""
         assert self.out_dir is not None
-        self.last_checkpoint = checkpoint.save_trainer(self, self.out_dir)
+        distributed.on_main(checkpoint.save_trainer, self, self.out_dir)
+        self.last_checkpoint = checkpoint.checkpoint_path(self.out_dir, self.step)
         return self.last_checkpoint
 
     def latest_checkpoint(self) -> Path | None:

@@ -31,6 +31,7 @@ import torch
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
+from .. import distributed
 from ..device import pick_device
 from ..errors import WsclocError
 from ..features import load_features, load_matches
@@ -138,6 +139,7 @@ class _Setup:
     label_to_gt: dict | None
     model: PoseRegressor
     optimizer: torch.optim.Optimizer
+    forward: torch.nn.Module  # the model, in DistributedDataParallel under torchrun
     synth: ViewSynthesizer | None = None
     pairs: list[InterFramePair] = field(default_factory=list)
     pool: int = 0  # real frames + synthetic views
@@ -156,6 +158,23 @@ def _save_state(path: Path, optimizer: torch.optim.Optimizer, step: int) -> None
     atomic_write_bytes(path, buf.getvalue())
 
 
+def _save_checkpoint(out: Path, st: "_Setup", step: int) -> None:
+    # optimiser / RNG state first and checkpoint.json last: a kill in between leaves
+    # checkpoint.json and the state at different steps, which _resume_step discards
+    _save_state(out / "checkpoint_state.pt", st.optimizer, step)
+    save_model(out, st.model, {"step": step}, stem="checkpoint")
+
+
+class _NoSummary:
+    """The TensorBoard writer of the ranks that do not write."""
+
+    def add_scalar(self, *args, **kwargs) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
 def _state_step(path: Path) -> int | None:
     """The step ``_save_state`` recorded in ``path``; None when it cannot be read (the resume
     then refuses the file with its reason)."""
@@ -168,22 +187,23 @@ def _state_step(path: Path) -> int | None:
 class PoseTrainer:
     """Train a regressor on a run (see the module docstring).  ``renderer``: the frozen
     radiance field; None loads the run's (only when view synthesis or the inter-frame loss is
-    on)."""
+    on).  Under torchrun each rank trains on its share of every batch (`wscloc.distributed`);
+    rank 0 alone logs and writes."""
 
     def __init__(self, run: str | Path | RunDir, config: PoseTrainConfig, renderer: Renderer | None = None,
                  log: Callable[[str], None] = print, progress: bool = True, overwrite: bool = False):
         model_class(config.model)  # an unknown model name fails before any work
         self.run = run if isinstance(run, RunDir) else RunDir(run)
         self.config = config
-        self.log = log
-        self.progress = progress
+        self.device = distributed.start(pick_device(config.device))
+        self.log = log if distributed.is_main() else (lambda m: None)
+        self.progress = progress and distributed.is_main()
         self.overwrite = overwrite
         self.run.check()
         name = config.name
         if name in RESERVED_NAMES:
             raise WsclocError(f"pose model name {name!r} is reserved (RUN/pose/{name}/ belongs to the default model)")
         self.out = self.run.pose_dir(name)
-        self.device = pick_device(config.device)
         self._renderer = renderer
 
     # -- set-up ----------------------------------------------------------------------------
@@ -280,9 +300,11 @@ class PoseTrainer:
         if start > 0:
             self._resume(st.model, st.optimizer)
             self.log(f"pose: resuming from step {start}")
-        self._prepare_output(start)
+        if distributed.rank() > 0:  # dropout masks of its own, from a state no checkpoint needs
+            torch.manual_seed(int(np.random.SeedSequence([cfg.seed, start, distributed.rank()]).generate_state(1)[0]))
+        distributed.on_main(self._prepare_output, start)
 
-        writer = SummaryWriter(str(self.out / "tensorboard"))
+        writer = SummaryWriter(str(self.out / "tensorboard")) if distributed.is_main() else _NoSummary()
         bar = None
         if self.progress:
 
@@ -292,8 +314,9 @@ class PoseTrainer:
         for step in range(start, cfg.steps):
             loss, pose_loss, terms, lr = self._step(st, step)
             if step % cfg.log_every == 0 or step == cfg.steps - 1:
-                writer.add_scalar("loss/total", loss, step)
-                writer.add_scalar("loss/pose", pose_loss, step)
+                batch = distributed.mean_record({"total": loss, "pose": pose_loss})  # the whole batch's
+                writer.add_scalar("loss/total", batch["total"], step)
+                writer.add_scalar("loss/pose", batch["pose"], step)
                 writer.add_scalar("lr", lr, step)
                 if terms is not None:
                     writer.add_scalar("loss/interframe_point", float(terms.point.detach()), step)
@@ -305,10 +328,7 @@ class PoseTrainer:
                     writer.add_scalar(f"val/{k}", v, step)
                 history.append({"step": done, **last_val})
             if done % cfg.checkpoint_every == 0 and done < cfg.steps:
-                # optimiser / RNG state first and checkpoint.json last: a kill in between leaves
-                # checkpoint.json and the state at different steps, which _resume_step discards
-                _save_state(self.out / "checkpoint_state.pt", st.optimizer, done)
-                save_model(self.out, st.model, {"step": done}, stem="checkpoint")
+                distributed.on_main(_save_checkpoint, self.out, st, done)
             if bar is not None:
                 post = {"loss": f"{loss:.4f}"}
                 if terms is not None:
@@ -321,7 +341,8 @@ class PoseTrainer:
         if bar is not None:
             bar.close()
         writer.close()
-        return self._finish(st, last_val, history, time.time() - t_start if start == 0 else None)
+        distributed.on_main(self._finish, st, last_val, history, time.time() - t_start if start == 0 else None)
+        return read_json(self.out / MODEL_JSON)
 
     def _setup(self) -> "_Setup":
         """Frames, labels, images, validation split, normalisation, model, optimiser, view
@@ -364,7 +385,7 @@ class PoseTrainer:
                                      weight_decay=cfg.weight_decay)
         st = _Setup(frames[0], train_frames, train_c2w, val_frames, val_c2w, load(train_frames),
                     load(val_frames) if val_frames else None, width, height, scale, units_per_metre, units_source,
-                    label_to_gt, model, optimizer)
+                    label_to_gt, model, optimizer, distributed.data_parallel(model, self.device, find_unused_parameters=True))
         st.synth = self._synthesizer(st)
         if cfg.interframe:
             st.pairs = load_pairs(self.run, [f.name for f in train_frames], cfg.if_min_matches)
@@ -408,8 +429,8 @@ class PoseTrainer:
         epoch = step // st.steps_per_epoch
         if st.synth is not None:
             r = st.synth.round_of_epoch(epoch)
-            if r != st.views_round:
-                st.views = st.synth.views(r, progress=self.progress)
+            if r != st.views_round:  # rank 0 renders and caches the round, the others read its cache
+                st.views = distributed.main_first(lambda: st.synth.views(r, progress=self.progress))
                 st.views_images = data.to_tensor(st.views.images)
                 st.views_round = r
         # the pool batch (indices < n_real: real frames, then synthetic views), one
@@ -417,6 +438,8 @@ class PoseTrainer:
         perm = np.random.default_rng([cfg.seed, epoch]).permutation(st.pool)
         pos = (step % st.steps_per_epoch) * cfg.batch_size
         idx = perm[pos:pos + cfg.batch_size]
+        if len(idx) >= distributed.world_size():  # else every rank takes the whole (last, short) batch
+            idx = distributed.shard(idx)
         real, syn = idx[idx < n_real], idx[idx >= n_real] - n_real
         parts = [st.real_images[real]]
         targets = [torch.as_tensor(st.train_c2w[real])]
@@ -428,6 +451,8 @@ class PoseTrainer:
         if use_if:
             prng = np.random.default_rng([cfg.seed, step, 1])
             chosen = [st.pairs[k] for k in prng.choice(len(st.pairs), size=cfg.if_pairs, replace=len(st.pairs) < cfg.if_pairs)]
+            if len(chosen) >= distributed.world_size():
+                chosen = distributed.shard(chosen)
             a, b = [p.i for p in chosen], [p.j for p in chosen]
             parts += [st.real_images[a], st.real_images[b]]
             targets += [torch.as_tensor(st.train_c2w[a]), torch.as_tensor(st.train_c2w[b])]
@@ -437,7 +462,7 @@ class PoseTrainer:
         lr = cfg.lr * (cfg.lr_final + (1 - cfg.lr_final) * 0.5 * (1 + math.cos(math.pi * step / cfg.steps)))
         for g in st.optimizer.param_groups:
             g["lr"] = lr
-        raw = st.model(images)
+        raw = st.forward(images)
         pose_loss = st.model.loss(raw, target)
         loss = pose_loss
         terms = None

@@ -24,7 +24,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..config import Option, StageCommand, add_torch_threads, apply_torch_threads, nest, overrides_from_args
+from .. import distributed
+from ..config import Option, StageCommand, add_training_processes, apply_torch_threads, nest, overrides_from_args
 from ..device import pick_device
 from ..formats.colmap import write_colmap_text
 from ..io import atomic_directory, atomic_write_json
@@ -39,22 +40,27 @@ from ..run_dir import LABELS_JSON, QUALITY_JSON, RunDir
 def main(config: NerfConfig, run: str | Path | RunDir, *, overwrite: bool = False, progress: bool = True,
          log=None) -> dict:
     """Train (or resume) WFT-NeRF on a run; write RUN/nerf/ and RUN/labels/refined/; returns
-    RUN/nerf/metrics.json.  ``overwrite`` discards the checkpoints and starts over."""
+    RUN/nerf/metrics.json.  ``overwrite`` discards the checkpoints and starts over.
+
+    Under torchrun every rank trains its share of each batch (`wscloc.distributed`); rank 0
+    alone logs and writes, and the other ranks return {} once training is done."""
     log = log or (lambda m: print(m, file=sys.stderr, flush=True))
     cfg = config
+    device = distributed.start(pick_device(cfg.device))
+    if not distributed.is_main():
+        log, progress = (lambda m: None), False
     run = run if isinstance(run, RunDir) else RunDir(run)
     run.check()
     data = load_training_data(run, log=log)
     out_dir = run.nerf_dir
     if overwrite and out_dir.exists():
-        for sub in (checkpoints_dir(out_dir), out_dir / "tb"):
-            shutil.rmtree(sub, ignore_errors=True)
-    device = pick_device(cfg.device)
+        distributed.on_main(_discard_training, out_dir)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
         tr = Trainer(data, cfg, out_dir=out_dir, device=device, log=log)
     resumed = tr.resume()
-    atomic_write_json(run.nerf_config_json, cfg.to_dict())
+    if distributed.is_main():
+        atomic_write_json(run.nerf_config_json, cfg.to_dict())
     n = tr.norm
     log(f"nerf: {len(data.names)} frames, backend {cfg.backend}, preset {cfg.preset}, device {device}; "
         f"scene centre {np.round(n.centre, 3).tolist()}, scale {n.scale:.4g}, near {n.near:.3g}, far {n.far:.3g} "
@@ -73,9 +79,13 @@ def main(config: NerfConfig, run: str | Path | RunDir, *, overwrite: bool = Fals
         tr.train(progress_bar=progress)
     finally:
         tr.close()
-        atomic_write_json(run.nerf_history_json, tr.history)
+        if distributed.is_main():
+            atomic_write_json(run.nerf_history_json, tr.history)
+    if not distributed.is_main():
+        return {}
     seconds = time.perf_counter() - t0
     metrics = {"steps": tr.step, "resumed": resumed, "train_seconds": seconds, "device": str(device),
+               "processes": distributed.world_size(),
                "normalization": tr.norm.to_dict(), "poses": tr.poses.update_size()}
     metrics["peak_memory_mb"] = _peak_memory_mb(device)
     write_refined_labels(run, tr, metrics, log)
@@ -94,6 +104,11 @@ def main(config: NerfConfig, run: str | Path | RunDir, *, overwrite: bool = Fals
         log(msg)
     atomic_write_json(run.nerf_metrics_json, metrics)
     return metrics
+
+
+def _discard_training(out_dir: Path) -> None:
+    for sub in (checkpoints_dir(out_dir), out_dir / "tb"):
+        shutil.rmtree(sub, ignore_errors=True)
 
 
 def _peak_memory_mb(device: torch.device) -> float:
@@ -206,6 +221,6 @@ COMMAND = StageCommand(
     config=NerfConfig, options=OPTIONS, run=_command,
     preset_kind="nerf", default_preset=DEFAULT_PRESET,
     overwrite_help="discard existing checkpoints and start over",
-    extra=add_torch_threads,
+    extra=add_training_processes,
 )
 register = COMMAND.register

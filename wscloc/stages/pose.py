@@ -13,7 +13,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from ..config import (Option, StageCommand, add_torch_threads, apply_torch_threads, config_from_dict, merge, nest,
+from ..config import (Option, StageCommand, add_training_processes, apply_torch_threads, config_from_dict, merge, nest,
                       overrides_from_args)
 from ..presets import stage_preset
 from ..pose.config import PoseTrainConfig
@@ -113,7 +113,7 @@ POSE = StageCommand(
     positionals=(("run", dict(metavar="RUN", help="run directory")),),
     preset_kind="pose", default_preset="standard",
     overwrite_help="discard this model (RUN/pose/ or RUN/pose/NAME/) and train again",
-    extra=add_torch_threads,
+    extra=add_training_processes,
 )
 
 
