@@ -37,9 +37,10 @@ COMMANDS = [
     ("run", "wscloc.stages.run", "all stages: prepare, label, nerf, pose, eval (no DATA: the built-in synthetic scene)"),
 ]
 HELP = {name: text for name, _, text in COMMANDS}
-# Commands that write a run directory (args.run): one at a time per run (`wscloc.lock`).
+# Commands that write a run directory (args.run): one at a time per run (`wscloc.lock`);
+# `run` takes the lock of each run it writes itself (its RUN can default, and it can be several).
 # eval, render and localize only read finished outputs (eval replaces RUN/eval atomically).
-RUN_WRITERS = ("prepare", "label", "nerf", "pose", "run")
+RUN_WRITERS = ("prepare", "label", "nerf", "pose")
 # Commands that train data-parallel under torchrun (`wscloc.distributed`, their --nproc).
 PARALLEL_TRAINERS = ("nerf", "pose")
 

@@ -13,25 +13,36 @@ pose save them periodically).  Eval always runs again: it is cheap and reads the
 Presets (``wscloc.presets``, kind ``run``) set each stage's configuration; explicit flags
 (``--every``, ``--init``) win.  Each stage runs with the config its own command would build
 for the same ``--preset``, so running the stages one by one gives the same run.
+
+`wscloc run A B C [--jobs N]` runs every stage on each dataset into its own NAME-run
+(`plan_runs`), one after another or N at once in processes of their own (`run_scenes`, each
+scene's output in NAME-run.log), and ends with one table over them (`scenes_table`); a scene
+that fails is reported there and the others go on.
 """
 
 from __future__ import annotations
 
+import contextlib
+import multiprocessing
+import os
 import re
 import sys
 import time
-from dataclasses import dataclass, field
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Callable
 
 from ..config import apply_torch_threads, with_overrides
 from ..dense_reference import REFERENCES
 from ..errors import WsclocError
 from ..io import read_json
+from ..lock import run_lock
 from ..pose.config import PoseTrainConfig
 from ..pose.models import model_class
 from ..presets import names as preset_names
 from ..presets import preset, stage_preset
-from ..run_dir import RunDir
+from ..run_dir import RUN_JSON, RunDir
 from ..nerf.config import make_config
 from ..synth import preset_config, synthesize
 from .eval import EvalConfig, format_summary
@@ -247,17 +258,153 @@ def summary_table(metrics: dict, timings: dict) -> str:
     return f"\nWSCLoc run summary\n{format_summary(metrics)}\ntime: {timings.get('total', 0):.0f} s ({spent})"
 
 
+# -- several scenes ---------------------------------------------------------------------------
+
+
+def _is_dataset(path: str) -> bool:
+    """Whether a positional argument names a dataset: the built-in scene, or a path that exists
+    and is neither a run directory nor an empty folder (both can be a RUN)."""
+    if path == BUILTIN:
+        return True
+    p = Path(path)
+    if not p.exists():
+        return False
+    return not (p.is_dir() and ((p / RUN_JSON).is_file() or not any(p.iterdir())))
+
+
+def plan_runs(paths: list[str]) -> list[tuple[str | None, str | None]]:
+    """(DATA, RUN) of each scene the positional arguments name: none (the built-in scene),
+    DATA, DATA RUN, or several datasets, each into its default NAME-run.  Two arguments are
+    DATA RUN unless the second is a dataset too."""
+    if len(paths) <= 1:
+        return [(paths[0] if paths else None, None)]
+    if len(paths) == 2 and not _is_dataset(paths[1]):
+        return [(paths[0], paths[1])]
+    missing = [p for p in paths if not _is_dataset(p)]
+    if missing:
+        raise WsclocError(f"run: {', '.join(missing)}: no such dataset (several arguments are several datasets, "
+                          f"each into its own NAME-run; one dataset into a chosen run directory: `wscloc run DATA RUN`)")
+    seen: dict[str, str] = {}
+    for p in paths:
+        run = default_run_name(p)
+        if run in seen:
+            raise WsclocError(f"run: {seen[run]} and {p} would both run into {run}; run them one at a time, "
+                              f"each with its own RUN (`wscloc run DATA RUN`)")
+        seen[run] = p
+    return [(p, None) for p in paths]
+
+
+def scene_log_path(opts: RunOptions) -> Path:
+    """Where a scene run in a process of its own writes its output: RUN.log beside RUN."""
+    run = Path(opts.run or default_run_name(opts.data))
+    return run.with_name(run.name + ".log")
+
+
+@contextlib.contextmanager
+def _output_to(path: Path | None):
+    """This process's stdout and stderr (its file descriptors, so torch's and COLMAP's too)
+    appended to ``path`` for the block; unchanged for None."""
+    if path is None:
+        yield
+        return
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = [os.dup(1), os.dup(2)]
+    try:
+        with open(path, "ab") as f:
+            os.dup2(f.fileno(), 1)
+            os.dup2(f.fileno(), 2)
+            yield
+    finally:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        for fd, target in zip(saved, (1, 2)):
+            os.dup2(fd, target)
+            os.close(fd)
+
+
+def _lock_note(message: str) -> None:
+    _log(f"wscloc run: note: {message}")
+
+
+def run_scene(opts: RunOptions, log_file: Path | None = None) -> dict:
+    """One scene under its run's write lock: a row of `scenes_table` (data, run, seconds, and
+    eval's metrics or the error that stopped it; a failure is reported, not raised)."""
+    run = opts.run or default_run_name(opts.data)
+    row: dict = {"data": opts.data or BUILTIN, "run": run}
+    t0 = time.perf_counter()
+    try:
+        with _output_to(log_file), run_lock(run, "run", note=_lock_note):
+            row["metrics"] = run_all(replace(opts, run=run))
+    except WsclocError as e:
+        row["error"] = str(e)
+    except OSError as e:
+        row["error"] = f"{e.filename or ''}: {e.strerror or e}"
+    row["seconds"] = time.perf_counter() - t0
+    return row
+
+
+def run_scenes(scenes: list[RunOptions], jobs: int = 1, runner: Callable | None = None) -> list[dict]:
+    """Every scene (``runner(opts[, log_file])`` each, default `run_scene`), one after another,
+    or up to ``jobs`` at once in processes of their own, each writing its output to
+    `scene_log_path`; the rows in the order of ``scenes``."""
+    runner = runner or run_scene
+    if jobs <= 1 or len(scenes) == 1:
+        return [runner(o) for o in scenes]
+    # spawn, not fork: a forked child would inherit the parent's torch and OpenMP threads
+    with ProcessPoolExecutor(max_workers=min(jobs, len(scenes)), mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = []
+        for o in scenes:
+            _log(f"run: {o.data or BUILTIN}: started, output in {scene_log_path(o)}")
+            futures.append(pool.submit(runner, replace(o, progress=False), scene_log_path(o)))
+        return [f.result() for f in futures]
+
+
+def scenes_table(rows: list[dict]) -> str:
+    """The table over several scenes: per scene its run, median label error before and after
+    WFT-NeRF, each model's median test error and the time; then the failures and the reports."""
+    models: list[str] = []
+    for r in rows:
+        models += [m for m in (r.get("metrics") or {}).get("models", {}) if m not in models]
+    head = ("scene", "run", "labels med t: initial -> refined", *[f"{m} med t / r(deg)" for m in models], "time")
+    table, notes = [head], []
+    for r in rows:
+        m = r.get("metrics") or {}
+        failed = r.get("error") or m.get("failed")
+        lab = m.get("labels", {})
+        e0, e1 = (lab.get(k, {}).get("errors") or {} for k in ("initial", "refined"))
+        labels = " -> ".join(f"{e['trans_median']:.4g}" for e in (e0, e1) if e) or "-"
+        cells = []
+        for name in models:
+            e = m.get("models", {}).get(name, {}).get("errors")
+            cells.append(f"{e['trans_median']:.4g} / {e['rot_median_deg']:.3g}" if e else "-")
+        table.append((r["data"], r["run"], "failed" if failed else labels, *cells, f"{r.get('seconds', 0):.0f} s"))
+        notes.append(f"{r['data']}: {failed}" if failed else f"{r['data']}: report {m.get('report', '-')}")
+    widths = [max(len(str(row[i])) for row in table) for i in range(len(head))]
+    lines = [f"\nWSCLoc runs: {len(rows)} scenes, {sum(1 for r in rows if not (r.get('error') or (r.get('metrics') or {}).get('failed')))} finished"]
+    lines += ["  " + "  ".join(str(c).ljust(w) for c, w in zip(row, widths)).rstrip() for row in table]
+    return "\n".join(lines + notes)
+
+
 def _command(args) -> int:
     apply_torch_threads(args)
     opts = RunOptions(
-        data=args.data, run=args.run, preset=args.preset, every=args.every, init=args.init,
+        preset=args.preset, every=args.every, init=args.init,
         prepare={k: getattr(args, k) for k in PREPARE_FLAGS if k != "every"},
         models=tuple(args.model), backbone=args.backbone,
         seed=args.seed, device=args.device, progress=not args.quiet, reference=args.reference,
         scene=args.scene,
     )
-    run_all(opts)
-    return 0
+    plans = plan_runs(args.paths)
+    if len(plans) == 1:
+        data, run = plans[0]
+        run = run or default_run_name(data)
+        with run_lock(run, "run", note=_lock_note):
+            run_all(replace(opts, data=data, run=run))
+        return 0
+    rows = run_scenes([replace(opts, data=data, run=run) for data, run in plans], args.jobs)
+    print(scenes_table(rows))
+    return 2 if any(r.get("error") or (r.get("metrics") or {}).get("failed") for r in rows) else 0
 
 
 def register(sub) -> None:
@@ -271,10 +418,14 @@ def register(sub) -> None:
             "2 CPU cores for the built-in scene), paper (the paper's sizes; GPU)."
         ),
     )
-    p.add_argument("data", metavar="DATA", nargs="?", default=None,
-                   help=f"dataset (folder, COLMAP project, transforms.json or video file), or '{BUILTIN}' for the built-in synthetic scene (the default)")
-    p.add_argument("run", metavar="RUN", nargs="?", default=None,
-                   help=f"run directory (default: {DEFAULT_RUN} for the built-in scene, NAME-run for a dataset NAME)")
+    p.add_argument("paths", metavar="DATA", nargs="*", default=[],
+                   help=f"a dataset (folder, COLMAP project, transforms.json or video file), or '{BUILTIN}' for the "
+                        f"built-in synthetic scene (the default); then the run directory (default: {DEFAULT_RUN} for "
+                        f"the built-in scene, NAME-run for a dataset NAME). Several datasets: each into its own "
+                        f"NAME-run, with a table over all of them at the end")
+    p.add_argument("--jobs", type=int, default=1, metavar="N",
+                   help="several datasets: run N of them at once, each in a process of its own writing its output "
+                        "to NAME-run.log (default: 1, one after another; give each --threads cores/N)")
     p.add_argument("--preset", choices=preset_names("run"), default="standard", help="stage settings (default: standard)")
     p.add_argument("--every", type=int, default=None, metavar="K", help="keep every K-th training frame (default 10)")
     p.add_argument("--fov-deg", type=float, default=None, metavar="DEG",
