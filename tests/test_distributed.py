@@ -61,17 +61,20 @@ def _assert_close_labels(a: Path, b: Path) -> None:
     assert worst < LABEL_TOL, worst
 
 
-@pytest.fixture(scope="module")
-def nerf_runs(tiny_room, tmp_path_factory):
-    """The same run trained by one process (here) and by two under torchrun."""
-    root = tmp_path_factory.mktemp("ddp_nerf")
-    base, _ = tiny_room.make_run(root / "base", n=6, labels=("initial",))
+def _one_and_two_processes(tiny_room, root: Path, frames: int, labels: str, command: str, args: list[str]):
+    """Two copies of one tiny run, trained with ``command`` by one process (here) and by two
+    under torchrun: (the first, the second, the second's stderr)."""
+    base, _ = tiny_room.make_run(root / "base", n=frames, labels=(labels,))
     one, two = root / "one", root / "two"
     shutil.copytree(base.path, one)
     shutil.copytree(base.path, two)
-    assert main(["nerf", str(one), *NERF_ARGS]) == 0
-    log = _run_two_processes([*TORCHRUN, "-m", "wscloc", "nerf", str(two), *NERF_ARGS])
-    return one, two, log
+    assert main([command, str(one), *args]) == 0
+    return one, two, _run_two_processes([*TORCHRUN, "-m", "wscloc", command, str(two), *args])
+
+
+@pytest.fixture(scope="module")
+def nerf_runs(tiny_room, tmp_path_factory):
+    return _one_and_two_processes(tiny_room, tmp_path_factory.mktemp("ddp_nerf"), 6, "initial", "nerf", NERF_ARGS)
 
 
 def test_two_processes_train_the_field_as_one_does_and_rank_0_alone_writes(nerf_runs):
@@ -105,12 +108,7 @@ def test_a_two_process_checkpoint_resumes_in_one_process(nerf_runs, tmp_path, ca
 
 
 def test_two_processes_train_the_pose_regressor_as_one_does(tiny_room, tmp_path):
-    base, _ = tiny_room.make_run(tmp_path / "base", n=8, labels=("refined",))
-    one, two = tmp_path / "one", tmp_path / "two"
-    shutil.copytree(base.path, one)
-    shutil.copytree(base.path, two)
-    assert main(["pose", str(one), *POSE_ARGS]) == 0
-    log = _run_two_processes([*TORCHRUN, "-m", "wscloc", "pose", str(two), *POSE_ARGS])
+    one, two, log = _one_and_two_processes(tiny_room, tmp_path, 8, "refined", "pose", POSE_ARGS)
     fit1 = json.loads((one / "pose" / "model.json").read_text())["train_fit"]
     fit2 = json.loads((two / "pose" / "model.json").read_text())["train_fit"]
     # the same batches and averaged gradients: the same weights up to float rounding

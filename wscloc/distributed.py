@@ -131,7 +131,16 @@ def mean_record(record: dict) -> dict:
 
 
 def broadcast_(tensors: list[torch.Tensor]) -> None:
-    """Overwrite ``tensors`` (in place) on every rank with rank 0's values."""
+    """Overwrite ``tensors`` (in place, on this rank's device) with rank 0's values."""
     if is_distributed():
         for t in tensors:
             dist.broadcast(t.data, src=0)
+
+
+def broadcast_object(obj: T) -> T:
+    """Rank 0's ``obj`` (any picklable value) on every rank."""
+    if not is_distributed():
+        return obj
+    box = [obj]
+    dist.broadcast_object_list(box, src=0)
+    return box[0]

@@ -155,6 +155,18 @@ class Trainer:
         self.failed_placements.pop(self.data.names[i], None)
         self._build_epipolar()
 
+    def _share_completion(self) -> None:
+        """Every rank takes rank 0's render-and-match outcome (rank 0 alone runs it: renders on
+        different devices could place a frame on one rank and not on another)."""
+        if not distributed.is_distributed():
+            return
+        active = self.active.to(self.device, torch.uint8)
+        distributed.broadcast_([active, self.poses.init_c2w, self.poses.rho, self.poses.phi, self.poses.sigma])
+        self.active = active.bool().cpu()
+        self.placements, self.failed_placements = distributed.broadcast_object(
+            (self.placements, self.failed_placements))
+        self._build_epipolar()
+
     def completion_steps(self) -> set[int]:
         return {int(round(p * self.cfg.steps)) for p in self.cfg.complete_at}
 
@@ -304,7 +316,9 @@ class Trainer:
         try:
             while self.step < target:
                 if self.step in completion_steps and not bool(self.active.all()):
-                    complete_frames(self)
+                    if distributed.is_main():
+                        complete_frames(self)
+                    self._share_completion()
                 rec = self.train_step()
                 if self.step % c.log_every == 0 or self.step == target:
                     rec = distributed.mean_record(rec)  # the global batch's loss, not this rank's share
