@@ -20,9 +20,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
+from wscloc import distributed
 from wscloc.cli import main
+from wscloc.errors import WsclocError
 from wscloc.formats.colmap import read_colmap_poses
+from wscloc.pose.models import load_model
 
 REPO = Path(__file__).resolve().parents[1]
 TORCHRUN = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2"]
@@ -115,6 +119,8 @@ def test_two_processes_train_the_pose_regressor_as_one_does(tiny_room, tmp_path)
     assert fit2["mean_translation"] == pytest.approx(fit1["mean_translation"], rel=1e-3)
     assert fit2["mean_rotation_deg"] == pytest.approx(fit1["mean_rotation_deg"], rel=1e-3)
     assert len(list((two / "pose" / "tensorboard").glob("events.out.tfevents.*"))) == 1
+    # the model as one process saves it (no DistributedDataParallel wrapping in its names)
+    assert load_model(two / "pose")[0].state_dict().keys() == load_model(one / "pose")[0].state_dict().keys()
     assert log.count("pose: training fit") == 1
 
 
@@ -136,3 +142,10 @@ def test_under_torchrun_only_the_trainers_run(monkeypatch, tmp_path, capsys):
     monkeypatch.setenv("WORLD_SIZE", "2")
     assert main(["eval", str(tmp_path)]) == 2
     assert "only nerf and pose train in parallel" in capsys.readouterr().err
+
+
+def test_several_processes_refuse_a_gpu_named_for_all_of_them(monkeypatch):
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    monkeypatch.setenv("LOCAL_RANK", "0")
+    with pytest.raises(WsclocError, match="names one GPU, but 2 processes need one each"):
+        distributed.start(torch.device("cuda", 1))

@@ -21,6 +21,8 @@ import torch
 import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 
+from .errors import WsclocError
+
 T = TypeVar("T")
 
 
@@ -50,13 +52,17 @@ def is_main() -> bool:
 
 def start(device: torch.device) -> torch.device:
     """Join torchrun's process group when this process is one of several (once per process);
-    returns the device this rank computes on: on CUDA the GPU of its LOCAL_RANK (unless
-    ``device`` names one), else ``device``."""
+    returns the device this rank computes on: on CUDA the GPU of its LOCAL_RANK, else
+    ``device``.  A CUDA device with another index is a WsclocError then: each process needs a
+    GPU of its own."""
     if launched_world_size() <= 1:
         return device
     if device.type == "cuda":
-        if device.index is None:
-            device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+        local = int(os.environ.get("LOCAL_RANK", "0"))
+        if device.index not in (None, local):
+            raise WsclocError(f"--device {device}: names one GPU, but {launched_world_size()} processes need one "
+                              f"each; pass --device cuda (CUDA_VISIBLE_DEVICES chooses which GPUs)")
+        device = torch.device("cuda", local)
         torch.cuda.set_device(device)
     if not dist.is_initialized():
         if device.type == "cuda":
