@@ -11,6 +11,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import pytest
+import torch
 
 from wscloc.cli import main
 from wscloc.errors import WsclocError
@@ -33,10 +34,11 @@ def _metrics(t_initial: float, models: dict[str, tuple[float, float]]) -> dict:
 
 
 def stand_in_runner(opts: RunOptions, log_file: Path | None = None) -> dict:
-    """A scene that 'runs' by writing its process id where its output would go; in a process of
-    its own it then waits for its sibling's, which only scenes running at once both get to."""
+    """A scene that 'runs' by writing its process id and torch threads where its output would go;
+    in a process of its own it then waits for its sibling's, which only scenes running at once
+    both get to."""
     if log_file is not None:
-        Path(log_file).write_text(str(os.getpid()))
+        Path(log_file).write_text(f"{os.getpid()} {torch.get_num_threads()}")
         deadline = time.monotonic() + 120
         while len(list(Path(log_file).parent.glob("*-run.log"))) < 2:
             assert time.monotonic() < deadline, "the other scene did not run at the same time"
@@ -71,9 +73,11 @@ def test_scenes_run_in_order_one_after_another_or_in_processes_of_their_own(tmp_
     rows = run_scenes(scenes, jobs=1, runner=stand_in_runner)
     assert [r["run"] for r in rows] == ["a-run", "b-run"]
     assert not scene_log_path(scenes[0]).exists()  # in this process, output as usual
-    rows = run_scenes(scenes, jobs=2, runner=stand_in_runner)
+    rows = run_scenes(scenes, jobs=2, runner=stand_in_runner, threads=1)
     assert [r["run"] for r in rows] == ["a-run", "b-run"]
-    pids = {int(scene_log_path(o).read_text()) for o in scenes}
+    written = [scene_log_path(o).read_text().split() for o in scenes]
+    pids = {int(pid) for pid, _ in written}
+    assert all(threads == "1" for _, threads in written)
     assert (tmp_path / "a-run.log").is_file() and len(pids) == 2 and os.getpid() not in pids
 
 

@@ -33,6 +33,8 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
+import torch
+
 from ..config import apply_torch_threads, with_overrides
 from ..dense_reference import REFERENCES
 from ..errors import WsclocError
@@ -344,15 +346,20 @@ def run_scene(opts: RunOptions, log_file: Path | None = None) -> dict:
     return row
 
 
-def run_scenes(scenes: list[RunOptions], jobs: int = 1, runner: Callable | None = None) -> list[dict]:
+def run_scenes(scenes: list[RunOptions], jobs: int = 1, runner: Callable | None = None,
+               threads: int = 0) -> list[dict]:
     """Every scene (``runner(opts[, log_file])`` each, default `run_scene`), one after another,
-    or up to ``jobs`` at once in processes of their own, each writing its output to
-    `scene_log_path`; the rows in the order of ``scenes``."""
+    or up to ``jobs`` at once in processes of their own with ``threads`` torch threads each (0:
+    an equal share of the cores), each writing its output to `scene_log_path`; the rows in the
+    order of ``scenes``."""
     runner = runner or run_scene
     if jobs <= 1 or len(scenes) == 1:
         return [runner(o) for o in scenes]
+    jobs = min(jobs, len(scenes))
+    threads = threads or max(1, (os.cpu_count() or 1) // jobs)
     # spawn, not fork: a forked child would inherit the parent's torch and OpenMP threads
-    with ProcessPoolExecutor(max_workers=min(jobs, len(scenes)), mp_context=multiprocessing.get_context("spawn")) as pool:
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
+                             initializer=torch.set_num_threads, initargs=(threads,)) as pool:
         futures = []
         for o in scenes:
             _log(f"run: {o.data or BUILTIN}: started, output in {scene_log_path(o)}")
@@ -402,7 +409,7 @@ def _command(args) -> int:
         with run_lock(run, "run", note=_lock_note):
             run_all(replace(opts, data=data, run=run))
         return 0
-    rows = run_scenes([replace(opts, data=data, run=run) for data, run in plans], args.jobs)
+    rows = run_scenes([replace(opts, data=data, run=run) for data, run in plans], args.jobs, threads=args.threads)
     print(scenes_table(rows))
     return 2 if any(r.get("error") or (r.get("metrics") or {}).get("failed") for r in rows) else 0
 
@@ -425,7 +432,8 @@ def register(sub) -> None:
                         f"NAME-run, with a table over all of them at the end")
     p.add_argument("--jobs", type=int, default=1, metavar="N",
                    help="several datasets: run N of them at once, each in a process of its own writing its output "
-                        "to NAME-run.log (default: 1, one after another; give each --threads cores/N)")
+                        "to NAME-run.log, with --threads torch threads (default: its share of the cores) (default: "
+                        "1, one after another)")
     p.add_argument("--preset", choices=preset_names("run"), default="standard", help="stage settings (default: standard)")
     p.add_argument("--every", type=int, default=None, metavar="K", help="keep every K-th training frame (default 10)")
     p.add_argument("--fov-deg", type=float, default=None, metavar="DEG",
