@@ -15,13 +15,14 @@ callable ``render(c2w, intrinsics) -> RenderedView``: a trained WFT-NeRF
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 from typing import Callable
 
 import cv2
 import numpy as np
 
-from .features import create_sift, extract_sift, match_descriptors
+from .features import Keypoints, create_sift, extract_sift, match_descriptors
 from .geometry import so3_log
 from .geometry.camera import Intrinsics, pixels_to_normalised
 
@@ -29,10 +30,11 @@ from .geometry.camera import Intrinsics, pixels_to_normalised
 @dataclass
 class RenderedView:
     """A render at a pose: colour (H, W, 3) float in [0, 1] or uint8, z-depth (H, W) in the
-    map's units, NaN where the map holds nothing."""
+    map's units, NaN where the map holds nothing; ``features``, its SIFT when already known."""
 
     rgb: np.ndarray
     depth: np.ndarray
+    features: Keypoints | None = None
 
 
 Render = Callable[[np.ndarray, Intrinsics], RenderedView]
@@ -65,6 +67,7 @@ class MatchedPose:
     rounds: int = 0
     reason: str = ""  # why the pose was not accepted ("" when it was)
     steps: list = field(default_factory=list)  # per round: (rotation deg, shift / median depth)
+    seconds: dict = field(default_factory=lambda: {"render": 0.0, "match": 0.0, "pnp": 0.0})  # where the time went
 
     @property
     def inlier_ratio(self) -> float:
@@ -140,24 +143,43 @@ def _pnp(X: np.ndarray, xy: np.ndarray, f: float, cfg: RenderMatchConfig):
     return c2w, mask, err
 
 
+def query_features(image: np.ndarray, intrinsics: Intrinsics, cfg: RenderMatchConfig | None = None) -> Keypoints:
+    """SIFT of ``image`` at the matching size: computed once when one image is matched from
+    several starting poses."""
+    cfg = cfg or RenderMatchConfig()
+    return extract_sift(_resized(image, matching_size(intrinsics, cfg.width)))
+
+
 def render_and_match(image: np.ndarray, intrinsics: Intrinsics, c2w0: np.ndarray, render: Render,
-                     cfg: RenderMatchConfig | None = None) -> MatchedPose:
+                     cfg: RenderMatchConfig | None = None, *, query: Keypoints | None = None,
+                     first_view: RenderedView | None = None) -> MatchedPose:
     """Place ``image`` (H, W, 3), taken with ``intrinsics``, starting from the rigid c2w
-    ``c2w0`` (4, 4) in the map's frame (see the module docstring)."""
+    ``c2w0`` (4, 4) in the map's frame (see the module docstring).  ``query``: the image's
+    `query_features`, when the caller has them.  ``first_view``: what the map shows at
+    ``c2w0`` at the matching size, when the caller has it (a stored view of a mapped frame:
+    its real image with the map's depth), used for the first round instead of a render."""
     cfg = cfg or RenderMatchConfig()
     K = matching_size(intrinsics, cfg.width)
     f = math.sqrt(K.fx * K.fy)
     sift = create_sift()
-    query = extract_sift(_resized(image, K), detector=sift)
+    tick = time.perf_counter()
+    if query is None:
+        query = extract_sift(_resized(image, K), detector=sift)
+    seconds = {"render": 0.0, "match": time.perf_counter() - tick, "pnp": 0.0}
     if len(query.xy) < cfg.min_inliers:
-        return MatchedPose(np.asarray(c2w0, np.float64), False, reason=f"only {len(query.xy)} SIFT keypoints in the image")
+        return MatchedPose(np.asarray(c2w0, np.float64), False, reason=f"only {len(query.xy)} SIFT keypoints in the image",
+                           seconds=seconds)
     xy_query = pixels_to_normalised(query.xy, K.K, K.dist)
     c2w = np.asarray(c2w0, dtype=np.float64).copy()
-    best = MatchedPose(c2w.copy(), False, reason="no round ran")
+    best = MatchedPose(c2w.copy(), False, reason="no round ran", seconds=seconds)
     for rnd in range(1, cfg.iterations + 1):
-        view = render(c2w, K)
-        rk = extract_sift(_resized(view.rgb, K), detector=sift)
+        tick = time.perf_counter()
+        view = first_view if rnd == 1 and first_view is not None else render(c2w, K)
+        seconds["render"] += time.perf_counter() - tick
+        tick = time.perf_counter()
+        rk = view.features if view.features is not None else extract_sift(_resized(view.rgb, K), detector=sift)
         m = match_descriptors(query.descriptors, rk.descriptors, ratio=cfg.ratio)
+        seconds["match"] += time.perf_counter() - tick
         if len(m) < cfg.min_inliers:
             best.reason = best.reason if best.accepted else f"{len(m)} SIFT matches with the render (round {rnd})"
             break
@@ -166,7 +188,9 @@ def render_and_match(image: np.ndarray, intrinsics: Intrinsics, c2w0: np.ndarray
         if len(m) < cfg.min_inliers:
             best.reason = best.reason if best.accepted else f"{len(m)} matches with rendered depth (round {rnd})"
             break
+        tick = time.perf_counter()
         solved = _pnp(X, xy_query[m[:, 0]], f, cfg)
+        seconds["pnp"] += time.perf_counter() - tick
         if solved is None:
             best.reason = best.reason if best.accepted else f"PnP RANSAC found no pose (round {rnd}, {len(m)} matches)"
             break
@@ -177,7 +201,8 @@ def render_and_match(image: np.ndarray, intrinsics: Intrinsics, c2w0: np.ndarray
         shift = float(np.linalg.norm(new[:3, 3] - c2w[:3, 3])) / max(depth, 1e-12)
         accepted = n_in >= cfg.min_inliers and n_in >= cfg.min_inlier_ratio * len(m)
         cand = MatchedPose(new, accepted, n_in, len(m), float(np.median(err[inl])) if n_in else float("nan"), rnd,
-                           "" if accepted else f"{n_in} PnP inliers of {len(m)} matches", best.steps + [(rot, shift)])
+                           "" if accepted else f"{n_in} PnP inliers of {len(m)} matches", best.steps + [(rot, shift)],
+                           seconds)
         if best.accepted and n_in < best.inliers:  # a worse round: keep the better pose
             break
         best = cand

@@ -185,6 +185,11 @@ class RunDir:
     def eval_dir(self) -> Path:
         return self.path / "eval"
 
+    @property
+    def refine_dir(self) -> Path:
+        """RUN/refine/: what test-time refinement fits once per pose model (its calibration)."""
+        return self.path / "refine"
+
     def reference_dir(self, kind: str) -> Path:
         """RUN/reference/KIND/: a reference model eval builds on request (`wscloc.dense_reference`)."""
         return self.path / "reference" / kind

@@ -11,6 +11,12 @@ frame to ground truth (x_gt = s R x + t, Umeyama on the training frames' camera 
 so users can map the poses to metres; `localize_run` then also writes FILE_gt.EXT, the same
 poses in ground-truth units.  Names are the image paths as given.
 
+By default each pose is refined against the run's radiance field (`wscloc.pose.refine`);
+FILE.json's "refinement" then holds, per image, the evidence (inliers, inlier ratio,
+reprojection error, agreement between starts), the calibrated probability that the pose is
+within 0.25 m / 2 deg, whether the answer is the refined pose or fell back to the regressor's
+(and why), and the regressor's own pose (qw qx qy qz tx ty tz).
+
 Query images (see `data.read_query_image`): RGB or RGBA; another size with the training
 aspect ratio is resized with a warning; grey images, other channel layouts and other aspect
 ratios are refused.
@@ -37,6 +43,7 @@ from ..run_dir import RunDir
 from ..scene import natural_key
 from . import data
 from .models import PoseRegressor, load_model
+from .refine import calibration_path, load_refiner, read_query
 from .run_models import main_model
 
 # PIL modes of colour images; others (I;16 depth maps, L masks) are not queries
@@ -84,6 +91,8 @@ class Localization:
     meta: dict  # model.json of the regressor
     skipped: int = 0  # files of the given directories that are not colour images
     model_dir: str = ""  # the model, relative to RUN (when it came from a run)
+    regressor_c2w: np.ndarray | None = None  # the regressor's own poses, when c2w holds refined ones
+    refinement: dict | None = None  # the sidecar's "refinement" entry, when refined
 
 
 class Localizer:
@@ -126,8 +135,7 @@ class Localizer:
                 batch.append(im)
                 if was_resized:
                     resized.append(str(p))
-            x = data.to_float(data.to_tensor(np.stack(batch)), self.device)
-            out.append(self.model.predict(x).cpu().numpy())
+            out.append(self.predict_images(batch, batch_size))
         if resized:
             w, h = self.train_size or (self.width, self.height)
             warnings.warn(
@@ -135,6 +143,15 @@ class Localizer:
                 f"(same aspect ratio), e.g. {resized[0]}", stacklevel=2,
             )
         return Localization(names, np.concatenate(out), self.meta, skipped, self.meta.get("model_dir", ""))
+
+    @torch.inference_mode()
+    def predict_images(self, images: Sequence[np.ndarray], batch_size: int = 32) -> np.ndarray:
+        """Poses (N, 4, 4), label frame, of uint8 RGB images (any size of the training aspect)."""
+        out = [np.zeros((0, 4, 4))]
+        for k in range(0, len(images), batch_size):
+            batch = np.stack([data.resize_rgb(im, self.width, self.height) for im in images[k:k + batch_size]])
+            out.append(self.model.predict(data.to_float(data.to_tensor(batch), self.device)).cpu().numpy())
+        return np.concatenate(out).astype(np.float64)
 
 
 def write_hloc(path: str | Path, names: Sequence[str], c2w: np.ndarray, note: dict | None = None) -> None:
@@ -174,20 +191,50 @@ def localization_note(meta: dict, run: RunDir | None = None) -> dict:
 
 
 def localize_run(run: str | Path | RunDir, images: Sequence[str | Path], out: str | Path, batch_size: int = 32,
-                 device: str | None = None, name: str | None = None) -> Localization:
+                 device: str | None = None, name: str | None = None, refine: bool = True,
+                 refine_config=None, log=lambda m: None) -> Localization:
     """Localize ``images`` with RUN's main trained regressor (or the one called ``name``: RUN/NAME
-    or RUN/pose/NAME/) and write ``out`` (+ out.json)."""
+    or RUN/pose/NAME/), refine each pose against the run's radiance field unless ``refine`` is
+    off (`wscloc.pose.refine`), and write ``out`` (+ out.json with, per image, the refinement's
+    evidence and the regressor's own pose)."""
     run = run if isinstance(run, RunDir) else RunDir(run)
     if not images:
         raise WsclocError("no images to localize (give image files or directories)")
-    loc = Localizer.from_run(run, device=device, name=name).localize(images, batch_size=batch_size)
-    write_hloc(out, loc.names, loc.c2w, localization_note(loc.meta, run))
+    localizer = Localizer.from_run(run, device=device, name=name)
+    loc = localizer.localize(images, batch_size=batch_size)
+    note = localization_note(loc.meta, run)
+    if refine:
+        loc, note["refinement"] = _refine(run, localizer, loc, refine_config, device, log)
+    else:
+        note["refinement"] = None
+    write_hloc(out, loc.names, loc.c2w, note)
     sim3 = loc.meta.get("label_to_gt")
     if sim3:  # the same poses in ground-truth units (metres), beside the label-frame file
         gt = align_poses_sim3(loc.c2w, sim3["scale"], np.asarray(sim3["rotation"]), np.asarray(sim3["translation"]))
         write_hloc(ground_truth_path(out), loc.names, np.asarray(gt),
-                   {**localization_note(loc.meta, run), "frame": "ground truth (metres), through label_to_ground_truth_sim3"})
+                   {**note, "frame": "ground truth (metres), through label_to_ground_truth_sim3"})
     return loc
+
+
+def _refine(run: RunDir, localizer: Localizer, loc: Localization, cfg, device, log) -> tuple[Localization, dict]:
+    """The refined answers and the sidecar's "refinement" entry."""
+    refiner = load_refiner(run, localizer, cfg, device=device, log=log)
+    K = refiner.intrinsics
+    answers = [refiner.refine(read_query(n, K), P) for n, P in zip(loc.names, loc.c2w)]
+    c = refiner.cfg
+    entry = {
+        "what": "each pose placed against the run's radiance field from the regressor's pose and the kept frames "
+                "most like the image (render, SIFT match, PnP); probability: the calibrated chance that the refined "
+                f"pose is within {c.success_m:g} m / {c.success_deg:g} deg; below {c.min_probability:g} the answer is "
+                "the regressor's pose (refined: false, fell_back says why)",
+        "calibration": str(calibration_path(run, localizer.meta.get("model_dir") or "pose").relative_to(run.path)),
+        "min_probability": c.min_probability,
+        "refined": int(sum(a.refined for a in answers)),
+        "images": {n: {**a.to_dict(), "regressor": [float(v) for v in format_hloc_line(n, P).split()[1:]]}
+                   for n, a, P in zip(loc.names, answers, loc.c2w)},
+    }
+    c2w = np.stack([a.c2w for a in answers]) if answers else loc.c2w
+    return Localization(loc.names, c2w, loc.meta, loc.skipped, loc.model_dir, loc.c2w, entry), entry
 
 
 def ground_truth_path(path: str | Path) -> Path:

@@ -1,0 +1,208 @@
+"""Test-time refinement (`wscloc.pose.refine`) against an exact map: the tiny synthetic room's
+ray caster standing in for the trained radiance field, at 160 x 120 (40 x 30 is too small for
+SIFT)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from wscloc.geometry import axis_angle_to_matrix, rotation_distance
+from wscloc.geometry.camera import Intrinsics
+from wscloc.pose import refine
+from wscloc.pose.refine import (
+    FEATURES,
+    FieldMap,
+    Keyframes,
+    RefineConfig,
+    Refiner,
+    calibrate,
+    fit_calibration,
+    global_descriptor,
+)
+from wscloc.render_match import matching_size
+from wscloc.synth.renderer import render
+
+K = Intrinsics(160, 120, 130.0, 130.0, 79.5, 59.5)
+
+
+class ExactField:
+    """The `NerfRenderer` calls `FieldMap` makes, answered by the synthetic room (label frame =
+    world): frames on an arc, exact renders and depth."""
+
+    def __init__(self, scene, names, poses):
+        self.scene, self.names, self.poses = scene, list(names), np.asarray(poses)
+
+    def refined_c2w(self, name=None):
+        return self.poses if name is None else self.poses[self.names.index(name)]
+
+    def codes_for_frame(self, name):
+        return None
+
+    def codes_from_image(self, image, like_frame=None):
+        return None
+
+    def render(self, c2w, intrinsics, codes):
+        rgb, depth = render(self.scene, intrinsics, c2w)
+        return SimpleNamespace(rgb=rgb[None], depth=depth[None])
+
+
+def _offset(c2w, shift, axis_angle_deg):
+    out = c2w.copy()
+    out[:3, :3] = c2w[:3, :3] @ np.asarray(axis_angle_to_matrix(np.radians(axis_angle_deg)))
+    out[:3, 3] = c2w[:3, 3] + shift
+    return out
+
+
+def _image(scene, c2w):
+    return (np.clip(render(scene, K, c2w)[0], 0, 1) * 255 + 0.5).astype(np.uint8)
+
+
+@pytest.fixture(scope="module")
+def room_map(tiny_room):
+    poses = tiny_room.trajectory(8, span=0.7 * np.pi)
+    names = [f"f{i}" for i in range(8)]
+    images = {n: _image(tiny_room.scene, P) for n, P in zip(names, poses)}
+    field_map = FieldMap(ExactField(tiny_room.scene, names, poses))
+    keyframes = Keyframes.build(field_map, images, matching_size(K, 160))
+    return SimpleNamespace(map=field_map, keyframes=keyframes, images=images, poses=poses, names=names)
+
+
+def test_a_known_pose_offset_is_recovered_and_the_starts_agree(tiny_room, room_map):
+    truth = tiny_room.trajectory(3, start=0.1, span=0.8 * np.pi)[1]
+    image = _image(tiny_room.scene, truth)
+    start = _offset(truth, np.array([0.12, -0.08, 0.05]), np.array([3.0, -4.0, 2.0]))  # 15 cm, 5.4 deg off
+    res = Refiner(room_map.map, room_map.keyframes, K).refine(image, start)
+    assert res.refined and not res.reason and res.probability == 1.0  # uncalibrated: accepted or not
+    assert np.linalg.norm(res.c2w[:3, 3] - truth[:3, 3]) < 0.01
+    assert rotation_distance(res.c2w[:3, :3], truth[:3, :3], degrees=True) < 0.3
+    assert np.array_equal(res.regressor_c2w, start)
+    assert res.inliers >= 25 and res.inlier_ratio > 0.5 and res.reprojection_px < 1.0
+    assert res.agreeing_starts >= 1 and set(res.seconds) >= {"render", "match", "pnp", "total"}
+    # the nearest kept frames by the global descriptor are the nearest along the arc
+    assert [kf.name for kf in room_map.keyframes.nearest(room_map.images["f3"], 3)][0] == "f3"
+    assert "f3" not in [kf.name for kf in room_map.keyframes.nearest(room_map.images["f3"], 3, frozenset(["f3"]))]
+
+
+def test_a_grossly_wrong_regressor_is_rescued_by_a_retrieved_start(tiny_room, room_map):
+    truth = tiny_room.trajectory(3, start=0.1, span=0.8 * np.pi)[2]
+    wrong = _offset(truth, np.array([0.5, 0.3, 0.0]), np.array([0.0, 150.0, 0.0]))  # facing away
+    res = Refiner(room_map.map, room_map.keyframes, K).refine(_image(tiny_room.scene, truth), wrong)
+    assert res.refined and res.start != "regressor"
+    assert np.linalg.norm(res.c2w[:3, 3] - truth[:3, 3]) < 0.02
+
+
+def test_a_query_from_elsewhere_falls_back_to_the_regressor(tiny_room, room_map):
+    noise = np.random.default_rng(0).integers(0, 256, (120, 160, 3), dtype=np.uint8)
+    start = room_map.poses[2]
+    res = Refiner(room_map.map, room_map.keyframes, K).refine(noise, start)
+    assert not res.refined and res.probability < 0.5 and res.reason
+    assert np.array_equal(res.c2w, start)  # the answer is the regressor's pose, and says so
+    assert res.to_dict()["fell_back"] == res.reason and res.to_dict()["refined"] is False
+
+
+def test_calibration_is_fitted_on_kept_frames_and_separates_good_from_bad(room_map):
+    refiner = Refiner(room_map.map, room_map.keyframes, K)
+    regressor = {n: _offset(P, np.array([0.05, 0.0, 0.02]), np.array([0.0, 2.0, 0.0]))
+                 for n, P in zip(room_map.names, room_map.poses)}
+    cal, rows = calibrate(refiner, room_map.images, regressor)
+    assert len(rows) == 2 * len(room_map.names) and cal.samples == len(rows)
+    assert 0 < cal.positives < cal.samples  # placed as queries: within; as from elsewhere: mostly not
+    assert all(r["within"] for r in rows if r["kind"] == "query")
+    good = [cal.probability(np.array([r[f] for f in FEATURES])) for r in rows if r["within"]]
+    bad = [cal.probability(np.array([r[f] for f in FEATURES])) for r in rows if not r["within"]]
+    assert min(good) > 0.5 and np.mean(np.array(bad) < 0.5) >= 0.75  # the room's textures repeat: not all
+    assert refine.Calibration.from_dict(json.loads(json.dumps(cal.to_dict()))).probability(good[0]) == \
+        pytest.approx(cal.probability(good[0]))
+
+
+def test_fit_calibration_is_monotone_in_the_support_and_constant_with_one_class():
+    rng = np.random.default_rng(1)
+    inl = rng.uniform(0, 200, 200)
+    X = np.stack([np.log1p(inl), np.full(200, 0.5), np.ones(200), np.full(200, 0.5)], 1)
+    y = inl + rng.normal(0, 20, 200) > 60
+    cal = fit_calibration(X, y)
+    p = [cal.probability(np.array([np.log1p(n), 0.5, 1.0, 0.5])) for n in (5, 60, 150)]
+    assert p[0] < 0.2 < p[1] < p[2] and p[2] > 0.9
+    one = fit_calibration(X[:10], np.ones(10, bool))
+    assert one.positives == 10 and 0.9 < one.probability(X[0]) == one.probability(X[5])
+
+
+def test_global_descriptor_is_a_unit_vector_that_ignores_exposure(room_map):
+    im = room_map.images["f2"]
+    d = global_descriptor(im)
+    darker = global_descriptor((im * 0.6).astype(np.uint8))
+    other = global_descriptor(room_map.images["f6"])
+    assert np.linalg.norm(d) == pytest.approx(1.0)
+    assert d @ darker > 0.95 > d @ other
+
+
+# -- wscloc localize --------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def big_run(tmp_path_factory, tiny_room):
+    """A run at 160 x 120 (exact labels) with a regressor trained for 2 steps: its poses are
+    far off, the refinement has to find them."""
+    from wscloc.pose.config import PoseTrainConfig
+    from wscloc.stages.pose import main as pose_main
+    from conftest import TinyRoom
+
+    room = TinyRoom(tiny_room.scene)
+    room.intrinsics = K
+    run, poses = room.make_run(tmp_path_factory.mktemp("refine") / "run", n=8, labels=("initial", "refined"))
+    pose_main(PoseTrainConfig(labels="refined", rvs=False, interframe=False, steps=2, backbone="mobilenet_v3_small",
+                              hidden_dim=64, dropout=0.0, input_width=24, batch_size=8, val_fraction=0.25),
+              run, progress=False, log=lambda m: None)
+    names = [f.name for f in run.frames("train")]
+    return run, ExactField(tiny_room.scene, names, poses)
+
+
+def test_localize_refines_by_default_and_writes_the_sidecar(big_run, tmp_path, monkeypatch, capsys):
+    from wscloc.cli import main
+    from wscloc.formats.hloc import read_hloc
+
+    run, field = big_run
+    copy = tmp_path / "run"
+    shutil.copytree(run.path, copy)
+    monkeypatch.setattr(refine.NerfRenderer, "load", classmethod(lambda cls, run, device=None: field))
+    test = run.frames("test")
+    noise = tmp_path / "noise.png"
+    from wscloc.io import write_image
+    write_image(noise, np.random.default_rng(0).integers(0, 256, (120, 160, 3), dtype=np.uint8))
+    images = [str(copy / "prepare" / "images" / f.image) for f in test] + [str(noise)]
+    assert main(["localize", str(copy), *images, "--out", str(tmp_path / "raw.txt"), "--no-refine"]) == 0
+    assert main(["localize", str(copy), *images, "--out", str(tmp_path / "a.txt")]) == 0
+    err = capsys.readouterr().err
+    assert "fitting the confidence calibration" in err and "fell back" in err
+    _, raw = read_hloc(tmp_path / "raw.txt")
+    names, answer = read_hloc(tmp_path / "a.txt")
+    note = json.loads((tmp_path / "a.txt.json").read_text())
+    assert json.loads((tmp_path / "raw.txt.json").read_text())["refinement"] is None
+    side = note["refinement"]
+    assert (copy / side["calibration"]).is_file() and side["min_probability"] == 0.5
+    assert list(side["images"]) == names == images
+    for i, (n, entry) in enumerate(side["images"].items()):
+        assert set(entry) >= {"refined", "probability", "inliers", "matches", "inlier_ratio", "reprojection_px",
+                              "agreement", "start", "fell_back", "regressor", "seconds"}
+        assert np.allclose(_hloc_values(raw[i]), entry["regressor"], atol=1e-6)  # the raw regressor pose
+        if entry["refined"]:
+            assert entry["fell_back"] is None and entry["probability"] >= 0.5
+            truth = test[i].gt_c2w
+            assert np.linalg.norm(answer[i][:3, 3] - truth[:3, 3]) < 0.02  # the 2-step regressor is far off
+        else:
+            assert entry["fell_back"] and np.allclose(answer[i], raw[i], atol=1e-6)
+    assert all(side["images"][n]["refined"] for n in images[:3])
+    assert not side["images"][str(noise)]["refined"] and side["refined"] == 3
+    # the calibration is reused, not refitted
+    assert main(["localize", str(copy), images[0], "--out", str(tmp_path / "b.txt")]) == 0
+    assert "fitting" not in capsys.readouterr().err
+
+
+def _hloc_values(c2w):
+    from wscloc.formats.hloc import format_hloc_line
+    return [float(v) for v in format_hloc_line("x", c2w).split()[1:]]

@@ -1,0 +1,425 @@
+"""Test-time refinement of a regressor's pose against the run's map, with a calibrated confidence.
+
+A query is placed by `wscloc.render_match` from several starting poses:
+
+* the kept training frames most like it by a global descriptor (`global_descriptor`: a
+  thumbnail's gradient-orientation and colour layout, nothing to download).  Their first
+  round needs no render: each kept frame's stored view is its real image with the map's depth
+  at its refined pose (`Keyframes`), so real SIFT matches real SIFT;
+* the regressor's pose.  It costs a render, so it is only matched when no kept-frame answer
+  already agrees with it.
+
+The answer with the most verified support (PnP inliers) is then polished by render rounds at
+its own pose.  Its evidence (inliers, inlier ratio, reprojection error, the share of starts that
+reached the same pose) goes through a logistic calibration (`Calibration`), fitted on the kept
+training frames, each placed with itself left out of the stored views (`calibrate`): the
+probability that the pose is within 0.25 m / 2 deg.  Below ``min_probability`` the answer is
+the regressor's pose, and says so.
+
+Poses are rigid c2w in the map's frame (the run's label frame); distances in label units, with
+``units_per_metre`` to turn the metric tolerances into them.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+import cv2
+import numpy as np
+from scipy.optimize import minimize
+
+from ..errors import WsclocError
+from ..features import extract_sift
+from ..geometry import rotation_distance
+from ..geometry.camera import Intrinsics
+from ..io import atomic_write_json, read_image, read_json
+from ..nerf.api import NerfRenderer
+from ..nerf.checkpoint import latest_checkpoint
+from ..render_match import (
+    MatchedPose,
+    Render,
+    RenderedView,
+    RenderMatchConfig,
+    matching_size,
+    query_features,
+    render_and_match,
+)
+from ..run_dir import RunDir
+
+FEATURES = ("log_inliers", "inlier_ratio", "reprojection_px", "log_agreeing_starts")
+
+
+@dataclass
+class RefineConfig:
+    """Settings of `Refiner`."""
+
+    match: RenderMatchConfig = field(default_factory=lambda: RenderMatchConfig(width=160))
+    retrieved: int = 8  # kept frames most like the query tried as starts (each costs a match, no render)
+    polish_rounds: int = 1  # render rounds at the best start's answer (0: none)
+    success_m: float = 0.25  # what the confidence is the probability of: within this ...
+    success_deg: float = 2.0  # ... and this; starts agree within the same tolerance
+    min_probability: float = 0.5  # below: the regressor's pose is the answer
+    calibration_frames: int = 0  # kept frames placed to fit the calibration (0: all)
+
+
+@dataclass
+class RenderedKeyframe:
+    name: str
+    c2w: np.ndarray  # (4, 4) refined pose, map frame
+    view: RenderedView  # the real image at the matching size, the map's depth there
+    descriptor: np.ndarray
+
+
+class FieldMap:
+    """A trained radiance field (`wscloc.nerf.api.NerfRenderer`) as the map: its kept frames
+    and refined poses, and renders with the appearance of a query (its histogram)."""
+
+    def __init__(self, renderer):
+        self.renderer = renderer
+        self.names = list(renderer.names)
+
+    def poses(self) -> np.ndarray:
+        return self.renderer.refined_c2w()
+
+    def frame_depth(self, name: str, K: Intrinsics) -> np.ndarray:
+        r = self.renderer
+        return r.render(r.refined_c2w(name), K, r.codes_for_frame(name)).depth[0]
+
+    def drawer(self, image: np.ndarray, like_frame: str | None) -> Render:
+        r = self.renderer
+        codes = r.codes_from_image(image, like_frame=like_frame)
+
+        def draw(c2w, K):
+            out = r.render(c2w, K, codes)
+            return RenderedView(out.rgb[0], out.depth[0])
+
+        return draw
+
+
+def global_descriptor(rgb: np.ndarray) -> np.ndarray:
+    """A unit vector describing an image's layout: gradient orientations (8 bins, magnitude
+    weighted, each of 4 x 4 cells normalised so exposure matters little) and a 4 x 3 colour
+    thumbnail with its mean removed, of a 32 x 24 thumbnail."""
+    img = np.asarray(rgb)
+    img = img.astype(np.float32) / (255.0 if img.dtype == np.uint8 else 1.0)
+    small = cv2.resize(img, (32, 24), interpolation=cv2.INTER_AREA)
+    grey = small @ np.array([0.299, 0.587, 0.114], np.float32)
+    gy, gx = np.gradient(grey)
+    mag, ang = np.hypot(gx, gy), np.mod(np.arctan2(gy, gx), 2 * np.pi)
+    bins = np.minimum((ang / (2 * np.pi) * 8).astype(int), 7)
+    cells = np.zeros((4, 4, 8), np.float64)
+    rows, cols = np.indices(grey.shape)
+    np.add.at(cells, (rows // 6, cols // 8, bins), mag)
+    cells /= np.linalg.norm(cells, axis=-1, keepdims=True) + 1e-6
+    colour = cv2.resize(small, (4, 3), interpolation=cv2.INTER_AREA).astype(np.float64)
+    colour = (colour - colour.mean()).reshape(-1)
+    colour /= np.linalg.norm(colour) + 1e-6
+    out = np.concatenate([cells.reshape(-1) / 4.0, 0.5 * colour])
+    return out / (np.linalg.norm(out) + 1e-12)
+
+
+class Keyframes:
+    """The kept training frames as stored views: real image, map depth, pose, descriptor."""
+
+    def __init__(self, frames: list[RenderedKeyframe]):
+        if not frames:
+            raise WsclocError("refinement needs kept training frames with refined poses; the map has none")
+        self.frames = frames
+        self.descriptors = np.stack([f.descriptor for f in frames])
+
+    @classmethod
+    def build(cls, field_map: FieldMap, images: dict[str, np.ndarray], K: Intrinsics) -> "Keyframes":
+        """``images``: kept frame name -> its image (any size of the camera ``K``'s aspect);
+        ``K`` is the matching size."""
+        P = field_map.poses()
+        out = []
+        for i, name in enumerate(field_map.names):
+            if name not in images:
+                continue
+            rgb = cv2.resize(_uint8(images[name]), (K.width, K.height), interpolation=cv2.INTER_AREA)
+            view = RenderedView(rgb, field_map.frame_depth(name, K), extract_sift(rgb))
+            out.append(RenderedKeyframe(name, P[i], view, global_descriptor(rgb)))
+        return cls(out)
+
+    def nearest(self, image: np.ndarray, k: int, exclude: frozenset = frozenset()) -> list[RenderedKeyframe]:
+        sim = self.descriptors @ global_descriptor(image)
+        order = np.argsort(-sim, kind="stable")
+        return [self.frames[j] for j in order if self.frames[j].name not in exclude][:k]
+
+
+@dataclass
+class Calibration:
+    """Logistic regression of "within success_m / success_deg" on the answer's evidence."""
+
+    weights: list
+    bias: float
+    mean: list
+    std: list
+    samples: int = 0
+    positives: int = 0
+    features: tuple = FEATURES
+
+    def probability(self, x: np.ndarray) -> float:
+        z = (np.asarray(x, np.float64) - np.asarray(self.mean)) / np.asarray(self.std)
+        return float(1.0 / (1.0 + math.exp(-float(np.clip(z @ np.asarray(self.weights) + self.bias, -50, 50)))))
+
+    def to_dict(self) -> dict:
+        return {**asdict(self), "features": list(self.features)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Calibration":
+        if list(d.get("features", [])) != list(FEATURES):
+            raise WsclocError(f"calibration features {d.get('features')} are not {list(FEATURES)}; refit it")
+        return cls(d["weights"], float(d["bias"]), d["mean"], d["std"], int(d.get("samples", 0)),
+                   int(d.get("positives", 0)))
+
+
+def fit_calibration(X: np.ndarray, y: np.ndarray, l2: float = 1.0) -> Calibration:
+    """L2-regularised logistic regression on standardised features; with one class only, a
+    constant probability (the smoothed share of positives)."""
+    X, y = np.asarray(X, np.float64).reshape(len(y), -1), np.asarray(y, np.float64)
+    mean, std = X.mean(0) if len(X) else np.zeros(len(FEATURES)), X.std(0) if len(X) else np.ones(len(FEATURES))
+    std = np.where(std > 1e-9, std, 1.0)
+    pos = int(y.sum())
+    if pos == 0 or pos == len(y):
+        w, b = np.zeros(X.shape[1]), math.log((pos + 0.5) / (len(y) - pos + 0.5))
+        return Calibration(w.tolist(), b, mean.tolist(), std.tolist(), len(y), pos)
+    Z = (X - mean) / std
+
+    def loss(p):
+        s = Z @ p[:-1] + p[-1]
+        nll = np.sum(np.logaddexp(0.0, s) - y * s)
+        grad_s = 1.0 / (1.0 + np.exp(-s)) - y
+        return nll + 0.5 * l2 * p[:-1] @ p[:-1], np.append(Z.T @ grad_s + l2 * p[:-1], grad_s.sum())
+
+    res = minimize(loss, np.zeros(X.shape[1] + 1), jac=True, method="L-BFGS-B")
+    return Calibration(res.x[:-1].tolist(), float(res.x[-1]), mean.tolist(), std.tolist(), len(y), pos)
+
+
+@dataclass
+class RefinedPose:
+    """One query's answer and its evidence."""
+
+    c2w: np.ndarray  # the answer: the refined pose, or the regressor's when it fell back
+    regressor_c2w: np.ndarray
+    refined_c2w: np.ndarray  # the best refined pose (kept even when it fell back)
+    refined: bool  # the answer is the refined pose
+    probability: float
+    inliers: int
+    matches: int
+    reprojection_px: float
+    agreement: float  # share of the starts with an accepted answer whose answer is the best one's
+    agreeing_starts: int  # other starts that reached the best answer (within the tolerance)
+    start: str  # where the best answer started: "regressor" or a kept frame's name
+    reason: str  # why it fell back ("" when refined)
+    seconds: dict
+
+    @property
+    def inlier_ratio(self) -> float:
+        return self.inliers / self.matches if self.matches else 0.0
+
+    def features(self) -> np.ndarray:
+        return evidence(self.inliers, self.inlier_ratio, self.reprojection_px, self.agreeing_starts)
+
+    def to_dict(self) -> dict:
+        r = self.reprojection_px
+        return {"refined": bool(self.refined), "probability": float(self.probability), "inliers": int(self.inliers),
+                "matches": int(self.matches), "inlier_ratio": self.inlier_ratio,
+                "reprojection_px": r if math.isfinite(r) else None, "agreement": float(self.agreement),
+                "agreeing_starts": int(self.agreeing_starts),
+                "start": self.start, "fell_back": (self.reason or None) if not self.refined else None,
+                "seconds": {k: round(v, 4) for k, v in self.seconds.items()}}
+
+
+def evidence(inliers: int, ratio: float, reprojection_px: float, agreeing: int, ransac_px: float = 2.0) -> np.ndarray:
+    reproj = reprojection_px if math.isfinite(reprojection_px) else ransac_px  # no inliers: the worst
+    return np.array([math.log1p(inliers), ratio, min(reproj, ransac_px), math.log1p(agreeing)], np.float64)
+
+
+def pose_close(a: np.ndarray, b: np.ndarray, metres: float, degrees: float, units_per_metre: float) -> bool:
+    return (float(np.linalg.norm(a[:3, 3] - b[:3, 3])) < metres * units_per_metre
+            and rotation_distance(a[:3, :3], b[:3, :3], degrees=True) < degrees)
+
+
+def _uint8(rgb: np.ndarray) -> np.ndarray:
+    rgb = np.asarray(rgb)
+    return rgb if rgb.dtype == np.uint8 else (np.clip(rgb, 0, 1) * 255 + 0.5).astype(np.uint8)
+
+
+def _better(a: MatchedPose, b: MatchedPose | None) -> bool:
+    return b is None or (a.accepted, a.inliers) > (b.accepted, b.inliers)
+
+
+class Refiner:
+    """Refines queries of one camera (``intrinsics``, any size of its aspect) against a map."""
+
+    def __init__(self, field_map: FieldMap, keyframes: Keyframes, intrinsics: Intrinsics,
+                 cfg: RefineConfig | None = None, calibration: Calibration | None = None,
+                 units_per_metre: float = 1.0):
+        self.map, self.keyframes, self.intrinsics = field_map, keyframes, intrinsics
+        self.cfg = cfg or RefineConfig()
+        self.calibration = calibration
+        self.units_per_metre = float(units_per_metre)
+
+    def _close(self, a, b) -> bool:
+        return pose_close(a, b, self.cfg.success_m, self.cfg.success_deg, self.units_per_metre)
+
+    def _starts(self, image, regressor_c2w, exclude, retrieved):
+        """Round one from every start: stored kept-frame views first (no render), then the
+        regressor's pose unless a kept-frame answer already agrees with it."""
+        cfg = self.cfg
+        one = RenderMatchConfig(**{**asdict(cfg.match), "iterations": 1})
+        query = query_features(image, self.intrinsics, one)
+        near = self.keyframes.nearest(image, retrieved, exclude)
+        draw = self.map.drawer(image, near[0].name if near else None)
+        results: list[tuple[str, MatchedPose]] = []
+        for kf in near:
+            results.append((kf.name, render_and_match(image, self.intrinsics, kf.c2w, draw, one, query=query,
+                                                      first_view=kf.view)))
+        if regressor_c2w is not None and not any(r.accepted and self._close(r.c2w, regressor_c2w) for _, r in results):
+            results.append(("regressor", render_and_match(image, self.intrinsics, regressor_c2w, draw, one,
+                                                          query=query)))
+        return results, query, draw
+
+    def refine(self, image: np.ndarray, regressor_c2w: np.ndarray | None, exclude: frozenset = frozenset(),
+               retrieved: int | None = None) -> RefinedPose:
+        """Refine one query (H, W, 3).  ``exclude``: kept frames left out of the starts (the
+        query itself, when calibrating)."""
+        cfg = self.cfg
+        tick = time.perf_counter()
+        results, query, draw = self._starts(image, regressor_c2w, exclude,
+                                            cfg.retrieved if retrieved is None else retrieved)
+        best_name, best = None, None
+        for name, r in results:
+            if _better(r, best):
+                best_name, best = name, r
+        seconds = {"render": 0.0, "match": 0.0, "pnp": 0.0}
+        for _, r in results:
+            for k in seconds:
+                seconds[k] += r.seconds.get(k, 0.0)
+        if best is not None and best.accepted and cfg.polish_rounds > 0:
+            polish_cfg = RenderMatchConfig(**{**asdict(cfg.match), "iterations": cfg.polish_rounds})
+            p = render_and_match(image, self.intrinsics, best.c2w, draw, polish_cfg, query=query)
+            for k in seconds:
+                seconds[k] += p.seconds.get(k, 0.0)
+            if p.accepted and p.inliers >= best.inliers:
+                best = p
+        raw = np.asarray(regressor_c2w if regressor_c2w is not None else (best.c2w if best else np.eye(4)), np.float64)
+        if best is None:
+            best = MatchedPose(raw, False, reason="no starting pose")
+        # the other starts that reached the best answer; a regressor pose that a kept-frame
+        # answer matched without a render counts as one
+        answers = [r.c2w for _, r in results if r.accepted]
+        if regressor_c2w is not None and not any(n == "regressor" for n, _ in results):
+            answers.append(np.asarray(regressor_c2w))
+        agreeing = max(0, int(sum(self._close(P, best.c2w) for P in answers)) - 1) if best.accepted else 0
+        agreement = (agreeing + 1) / len(answers) if best.accepted else 0.0
+        x = evidence(best.inliers, best.inlier_ratio, best.reprojection_px, agreeing, cfg.match.ransac_px)
+        prob = (self.calibration.probability(x) if self.calibration else float(best.accepted)) if best.accepted else 0.0
+        refined = bool(best.accepted and prob >= cfg.min_probability)
+        reason = "" if refined else (best.reason or f"confidence {prob:.2f} below {cfg.min_probability:g}")
+        seconds["total"] = time.perf_counter() - tick
+        return RefinedPose(best.c2w if refined else raw, raw, best.c2w, refined, prob, best.inliers, best.matches,
+                           best.reprojection_px, agreement, agreeing, best_name or "", reason, seconds)
+
+    def refine_all(self, images: Sequence[np.ndarray], regressor_c2w: np.ndarray,
+                   progress: Callable[[int, int], None] | None = None) -> list[RefinedPose]:
+        out = []
+        for i, (im, P) in enumerate(zip(images, regressor_c2w)):
+            out.append(self.refine(im, P))
+            if progress:
+                progress(i + 1, len(images))
+        return out
+
+
+def calibrate(refiner: Refiner, images: dict[str, np.ndarray], regressor_c2w: dict[str, np.ndarray],
+              frames: int = 0) -> tuple[Calibration, list[dict]]:
+    """Fit the calibration on the kept training frames, never test frames.  Each frame is placed
+    twice, its own stored view left out: as a query is (its regressor pose, the kept frames most
+    like it), and as a query from elsewhere looks (the regressor pose of the kept frame facing
+    farthest from it, only kept frames facing more than 60 deg away from it as starts).
+    Truth: the frame's refined pose."""
+    kfs = [kf for kf in refiner.keyframes.frames if kf.name in images and kf.name in regressor_c2w]
+    if frames and len(kfs) > frames:
+        kfs = [kfs[j] for j in np.linspace(0, len(kfs) - 1, frames).round().astype(int)]
+    every = refiner.keyframes.frames
+    facing = np.stack([kf.c2w[:3, 2] for kf in every])
+    X, y, rows = [], [], []
+    for kf in kfs:
+        cos = facing @ kf.c2w[:3, 2]
+        far = every[int(np.argmin(cos))]
+        near = frozenset(f.name for f, c in zip(every, cos) if c > math.cos(math.radians(60.0)))
+        for kind, res in (("query", refiner.refine(images[kf.name], regressor_c2w[kf.name], frozenset([kf.name]))),
+                          ("elsewhere", refiner.refine(images[kf.name], regressor_c2w.get(far.name, far.c2w), near))):
+            ok = bool(res.inliers > 0 and refiner._close(res.refined_c2w, kf.c2w))
+            X.append(res.features())
+            y.append(ok)
+            rows.append({"frame": kf.name, "kind": kind, "within": ok, **dict(zip(FEATURES, res.features().tolist()))})
+    return fit_calibration(np.array(X).reshape(len(y), len(FEATURES)), np.array(y)), rows
+
+
+# -- a run's refiner ------------------------------------------------------------------------------
+
+
+def calibration_path(run: RunDir, model_dir: str) -> Path:
+    return run.refine_dir / ("calibration_" + re.sub(r"[^A-Za-z0-9._-]+", "_", model_dir) + ".json")
+
+
+def query_intrinsics(run: RunDir) -> Intrinsics:
+    """The camera of the queries: the kept training frames' (the regressor assumes it too)."""
+    frames = run.frames("train")
+    if not frames:
+        raise WsclocError(f"{run.path}: no training frames (frames.json)")
+    return frames[0].intrinsics
+
+
+def read_query(path, K: Intrinsics) -> np.ndarray:
+    """A query image at the kept frames' working size (same aspect, checked by the regressor's reader)."""
+    rgb = read_image(path)
+    if rgb.shape[:2] != (K.height, K.width):
+        rgb = cv2.resize(rgb, (K.width, K.height), interpolation=cv2.INTER_AREA)
+    return rgb
+
+
+def load_refiner(run: RunDir, localizer, cfg: RefineConfig | None = None, device=None,
+                 log: Callable[[str], None] = lambda m: None, field_map: FieldMap | None = None) -> Refiner:
+    """The refiner of RUN for the regressor ``localizer`` (a `wscloc.pose.localize.Localizer`):
+    the run's radiance field, its kept frames' stored views, and the calibration, read from
+    RUN/refine/ when it was fitted for this field, model and configuration, else fitted on the
+    kept training frames and written there."""
+    cfg = cfg or RefineConfig()
+    field_map = field_map or FieldMap(NerfRenderer.load(run, device=device))
+    K = query_intrinsics(run)
+    train = {f.name: f for f in run.frames("train")}
+    images = {n: read_image(run.image_path(train[n])) for n in field_map.names if n in train}
+    keyframes = Keyframes.build(field_map, images, matching_size(K, cfg.match.width))
+    meta = localizer.meta
+    upm = float(meta.get("units_per_metre") or 1.0)
+    refiner = Refiner(field_map, keyframes, K, cfg, None, upm)
+    model_dir = meta.get("model_dir") or "pose"
+    key = {"model_dir": model_dir, "model_steps": meta.get("steps"), "config": asdict(cfg),
+           "field": str(latest_checkpoint(run.nerf_dir) or "") if field_map.renderer is not None else "",
+           "units_per_metre": upm}
+    path = calibration_path(run, model_dir)
+    stored = read_json(path) if path.is_file() else None
+    if stored and stored.get("key") == _jsonable(key):
+        refiner.calibration = Calibration.from_dict(stored["calibration"])
+        return refiner
+    names = [kf.name for kf in keyframes.frames]
+    log(f"refine: fitting the confidence calibration on {len(names)} kept training frames (once per model)")
+    preds = localizer.predict_images([images[n] for n in names])
+    refiner.calibration, rows = calibrate(refiner, images, dict(zip(names, preds)), cfg.calibration_frames)
+    atomic_write_json(path, _jsonable({"key": key, "calibration": refiner.calibration.to_dict(), "samples": rows,
+                                       "what": "logistic regression of 'within success_m / success_deg of the "
+                                               "refined label' on the answer's evidence, on kept training frames"}))
+    return refiner
+
+
+def _jsonable(obj):
+    return json.loads(json.dumps(obj, default=lambda o: o.tolist() if isinstance(o, np.ndarray) else str(o)))
