@@ -206,3 +206,29 @@ def test_localize_refines_by_default_and_writes_the_sidecar(big_run, tmp_path, m
 def _hloc_values(c2w):
     from wscloc.formats.hloc import format_hloc_line
     return [float(v) for v in format_hloc_line("x", c2w).split()[1:]]
+
+
+def test_eval_adds_refined_rows_with_recalls_and_confidence(big_run, tmp_path, monkeypatch):
+    from wscloc.report import tables
+    from wscloc.stages import eval as evaluation
+
+    run, field = big_run
+    copy = tmp_path / "run"
+    shutil.copytree(run.path, copy)
+    stages = evaluation.check_stages
+    monkeypatch.setattr(evaluation, "check_stages", lambda run, partial=False: {**stages(run, True), "nerf": True})
+    monkeypatch.setattr(evaluation.NerfRenderer, "load", classmethod(lambda cls, run, device=None: field))
+    monkeypatch.setattr(evaluation, "_psnr", lambda *a: None)
+    metrics = evaluation.main(evaluation.EvalConfig(render_frames=0, synthetic_views=0), copy, log=lambda m: None)
+    row = metrics["refinement"]["pose"]
+    assert row["title"] == "PoseNet, refined labels, no RVS, no IF + refinement" and row["frames"] == 3
+    assert (copy / "eval" / row["predictions"]).is_file() and (copy / "eval" / "confidence.png").is_file()
+    # the 2-step regressor is far off; the refined answers are on the ground truth
+    assert metrics["models"]["pose"]["errors"]["trans_median"] > 0.1
+    assert row["refined"] == 3 and row["errors"]["trans_median"] < 0.02
+    assert row["thresholds"][0]["fraction"] == 1.0  # under 5 cm / 5 deg
+    assert all(f["probability"] >= 0.5 and f["refined"] for f in row["per_frame"])
+    assert sum(b["frames"] for b in row["confidence"]["bins"]) == 3
+    heads = [t[0] for t in tables(metrics)]
+    assert "Test-time refinement" in heads and "Refinement: error against confidence" in heads
+    assert "+ refinement" in evaluation.format_summary(metrics)

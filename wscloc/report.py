@@ -187,6 +187,31 @@ def plot_cdf(d: ReportData) -> bytes | None:
     return _png(fig)
 
 
+def plot_confidence(d: ReportData) -> bytes | None:
+    """Error of each test frame's refined pose against its calibrated confidence, per refined model."""
+    rows = [(r["title"], r["per_frame"], r.get("min_probability", 0.5))
+            for r in (d.metrics.get("refinement") or {}).values() if r.get("per_frame")]
+    if not rows:
+        return None
+    fig = _figure(11, 3.9)
+    for k, (key, ylabel) in enumerate((("refined_translation", "translation error (m)"),
+                                       ("refined_rotation_deg", "rotation error (deg)"))):
+        ax = fig.add_subplot(1, 2, k + 1)
+        for j, (title, frames, cut) in enumerate(rows):
+            p = np.array([f["probability"] for f in frames])
+            e = np.array([f[key] for f in frames], dtype=np.float64)
+            ax.scatter(p, np.maximum(e, 1e-4), s=10, color=MODEL_COLOURS[j % len(MODEL_COLOURS)], label=title, alpha=0.7)
+            ax.axvline(cut, color="0.6", lw=0.8, ls=":")
+        ax.set_yscale("log")
+        ax.set_xlim(-0.02, 1.02)
+        ax.set_xlabel("confidence (calibrated probability of < 0.25 m / 2 deg)")
+        ax.set_ylabel(ylabel)
+        ax.grid(True, color="0.92")
+        ax.legend(fontsize=7, loc="upper right")
+    fig.tight_layout()
+    return _png(fig)
+
+
 def _as_rgb(image: np.ndarray) -> np.ndarray:
     im = np.asarray(image)
     return im if im.dtype == np.uint8 else np.clip(im, 0, 1)
@@ -295,6 +320,7 @@ def tables(m: dict) -> list[tuple[str, list[str], list[list[str]], str]]:
                                            "built-in scene)") + ". Each model's label "
                     f"frame is mapped to {truth} by one Sim(3) fitted to its training labels only. Threshold "
                     f"columns: fraction of test frames under both limits." + _coverage_note(m.get("test_coverage"), u)))
+    out += _refinement_tables(m)
     lab = m.get("labels", {})
     if lab.get("initial") or lab.get("refined"):
         rows = []
@@ -342,6 +368,46 @@ def tables(m: dict) -> list[tuple[str, list[str], list[list[str]], str]]:
                                 "train frames", "synthetic views", "train time"], rows,
                 "RVS: TE-based random view synthesis; IF: inter-frame geometric loss. "
                 "The baseline is the regressor on the initial labels without either."))
+    return out
+
+
+RECALLS = ((0.05, 5.0), (0.25, 2.0), (0.5, 5.0))
+
+
+def _recall(per_frame: list[dict], t: float, r: float, key: str = "") -> float | None:
+    if not per_frame:
+        return None
+    tk, rk = (f"{key}translation", f"{key}rotation_deg")
+    return float(np.mean([(f[tk] < t) and (f[rk] < r) for f in per_frame]))
+
+
+def _refinement_tables(m: dict) -> list:
+    """Test errors with refinement, the recalls, and how the confidence separates good from bad."""
+    ref = {k: v for k, v in (m.get("refinement") or {}).items() if v.get("errors")}
+    if not ref:
+        return []
+    u = _unit(m)
+    head = ["model", f"median t ({u})", "median r (deg)"] + [f"recall {t:g} {u}, {r:g}°" for t, r in RECALLS] + \
+        ["refined", f"> 0.5 {u} flagged"]
+    rows = []
+    for name, v in [*((n, x) for n, x in m.get("models", {}).items() if n in ref), *ref.items()]:
+        e, pf = v["errors"], v.get("per_frame", [])
+        c = v.get("confidence") or {}
+        flagged = _f(100 * c["far_flagged"], ".0f", " %") + f" of {c['far_frames']}" if c.get("far_flagged") is not None else "-"
+        rows.append([v["title"], _f(e.get("trans_median"), ".4g"), _f(e.get("rot_median_deg"), ".3g")]
+                    + [_f(None if _recall(pf, t, r) is None else 100 * _recall(pf, t, r), ".0f", " %") for t, r in RECALLS]
+                    + ([f"{v['refined']} of {v['frames']}", flagged] if "refined" in v else ["-", "-"]))
+    out = [("Test-time refinement", head, rows,
+            "Each prediction placed against the radiance field (render, SIFT match, PnP) from the regressor's pose "
+            "and the kept frames most like the image; below the calibrated confidence threshold the answer falls "
+            "back to the regressor's pose. Flagged: share of the frames whose refined pose is more than 0.5 off that "
+            "got a confidence below the threshold.")]
+    bins_head = ["model", "confidence", "frames", f"median t ({u})", "median r (deg)"]
+    bins = [[v["title"], f"{b['probability'][0]:g}-{b['probability'][1]:g}", str(b["frames"]),
+             _f(b["trans_median"], ".3g"), _f(b["rot_median_deg"], ".3g")]
+            for v in ref.values() for b in (v.get("confidence") or {}).get("bins", [])]
+    out.append(("Refinement: error against confidence", bins_head, bins,
+                "Median error of the refined pose of the test frames in each confidence bin."))
     return out
 
 
@@ -454,6 +520,9 @@ def write_report(directory: str | Path, d: ReportData) -> dict:
         plot_trajectories(d))
     add("error_cdf.png", "Cumulative error curves",
         "Fraction of test frames with an error below x, per model; dotted lines: the thresholds.", plot_cdf(d))
+    add("confidence.png", "Refinement: error against confidence",
+        "Each test frame's refined pose: its error (log scale) against its calibrated confidence; dotted: the "
+        "threshold below which the answer falls back to the regressor.", plot_confidence(d))
     train_rows = [r for r in d.render_rows if r.title.startswith("training")]
     test_rows = [r for r in d.render_rows if r.title.startswith("test")]
     add("renders_train.png", "WFT-NeRF on training frames",

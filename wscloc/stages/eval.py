@@ -73,6 +73,7 @@ from ..nerf.evaluation import read_test_image, test_view_psnr
 from ..pose.data import load_labels
 from ..pose.localize import Localizer, localization_note, write_hloc
 from ..pose.models import load_model
+from ..pose.refine import FieldMap, RefineConfig, load_refiner, read_query
 from ..pose.run_models import PoseModel, best_model, find_pose_models, pick_main, resolve_model
 from ..report import comparison, write_report
 from ..report_data import report_data
@@ -101,6 +102,8 @@ class EvalConfig:
     # what the predictions are compared with: None, the dataset's ground truth; "dense", a
     # dense-SfM reference of every frame of the run, built once (`wscloc.dense_reference`)
     reference: str | None = None
+    # refine every model's test predictions against the radiance field (rows "... + refinement")
+    refine: bool = True
 
     def __post_init__(self) -> None:
         self.thresholds = tuple((float(t), float(r)) for t, r in self.thresholds)
@@ -222,6 +225,7 @@ class Evaluation:
     label_sets: dict = field(default_factory=dict)  # label kind -> frame name -> c2w
     predictions: dict = field(default_factory=dict)  # model name -> (M, 4, 4) label frame, test order
     aligned_pred: dict = field(default_factory=dict)  # model name -> (M, 4, 4) in ground truth
+    refined_pred: dict = field(default_factory=dict)  # model name -> (M, 4, 4) its refined answers, label frame
     renderer: object = None  # the radiance field (wscloc.nerf.api.NerfRenderer) when there is one
 
     @property
@@ -260,6 +264,9 @@ def main(config: EvalConfig, run: str | Path | RunDir, *, overwrite: bool = True
     ev.metrics["best"] = best_model(ev.metrics["models"])
     if ev.nerf:
         ev.renderer = NerfRenderer.load(ev.run, device=str(ev.device))
+        if ev.cfg.refine and ev.test:
+            for m in ev.models:
+                _refined_metrics(ev, m, log)
         ev.metrics["psnr"] = _psnr(ev.run, ev.renderer, ev.cfg, log)
         ev.metrics["test_psnr"] = ((ev.metrics["psnr"] or {}).get("test_views") or {}).get("psnr_mean")
     _write(ev, log, t0)
@@ -354,6 +361,7 @@ def _metrics_head(ev: Evaluation, notes: list[str]) -> dict:
                                         np.stack([f.gt_c2w for f in ev.train if f.gt_c2w is not None]))
         if gt_train and test_gt else None,
         "reference": ev.reference,
+        "refinement": {},
     }
 
 
@@ -411,6 +419,63 @@ def _model_metrics(ev: Evaluation, m: PoseModel, log) -> None:
             f"mean {e['trans_mean']:.4g} / {e['rot_mean_deg']:.3g} deg on {e['count']} test frames")
 
 
+def refined_title(m: PoseModel) -> str:
+    return "WSCLoc + refinement" if m.is_wscloc else "baseline + refinement" if m.is_baseline else f"{m.title()} + refinement"
+
+
+def _refined_metrics(ev: Evaluation, m: PoseModel, log) -> None:
+    """Model m's test predictions refined against the radiance field (`wscloc.pose.refine`),
+    with their confidence, and their errors after the map's Sim(3): that of the refined labels
+    the field holds (the WSCLoc model's), else m's own."""
+    localizer = _localizer(m, ev.device, ev.train)
+    localizer.meta["model_dir"] = m.name
+    refiner = load_refiner(ev.run, localizer, RefineConfig(), device=str(ev.device), log=log,
+                           field_map=FieldMap(ev.renderer))
+    answers = [refiner.refine(read_query(ev.run.image_path(f), refiner.intrinsics), P)
+               for f, P in zip(ev.test, ev.predictions[m.name])]
+    ev.refined_pred[m.name] = np.stack([a.c2w for a in answers])
+    entry = {"title": refined_title(m), "from": m.name, "predictions": f"predictions_{ev.stem_of[m.name]}_refined.txt",
+             "refined": int(sum(a.refined for a in answers)), "frames": len(answers),
+             "seconds_per_query": float(np.mean([a.seconds["total"] for a in answers])),
+             "min_probability": refiner.cfg.min_probability}
+    ev.metrics["refinement"][m.name] = entry
+    maps = [ev.metrics["models"][x.name] for x in ev.models if x.labels == "refined"] + [ev.metrics["models"][m.name]]
+    al = next((e["alignment"] for e in maps if "alignment" in e), None)
+    if al is None:
+        return
+    s, R, t = al["scale"], np.asarray(al["rotation"]), np.asarray(al["translation"])
+    entry.update(_test_errors(ev.refined_pred[m.name], ev.test, s, R, t, ev.cfg.thresholds))
+    best = _test_errors(np.stack([a.refined_c2w for a in answers]), ev.test, s, R, t, ev.cfg.thresholds)
+    by_name = {f.name: a for f, a in zip(ev.test, answers)}
+    for row, b in zip(entry["per_frame"], best["per_frame"]):
+        a = by_name[row["name"]]
+        row.update(probability=a.probability, refined=a.refined, refined_translation=b["translation"],
+                   refined_rotation_deg=b["rotation_deg"])
+    entry["confidence"] = confidence_summary(entry["per_frame"], refiner.cfg.min_probability)
+    e = entry["errors"]
+    log(f"eval: {entry['title']}: median {e['trans_median']:.4g} / {e['rot_median_deg']:.3g} deg; "
+        f"{entry['refined']} of {len(answers)} refined, the others fell back to {m.name}")
+
+
+def confidence_summary(per_frame: list[dict], min_probability: float, far: float = 0.5) -> dict:
+    """Error against confidence: per probability bin, the frames and the median error of their
+    refined pose; and the share of frames whose refined pose is more than ``far`` off that are
+    flagged low-confidence (below ``min_probability``)."""
+    p = np.array([r["probability"] for r in per_frame])
+    t = np.array([r["refined_translation"] for r in per_frame])
+    r = np.array([r["refined_rotation_deg"] for r in per_frame])
+    bins = []
+    for lo, hi in ((0.0, 0.25), (0.25, 0.5), (0.5, 0.75), (0.75, 1.01)):
+        sel = (p >= lo) & (p < hi)
+        bins.append({"probability": [lo, min(hi, 1.0)], "frames": int(sel.sum()),
+                     "trans_median": float(np.median(t[sel])) if sel.any() else None,
+                     "rot_median_deg": float(np.median(r[sel])) if sel.any() else None})
+    off = t > far
+    return {"bins": bins, "far": far, "far_frames": int(off.sum()),
+            "far_flagged": float(np.mean(p[off] < min_probability)) if off.any() else None,
+            "confident_frames": int((p >= min_probability).sum())}
+
+
 def _write(ev: Evaluation, log, t0: float) -> None:
     """RUN/eval/, built in a temporary directory: predictions, the report, metrics.json."""
 
@@ -424,6 +489,11 @@ def _write(ev: Evaluation, log, t0: float) -> None:
                 note["label_to_ground_truth_sim3"] = {k: entry["alignment"][k] for k in ("scale", "rotation", "translation")}
                 note["label_to_ground_truth_from"] = entry["alignment"]["from"] + " (the evaluation's alignment)"
             write_hloc(tmp / entry["predictions"], names, ev.predictions[m.name], note)
+            if m.name in ev.refined_pred:
+                refined = ev.metrics["refinement"][m.name]
+                write_hloc(tmp / refined["predictions"], names, ev.refined_pred[m.name],
+                           {**note, "refinement": f"{refined['title']}: refined against the radiance field; per-frame "
+                                                  f"confidence in metrics.json"})
         if ev.cfg.report:
 
             ev.metrics["report"] = write_report(tmp, report_data(ev, log))
@@ -507,6 +577,7 @@ def format_summary(metrics: dict) -> str:
                      f"{truth}; translation in {truth} units):")
         for r in [head, *rows]:
             lines.append("  " + "  ".join(str(c).ljust(w) for c, w in zip(r, widths)))
+    lines += _refined_summary(metrics)
     cov = metrics.get("test_coverage")
     if cov:
         lines.append(f"test views to the nearest kept frame (median): {cov['nearest_m']:.3g} / {cov['nearest_deg']:.3g} deg; "
@@ -525,6 +596,21 @@ def format_summary(metrics: dict) -> str:
     if metrics.get("report"):
         lines.append(f"report: {Path(metrics['run']) / 'eval' / metrics['report']['html']}")
     return "\n".join(lines)
+
+
+def _refined_summary(metrics: dict) -> list[str]:
+    lines = []
+    for name, r in (metrics.get("refinement") or {}).items():
+        e, c = r.get("errors"), r.get("confidence") or {}
+        if not e:
+            lines.append(f"  {r['title']}: {r['refined']} of {r['frames']} refined (no ground truth)")
+            continue
+        fr = " ".join(f"{100 * t['fraction']:.0f}%" if t["fraction"] is not None else "-" for t in r["thresholds"])
+        flagged = "" if c.get("far_flagged") is None else \
+            f"; {100 * c['far_flagged']:.0f}% of the {c['far_frames']} frames > {c['far']:g} off flagged low-confidence"
+        lines.append(f"  {r['title']} ({name}): median {e['trans_median']:.4g} / {e['rot_median_deg']:.3g} deg, "
+                     f"under thresholds {fr}; {r['refined']} of {r['frames']} refined{flagged}")
+    return lines
 
 
 # -- the command ----------------------------------------------------------------------------------
@@ -555,6 +641,8 @@ OPTIONS = (
     Option("--render-width", "render_width", "report renders at most this wide", metavar="PX"),
     Option("--reference", "reference", "compare with a dense-SfM reference of every frame of the run (COLMAP "
            "defaults, built once into RUN/reference/dense/) instead of ground truth", choices=REFERENCES),
+    Option("--no-refine", "refine", "no rows with each model's predictions refined against the radiance field",
+           const=False),
     Option("--batch-size", "batch_size", "regressor inference batch"),
     Option("--device", "device", "torch device (default: cuda when available, else cpu)", type=str),
 )
