@@ -280,6 +280,12 @@ def results_markdown(args, work: Path, everies, metrics, nerf_metrics, nerf_abla
                 L.append(f"| {percent(every)} | {title} | {fmt(e.get('errors'))} | "
                          f"{fmt(e.get('errors'), 'trans_mean', 'rot_mean_deg')} | {under} | "
                          f"{'-' if secs is None else f'{secs:.0f}'} |")
+                r = (m.get("refinement") or {}).get(f"pose/{name}")
+                if r and r.get("errors"):  # the same model refined against the radiance field
+                    under = next((f"{100 * t['fraction']:.0f} %" for t in r.get("thresholds", [])
+                                  if t["translation"] == 0.25 and t["rotation_deg"] == 2), "-")
+                    L.append(f"| {percent(every)} | {title} + refinement | {fmt(r['errors'])} | "
+                             f"{fmt(r['errors'], 'trans_mean', 'rot_mean_deg')} | {under} | - |")
         sources.append(f"{percent(every)}: `{rel(work / f'run{every}' / 'eval' / 'metrics.json')}` (models[pose/NAME].errors)")
     reach = [f"{percent(every)}: {c['nearest_m']:.2f} m / {c['nearest_deg']:.1f} deg from the nearest kept frame, "
              f"the best kept pose as the answer {c['retrieval_m']:.2f} m / {c['retrieval_deg']:.1f} deg"

@@ -436,11 +436,12 @@ def test_report_is_self_contained_with_tables_and_images(complete_run):
     ev = run.stage_dir("eval")
     page = _Page()
     page.feed((ev / "report.html").read_text(encoding="utf-8"))
-    assert page.tables == 4 and page.scripts == 0 and page.links == []
+    assert page.tables == 6 and page.scripts == 0 and page.links == []  # with the two refinement tables
     for h in ("median t (m)", "mean r (deg)", "< 0.05 m, 5°", "< 5 m, 10°", "Sim(3) scale", "PSNR", "RVS", "IF"):
         assert h in page.headers, h
     figures = metrics["report"]["figures"]
-    assert figures == ["trajectories.png", "error_cdf.png", "renders_train.png", "renders_test.png", "synthetic_views.png"]
+    assert figures == ["trajectories.png", "error_cdf.png", "confidence.png", "renders_train.png", "renders_test.png",
+                       "synthetic_views.png"]
     assert len(page.imgs) == len(figures)
     for src, name in zip(page.imgs, figures):
         assert src.startswith("data:image/png;base64,")
@@ -474,7 +475,7 @@ def test_report_renders_in_headless_chromium(complete_run, tmp_path):
     subprocess.run(base + [f"--screenshot={shot}", page.as_uri()], check=True, capture_output=True, timeout=120)
     dom = subprocess.run(base + ["--dump-dom", page.as_uri()], check=True, capture_output=True, timeout=120,
                          text=True).stdout
-    assert dom.count("<table") == 4 and dom.count("data:image/png;base64,") == 5
+    assert dom.count("<table") == 6 and dom.count("data:image/png;base64,") == 6
     with Image.open(shot) as im:
         px = np.asarray(im.convert("L"), dtype=np.float64)
     assert px.shape == (2400, 1280) and px.std() > 10  # a page with content, not a blank or error page

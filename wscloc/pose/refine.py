@@ -38,7 +38,7 @@ from ..errors import WsclocError
 from ..features import extract_sift
 from ..geometry import rotation_distance
 from ..geometry.camera import Intrinsics
-from ..io import atomic_write_json, read_image, read_json
+from ..io import atomic_save_npz, atomic_write_json, read_image, read_json
 from ..nerf.api import NerfRenderer
 from ..nerf.checkpoint import latest_checkpoint
 from ..render_match import (
@@ -134,16 +134,19 @@ class Keyframes:
         self.descriptors = np.stack([f.descriptor for f in frames])
 
     @classmethod
-    def build(cls, field_map: FieldMap, images: dict[str, np.ndarray], K: Intrinsics) -> "Keyframes":
+    def build(cls, field_map: FieldMap, images: dict[str, np.ndarray], K: Intrinsics,
+              depths: dict[str, np.ndarray] | None = None) -> "Keyframes":
         """``images``: kept frame name -> its image (any size of the camera ``K``'s aspect);
-        ``K`` is the matching size."""
+        ``K`` is the matching size; ``depths``: the map's depth of the frames at ``K`` when
+        already rendered."""
         P = field_map.poses()
         out = []
         for i, name in enumerate(field_map.names):
             if name not in images:
                 continue
             rgb = cv2.resize(_uint8(images[name]), (K.width, K.height), interpolation=cv2.INTER_AREA)
-            view = RenderedView(rgb, field_map.frame_depth(name, K), extract_sift(rgb))
+            depth = depths[name] if depths and name in depths else field_map.frame_depth(name, K)
+            view = RenderedView(rgb, depth, extract_sift(rgb))
             out.append(RenderedKeyframe(name, P[i], view, global_descriptor(rgb)))
         return cls(out)
 
@@ -398,13 +401,13 @@ def load_refiner(run: RunDir, localizer, cfg: RefineConfig | None = None, device
     K = query_intrinsics(run)
     train = {f.name: f for f in run.frames("train")}
     images = {n: read_image(run.image_path(train[n])) for n in field_map.names if n in train}
-    keyframes = Keyframes.build(field_map, images, matching_size(K, cfg.match.width))
+    keyframes = _stored_views(run, field_map, images, matching_size(K, cfg.match.width))
     meta = localizer.meta
     upm = float(meta.get("units_per_metre") or 1.0)
     refiner = Refiner(field_map, keyframes, K, cfg, None, upm)
     model_dir = meta.get("model_dir") or "pose"
     key = {"model_dir": model_dir, "model_steps": meta.get("steps"), "config": asdict(cfg),
-           "field": str(latest_checkpoint(run.nerf_dir) or "") if field_map.renderer is not None else "",
+           "field": str(latest_checkpoint(run.nerf_dir) or ""),
            "units_per_metre": upm}
     path = calibration_path(run, model_dir)
     stored = read_json(path) if path.is_file() else None
@@ -419,6 +422,23 @@ def load_refiner(run: RunDir, localizer, cfg: RefineConfig | None = None, device
                                        "what": "logistic regression of 'within success_m / success_deg of the "
                                                "refined label' on the answer's evidence, on kept training frames"}))
     return refiner
+
+
+def _stored_views(run: RunDir, field_map: FieldMap, images: dict, K: Intrinsics) -> Keyframes:
+    """The kept frames' stored views; their depth renders are kept in RUN/refine/ for the
+    field's checkpoint and reused (they cost a render each)."""
+    ckpt = str(latest_checkpoint(run.nerf_dir) or "") if isinstance(field_map.renderer, NerfRenderer) else ""
+    path = run.refine_dir / f"depth_{K.width}x{K.height}.npz"
+    depths = None
+    if ckpt and path.is_file():
+        with np.load(path) as z:
+            if str(z["checkpoint"]) == ckpt:
+                depths = {str(n): d for n, d in zip(z["names"], z["depth"])}
+    keyframes = Keyframes.build(field_map, images, K, depths)
+    if ckpt and depths is None:
+        atomic_save_npz(path, checkpoint=np.array(ckpt), names=np.array([f.name for f in keyframes.frames]),
+                        depth=np.stack([f.view.depth for f in keyframes.frames]).astype(np.float32))
+    return keyframes
 
 
 def _jsonable(obj):

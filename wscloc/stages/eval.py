@@ -13,6 +13,10 @@ What it measures (docs/CONVENTIONS.md, "Evaluation"):
   the function the label and nerf stages use);
 * test-view PSNR of WFT-NeRF: RUN/nerf/metrics.json when the nerf stage computed it, else
   computed with the same function (``wscloc.nerf.evaluation.test_view_psnr``);
+* per pose model with a radiance field (unless ``refine`` is off): its predictions refined
+  against the field (``wscloc.pose.refine``; "WSCLoc + refinement", "baseline + refinement"),
+  their errors after the refined labels' Sim(3), and each frame's calibrated confidence
+  (metrics.json's "refinement", predictions_NAME_refined.txt);
 * the test split's coverage (``wscloc.metrics.split_coverage``, ground truth only): median
   distance and angle from each test view to the nearest kept training frame, and the errors of
   the best kept pose given as the answer.  A regressor interpolates between its training
