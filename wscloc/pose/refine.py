@@ -5,12 +5,13 @@ A query is placed by `wscloc.render_match` from several starting poses:
 * the kept training frames most like it by a global descriptor (`global_descriptor`: a
   thumbnail's gradient-orientation and colour layout, nothing to download).  Their first
   round needs no render: each kept frame's stored view is its real image with the map's depth
-  at its refined pose (`Keyframes`), so real SIFT matches real SIFT;
-* the regressor's pose.  It costs a render, so it is only matched when no kept-frame answer
-  already agrees with it.
+  at its refined pose (`Keyframes`, depth rendered once, at its SIFT keypoints only), so real
+  SIFT matches real SIFT;
+* the regressor's pose: a render of the map there, matched when no kept frame placed the
+  query (``always_regressor``: always).
 
-The answer with the most verified support (PnP inliers) is then polished by render rounds at
-its own pose.  Its evidence (inliers, inlier ratio, reprojection error, the share of starts that
+The answer with the most verified support (PnP inliers) can then be polished by render rounds
+at its own pose (``polish_rounds``, a render each).  Its evidence (inliers, inlier ratio, reprojection error, the share of starts that
 reached the same pose) goes through a logistic calibration (`Calibration`), fitted on the kept
 training frames, each placed with itself left out of the stored views (`calibrate`): the
 probability that the pose is within 0.25 m / 2 deg.  Below ``min_probability`` the answer is
@@ -32,6 +33,7 @@ from typing import Callable, Sequence
 
 import cv2
 import numpy as np
+import torch
 from scipy.optimize import minimize
 
 from ..errors import WsclocError
@@ -61,7 +63,10 @@ class RefineConfig:
 
     match: RenderMatchConfig = field(default_factory=lambda: RenderMatchConfig(width=160))
     retrieved: int = 8  # kept frames most like the query tried as starts (each costs a match, no render)
-    polish_rounds: int = 1  # render rounds at the best start's answer (0: none)
+    polish_rounds: int = 0  # render rounds at the best start's answer (each costs a render)
+    # render at the regressor's pose also when a kept-frame start placed the query (else only
+    # when none did: a render costs more than all the kept-frame starts together)
+    always_regressor: bool = False
     success_m: float = 0.25  # what the confidence is the probability of: within this ...
     success_deg: float = 2.0  # ... and this; starts agree within the same tolerance
     min_probability: float = 0.5  # below: the regressor's pose is the answer
@@ -87,9 +92,25 @@ class FieldMap:
     def poses(self) -> np.ndarray:
         return self.renderer.refined_c2w()
 
-    def frame_depth(self, name: str, K: Intrinsics) -> np.ndarray:
+    def frame_depth(self, name: str, K: Intrinsics, uv: np.ndarray | None = None) -> np.ndarray:
+        """The field's depth (H, W) at a kept frame's refined pose; with pixels ``uv`` (M, 2),
+        only in their 3 x 3 windows (what lifting them reads), NaN elsewhere: a fraction of the
+        rays of a full render."""
         r = self.renderer
-        return r.render(r.refined_c2w(name), K, r.codes_for_frame(name)).depth[0]
+        P, codes = r.refined_c2w(name), r.codes_for_frame(name)
+        if uv is None:
+            return r.render(P, K, codes).depth[0]
+        u = np.clip(np.round(uv[:, 0]).astype(int), 1, K.width - 2)
+        v = np.clip(np.round(uv[:, 1]).astype(int), 1, K.height - 2)
+        pix = np.unique(np.stack([np.concatenate([u + du for dv in (-1, 0, 1) for du in (-1, 0, 1)]),
+                                  np.concatenate([v + dv for dv in (-1, 0, 1) for du in (-1, 0, 1)])], 1), axis=0)
+        out = np.full((K.height, K.width), np.nan)
+        if len(pix):
+            with torch.no_grad():
+                d = r.depth_at(torch.as_tensor(P)[None], torch.as_tensor(pix, dtype=torch.float64)[None], K, codes,
+                               coarse_only=False)
+            out[pix[:, 1], pix[:, 0]] = d[0].double().cpu().numpy()
+        return out
 
     def drawer(self, image: np.ndarray, like_frame: str | None) -> Render:
         r = self.renderer
@@ -145,8 +166,9 @@ class Keyframes:
             if name not in images:
                 continue
             rgb = cv2.resize(_uint8(images[name]), (K.width, K.height), interpolation=cv2.INTER_AREA)
-            depth = depths[name] if depths and name in depths else field_map.frame_depth(name, K)
-            view = RenderedView(rgb, depth, extract_sift(rgb))
+            sift = extract_sift(rgb)
+            depth = depths[name] if depths and name in depths else field_map.frame_depth(name, K, sift.xy)
+            view = RenderedView(rgb, depth, sift)
             out.append(RenderedKeyframe(name, P[i], view, global_descriptor(rgb)))
         return cls(out)
 
@@ -275,7 +297,8 @@ class Refiner:
 
     def _starts(self, image, regressor_c2w, exclude, retrieved):
         """Round one from every start: stored kept-frame views first (no render), then the
-        regressor's pose unless a kept-frame answer already agrees with it."""
+        regressor's pose (a render) when none of them placed the query, or always with
+        ``always_regressor`` unless an answer already agrees with it."""
         cfg = self.cfg
         one = RenderMatchConfig(**{**asdict(cfg.match), "iterations": 1})
         query = query_features(image, self.intrinsics, one)
@@ -285,7 +308,9 @@ class Refiner:
         for kf in near:
             results.append((kf.name, render_and_match(image, self.intrinsics, kf.c2w, draw, one, query=query,
                                                       first_view=kf.view)))
-        if regressor_c2w is not None and not any(r.accepted and self._close(r.c2w, regressor_c2w) for _, r in results):
+        placed = [r for _, r in results if r.accepted]
+        wanted = not placed or cfg.always_regressor
+        if regressor_c2w is not None and wanted and not any(self._close(r.c2w, regressor_c2w) for r in placed):
             results.append(("regressor", render_and_match(image, self.intrinsics, regressor_c2w, draw, one,
                                                           query=query)))
         return results, query, draw
