@@ -39,6 +39,7 @@ from ..formats.common import IMAGE_SUFFIXES
 from ..formats.hloc import format_hloc_line
 from ..geometry import align_poses_sim3
 from ..io import atomic_write_json, atomic_write_text
+from ..nerf.checkpoint import latest_checkpoint
 from ..run_dir import RunDir
 from ..scene import natural_key
 from . import data
@@ -203,10 +204,12 @@ def localize_run(run: str | Path | RunDir, images: Sequence[str | Path], out: st
     localizer = Localizer.from_run(run, device=device, name=name)
     loc = localizer.localize(images, batch_size=batch_size)
     note = localization_note(loc.meta, run)
-    if refine:
+    note["refinement"] = None
+    if refine and (latest_checkpoint(run.nerf_dir) is None or not run.nerf_config_json.is_file()):
+        warnings.warn(f"{run.path} has no trained radiance field (`wscloc nerf {run.path}`): the poses are the "
+                      f"regressor's, not refined", stacklevel=2)
+    elif refine:
         loc, note["refinement"] = _refine(run, localizer, loc, refine_config, device, log)
-    else:
-        note["refinement"] = None
     write_hloc(out, loc.names, loc.c2w, note)
     sim3 = loc.meta.get("label_to_gt")
     if sim3:  # the same poses in ground-truth units (metres), beside the label-frame file
