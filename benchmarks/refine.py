@@ -80,6 +80,11 @@ def measure(run: RunDir, model: str | None, every: int, cfg: RefineConfig, log) 
         "far_flagged": float(np.mean(prob[far] < cfg.min_probability)) if far.any() else None,
         "confident_but_off": int(np.sum(~far & (prob >= cfg.min_probability) & (rows["refined pose"][0] > 0.25))),
         "seconds_per_query": seconds,
+        "per_frame": [{"name": f.name, "probability": a.probability, "refined": a.refined, "start": a.start,
+                       "inliers": a.inliers, "agreeing_starts": a.agreeing_starts,
+                       "regressor": [float(rows["regressor"][0][i]), float(rows["regressor"][1][i])],
+                       "refined_pose": [float(rows["refined pose"][0][i]), float(rows["refined pose"][1][i])]}
+                      for i, (f, a) in enumerate(zip(test, answers))],
         "machine": f"{platform.machine()}, {platform.processor() or 'cpu'}, {torch.get_num_threads()} torch threads",
     }
 
@@ -106,6 +111,7 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--polish-rounds", type=int, default=None)
     ap.add_argument("--retrieved", type=int, default=None)
+    ap.add_argument("--width", type=int, default=None, help="matching width (default: RefineConfig's)")
     ap.add_argument("--out", default=None, help="JSON results")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -114,6 +120,8 @@ def main(argv=None) -> int:
         cfg.polish_rounds = args.polish_rounds
     if args.retrieved is not None:
         cfg.retrieved = args.retrieved
+    if args.width is not None:
+        cfg.match.width = args.width
     res = measure(RunDir(args.run), args.model, args.every, cfg, lambda m: print(m, file=sys.stderr, flush=True))
     print(report(res))
     if args.out:

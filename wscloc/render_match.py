@@ -68,6 +68,8 @@ class MatchedPose:
     reason: str = ""  # why the pose was not accepted ("" when it was)
     steps: list = field(default_factory=list)  # per round: (rotation deg, shift / median depth)
     seconds: dict = field(default_factory=lambda: {"render": 0.0, "match": 0.0, "pnp": 0.0})  # where the time went
+    # the inlier correspondences: map points (M, 3) and the image's normalised points (M, 2)
+    inlier_points: tuple | None = None
 
     @property
     def inlier_ratio(self) -> float:
@@ -143,6 +145,27 @@ def _pnp(X: np.ndarray, xy: np.ndarray, f: float, cfg: RenderMatchConfig):
     return c2w, mask, err
 
 
+def pose_from_points(X: np.ndarray, xy: np.ndarray, intrinsics: Intrinsics, cfg: RenderMatchConfig | None = None,
+                     c2w0: np.ndarray | None = None) -> MatchedPose:
+    """PnP RANSAC + LM on given correspondences: map points X (M, 3), normalised image points
+    xy (M, 2) of an image taken with ``intrinsics`` (pooled from several `render_and_match`
+    answers' ``inlier_points``); the same acceptance as `render_and_match`."""
+    cfg = cfg or RenderMatchConfig()
+    K = matching_size(intrinsics, cfg.width)
+    tick = time.perf_counter()
+    solved = _pnp(X, xy, math.sqrt(K.fx * K.fy), cfg) if len(X) >= 6 else None
+    seconds = {"render": 0.0, "match": 0.0, "pnp": time.perf_counter() - tick}
+    if solved is None:
+        c2w = np.eye(4) if c2w0 is None else np.asarray(c2w0, np.float64)
+        return MatchedPose(c2w, False, matches=len(X), reason=f"PnP RANSAC found no pose ({len(X)} points)", seconds=seconds)
+    c2w, inl, err = solved
+    n_in = int(inl.sum())
+    accepted = n_in >= cfg.min_inliers and n_in >= cfg.min_inlier_ratio * len(X)
+    return MatchedPose(c2w, accepted, n_in, len(X), float(np.median(err[inl])) if n_in else float("nan"), 1,
+                       "" if accepted else f"{n_in} PnP inliers of {len(X)} points", seconds=seconds,
+                       inlier_points=(X[inl], xy[inl]))
+
+
 def query_features(image: np.ndarray, intrinsics: Intrinsics, cfg: RenderMatchConfig | None = None) -> Keypoints:
     """SIFT of ``image`` at the matching size: computed once when one image is matched from
     several starting poses."""
@@ -202,7 +225,7 @@ def render_and_match(image: np.ndarray, intrinsics: Intrinsics, c2w0: np.ndarray
         accepted = n_in >= cfg.min_inliers and n_in >= cfg.min_inlier_ratio * len(m)
         cand = MatchedPose(new, accepted, n_in, len(m), float(np.median(err[inl])) if n_in else float("nan"), rnd,
                            "" if accepted else f"{n_in} PnP inliers of {len(m)} matches", best.steps + [(rot, shift)],
-                           seconds)
+                           seconds, (X[inl], xy_query[m[inl, 0]]))
         if best.accepted and n_in < best.inliers:  # a worse round: keep the better pose
             break
         best = cand

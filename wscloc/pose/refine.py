@@ -10,7 +10,8 @@ A query is placed by `wscloc.render_match` from several starting poses:
 * the regressor's pose: a render of the map there, matched when no kept frame placed the
   query (``always_regressor``: always).
 
-The answer with the most verified support (PnP inliers) can then be polished by render rounds
+The answer with the most verified support (PnP inliers) is solved again on the inliers of
+every start that reached it (``pool``), and can then be polished by render rounds
 at its own pose (``polish_rounds``, a render each).  Its evidence (inliers, inlier ratio, reprojection error, the share of starts that
 reached the same pose) goes through a logistic calibration (`Calibration`), fitted on the kept
 training frames, each placed with itself left out of the stored views (`calibrate`): the
@@ -49,6 +50,7 @@ from ..render_match import (
     RenderedView,
     RenderMatchConfig,
     matching_size,
+    pose_from_points,
     query_features,
     render_and_match,
 )
@@ -63,6 +65,7 @@ class RefineConfig:
 
     match: RenderMatchConfig = field(default_factory=lambda: RenderMatchConfig(width=160))
     retrieved: int = 8  # kept frames most like the query tried as starts (each costs a match, no render)
+    pool: bool = True  # one more PnP on the inliers of all the starts that reached the best answer
     polish_rounds: int = 0  # render rounds at the best start's answer (each costs a render)
     # render at the regressor's pose also when a kept-frame start placed the query (else only
     # when none did: a render costs more than all the kept-frame starts together)
@@ -315,6 +318,16 @@ class Refiner:
                                                           query=query)))
         return results, query, draw
 
+    def _pooled(self, results, best: MatchedPose) -> MatchedPose | None:
+        """One PnP on the inliers of every start whose answer agrees with the best: more of
+        the image, and points lifted from several views, pin the pose better than one view."""
+        agree = [r for _, r in results if r.accepted and r.inlier_points is not None and self._close(r.c2w, best.c2w)]
+        if len(agree) < 2:
+            return None
+        X = np.concatenate([r.inlier_points[0] for r in agree])
+        xy = np.concatenate([r.inlier_points[1] for r in agree])
+        return pose_from_points(X, xy, self.intrinsics, self.cfg.match, best.c2w)
+
     def refine(self, image: np.ndarray, regressor_c2w: np.ndarray | None, exclude: frozenset = frozenset(),
                retrieved: int | None = None) -> RefinedPose:
         """Refine one query (H, W, 3).  ``exclude``: kept frames left out of the starts (the
@@ -331,6 +344,13 @@ class Refiner:
         for _, r in results:
             for k in seconds:
                 seconds[k] += r.seconds.get(k, 0.0)
+        if best is not None and best.accepted and cfg.pool:
+            pooled = self._pooled(results, best)
+            if pooled is not None:
+                for k in seconds:
+                    seconds[k] += pooled.seconds.get(k, 0.0)
+                if pooled.accepted and pooled.inliers > best.inliers:
+                    best = pooled
         if best is not None and best.accepted and cfg.polish_rounds > 0:
             polish_cfg = RenderMatchConfig(**{**asdict(cfg.match), "iterations": cfg.polish_rounds})
             p = render_and_match(image, self.intrinsics, best.c2w, draw, polish_cfg, query=query)
