@@ -185,6 +185,13 @@ def test_localize_refines_by_default_and_writes_the_sidecar(big_run, tmp_path, m
     from wscloc.io import write_image
     write_image(noise, np.random.default_rng(0).integers(0, 256, (120, 160, 3), dtype=np.uint8))
     images = [str(copy / "prepare" / "images" / f.image) for f in test] + [str(noise)]
+    # without a radiance field: the regressor's poses, said so
+    assert main(["localize", str(copy), *images, "--out", str(tmp_path / "none.txt")]) == 0
+    assert "no trained radiance field" in capsys.readouterr().err
+    assert json.loads((tmp_path / "none.txt.json").read_text())["refinement"] is None
+    (copy / "nerf" / "checkpoints").mkdir(parents=True)  # what the stand-in field's load is asked for
+    (copy / "nerf" / "checkpoints" / "step_00000001.safetensors").write_bytes(b"")
+    (copy / "nerf" / "config.json").write_text("{}")
     assert main(["localize", str(copy), *images, "--out", str(tmp_path / "raw.txt"), "--no-refine"]) == 0
     assert main(["localize", str(copy), *images, "--out", str(tmp_path / "a.txt")]) == 0
     err = capsys.readouterr().err

@@ -41,7 +41,9 @@ from ..errors import WsclocError
 from ..features import extract_sift
 from ..geometry import rotation_distance
 from ..geometry.camera import Intrinsics
+from ..formats.colmap import find_model
 from ..io import atomic_save_npz, atomic_write_json, read_image, read_json
+from ..metrics import label_status
 from ..nerf.api import NerfRenderer
 from ..nerf.checkpoint import latest_checkpoint
 from ..render_match import (
@@ -56,6 +58,8 @@ from ..render_match import (
 )
 from ..run_dir import RunDir
 
+# the kept frames whose refined poses the map's views are trusted at (not "interpolated")
+MAP_STATUSES = ("registered", "given", "completed")
 FEATURES = ("log_inliers", "inlier_ratio", "reprojection_px", "log_agreeing_starts")
 
 
@@ -445,7 +449,10 @@ def load_refiner(run: RunDir, localizer, cfg: RefineConfig | None = None, device
     field_map = field_map or FieldMap(NerfRenderer.load(run, device=device))
     K = query_intrinsics(run)
     train = {f.name: f for f in run.frames("train")}
-    images = {n: read_image(run.image_path(train[n])) for n in field_map.names if n in train}
+    # an interpolated label was never verified: its view would place queries as wrongly as it is
+    status = label_status(run.labels_dir("refined")) if find_model(run.labels_dir("refined")) else {}
+    images = {n: read_image(run.image_path(train[n])) for n in field_map.names
+              if n in train and status.get(n, "given") in MAP_STATUSES}
     keyframes = _stored_views(run, field_map, images, matching_size(K, cfg.match.width))
     meta = localizer.meta
     upm = float(meta.get("units_per_metre") or 1.0)
@@ -453,7 +460,7 @@ def load_refiner(run: RunDir, localizer, cfg: RefineConfig | None = None, device
     model_dir = meta.get("model_dir") or "pose"
     key = {"model_dir": model_dir, "model_steps": meta.get("steps"), "config": asdict(cfg),
            "field": str(latest_checkpoint(run.nerf_dir) or ""),
-           "units_per_metre": upm}
+           "units_per_metre": upm, "features": list(FEATURES)}
     path = calibration_path(run, model_dir)
     stored = read_json(path) if path.is_file() else None
     if stored and stored.get("key") == _jsonable(key):
