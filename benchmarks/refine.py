@@ -112,6 +112,7 @@ def main(argv=None) -> int:
     ap.add_argument("--polish-rounds", type=int, default=None)
     ap.add_argument("--retrieved", type=int, default=None)
     ap.add_argument("--width", type=int, default=None, help="matching width (default: RefineConfig's)")
+    ap.add_argument("--min-inliers", type=int, default=None, help="PnP inliers to accept a pose")
     ap.add_argument("--out", default=None, help="JSON results")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -122,6 +123,8 @@ def main(argv=None) -> int:
         cfg.retrieved = args.retrieved
     if args.width is not None:
         cfg.match.width = args.width
+    if args.min_inliers is not None:
+        cfg.match.min_inliers = args.min_inliers
     res = measure(RunDir(args.run), args.model, args.every, cfg, lambda m: print(m, file=sys.stderr, flush=True))
     print(report(res))
     if args.out:
