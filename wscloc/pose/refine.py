@@ -67,8 +67,9 @@ FEATURES = ("log_inliers", "inlier_ratio", "reprojection_px", "log_agreeing_star
 class RefineConfig:
     """Settings of `Refiner`."""
 
-    match: RenderMatchConfig = field(default_factory=lambda: RenderMatchConfig(width=160))
-    retrieved: int = 8  # kept frames most like the query tried as starts (each costs a match, no render)
+    # fewer inliers than label completion asks for: the calibration, not this count, decides
+    match: RenderMatchConfig = field(default_factory=lambda: RenderMatchConfig(width=160, min_inliers=20))
+    retrieved: int = 16  # kept frames most like the query tried as starts (each costs a match, no render)
     pool: bool = True  # one more PnP on the inliers of all the starts that reached the best answer
     polish_rounds: int = 0  # render rounds at the best start's answer (each costs a render)
     # render at the regressor's pose also when a kept-frame start placed the query (else only
