@@ -30,7 +30,7 @@ import re
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -380,15 +380,6 @@ class Refiner:
         seconds["total"] = time.perf_counter() - tick
         return RefinedPose(best.c2w if refined else raw, raw, best.c2w, refined, prob, best.inliers, best.matches,
                            best.reprojection_px, agreement, agreeing, best_name or "", reason, seconds)
-
-    def refine_all(self, images: Sequence[np.ndarray], regressor_c2w: np.ndarray,
-                   progress: Callable[[int, int], None] | None = None) -> list[RefinedPose]:
-        out = []
-        for i, (im, P) in enumerate(zip(images, regressor_c2w)):
-            out.append(self.refine(im, P))
-            if progress:
-                progress(i + 1, len(images))
-        return out
 
 
 def calibrate(refiner: Refiner, images: dict[str, np.ndarray], regressor_c2w: dict[str, np.ndarray],
