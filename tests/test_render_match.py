@@ -78,6 +78,14 @@ class _ExactField:
         rgb, depth = render(self.scene, K, c2w)
         return SimpleNamespace(rgb=rgb[None], depth=depth[None])
 
+    def codes_for_frame(self, name):
+        return None
+
+    def depth_at(self, c2w, uv, K, codes, coarse_only=True):
+        from conftest import SynthRenderer
+
+        return SynthRenderer(self.scene).render_depth_at(c2w[None].double(), uv[None].double(), [K], None)
+
 
 def test_completion_places_an_interpolated_frame_and_drops_what_it_cannot(tiny_room, monkeypatch):
     from wscloc.features import luminance_histogram
@@ -115,3 +123,69 @@ def test_completion_places_an_interpolated_frame_and_drops_what_it_cannot(tiny_r
     assert status == {"f0": "registered", "f1": "registered", "f2": "completed", "f3": "registered"}
     assert [d["name"] for d in dropped] == ["f4"]
     assert "not placed by the radiance field: only 0 SIFT keypoints" in dropped[0]["reason"]
+
+
+def test_completion_places_frames_against_placed_ones_outward_along_the_sequence(tiny_room, monkeypatch):
+    """Frames 1 and 2 unregistered; frame 2 shares matches with registered frame 3 only, frame
+    1 with frame 2 only.  Frame 2 is placed from frame 3's keypoints lifted by the field's
+    depth; then frame 1 from frame 2's."""
+    from wscloc.features import luminance_histogram
+    from wscloc.nerf import completion
+    from wscloc.nerf.config import make_config
+    from wscloc.nerf.data import TrainingData
+    from wscloc.nerf.trainer import Trainer
+
+    K = tiny_room.intrinsics
+    truth = tiny_room.trajectory(5, span=0.6)
+    images = [(render(tiny_room.scene, K, P)[0] * 255).round().astype(np.uint8) for P in truth]
+    init = truth.copy()
+    init[1] = _offset(truth[1], np.array([0.1, 0.05, -0.05]), np.array([0.0, 8.0, 3.0]))
+    init[2] = _offset(truth[2], np.array([-0.1, 0.05, 0.0]), np.array([5.0, -6.0, 0.0]))
+    pairs = [(a, b, *tiny_room.exact_matches(truth[a], truth[b], step=2)) for a, b in ((1, 2), (2, 3))]
+    flags = {f"f{i}": ("interpolated" if i in (1, 2) else "registered") for i in range(5)}
+    data = TrainingData(names=[f"f{i}" for i in range(5)], images=images, intrinsics=[K] * 5, init_c2w=init,
+                        histograms=np.stack([luminance_histogram(im) for im in images]), sequences=["s"] * 5,
+                        time_indices=list(range(0, 50, 10)), flags=flags, points=None, match_pairs=pairs)
+    tr = Trainer(data, make_config("tiny", steps=10), tensorboard=False)
+    monkeypatch.setattr(completion, "NerfRenderer", _ExactField(tiny_room.scene))
+    monkeypatch.setattr(completion, "render_and_match", lambda *a, **k: pytest.fail("render-and-match was not needed"))
+    results = completion.complete_frames(tr)
+    assert results["f1"].accepted and results["f2"].accepted and tr.active.all()
+    assert {tr.placements[n]["method"] for n in ("f1", "f2")} == {"against placed frames"}
+    for i in (1, 2):
+        placed = tr.refined_c2w()[i]
+        assert np.linalg.norm(placed[:3, 3] - truth[i][:3, 3]) < 3e-3  # from 12 cm off; depth read at whole pixels
+        assert rotation_distance(placed[:3, :3], truth[i][:3, :3], degrees=True) < 0.05  # from 8 deg off
+
+
+def test_pose_spread_matches_monte_carlo_and_flags_bunched_points():
+    import cv2
+
+    from wscloc.render_match import pose_spread
+
+    rng = np.random.default_rng(0)
+    c2w = _offset(np.eye(4), np.array([0.2, -0.1, 0.3]), np.array([5.0, -3.0, 8.0]))
+
+    def points(half_width):  # points 2-4 units in front of the camera, within +-half_width of the view
+        xy = rng.uniform(-half_width, half_width, (60, 2))
+        z = rng.uniform(2.0, 4.0, 60)
+        pc = np.concatenate([xy * z[:, None], z[:, None]], 1)
+        return pc @ c2w[:3, :3].T + c2w[:3, 3], xy
+
+    sigma = 1e-3
+    X, xy = points(0.5)
+    centre, rot = pose_spread(X, xy, c2w, sigma)
+    assert pose_spread(X, xy, c2w, 2 * sigma) == pytest.approx((2 * centre, 2 * rot), rel=1e-6)
+    # against repeated PnP on noisy observations
+    found = []
+    for _ in range(300):
+        noisy = xy + sigma * rng.normal(size=xy.shape)
+        ok, rvec, tvec = cv2.solvePnP(X.reshape(-1, 1, 3), noisy.reshape(-1, 1, 2), np.eye(3), None,
+                                      flags=cv2.SOLVEPNP_ITERATIVE)
+        R, _ = cv2.Rodrigues(rvec)
+        found.append(-R.T @ tvec.ravel())
+    mc = float(np.sqrt(np.trace(np.cov(np.array(found).T))))
+    assert centre == pytest.approx(mc, rel=0.25)
+    # as many points bunched in a small part of the view leave the centre far looser
+    Xb, xyb = points(0.05)
+    assert pose_spread(Xb, xyb, c2w, sigma)[0] > 3 * centre

@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 
 from .features import Keypoints, create_sift, extract_sift, match_descriptors
-from .geometry import so3_log
+from .geometry import axis_angle_to_matrix, so3_log
 from .geometry.camera import Intrinsics, pixels_to_normalised
 
 
@@ -102,6 +102,26 @@ def _resized(image: np.ndarray, K: Intrinsics) -> np.ndarray:
     if image.shape[:2] == (K.height, K.width):
         return image
     return cv2.resize(image, (K.width, K.height), interpolation=cv2.INTER_AREA)
+
+
+def window_depth(depth_at: Callable[[np.ndarray], np.ndarray], uv: np.ndarray, K: Intrinsics) -> np.ndarray:
+    """A depth image (H, W) of camera ``K`` known only in the 3 x 3 windows around pixels uv
+    (M, 2), NaN elsewhere: what `_lift` reads to lift those pixels, for a fraction of the rays
+    of a full render.  ``depth_at`` maps integer pixels (P, 2) to their z-depths (P,)."""
+    u = np.clip(np.round(uv[:, 0]).astype(int), 1, K.width - 2)
+    v = np.clip(np.round(uv[:, 1]).astype(int), 1, K.height - 2)
+    pix = np.unique(np.stack([np.concatenate([u + du for dv in (-1, 0, 1) for du in (-1, 0, 1)]),
+                              np.concatenate([v + dv for dv in (-1, 0, 1) for du in (-1, 0, 1)])], 1), axis=0)
+    out = np.full((K.height, K.width), np.nan)
+    if len(pix):
+        out[pix[:, 1], pix[:, 0]] = depth_at(pix.astype(np.float64))
+    return out
+
+
+def lift_pixels(depth: np.ndarray, K: Intrinsics, c2w: np.ndarray, uv: np.ndarray, max_jump: float):
+    """Map points (M, 3) of pixels uv (M, 2) of a view at ``c2w`` with z-depth image ``depth``,
+    and the mask of the pixels that could be lifted (see `_lift`)."""
+    return _lift(RenderedView(np.zeros((0, 0, 3)), depth), K, c2w, uv, max_jump)
 
 
 def _lift(view: RenderedView, K: Intrinsics, c2w: np.ndarray, uv: np.ndarray, max_jump: float):
@@ -233,3 +253,26 @@ def render_and_match(image: np.ndarray, intrinsics: Intrinsics, c2w0: np.ndarray
         if rot < cfg.stop_deg and shift < cfg.stop_shift:
             break
     return best
+
+
+def pose_spread(X: np.ndarray, xy: np.ndarray, c2w: np.ndarray, sigma: float) -> tuple[float, float]:
+    """How well the correspondences determine a pose: the standard deviation of the camera
+    centre (the map's units) and of the rotation (deg), to first order, for image noise
+    ``sigma`` (normalised units) on the points X (M, 3) -> xy (M, 2) at the pose ``c2w``.
+
+    Many inliers can still leave a pose loose: points bunched in a corner of the image, or
+    all far away, fix the rotation but hardly the position along the view."""
+    R = c2w[:3, :3].T
+    t = -R @ c2w[:3, 3]
+
+    def project(delta: np.ndarray) -> np.ndarray:  # rotation and translation change in the camera frame
+        dR = np.asarray(axis_angle_to_matrix(delta[:3]))
+        pc = X @ (dR @ R).T + (dR @ t + delta[3:])
+        return (pc[:, :2] / pc[:, 2:3]).ravel()
+
+    eps = 1e-6
+    base = project(np.zeros(6))
+    J = np.stack([(project(eps * e) - base) / eps for e in np.eye(6)], 1)
+    cov = sigma ** 2 * np.linalg.pinv(J.T @ J)
+    centre = R.T @ cov[3:, 3:] @ R  # the centre -R^T t moves as the translation does, to first order
+    return float(np.sqrt(np.trace(centre))), float(np.degrees(np.sqrt(np.trace(cov[:3, :3]))))

@@ -2,9 +2,15 @@
 
 A kept frame SfM did not register has an interpolated initial label, often tens of degrees
 off; it trains nothing (`Trainer.active`).  At the fractions of training in
-``NerfConfig.complete_at``, each such frame is placed by `wscloc.render_match`: render the
-field at the frame's best guess, match SIFT between the real image and the render, lift the
-matches by the rendered depth, solve PnP.  The guesses are the frame's time interpolation
+``NerfConfig.complete_at``, each such frame is placed in one of two ways, the first that
+gives a sound pose:
+
+* against the real images of placed frames: prepare's verified SIFT matches between the
+  frame and placed frames are lifted to 3D by the field's depth at the placed frames'
+  refined poses, then PnP.  Real-to-real matches survive where a mid-training render is too
+  blurred for SIFT, and the depth is rendered only at the matched keypoints;
+* by `wscloc.render_match`: render the field at the frame's best guess, match SIFT between
+  the real image and the render, lift the matches by the rendered depth, solve PnP.  The guesses are the frame's time interpolation
 between the refined poses of the placed frames of its sequence, then the nearest placed
 frame in time.  An accepted pose becomes the frame's label and the frame joins training, so
 a later round can place frames further out along the sequence from it.
@@ -16,9 +22,12 @@ from types import SimpleNamespace
 from typing import TYPE_CHECKING
 
 import numpy as np
+import torch
 
+from ..geometry.camera import pixels_to_normalised
 from ..geometry.interpolation import interpolate_in_time
-from ..render_match import MatchedPose, RenderedView, RenderMatchConfig, render_and_match
+from ..render_match import (MatchedPose, RenderedView, RenderMatchConfig, lift_pixels, matching_size,
+                            pose_from_points, pose_spread, render_and_match, window_depth)
 from .api import NerfRenderer
 
 if TYPE_CHECKING:  # the trainer imports this module
@@ -41,9 +50,68 @@ def _starts(tr: "Trainer", i: int, refined: np.ndarray) -> list[np.ndarray]:
     return out
 
 
+# A placement must fix the pose, not only fit its points: at most this standard deviation of
+# the camera centre, as a share of the median depth of the points, and of the rotation.
+MAX_CENTRE_SPREAD = 0.005
+MAX_ROTATION_SPREAD_DEG = 0.5
+
+def partner_points(tr: "Trainer", renderer: NerfRenderer, i: int, refined: np.ndarray,
+                   max_depth_jump: float) -> tuple[np.ndarray, np.ndarray]:
+    """Frame i's verified matches with placed frames as PnP correspondences: the placed
+    frames' keypoints lifted to label-frame points (M, 3) by the field's depth at their refined
+    poses, and frame i's keypoints as normalised image points (M, 2)."""
+    d = tr.data
+    X, xy = [], []
+    for a, b, pa, pb in d.match_pairs or []:
+        if i not in (a, b) or a == b:
+            continue
+        j, pj, pi = (b, pb, pa) if a == i else (a, pa, pb)
+        if not tr.active[j] or len(pj) == 0:
+            continue
+        c2w, Kj, codes = torch.as_tensor(refined[j], dtype=torch.float64), d.intrinsics[j], renderer.codes_for_frame(d.names[j])
+
+        def depth_at(pix: np.ndarray) -> np.ndarray:
+            with torch.no_grad():
+                z = renderer.depth_at(c2w, torch.as_tensor(pix), Kj, codes, coarse_only=False)
+            return z[0].double().cpu().numpy()
+
+        Xj, ok = lift_pixels(window_depth(depth_at, pj, Kj), Kj, refined[j], pj, max_depth_jump)
+        if ok.any():
+            X.append(Xj[ok])
+            xy.append(pixels_to_normalised(pi[ok], d.intrinsics[i].K, d.intrinsics[i].dist))
+    if not X:
+        return np.zeros((0, 3)), np.zeros((0, 2))
+    return np.concatenate(X), np.concatenate(xy)
+
+
+def _check_determined(res: MatchedPose, intrinsics, cfg: RenderMatchConfig) -> MatchedPose:
+    """``res`` refused when its inliers leave the pose loose (`pose_spread`)."""
+    if not res.accepted or res.inlier_points is None:
+        return res
+    X, xy = res.inlier_points
+    K = matching_size(intrinsics, cfg.width)
+    centre, rotation = pose_spread(X, xy, res.c2w, res.reprojection_px / float(np.sqrt(K.fx * K.fy)))
+    depth = float(np.median((X - res.c2w[:3, 3]) @ res.c2w[:3, 2]))
+    if centre > MAX_CENTRE_SPREAD * depth or rotation > MAX_ROTATION_SPREAD_DEG:
+        res.accepted = False
+        res.reason = (f"{res.inliers} PnP inliers leave the pose loose: centre +-{centre:.3g} "
+                      f"({100 * centre / depth:.1f} % of the depth), rotation +-{rotation:.2f} deg")
+    return res
+
+
+def _accept(tr: "Trainer", i: int, best: MatchedPose, how: str, refined: np.ndarray) -> None:
+    tr.place_frame(i, best.c2w, {"step": tr.step, "method": how, **best.to_dict()})
+    refined[i] = best.c2w  # a placed frame is a partner for the frames after it
+    tr.log(f"nerf: placed {tr.data.names[i]} {how} at step {tr.step} "
+           f"({best.inliers} inliers of {best.matches}, {best.reprojection_px:.2f} px)")
+
+
 def complete_frames(tr: "Trainer") -> dict[str, MatchedPose]:
-    """One completion round over the frames not in training; places those render-and-match
-    accepts (`Trainer.place_frame`).  Returns each tried frame's best outcome."""
+    """One completion round over the frames not in training; places those whose pose is
+    sound (`Trainer.place_frame`).  Matching to placed frames goes first, again and again
+    while it places frames (each placed frame can anchor its neighbours, outward along the
+    sequence); render-and-match then tries the rest once.  Returns each tried frame's best
+    outcome."""
     d = tr.data
     renderer = NerfRenderer(tr.model, tr.poses, tr.norm, tr.cfg, d.names, tr.device, d.sequences, d.time_indices,
                             freeze=False)
@@ -54,6 +122,18 @@ def complete_frames(tr: "Trainer") -> dict[str, MatchedPose]:
     was_training = tr.model.training
     tr.model.eval()
     try:
+        placed_any = True
+        while placed_any:
+            placed_any = False
+            for i in [j for j in range(len(d.names)) if not tr.active[j]]:
+                X, xy = partner_points(tr, renderer, i, refined, cfg.max_depth_jump)
+                if len(X) == 0:
+                    continue
+                res = _check_determined(pose_from_points(X, xy, d.intrinsics[i], cfg), d.intrinsics[i], cfg)
+                results[d.names[i]] = res
+                if res.accepted:
+                    _accept(tr, i, res, "against placed frames", refined)
+                    placed_any = True
         for i in [j for j in range(len(d.names)) if not tr.active[j]]:
             codes = renderer.codes_from_histogram(d.histograms[i], tau=float(tr.model.tau[i]))
 
@@ -61,7 +141,7 @@ def complete_frames(tr: "Trainer") -> dict[str, MatchedPose]:
                 out = renderer.render(c2w, K, codes)
                 return RenderedView(out.rgb[0], out.depth[0])
 
-            best = None
+            best = results.get(d.names[i])
             for start in _starts(tr, i, refined):
                 res = render_and_match(d.images[i], d.intrinsics[i], start, draw, cfg)
                 if best is None or (res.accepted, res.inliers) > (best.accepted, best.inliers):
@@ -71,13 +151,10 @@ def complete_frames(tr: "Trainer") -> dict[str, MatchedPose]:
             if best is None:
                 continue
             results[d.names[i]] = best
-            outcome = {"step": tr.step, **best.to_dict()}
             if best.accepted:
-                tr.place_frame(i, best.c2w, outcome)
-                tr.log(f"nerf: placed {d.names[i]} by render-and-match at step {tr.step} "
-                       f"({best.inliers} inliers of {best.matches}, {best.reprojection_px:.2f} px)")
+                _accept(tr, i, best, "by render-and-match", refined)
             else:
-                tr.failed_placements[d.names[i]] = outcome
+                tr.failed_placements[d.names[i]] = {"step": tr.step, **best.to_dict()}
                 tr.log(f"nerf: {d.names[i]} not placed at step {tr.step}: {best.reason}")
     finally:
         tr.model.train(was_training)

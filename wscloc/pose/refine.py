@@ -55,6 +55,7 @@ from ..render_match import (
     pose_from_points,
     query_features,
     render_and_match,
+    window_depth,
 )
 from ..run_dir import RunDir
 
@@ -108,17 +109,12 @@ class FieldMap:
         P, codes = r.refined_c2w(name), r.codes_for_frame(name)
         if uv is None:
             return r.render(P, K, codes).depth[0]
-        u = np.clip(np.round(uv[:, 0]).astype(int), 1, K.width - 2)
-        v = np.clip(np.round(uv[:, 1]).astype(int), 1, K.height - 2)
-        pix = np.unique(np.stack([np.concatenate([u + du for dv in (-1, 0, 1) for du in (-1, 0, 1)]),
-                                  np.concatenate([v + dv for dv in (-1, 0, 1) for du in (-1, 0, 1)])], 1), axis=0)
-        out = np.full((K.height, K.width), np.nan)
-        if len(pix):
+        def depth_at(pix: np.ndarray) -> np.ndarray:
             with torch.no_grad():
-                d = r.depth_at(torch.as_tensor(P)[None], torch.as_tensor(pix, dtype=torch.float64)[None], K, codes,
-                               coarse_only=False)
-            out[pix[:, 1], pix[:, 0]] = d[0].double().cpu().numpy()
-        return out
+                d = r.depth_at(torch.as_tensor(P)[None], torch.as_tensor(pix)[None], K, codes, coarse_only=False)
+            return d[0].double().cpu().numpy()
+
+        return window_depth(depth_at, uv, K)
 
     def drawer(self, image: np.ndarray, like_frame: str | None) -> Render:
         r = self.renderer
