@@ -2,6 +2,8 @@
 
 - One torch thread for the whole session: the tests' tensors are tiny, and on a shared 2-core
   machine a second intra-op thread only adds overhead.
+- The user cache (``$WSCLOC_CACHE``: built-in scenes, decoded videos) in a session temporary
+  folder, so tests neither read nor fill the real one.
 - ``tiny_scene``: the built-in synthetic "tiny" room (seed 0), built once.
 - ``tiny_room``: exact tools on that room for the pose and eval tests: renders, z-depth
   differentiable in the camera pose, exact matches, and ``tiny_room.make_run(ROOT)``, a run
@@ -42,6 +44,13 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def session_cache(tmp_path_factory):
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("WSCLOC_CACHE", str(tmp_path_factory.mktemp("wscloc-cache")))
+        yield
 
 
 @pytest.fixture(scope="session")

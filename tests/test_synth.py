@@ -530,3 +530,66 @@ def test_run_builtin_scene_option(tmp_path):
     args = build_parser().parse_args(["run", "builtin", "x", "--scene", "street"])
     assert args.scene == "street"
     assert build_parser().parse_args(["run"]).scene is None  # the room, as before
+
+
+def test_builtin_scene_is_generated_once_into_the_cache_and_a_damaged_cache_again(tmp_path, monkeypatch):
+    from wscloc.synth import cache
+
+    monkeypatch.setenv("WSCLOC_CACHE", str(tmp_path / "cache"))
+    generated = []
+
+    def counted(out, cfg, **kw):
+        generated.append(cfg.seed)
+        return synthesize(out, cfg, **kw)
+
+    monkeypatch.setattr(cache, "synthesize", counted)
+    cfg = preset_config("street-tiny", 0)
+    notes: list[str] = []
+    cache.builtin_scene(cfg, tmp_path / "a.scene", progress=False, log=notes.append)
+    cache.builtin_scene(cfg, tmp_path / "b.scene", progress=False, log=notes.append)
+    assert generated == [0] and not notes
+    folder = cache.cache_dir(cfg)
+    assert folder.parent == tmp_path / "cache" / "synth"
+    files = sorted(p.relative_to(tmp_path / "a.scene").as_posix() for p in (tmp_path / "a.scene").rglob("*") if p.is_file())
+    assert "synth.json" in files and cache.MANIFEST not in files and len(files) == 4 + 3 * 6 * 3
+    for name in files:  # each run has the cached bytes
+        assert (tmp_path / "b.scene" / name).read_bytes() == (folder / name).read_bytes()
+    direct = tmp_path / "direct"
+    synthesize(direct, cfg, progress=False)
+    assert all((direct / name).read_bytes() == (folder / name).read_bytes() for name in files)
+
+    # a changed frame (replaced, so the runs' links keep their bytes) is found and regenerated
+    frame = folder / "seq-01" / "frame-000000.color.png"
+    kept = frame.read_bytes()
+    frame.unlink()
+    frame.write_bytes(kept[:-1] + bytes([kept[-1] ^ 1]))
+    assert "differs from the manifest's hash" in cache.problem(folder)
+    cache.builtin_scene(cfg, tmp_path / "c.scene", progress=False, log=notes.append)
+    assert generated == [0, 0] and len(notes) == 1 and "generating the scene again" in notes[0]
+    assert cache.problem(folder) is None and (tmp_path / "c.scene" / "seq-01" / "frame-000000.color.png").read_bytes() == kept
+    (folder / cache.MANIFEST).unlink()
+    assert cache.problem(folder) == f"no readable {cache.MANIFEST}"
+
+    # another seed is another scene
+    assert cache.cache_dir(preset_config("street-tiny", 1)) != folder
+
+
+def test_builtin_scene_cache_written_by_another_run_meanwhile_is_used(tmp_path, monkeypatch):
+    from wscloc.synth import cache
+
+    monkeypatch.setenv("WSCLOC_CACHE", str(tmp_path / "cache"))
+    cfg = preset_config("street-tiny", 0)
+    real = cache.synthesize
+
+    def racing(out, config, **kw):
+        monkeypatch.setattr(cache, "synthesize", real)
+        cache.cached_scene(config, progress=False)  # the other run finishes first
+        return real(out, config, **kw)
+
+    monkeypatch.setattr(cache, "synthesize", racing)
+    folder = cache.cache_dir(cfg)
+    killed = folder.parent / f"..{folder.name}.4194305.abc.tmp.4194305.def.tmp"  # a dead generator's
+    (killed / "seq-01").mkdir(parents=True)
+    assert cache.cached_scene(cfg, progress=False) == folder
+    assert cache.problem(folder) is None
+    assert [p.name for p in folder.parent.iterdir()] == [folder.name]  # no temporaries left

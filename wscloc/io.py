@@ -82,6 +82,14 @@ def atomic_save_npz(path: str | os.PathLike, **arrays: np.ndarray) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
+def cache_root() -> Path:
+    """The user's wscloc cache: ``$WSCLOC_CACHE`` if set, else ``$XDG_CACHE_HOME/wscloc``
+    (default ``~/.cache/wscloc``)."""
+    if os.environ.get("WSCLOC_CACHE"):
+        return Path(os.environ["WSCLOC_CACHE"])
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "wscloc"
+
+
 def read_json(path: str | os.PathLike) -> Any:
     path = Path(path)
     try:

@@ -20,14 +20,13 @@ from __future__ import annotations
 
 import hashlib
 import math
-import os
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from ..errors import WsclocError
-from ..io import atomic_directory, atomic_write_json, image_size, read_json
+from ..io import atomic_directory, atomic_write_json, cache_root, image_size, read_json
 from ..scene import Frame, Scene
 from . import folder
 
@@ -42,12 +41,6 @@ def is_video(path: Path) -> bool:
 
 def looks_like(path: Path) -> bool:
     return path.is_file() and is_video(path)
-
-
-def cache_root() -> Path:
-    if os.environ.get("WSCLOC_CACHE"):
-        return Path(os.environ["WSCLOC_CACHE"])
-    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "wscloc"
 
 
 def _open(path: Path) -> cv2.VideoCapture:

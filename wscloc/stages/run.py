@@ -2,7 +2,8 @@
 
 prepare -> label -> nerf -> pose (baseline and WSCLoc) -> eval.  With no DATA the built-in
 synthetic scene (`room`, or the synth preset ``--scene`` names: `street`, `object`) is
-generated first (beside RUN, as ``RUN.scene/``).
+placed beside RUN first, as ``RUN.scene/``: linked from the user's cache, where it is generated
+once per version and seed (``wscloc.synth.cache``).
 
 A stage whose outputs are complete is skipped: every stage writes its outputs atomically and
 its last file marks it finished (prepare: ``prepare/frames.json``; label:
@@ -33,7 +34,8 @@ from ..presets import names as preset_names
 from ..presets import preset, stage_preset
 from ..run_dir import RunDir
 from ..nerf.config import make_config
-from ..synth import preset_config, synthesize
+from ..synth import preset_config
+from ..synth.cache import builtin_scene
 from .eval import EvalConfig, format_summary
 from .eval import main as eval_main
 from .label import LabelConfig
@@ -201,7 +203,7 @@ def _synthesized(data: Path, opts: RunOptions) -> bool:
 
 
 def _synth(out: Path, opts: RunOptions) -> None:
-    synthesize(out, preset_config(_builtin_preset(opts), opts.seed), progress=opts.progress)
+    builtin_scene(preset_config(_builtin_preset(opts), opts.seed), out, progress=opts.progress, log=_log)
 
 
 def _nerf(run: RunDir, opts: RunOptions) -> None:
