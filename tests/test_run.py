@@ -199,3 +199,42 @@ def test_each_stage_command_builds_the_config_run_uses(preset):
             assert captured["cfg"] == pose_config(model, preset, POSE_RUNS["wscloc"], name="wscloc", seed=0)
     finally:
         pose_stage.main = original
+
+
+def test_pose_models_of_a_run_render_each_synthetic_view_once(tiny_room, tmp_path):
+    from wscloc.pose.config import RVSConfig
+    from wscloc.pose.rvs import ViewSynthesizer
+
+    poses = tiny_room.trajectory(3)
+    names = [f"f{k}" for k in range(3)]
+    K = tiny_room.intrinsics.scaled(16, 12)
+    store = tmp_path / "pose" / "rvs-views"
+
+    def synthesizer(model: str, renderer, cfg=RVSConfig(render_batch=2), intrinsics=K):
+        return ViewSynthesizer(renderer, names, poses, [intrinsics] * 3, cfg, 2, 1.0, tmp_path / "pose" / model / "rvs",
+                               identity=renderer.identity, store_dir=store)
+
+    first = tiny_room.renderer()
+    views = synthesizer("wscloc", first).views(0)
+    assert sum(len(c[2]) for c in first.rgb_calls) == 6
+    # another model with the same poses (other training settings) renders nothing
+    second = tiny_room.renderer()
+    shared = synthesizer("dfnet-wscloc", second, RVSConfig(render_batch=2, refresh_epochs=5)).views(0)
+    assert second.rgb_calls == [] and np.array_equal(shared.images, views.images)
+    # a view missing from the store (an interrupted render) is the only one rendered again
+    sorted(store.rglob("*.png"))[0].unlink()
+    third = tiny_room.renderer()
+    again = synthesizer("other", third)
+    assert np.array_equal(again.views(0).images, views.images) and again.rendered == 1
+    # other poses or another camera are other views; another field renders everything again
+    next_round = synthesizer("x", tiny_room.renderer())
+    next_round.render(1)
+    assert next_round.rendered == 6
+    other_camera = synthesizer("y", tiny_room.renderer(), intrinsics=tiny_room.intrinsics.scaled(20, 15))
+    other_camera.render(0)
+    assert other_camera.rendered == 6
+    retrained = tiny_room.renderer()
+    retrained.identity = "synthetic-tiny, retrained"
+    fresh = synthesizer("z", retrained)
+    fresh.render(0)
+    assert fresh.rendered == 6 and [p.name for p in store.iterdir()] == [fresh.store.name]

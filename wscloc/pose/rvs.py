@@ -28,6 +28,14 @@ setting trains on about as many images as the dense one.  The set is redrawn eve
 interrupted run that resumes gets the same views.  Each round is cached on disk at
 RUN/pose/rvs/round_XXXX/ (PNG images + views.json with the exact poses), written atomically;
 older rounds are removed when a new one is made.
+
+Each view is rendered once per run: every rendered view also goes into the run's view store
+(``RUN/pose/rvs-views/FIELD/KEY.png``, FIELD naming the radiance field's checkpoint, KEY
+hashing the view's pose, camera and source frame), written as soon as its batch is rendered.
+A round takes from the store every view it holds and renders only the others, so pose models
+of one run whose views have the same poses (another regressor, another training setting, a
+rerun) share them, and a render interrupted midway resumes where it stopped.  The store keeps
+the views of the latest field only.
 """
 
 from __future__ import annotations
@@ -51,6 +59,7 @@ from .config import RVSConfig
 from .renderer import Renderer
 
 VIEWS_FILE = "views.json"
+STORE_DIR = "rvs-views"  # RUN/pose/STORE_DIR: the run's rendered views, shared by its pose models
 
 
 def default_views_per_frame(every: int) -> int:
@@ -143,6 +152,7 @@ class ViewSynthesizer:
         units_per_metre: float,
         cache_dir: str | Path,
         identity: str = "",
+        store_dir: str | Path | None = None,
     ):
         if len(frames) != len(c2w) or len(frames) != len(intrinsics):
             raise ValueError("frames, c2w and intrinsics must have the same length")
@@ -160,6 +170,11 @@ class ViewSynthesizer:
             "intrinsics": [k.to_dict() for k in self.intrinsics], "renderer": identity,
         }
         self.fingerprint = hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
+        self.identity = identity
+        field_key = hashlib.sha256(identity.encode()).hexdigest()[:16]
+        # without an identity the field cannot be told from another one: no sharing then
+        self.store = Path(store_dir) / field_key if store_dir is not None and identity else None
+        self.rendered = 0  # views rendered by this synthesizer (the others came from a cache)
 
     def round_of_epoch(self, epoch: int) -> int:
         return int(epoch) // self.config.refresh_epochs
@@ -184,21 +199,47 @@ class ViewSynthesizer:
                 shutil.rmtree(old, ignore_errors=True)
         return views
 
+    def view_key(self, c2w: np.ndarray, source: int) -> str:
+        """What determines one view's image, besides the field: its pose, camera and codes."""
+        payload = {"c2w": np.round(c2w, 9).tolist(), "intrinsics": self.intrinsics[source].to_dict(),
+                   "frame": self.frames[source]}
+        return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:32]
+
+    def _stored(self, key: str) -> np.ndarray | None:
+        path = self.store / f"{key}.png" if self.store is not None else None
+        if path is None or not path.is_file():
+            return None
+        try:
+            return read_image(path)
+        except WsclocError:
+            return None  # a damaged view is rendered again
+
+    def _store(self, key: str, image: np.ndarray) -> None:
+        if self.store is None:
+            return
+        if not self.store.is_dir():  # a new field: the views of the others are stale
+            for other in self.store.parent.glob("*"):
+                if other.is_dir():
+                    shutil.rmtree(other, ignore_errors=True)
+        write_image(self.store / f"{key}.png", image)
+
     @torch.no_grad()
     def render(self, r: int, progress: bool = False) -> SyntheticViews:
+        """The views of round r: those in the run's view store read from it, the others
+        rendered (and stored as each batch is done)."""
         poses, source = self.poses(r)
-        images: list[np.ndarray | None] = [None] * len(poses)
+        keys = [self.view_key(p, s) for p, s in zip(poses, source)]
+        images: list[np.ndarray | None] = [self._stored(k) for k in keys]
         # batch consecutive views that share a camera model (one render_rgb call each)
-        order = list(range(len(poses)))
         batches: list[list[int]] = []
-        for i in order:
+        for i in (i for i, im in enumerate(images) if im is None):
             k = self.intrinsics[source[i]]
             if batches and len(batches[-1]) < self.config.render_batch and self.intrinsics[source[batches[-1][0]]] == k:
                 batches[-1].append(i)
             else:
                 batches.append([i])
         it = batches
-        if progress:
+        if progress and batches:
 
             it = tqdm(batches, desc=f"view synthesis (round {r})", unit="batch", leave=False)
         for b in it:
@@ -208,6 +249,8 @@ class ViewSynthesizer:
                 raise RuntimeError(f"renderer returned {tuple(rgb.shape)}, expected {(len(b), K.height, K.width, 3)}")
             for i, im in zip(b, _to_uint8(rgb)):
                 images[i] = im
+                self._store(keys[i], im)
+            self.rendered += len(b)
         return SyntheticViews(np.stack(images), poses, [self.frames[s] for s in source], r)
 
     def save(self, views: SyntheticViews) -> None:

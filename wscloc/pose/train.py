@@ -43,7 +43,7 @@ from .config import NON_SEMANTIC, PoseTrainConfig
 from .losses import interframe_loss
 from .models import PoseRegressor, build_model, load_model, model_class, save_model
 from .renderer import Renderer, load_renderer
-from .rvs import ViewSynthesizer, default_views_per_frame, label_units_per_metre
+from .rvs import STORE_DIR, ViewSynthesizer, default_views_per_frame, label_units_per_metre
 
 
 def input_size(config: PoseTrainConfig, frames: list[RunFrame]) -> tuple[int, int]:
@@ -88,7 +88,7 @@ def run_every(run: RunDir, frames: list[RunFrame]) -> int:
 # What one pose model writes into its folder (RUN/pose/ or RUN/pose/NAME/).
 OWN_ENTRIES = (CONFIG_JSON, MODEL_JSON, "model.safetensors", "checkpoint.json", "checkpoint.safetensors",
                "checkpoint_state.pt", "rvs", "tensorboard")
-RESERVED_NAMES = ("rvs", "tensorboard")
+RESERVED_NAMES = ("rvs", "tensorboard", STORE_DIR)
 
 
 @dataclass
@@ -181,7 +181,7 @@ class PoseTrainer:
         self.run.check()
         name = config.name
         if name in RESERVED_NAMES:
-            raise WsclocError(f"pose model name {name!r} is reserved (RUN/pose/{name}/ belongs to the default model)")
+            raise WsclocError(f"pose model name {name!r} is reserved (RUN/pose/{name}/ holds files of the default model or of the run)")
         self.out = self.run.pose_dir(name)
         self.device = pick_device(config.device)
         self._renderer = renderer
@@ -394,6 +394,7 @@ class PoseTrainer:
             renderer, [f.name for f in st.train_frames], st.train_c2w,
             [f.intrinsics.scaled(st.width, st.height) for f in st.train_frames], cfg.rvs_config, vpf,
             st.units_per_metre, self.out / "rvs", identity=str(getattr(renderer, "identity", "")),
+            store_dir=self.run.pose_dir() / STORE_DIR,
         )
         self.log(f"pose: view synthesis x{vpf} per frame ({vpf * len(st.train_frames)} views), "
                  f"+-{cfg.rvs_config.translation_m:g} m = +-{synth.translation:.4g} label units "
