@@ -20,6 +20,7 @@ one machine:
 
     python benchmarks/nerf_speed.py --workdir /tmp/nerf_speed          # everything
     python benchmarks/nerf_speed.py --run RUN --skip-e2e                # cheap wins only
+    python benchmarks/nerf_speed.py --run RUN --inference --threads 2   # rendering a trained field
 
 The scene, ``prepare --every 10`` and ``label --init noisy`` are made in ``--workdir`` unless
 ``--run`` names a prepared, labelled run.  Results: ``--out`` (JSON) and a summary on stdout;
@@ -399,6 +400,116 @@ def _subprocess(args, mode: str, extra: list[str]) -> dict:
     return json.loads(out.read_text())
 
 
+# -- inference: rendering a trained field ----------------------------------------------------------
+
+
+def _matmul_gflops(threads: int, seconds: float = 3.0) -> float:
+    """The reference workload: float32 1024 x 1024 matrix products for ``seconds``, GFLOP/s
+    (the machine's practical peak for dense float32 work at this thread count)."""
+    import torch
+
+    torch.set_num_threads(threads)
+    a, b = torch.randn(1024, 1024), torch.randn(1024, 1024)
+    torch.mm(a, b)
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        torch.mm(a, b)
+        n += 1
+    return n * 2 * 1024 ** 3 / (time.perf_counter() - t0) / 1e9
+
+
+def _mlp_flops_per_sample(field) -> tuple[int, int]:
+    """(FLOPs of a density-only query, FLOPs of a full colour query) of the grid field's
+    MLPs, 2 per multiply-add (the per-ray part of the first colour layer left out)."""
+    import torch
+
+    def flops(layers, skip_first_inputs: int = 0):
+        total = 0
+        for i, m in enumerate(x for x in layers if isinstance(x, torch.nn.Linear)):
+            inputs = skip_first_inputs if i == 0 and skip_first_inputs else m.in_features
+            total += 2 * inputs * m.out_features
+        return total
+
+    geo = flops(field.geo)
+    return geo, geo + flops(field.colour, field.cfg.geo_features)
+
+
+def inference(args) -> dict:
+    """Rays and field samples per second of rendering the run's trained field (``NerfRenderer.
+    render``, what view synthesis, the report and render-and-match call) at the test views'
+    aligned ground-truth poses, and the test-view PSNR (the nerf stage's measure)."""
+    import numpy as np
+    import torch
+
+    import wscloc.nerf.occupancy as occupancy
+    from wscloc.nerf.api import NerfRenderer
+    from wscloc.nerf.data import load_training_data
+    from wscloc.nerf.evaluation import read_test_image, test_view_psnr
+    from wscloc.run_dir import RunDir
+
+    torch.set_num_threads(args.threads)
+    run = RunDir(args.run)
+    renderer = NerfRenderer.load(run, device="cpu")
+    occ = getattr(renderer.model.field, "occupancy", None)
+    for item in args.occupancy:  # another sampling budget for these renders (KEY=VALUE)
+        key, _, value = item.partition("=")
+        if occ is None or not hasattr(occ.cfg, key):
+            raise SystemExit(f"nerf_speed: --occupancy {item}: the field has no occupancy option {key!r}")
+        setattr(occ.cfg, key, type(getattr(occ.cfg, key))(value))
+    data = load_training_data(run, log=lambda _: None)
+    counts = {"rays": 0, "samples": 0, "proposals": 0, "proposals_evaluated": 0}
+    plain = occupancy.render_rays_occupancy
+
+    def counted(*a, **kw):
+        stats: dict = {}
+        out = plain(*a, **kw, stats=stats)
+        for k in counts:
+            counts[k] += stats.get(k, 0)
+        return out
+
+    occupancy.render_rays_occupancy = counted
+    res: dict = {"threads": args.threads, "occupancy": list(args.occupancy),
+                 "reference_gflops": _matmul_gflops(args.threads)}
+    try:
+        for width in args.inference_widths:
+            counts.update(rays=0, samples=0, proposals=0, proposals_evaluated=0)
+            t0, c0 = time.perf_counter(), time.process_time()
+            tv = test_view_psnr(renderer, data, args.inference_views, read=lambda v: read_test_image(run, v),
+                                width=width)
+            seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
+            # rays per CPU second: what a loaded machine cannot spoil as much as the wall clock
+            res[f"width_{width}"] = {"views": len(tv["views"]), "seconds": seconds, "cpu_seconds": cpu, **counts,
+                                     "rays_per_s": counts["rays"] / seconds, "rays_per_cpu_s": counts["rays"] / cpu,
+                                     "samples_per_s": counts["samples"] / seconds, "psnr_mean": tv["psnr_mean"],
+                                     "psnr": tv["psnr"]}
+    finally:
+        occupancy.render_rays_occupancy = plain
+    field = renderer.model.field
+    if hasattr(field, "geo"):
+        dens, full = _mlp_flops_per_sample(field)
+        for key, r in res.items():
+            if key.startswith("width_"):
+                queries = r["proposals_evaluated"] or r["proposals"]  # (older checkouts count no evaluations)
+                r["mlp_gflops"] = (r["samples"] * full + queries * dens) / r["seconds"] / 1e9
+                r["share_of_reference"] = r["mlp_gflops"] / res["reference_gflops"]
+    res["load_average"] = os.getloadavg()
+    res["psnr_spread"] = float(np.ptp([r["psnr_mean"] for k, r in res.items() if k.startswith("width_")] or [0]))
+    return res
+
+
+def inference_summary(res: dict) -> str:
+    lines = [f"inference, {res['threads']} thread(s), occupancy {' '.join(res['occupancy']) or 'as trained'}; "
+             f"reference matmul {res['reference_gflops']:.1f} GFLOP/s"]
+    for key, r in res.items():
+        if key.startswith("width_"):
+            lines.append(f"  {key[6:]:>4s} px wide, {r['views']} test views: {r['rays_per_s']:8.0f} rays/s "
+                         f"({r['rays_per_cpu_s']:.0f} per CPU second), "
+                         f"{r['samples_per_s']:9.0f} samples/s ({r['samples'] / max(r['rays'], 1):.1f} per ray, "
+                         f"{(r['proposals_evaluated'] or r['proposals']) / max(r['rays'], 1):.1f} proposals evaluated), MLPs {r.get('mlp_gflops', 0):.2f} GFLOP/s "
+                         f"= {100 * r.get('share_of_reference', 0):.1f} % of the reference; PSNR {r['psnr_mean']:.3f} dB")
+    return "\n".join(lines)
+
+
 def machine() -> dict:
     import torch
 
@@ -464,6 +575,15 @@ def main(argv=None) -> int:
     ap.add_argument("--skip-stage", action="store_true")
     ap.add_argument("--out", default=None, help="results JSON (default: WORKDIR/nerf_speed.json)")
     ap.add_argument("--update-docs", action="store_true", help="write the results into docs/BENCHMARKS.md (nerf_speed)")
+    ap.add_argument("--inference", action="store_true",
+                    help="only measure rendering of the trained field of --run (rays/s, samples/s, test-view PSNR)")
+    ap.add_argument("--inference-views", type=int, default=8, help="inference: test views rendered per width")
+    ap.add_argument("--inference-widths", type=int, nargs="+", default=[160, 80],
+                    help="inference: render widths in pixels (default 160, the nerf stage's evaluation width, and "
+                         "80, the pose stage's view-synthesis width)")
+    ap.add_argument("--occupancy", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="inference: render with these occupancy-sampling options instead of the trained field's "
+                         "(e.g. max_samples=16 fine_samples=16)")
     # internal: one worker run
     ap.add_argument("--worker", choices=("mlp", "fast", "wins", "stage"), help=argparse.SUPPRESS)
     ap.add_argument("--steps", type=int, default=None, help=argparse.SUPPRESS)
@@ -481,6 +601,15 @@ def main(argv=None) -> int:
 
     import torch
 
+    if args.inference:
+        if not args.run:
+            raise SystemExit("nerf_speed: --inference needs --run RUN with a trained radiance field")
+        res = {"machine": machine(), "command": " ".join([Path(sys.executable).name] + sys.argv),
+               "inference": inference(args)}
+        print(inference_summary(res["inference"]))
+        if args.out:
+            Path(args.out).write_text(json.dumps(res, indent=1))
+        return 0
     torch.set_num_threads(args.threads)
     args.run = str(Path(args.run).resolve()) if args.run else str(ensure_run(Path(args.workdir), args.threads))
     res = {"machine": machine(), "command": " ".join([Path(sys.executable).name] + sys.argv), "run": args.run,

@@ -819,3 +819,21 @@ def test_pick_device(monkeypatch):
     assert pick_device().type == "cpu"
     with pytest.raises(WsclocError, match="'cuda:1'.*CUDA is not available"):
         pick_device("cuda:1")
+
+
+
+@pytest.mark.parametrize("resolution", [64, 300])
+def test_occupancy_cell_index_is_each_axis_cell_and_inside_only_in_the_cube(resolution):
+    from wscloc.nerf.occupancy import OccupancyConfig, OccupancyGrid
+
+    grid = OccupancyGrid(OccupancyConfig(resolution=resolution))
+    g = torch.Generator().manual_seed(0)
+    edges = torch.tensor([-1.0, 1.0, 0.0, 1.0 - 1e-7, -1.0 + 1e-7, 1.0 + 1e-6, -1.5])
+    x = torch.cat([torch.rand(20000, 3, generator=g) * 2.4 - 1.2,
+                   edges[torch.randint(0, len(edges), (2000, 3), generator=g)]])
+    idx, inside = grid.cell_index(x)
+    ijk = [min(max(math.floor((float(v) + 1.0) * (0.5 * resolution)), 0), resolution - 1) for v in x.reshape(-1)]
+    ijk = torch.tensor(ijk).reshape(-1, 3)
+    assert torch.equal(idx, (ijk[:, 2] * resolution + ijk[:, 1]) * resolution + ijk[:, 0])
+    assert torch.equal(inside, (x.abs() <= 1.0).all(-1))
+    assert idx.max() == resolution ** 3 - 1 and idx.min() == 0  # the corners are cells of the grid

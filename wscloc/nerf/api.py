@@ -231,7 +231,8 @@ class NerfRenderer:
         uv = np.stack(np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64)), -1).reshape(-1, 2)
         xy = torch.as_tensor(pixel_xy(intrinsics, uv), device=self.device)
         rgbs, depths, accs = [], [], []
-        with torch.no_grad():
+        # inference mode: no autograd records and no version counters (only arrays leave)
+        with torch.inference_mode():
             for Pi, ci in zip(P, codes_list):
                 app, trn, tim = self._encode(ci)
                 out = render_xy(self.model, self.cfg, rigid_to_normalised(Pi, self.norm, self.device), xy,

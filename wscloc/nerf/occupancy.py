@@ -152,8 +152,14 @@ class OccupancyGrid(nn.Module):
     def cell_index(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Flat cell index (N,) long of points x (N, 3) and whether they are inside the cube."""
         r = self.cfg.resolution
-        inside = (x.abs() <= 1.0).all(-1)
-        ijk = ((x + 1.0) * (0.5 * r)).floor().long().clamp(0, r - 1)
+        inside = x.abs().amax(-1) <= 1.0
+        ijk = ((x + 1.0) * (0.5 * r)).floor_().clamp_(0, r - 1)
+        if r ** 3 <= 2 ** 24 or x.dtype == torch.float64:
+            # (k * R + j) * R + i as one product with (1, R, R^2), in one pass: exact, as every
+            # integer up to R^3 is exact in this float type
+            place = torch.tensor([1.0, r, r * r], dtype=x.dtype, device=x.device)
+            return (ijk @ place).long(), inside
+        ijk = ijk.long()
         return (ijk[:, 2] * r + ijk[:, 1]) * r + ijk[:, 0], inside
 
     def occupied(self, x: torch.Tensor) -> torch.Tensor:
@@ -260,16 +266,18 @@ def march(occupancy: OccupancyGrid | None, o: torch.Tensor, d: torch.Tensor, nea
     n = keep.sum(1)
     stride = torch.div(n + max_samples - 1, max_samples, rounding_mode="floor").clamp_min(1)  # (R,)
     if bool((stride > 1).any()):
-        rank = keep.cumsum(1) - 1
+        rank = keep.cumsum(1, dtype=torch.int32) - 1  # int32: at most `candidates` per ray
         if perturb:
             phase = (torch.rand(r, generator=generator).to(dev) * stride.to(torch.float32)).long()
             phase = torch.minimum(phase, stride - 1)
         else:
             phase = torch.div(stride - 1, 2, rounding_mode="floor")
-        keep &= torch.remainder(rank + stride[:, None] - phase[:, None], stride[:, None]) == 0
+        s32, p32 = stride.to(torch.int32)[:, None], phase.to(torch.int32)[:, None]
+        keep &= torch.remainder(rank + s32 - p32, s32) == 0
     rows, cols = keep.nonzero(as_tuple=True)  # row-major: by ray, then front to back
-    col = keep.cumsum(1)[rows, cols] - 1
-    k = int(col.max()) + 1 if col.numel() else 0
+    counts = keep.sum(1)
+    col = torch.arange(rows.numel(), device=dev) - (torch.cumsum(counts, 0) - counts)[rows]
+    k = int(counts.max()) if col.numel() else 0
     return Marched(ray=rows, col=col, z=z[rows, cols], dz=(dz * stride.to(dt))[rows], k=k,
                    candidates=r * candidates, strided=(stride > 1)[rows])
 
@@ -334,6 +342,16 @@ def refine_strided(field, m: Marched, o: torch.Tensor, d: torch.Tensor, progress
     start = torch.cumsum(counts, 0) - counts
     col = torch.arange(ray.numel(), device=dev) - start[ray]
     return Marched(ray=ray, col=col, z=z, dz=dz, k=int(counts.max()), candidates=m.candidates, strided=None)
+
+
+def column_chunks(col: torch.Tensor, chunk: int) -> list[torch.Tensor]:
+    """The indices (ascending) of the samples at positions ``col`` (M,) in [0, chunk),
+    [chunk, 2 chunk), ...: one sort instead of a pass over every sample per chunk."""
+    if col.numel() == 0:
+        return []
+    group = torch.div(col, chunk, rounding_mode="floor")
+    order = torch.argsort(group, stable=True)
+    return list(torch.split(order, torch.bincount(group).tolist()))
 
 
 def _pad(values: torch.Tensor, ray: torch.Tensor, col: torch.Tensor, r: int, k: int) -> torch.Tensor:
@@ -405,16 +423,11 @@ def _evaluate_samples(field, rays: Rays, vdir: torch.Tensor, dnorm: torch.Tensor
     max_tau = -math.log(termination) if termination > 0 else math.inf
     tau_acc = torch.zeros(len(rays), dtype=o.dtype, device=o.device)  # static optical depth so far (no grad)
     parts: list[dict] = []
-    k0 = 0
-    while k0 < m.k:
-        k1 = k0 + chunk if math.isfinite(max_tau) else m.k
-        sel = (m.col >= k0) & (m.col < k1)
-        if math.isfinite(max_tau) and k0 > 0:
-            sel &= tau_acc[m.ray] < max_tau
-        idx = sel.nonzero(as_tuple=True)[0]
-        k0 = k1
+    for k, idx in enumerate(column_chunks(m.col, chunk if math.isfinite(max_tau) else max(m.k, 1))):
+        if k > 0:
+            idx = idx[tau_acc[m.ray[idx]] < max_tau]
         if idx.numel() == 0:
-            if math.isfinite(max_tau) and not bool((tau_acc < max_tau).any()):
+            if not bool((tau_acc < max_tau).any()):
                 break
             continue
         ray = m.ray[idx]
