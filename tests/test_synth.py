@@ -593,3 +593,15 @@ def test_builtin_scene_cache_written_by_another_run_meanwhile_is_used(tmp_path, 
     assert cache.cached_scene(cfg, progress=False) == folder
     assert cache.problem(folder) is None
     assert [p.name for p in folder.parent.iterdir()] == [folder.name]  # no temporaries left
+
+
+def test_builtin_scene_without_a_writable_cache_is_generated_into_the_run(tmp_path, monkeypatch):
+    from wscloc.synth import cache
+
+    (tmp_path / "file").write_text("not a folder")
+    monkeypatch.setenv("WSCLOC_CACHE", str(tmp_path / "file" / "cache"))
+    notes: list[str] = []
+    cfg = preset_config("street-tiny", 0)
+    cache.builtin_scene(cfg, tmp_path / "a.scene", progress=False, log=notes.append)
+    assert len(notes) == 1 and "cannot write" in notes[0] and "WSCLOC_CACHE" in notes[0]
+    assert (tmp_path / "a.scene" / "synth.json").is_file() and not (tmp_path / "a.scene" / cache.MANIFEST).exists()

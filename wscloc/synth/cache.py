@@ -113,7 +113,21 @@ def link_scene(source: Path, out: Path) -> None:
                 shutil.copy2(source / name, target)
 
 
+def _writable(folder: Path) -> bool:
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return False
+    return os.access(folder, os.W_OK | os.X_OK)
+
+
 def builtin_scene(cfg: SynthConfig, out: Path, *, progress: bool = True, log: Callable[[str], None] = print) -> None:
     """Write the built-in scene of ``cfg`` into ``out`` from the cache (generated first when
-    the cache lacks it)."""
+    the cache lacks it); where the cache cannot be written, generated into ``out`` directly."""
+    folder = cache_dir(cfg)
+    if not folder.is_dir() and not _writable(folder.parent):
+        log(f"synth cache: cannot write {folder.parent}; generating the scene into {out} only "
+            f"(set WSCLOC_CACHE to a writable folder to keep it for later runs)")
+        synthesize(out, cfg, progress=progress)
+        return
     link_scene(cached_scene(cfg, progress=progress, log=log), Path(out))
