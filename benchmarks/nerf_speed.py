@@ -457,7 +457,7 @@ def inference(args) -> dict:
             raise SystemExit(f"nerf_speed: --occupancy {item}: the field has no occupancy option {key!r}")
         setattr(occ.cfg, key, type(getattr(occ.cfg, key))(value))
     data = load_training_data(run, log=lambda _: None)
-    counts = {"rays": 0, "samples": 0, "proposals": 0, "proposals_evaluated": 0}
+    counts = {"rays": 0, "samples": 0, "proposals": 0}
     plain = occupancy.render_rays_occupancy
 
     def counted(*a, **kw):
@@ -472,7 +472,7 @@ def inference(args) -> dict:
                  "reference_gflops": _matmul_gflops(args.threads)}
     try:
         for width in args.inference_widths:
-            counts.update(rays=0, samples=0, proposals=0, proposals_evaluated=0)
+            counts.update(rays=0, samples=0, proposals=0)
             t0, c0 = time.perf_counter(), time.process_time()
             tv = test_view_psnr(renderer, data, args.inference_views, read=lambda v: read_test_image(run, v),
                                 width=width)
@@ -489,8 +489,7 @@ def inference(args) -> dict:
         dens, full = _mlp_flops_per_sample(field)
         for key, r in res.items():
             if key.startswith("width_"):
-                queries = r["proposals_evaluated"] or r["proposals"]  # (older checkouts count no evaluations)
-                r["mlp_gflops"] = (r["samples"] * full + queries * dens) / r["seconds"] / 1e9
+                r["mlp_gflops"] = (r["samples"] * full + r["proposals"] * dens) / r["seconds"] / 1e9
                 r["share_of_reference"] = r["mlp_gflops"] / res["reference_gflops"]
     res["load_average"] = os.getloadavg()
     res["psnr_spread"] = float(np.ptp([r["psnr_mean"] for k, r in res.items() if k.startswith("width_")] or [0]))
@@ -505,8 +504,9 @@ def inference_summary(res: dict) -> str:
             lines.append(f"  {key[6:]:>4s} px wide, {r['views']} test views: {r['rays_per_s']:8.0f} rays/s "
                          f"({r['rays_per_cpu_s']:.0f} per CPU second), "
                          f"{r['samples_per_s']:9.0f} samples/s ({r['samples'] / max(r['rays'], 1):.1f} per ray, "
-                         f"{(r['proposals_evaluated'] or r['proposals']) / max(r['rays'], 1):.1f} proposals evaluated), MLPs {r.get('mlp_gflops', 0):.2f} GFLOP/s "
-                         f"= {100 * r.get('share_of_reference', 0):.1f} % of the reference; PSNR {r['psnr_mean']:.3f} dB")
+                         f"{r['proposals'] / max(r['rays'], 1):.1f} proposal density queries), "
+                         f"MLPs {r.get('mlp_gflops', 0):.2f} GFLOP/s = {100 * r.get('share_of_reference', 0):.1f} % "
+                         f"of the reference; PSNR {r['psnr_mean']:.3f} dB")
     return "\n".join(lines)
 
 

@@ -320,7 +320,7 @@ def _first_layer(lin: ScaledLinear, per_sample: torch.Tensor, conditioning: list
     g = per_sample.shape[1]
     w = lin.effective_weight
     per_ray = F.linear(torch.cat(conditioning, -1), w[:, g:], lin.effective_bias)  # (R, H)
-    return F.linear(per_sample, w[:, :g]) + per_ray[ray_index]
+    return F.linear(per_sample, w[:, :g]) + per_ray.index_select(0, ray_index)
 
 
 def _trunc_exp(x: torch.Tensor) -> torch.Tensor:

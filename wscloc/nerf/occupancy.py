@@ -165,7 +165,7 @@ class OccupancyGrid(nn.Module):
     def occupied(self, x: torch.Tensor) -> torch.Tensor:
         """(N,) bool: x (N, 3) lies in an occupied cell inside the cube."""
         idx, inside = self.cell_index(x)
-        return self.mask.reshape(-1)[idx] & inside
+        return self.mask.reshape(-1).index_select(0, idx) & inside
 
     # -- updates --
     @torch.no_grad()
@@ -276,10 +276,11 @@ def march(occupancy: OccupancyGrid | None, o: torch.Tensor, d: torch.Tensor, nea
         keep &= torch.remainder(rank + s32 - p32, s32) == 0
     rows, cols = keep.nonzero(as_tuple=True)  # row-major: by ray, then front to back
     counts = keep.sum(1)
-    col = torch.arange(rows.numel(), device=dev) - (torch.cumsum(counts, 0) - counts)[rows]
+    col = torch.arange(rows.numel(), device=dev) - (torch.cumsum(counts, 0) - counts).index_select(0, rows)
     k = int(counts.max()) if col.numel() else 0
-    return Marched(ray=rows, col=col, z=z[rows, cols], dz=(dz * stride.to(dt))[rows], k=k,
-                   candidates=r * candidates, strided=(stride > 1)[rows])
+    # index_select / masked_select: the same gathers as indexing, without its general machinery
+    return Marched(ray=rows, col=col, z=z.masked_select(keep), dz=(dz * stride.to(dt)).index_select(0, rows), k=k,
+                   candidates=r * candidates, strided=(stride > 1).index_select(0, rows))
 
 
 @torch.no_grad()
@@ -300,8 +301,8 @@ def refine_strided(field, m: Marched, o: torch.Tensor, d: torch.Tensor, progress
         return m
     ray_p, col_p, z_p, dz_p = m.ray[sel], m.col[sel], m.z[sel], m.dz[sel]
     k = m.k
-    sigma = field.density(o[ray_p] + z_p[:, None] * d[ray_p], progress).to(dt)
-    delta = _pad(dz_p * d.norm(dim=-1)[ray_p], ray_p, col_p, r, k)
+    sigma = field.density(o.index_select(0, ray_p) + z_p[:, None] * d.index_select(0, ray_p), progress).to(dt)
+    delta = _pad(dz_p * d.norm(dim=-1).index_select(0, ray_p), ray_p, col_p, r, k)
     alpha, trans = alpha_and_transmittance(_pad(sigma, ray_p, col_p, r, k), delta)
     valid = _pad(torch.ones_like(z_p), ray_p, col_p, r, k)
     w = alpha * trans
@@ -425,13 +426,14 @@ def _evaluate_samples(field, rays: Rays, vdir: torch.Tensor, dnorm: torch.Tensor
     parts: list[dict] = []
     for k, idx in enumerate(column_chunks(m.col, chunk if math.isfinite(max_tau) else max(m.k, 1))):
         if k > 0:
-            idx = idx[tau_acc[m.ray[idx]] < max_tau]
+            idx = idx[tau_acc.index_select(0, m.ray.index_select(0, idx)) < max_tau]
         if idx.numel() == 0:
             if not bool((tau_acc < max_tau).any()):
                 break
             continue
-        ray = m.ray[idx]
-        x = o[ray] + m.z[idx][:, None] * d[ray]  # differentiable in the poses
+        ray = m.ray.index_select(0, idx)
+        # differentiable in the poses
+        x = o.index_select(0, ray) + m.z.index_select(0, idx)[:, None] * d.index_select(0, ray)
         if coarse_only:
             part = {"sigma": field.density(x, progress)}
         else:
@@ -445,7 +447,7 @@ def _evaluate_samples(field, rays: Rays, vdir: torch.Tensor, dnorm: torch.Tensor
         part["idx"] = idx
         parts.append(part)
         if math.isfinite(max_tau):
-            tau_acc = tau_acc.index_add(0, ray, part["sigma"].detach() * delta_all[idx])
+            tau_acc = tau_acc.index_add(0, ray, part["sigma"].detach() * delta_all.index_select(0, idx))
     if parts:
         return torch.cat([p["idx"] for p in parts]), {key: torch.cat([p[key] for p in parts])
                                                       for key in parts[0] if key != "idx"}
