@@ -170,7 +170,6 @@ class ViewSynthesizer:
             "intrinsics": [k.to_dict() for k in self.intrinsics], "renderer": identity,
         }
         self.fingerprint = hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
-        self.identity = identity
         field_key = hashlib.sha256(identity.encode()).hexdigest()[:16]
         # without an identity the field cannot be told from another one: no sharing then
         self.store = Path(store_dir) / field_key if store_dir is not None and identity else None
