@@ -13,14 +13,34 @@ preset), so with the same WORK both scripts share them:
                               [--update-docs]
 
 Results: WORK/pose.json and, with --update-docs, the "pose" section of docs/BENCHMARKS.md.
+
+The regressor sweep, on one run directory whose stages up to `nerf` are done (e.g. a `wscloc
+run`): one factor at a time around the `standard` preset's regressor (input width 80 / 120 /
+160; steps 500 / 2000 / 5000; backbone and its normalisation; rotation representation:
+quaternion, 6D, DFNet's 3x3 + SVD; loss weighting: fixed beta or learned), each point trained as
+RUN/pose/sweep-NAME, then one `wscloc eval` of them all:
+
+    python benchmarks/pose.py --sweep RUN [--points NAME ...] [--mode plain|wscloc]
+                              [--update-docs]
+
+`--mode plain` (default) trains the regressor alone on the refined labels (no view synthesis,
+no inter-frame loss: minutes a point on a CPU); `--mode wscloc` with both.  Each point reports
+the median test error, the share of test frames more than 45 deg off, and its training time.
+Results: RUN/pose_sweep.json and, with --update-docs, the "pose_sweep" section of
+docs/BENCHMARKS.md.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import shlex
+import subprocess
 import sys
+import time
 from pathlib import Path
+
+import numpy as np
 
 import paper
 from _docs import update_section
@@ -31,6 +51,82 @@ def _secs(model: dict) -> str:
     return "-" if not s else f"{s:.0f}"
 
 
+# The sweep: point name -> `wscloc pose` switches on top of the preset (one factor at a time).
+SWEEP_POINTS = {
+    "standard": [],
+    "width-120": ["--width", "120"],
+    "width-160": ["--width", "160"],
+    "steps-2000": ["--steps", "2000"],
+    "steps-5000": ["--steps", "5000"],
+    "scratch-group": ["--pretrained", "none", "--norm", "group"],
+    "scratch-batch": ["--pretrained", "none", "--norm", "batch"],
+    "imagenet-group": ["--pretrained", "imagenet", "--norm", "group"],
+    "resnet34": ["--backbone", "resnet34"],
+    "mobilenet-v3-small": ["--backbone", "mobilenet_v3_small"],
+    "rotation-6d": ["--rotation", "6d"],
+    "rotation-svd": ["--rotation", "svd"],
+    "learned-weights": ["--loss-weighting", "learned"],
+}
+SWEEP_MODES = {"plain": ["--labels", "refined", "--no-rvs", "--no-if"], "wscloc": ["--labels", "refined"]}
+GROSS_DEG = 45.0
+
+
+def _sweep_point(model: dict) -> dict:
+    rot = np.array([p["rotation_deg"] for p in model.get("per_frame", [])])
+    e = model["errors"]
+    return {"median_m": e["trans_median"], "median_deg": e["rot_median_deg"],
+            "gross_share": float(np.mean(rot > GROSS_DEG)) if len(rot) else None,
+            "train_seconds": model.get("train_seconds"), "weights": model.get("weights"),
+            "backbone": model.get("backbone"), "input_size": model.get("input_size"), "steps": model.get("steps")}
+
+
+def sweep(args) -> int:
+    """Train every chosen point into RUN/pose/sweep-NAME (finished ones are reused), evaluate
+    them together, report and optionally write docs/BENCHMARKS.md's pose_sweep section."""
+    from paper import machine, wscloc
+
+    run = Path(args.sweep).resolve()
+    points = args.points or list(SWEEP_POINTS)
+    unknown = [p for p in points if p not in SWEEP_POINTS]
+    if unknown:
+        raise SystemExit(f"pose.py: unknown sweep point(s) {', '.join(unknown)}; known: {', '.join(SWEEP_POINTS)}")
+    commands = []
+    for name in points:
+        cmd = wscloc("pose", str(run), "--preset", args.preset, "--name", f"sweep-{name}", *SWEEP_MODES[args.mode],
+                     *SWEEP_POINTS[name], "--quiet")
+        shown = shlex.join(["wscloc", *cmd[3:]]).replace(str(run), "RUN")
+        print(f"$ {shown}", flush=True)
+        t0 = time.perf_counter()
+        subprocess.run(cmd, check=True)
+        commands.append({"point": name, "command": shown, "seconds": round(time.perf_counter() - t0, 1)})
+    subprocess.run(wscloc("eval", str(run), "--partial", "--no-report"), check=True)
+    models = json.loads((run / "eval" / "metrics.json").read_text())["models"]
+    results = {name: _sweep_point(models[f"pose/sweep-{name}"]) for name in points}
+    out = {"run": str(run), "mode": args.mode, "preset": args.preset, "machine": machine(), "commands": commands,
+           "points": results}
+    (run / "pose_sweep.json").write_text(json.dumps(out, indent=2) + "\n")
+    rows = []
+    for name, r in results.items():
+        gross = "-" if r["gross_share"] is None else f"{100 * r['gross_share']:.0f} %"
+        secs = "-" if not r["train_seconds"] else f"{r['train_seconds']:.0f}"
+        rows.append(f"| {name} | {' '.join(SWEEP_POINTS[name]) or '(preset)'} | {r['weights']} | "
+                    f"{r['median_m']:.3f} / {r['median_deg']:.1f} | {gross} | {secs} |")
+        print(f"{name}: median {r['median_m']:.3f} m / {r['median_deg']:.1f} deg, > {GROSS_DEG:g} deg: {gross}, "
+              f"{secs} s ({r['weights']})")
+    if args.update_docs:
+        update_section("pose_sweep", "\n".join([
+            "## Stage 4: where the regressor's accuracy comes from (`benchmarks/pose.py --sweep`)", "",
+            f"Command: `python benchmarks/pose.py --sweep RUN --mode {args.mode} --preset {args.preset} --points "
+            f"{' '.join(points)} --update-docs` (RUN: a finished `wscloc run` of the built-in room at 10 %), "
+            "which runs per point:", "", *[f"    {c['command']}" for c in commands], "",
+            f"Machine: {machine()}. Mode {args.mode}: {' '.join(SWEEP_MODES[args.mode])}. Errors: medians over "
+            "the full test split after eval's Sim(3) from the label frame to ground truth; gross: share of test "
+            f"frames more than {GROSS_DEG:g} deg off; time: training only.", "",
+            "| point | switches | initial weights | median m / deg | gross (> 45 deg) | training s |",
+            "| --- | --- | --- | --- | --- | --- |", *rows]))
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("data", nargs="?", default=None, help="dataset (default: the built-in synthetic room scene)")
@@ -38,7 +134,12 @@ def main(argv=None) -> int:
     ap.add_argument("--every", type=int, nargs="+", default=[10, 5])
     ap.add_argument("--preset", default="standard")
     ap.add_argument("--update-docs", action="store_true")
+    ap.add_argument("--sweep", metavar="RUN", help="run the regressor sweep on this run directory instead")
+    ap.add_argument("--points", nargs="+", metavar="NAME", help=f"sweep points (default all: {', '.join(SWEEP_POINTS)})")
+    ap.add_argument("--mode", choices=sorted(SWEEP_MODES), default="plain", help="sweep: regressor alone or WSCLoc")
     args = ap.parse_args(argv)
+    if args.sweep:
+        return sweep(args)
 
     work = Path(args.work).resolve()
     paper.main(([args.data] if args.data else []) + [

@@ -2,6 +2,8 @@
 
 - One torch thread for the whole session: the tests' tensors are tiny, and on a shared 2-core
   machine a second intra-op thread only adds overhead.
+- An empty torch hub cache and no downloads: ``--pretrained imagenet`` behaves as offline
+  (trains from scratch and says so) whatever the machine has cached or can reach.
 - ``tiny_scene``: the built-in synthetic "tiny" room (seed 0), built once.
 - ``tiny_room``: exact tools on that room for the pose and eval tests: renders, z-depth
   differentiable in the camera pose, exact matches, and ``tiny_room.make_run(ROOT)``, a run
@@ -17,6 +19,7 @@ one copies it first (``shutil.copytree``).
 
 from __future__ import annotations
 
+import urllib.error
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +45,18 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def offline_torch_hub(tmp_path_factory):
+    def refuse(url, *args, **kwargs):
+        raise urllib.error.URLError(f"the tests download nothing ({url})")
+
+    patch = pytest.MonkeyPatch()
+    patch.setenv("TORCH_HOME", str(tmp_path_factory.mktemp("torch_home")))
+    patch.setattr(torch.hub, "download_url_to_file", refuse)
+    yield
+    patch.undo()
 
 
 @pytest.fixture(scope="session")

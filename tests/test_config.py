@@ -81,7 +81,8 @@ def test_presets_live_in_one_registry():
     assert presets.names("run") == ["quick", "standard", "paper"]
     assert presets.stage_preset("nerf", "quick") == {**presets.preset("nerf", "fast"), "steps": 500,
                                                     "test_views": 4, "preset": "fast"}
-    assert presets.stage_preset("pose", "paper") == {}  # the paper's pose sizes are the defaults
+    # the paper's pose sizes are the defaults; its backbones start from ImageNet weights
+    assert presets.stage_preset("pose", "paper") == {"pretrained": "imagenet"}
     p = presets.preset("nerf", "fast")
     p["steps"] = 1
     assert presets.preset("nerf", "fast")["steps"] == 1000  # a copy each time

@@ -633,3 +633,152 @@ def test_interpolated_labels_are_left_out_of_the_baseline_and_of_the_alignment(t
     assert frames[2].name in fit and not np.allclose(t_, 0, atol=1e-3)  # the far-off guess tilts it
     forced = pose_main(PoseTrainConfig(labels="initial", use_interpolated=True, **cfg, name="c"), run, progress=False, log=lambda m: None)
     assert len(forced["train_frames"]) == 6
+
+
+# -- initial backbone weights: imagenet | none | FILE -----------------------------------------
+
+
+def _cache_imagenet_resnet18(torch_home, monkeypatch) -> torch.nn.Module:
+    """A ResNet-18 state dict (random, of the real shapes) where torchvision keeps its ImageNet
+    weights under TORCH_HOME; the model it came from."""
+    monkeypatch.setenv("TORCH_HOME", str(torch_home))
+    torch.manual_seed(3)
+    ref = torchvision.models.resnet18(weights=None)
+    path = models.hub_cache_file(torchvision.models.ResNet18_Weights.IMAGENET1K_V1)
+    assert path == torch_home / "hub" / "checkpoints" / "resnet18-f37072fd.pth"  # torchvision's own file name
+    path.parent.mkdir(parents=True)
+    torch.save(ref.state_dict(), path)
+    return ref
+
+
+def test_imagenet_weights_come_from_torchvisions_enum_in_the_torch_hub_cache(tmp_path, monkeypatch):
+    ref = _cache_imagenet_resnet18(tmp_path / "torch", monkeypatch)
+    lines = []
+    m = models.build_model(models.ModelConfig(backbone="resnet18", pretrained="imagenet", input_width=32,
+                                              input_height=24), log=lines.append)
+    assert lines == []
+    assert torch.equal(m.backbone[0].weight, ref.conv1.weight)
+    assert torch.equal(m.backbone[7][1].conv2.weight, ref.layer4[1].conv2.weight)
+    assert isinstance(m.backbone[1], torch.nn.BatchNorm2d) and torch.equal(m.backbone[1].running_mean, ref.bn1.running_mean)
+    assert m.config.weights == "imagenet (torchvision ResNet18_Weights.IMAGENET1K_V1)" and m.config.norm == "batch"
+    # the input is normalised as those weights expect: ImageNet mean and standard deviation
+    assert torch.allclose(m.pixel_mean.flatten(), torch.tensor(torchvision.models.ResNet18_Weights.IMAGENET1K_V1.transforms().mean))
+    assert torch.allclose(m.pixel_std.flatten(), torch.tensor(torchvision.models.ResNet18_Weights.IMAGENET1K_V1.transforms().std))
+    assert models.hub_cache_file(models.imagenet_weights("vgg16")).name == "vgg16-397923af.pth"  # DFNet's VGG-16
+
+
+def test_imagenet_offline_says_so_once_and_trains_from_scratch(tmp_path, monkeypatch):
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "empty"))
+    monkeypatch.setattr(models, "_UNAVAILABLE", set())
+    tries = []
+
+    def offline(url, *args, **kwargs):
+        tries.append(url)
+        raise models.urllib.error.URLError("Name or service not known")
+
+    monkeypatch.setattr(torch.hub, "download_url_to_file", offline)
+    lines = []
+    cfg = models.ModelConfig(backbone="resnet18", pretrained="imagenet", input_width=32, input_height=24)
+    for _ in range(2):
+        m = models.build_model(cfg, log=lines.append)
+        assert m.config.weights == "none (imagenet weights not available offline)"
+        assert isinstance(m.backbone[1], torch.nn.GroupNorm)  # from scratch: GroupNorm, as with `none`
+    assert tries == ["https://download.pytorch.org/models/resnet18-f37072fd.pth"]  # tried once, torchvision's URL
+    assert len(lines) == 2 and all("\n" not in line for line in lines)  # one line per model
+    assert "no ImageNet weights for resnet18" in lines[0] and "training from scratch" in lines[0]
+
+
+def test_pretrained_none_loads_nothing_and_a_missing_file_is_an_error(tmp_path, monkeypatch):
+    def no_download(url, *args, **kwargs):
+        raise AssertionError(f"downloaded {url}")
+
+    monkeypatch.setattr(torch.hub, "download_url_to_file", no_download)
+    lines = []
+    m = models.build_model(models.ModelConfig(backbone="resnet18", pretrained="none", input_width=32, input_height=24),
+                           log=lines.append)
+    assert lines == [] and m.config.weights == "none" and isinstance(m.backbone[1], torch.nn.GroupNorm)
+    assert PoseTrainConfig.from_dict({"pretrained": None}).pretrained == "none"  # configurations of older runs
+    with pytest.raises(WsclocError, match="expected imagenet, none or a local state-dict file"):
+        models.build_model(models.ModelConfig(backbone="resnet18", pretrained=str(tmp_path / "imagenet.pth")))
+
+
+def test_model_json_and_the_report_record_the_weights_used(tiny_room, tmp_path, monkeypatch, capsys):
+    run, _ = tiny_room.make_run(tmp_path / "run", n=6)
+    base = ["pose", str(run.path), "--labels", "initial", "--no-rvs", "--no-if", "--backbone", "resnet18",
+            "--width", "24", "--steps", "1", "--quiet", "--val-fraction", "0"]
+    assert main(base + ["--name", "offline"]) == 0  # the preset's imagenet, with nothing cached
+    err = capsys.readouterr().err
+    assert err.count("no ImageNet weights") == 1
+    ref = _cache_imagenet_resnet18(tmp_path / "torch", monkeypatch)
+    assert main(base + ["--name", "imagenet"]) == 0
+    assert main(base + ["--name", "scratch", "--pretrained", "none"]) == 0
+    weights_file = tmp_path / "resnet18.pth"
+    torch.save(ref.state_dict(), weights_file)
+    assert main(base + ["--name", "file", "--pretrained", str(weights_file)]) == 0
+    expected = {"offline": "none (imagenet weights not available offline)",
+                "imagenet": "imagenet (torchvision ResNet18_Weights.IMAGENET1K_V1)", "scratch": "none",
+                "file": f"file {weights_file}"}
+    for name, weights in expected.items():
+        d = run.stage_dir("pose") / name
+        assert read_json(d / "model.json")["model"]["weights"] == weights
+        assert models.load_model(d)[0].config.weights == weights  # loading keeps the record
+    assert read_json(run.stage_dir("pose") / "imagenet" / "config.json")["pretrained"] == "imagenet"
+    assert main(["eval", str(run.path), "--partial"]) == 0
+    metrics = read_json(run.eval_dir / "metrics.json")
+    assert {k: v["weights"] for k, v in metrics["models"].items()} == {f"pose/{k}": v for k, v in expected.items()}
+    assert "imagenet (torchvision ResNet18_Weights.IMAGENET1K_V1)" in (run.eval_dir / "report.md").read_text()
+
+
+def test_dfnet_on_another_backbone_than_vgg16_is_labelled_as_such(tmp_path):
+    def title(backbone, labels="refined", rvs=True):
+        cfg = {"labels": labels, "rvs": rvs, "interframe": rvs}
+        return PoseModel("pose/x", tmp_path, cfg, {"model": {"name": "dfnet", "backbone": backbone}}).title()
+
+    assert title("vgg16") == "WSCLoc (DFNet)" and title(None) == "WSCLoc (DFNet)"
+    assert title("resnet18") == "WSCLoc (DFNet, ResNet-18)"
+    assert title("resnet18", "initial", False) == "DFNet (ResNet-18) on initial labels"
+
+
+# -- rotation representations and loss weighting --------------------------------------------
+
+
+def test_rotation_representations_decode_to_rotations_and_are_zero_at_the_truth():
+    rng = np.random.default_rng(5)
+    R = torch.as_tensor(random_rotations(rng, 6), dtype=torch.float32)
+    exact = {"quaternion": torch.as_tensor(np.asarray(matrix_to_quat_wxyz(R.double())), dtype=torch.float32),
+             "6d": torch.cat([R[:, :, 0], R[:, :, 1]], -1), "svd": R.reshape(-1, 9)}
+    for kind, r in exact.items():
+        assert torch.allclose(models.decode_rotation(kind, r), R, atol=1e-5), kind
+        assert models.rotation_distance(kind, r, R).abs().max() < 1e-5, kind
+        noisy = r + 0.3 * torch.as_tensor(rng.normal(size=r.shape), dtype=torch.float32)
+        D = models.decode_rotation(kind, noisy)
+        assert torch.allclose(D @ D.transpose(1, 2), torch.eye(3).expand(6, 3, 3), atol=1e-5), kind
+        assert torch.allclose(torch.linalg.det(D), torch.ones(6), atol=1e-5), kind
+        assert (models.rotation_distance(kind, noisy, R) > 0.05).all(), kind
+    # the quaternion distance does not see the sign of q
+    q = exact["quaternion"]
+    assert models.rotation_distance("quaternion", -q, R).abs().max() < 1e-5
+
+
+def test_learned_loss_weights_are_kendalls_and_train_with_the_network(tmp_path):
+    dt, dr = torch.tensor([0.5, 1.5]), torch.tensor([0.2, 0.4])
+    s = torch.tensor([0.3, -2.0])
+    expected = 1.0 * np.exp(-0.3) + 0.3 + 0.3 * np.exp(2.0) - 2.0
+    assert losses.weighted_pose_loss(dt, dr, 7.0, s).item() == pytest.approx(expected, rel=1e-6)
+    assert losses.weighted_pose_loss(dt, dr, 2.0).item() == pytest.approx(np.mean([0.5 + 0.4, 1.5 + 0.8]), rel=1e-6)
+    cfg = models.ModelConfig(input_width=32, input_height=24, rotation="6d", loss_weighting="learned", **SMALL)
+    m = models.build_model(cfg)
+    assert m.raw_dim == 9 and torch.equal(m.log_vars.detach(), torch.tensor([0.0, -3.0]))
+    raw = m(torch.rand(2, 3, 24, 32))
+    m.loss(raw, torch.eye(4, dtype=torch.float64).expand(2, 4, 4)).backward()
+    assert m.log_vars.grad is not None and (m.log_vars.grad != 0).all()
+    with torch.no_grad():
+        m.log_vars.copy_(torch.tensor([0.25, -1.0]))
+    models.save_model(tmp_path, m)
+    loaded, meta = models.load_model(tmp_path)
+    assert meta["model"]["rotation"] == "6d" and meta["model"]["loss_weighting"] == "learned"
+    assert torch.equal(loaded.log_vars.detach(), torch.tensor([0.25, -1.0]))
+    with pytest.raises(WsclocError, match="PoseNet's options"):
+        models.build_model(models.ModelConfig(name="dfnet", rotation="6d", input_width=32, input_height=32))
+    with pytest.raises(WsclocError, match="rotation must be one of quaternion, 6d, svd"):
+        PoseTrainConfig(rotation="euler")

@@ -27,16 +27,18 @@ PRESETS: dict[str, dict[str, dict]] = {
         "quick": dict(
             synth="room", prepare=dict(every=10),
             nerf=dict(preset="fast", steps=500, test_views=4),
-            pose=dict(backbone="resnet18", steps=250, batch_size=16, input_width=80),
+            pose=dict(backbone="resnet18", pretrained="imagenet", steps=250, batch_size=16, input_width=80),
         ),
         # The default: the CPU sizes, the fast grid field and the regressor on 80 x 60 inputs.
+        # Every run preset starts the backbone from torchvision's ImageNet weights, as PoseNet and
+        # DFNet do (from scratch, and says so, when they are neither cached nor downloadable).
         "standard": dict(
             synth="room", prepare=dict(every=10),
             nerf=dict(preset="fast"),
-            pose=dict(backbone="resnet18", steps=500, batch_size=16, input_width=80),
+            pose=dict(backbone="resnet18", pretrained="imagenet", steps=500, batch_size=16, input_width=80),
         ),
         # The paper's sizes, for a GPU.
-        "paper": dict(synth="room", prepare=dict(every=10), nerf=dict(preset="paper"), pose=dict()),
+        "paper": dict(synth="room", prepare=dict(every=10), nerf=dict(preset="paper"), pose=dict(pretrained="imagenet")),
     },
     "nerf": {
         # DFNet NeRF-H scale: 8 x 128, skip at 4, xyz 10 / dir 4 frequencies, 64 + 64 samples,

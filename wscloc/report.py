@@ -333,12 +333,13 @@ def tables(m: dict) -> list[tuple[str, list[str], list[list[str]], str]]:
                     (p.get("source") or "") + (f"; {p['nerf_steps']} training steps" if p.get("nerf_steps") else "")))
     rows = []
     for name, v in models.items():
-        rows.append([v["title"], name, str(v.get("model")), str(v.get("backbone") or "default"), v.get("labels", "?"),
+        rows.append([v["title"], name, str(v.get("model")), str(v.get("backbone") or "default"), str(v.get("weights") or "-"),
+                     v.get("labels", "?"),
                      _yes(v.get("rvs")), _yes(v.get("interframe")), str(v.get("steps")),
                      "x".join(map(str, v.get("input_size") or [])) or "-", str(v.get("train_frames")),
                      str(v.get("synthetic_views") if v.get("synthetic_views") is not None else "-"),
                      _f(v.get("train_seconds"), ".0f", " s")])
-    out.append(("Pose models", ["model", "dir", "regressor", "backbone", "labels", "RVS", "IF", "steps", "input",
+    out.append(("Pose models", ["model", "dir", "regressor", "backbone", "initial weights", "labels", "RVS", "IF", "steps", "input",
                                 "train frames", "synthetic views", "train time"], rows,
                 "RVS: TE-based random view synthesis; IF: inter-frame geometric loss. "
                 "The baseline is the regressor on the initial labels without either."))

@@ -9,6 +9,12 @@ from ..config import config_from_dict
 from ..errors import WsclocError
 
 LABEL_KINDS = ("initial", "refined")
+# what a PoseNet head regresses for the rotation: a quaternion (4 values), the 6D representation
+# (two columns, Gram-Schmidt; Zhou et al. 2019) or a 3x3 matrix projected by SVD (DFNet's)
+ROTATIONS = ("quaternion", "6d", "svd")
+# how the translation and rotation terms of the pose loss are combined: a fixed beta, or weights
+# learned with the network (homoscedastic uncertainty, PoseNet's later version)
+LOSS_WEIGHTINGS = ("fixed", "learned")
 
 
 @dataclass
@@ -44,8 +50,10 @@ class PoseTrainConfig:
     model: str = "posenet"
     name: str | None = None  # RUN/pose/NAME/; None: RUN/pose/
     backbone: str | None = None  # None: the model's default (posenet resnet34, dfnet vgg16)
-    pretrained: str | None = None  # local ImageNet weights file for the backbone
-    norm: str | None = None  # backbone normalisation: batch | group; None: group from scratch, batch if pretrained
+    # initial backbone weights: imagenet (torchvision's, from torch's hub cache), none, or a local
+    # state-dict file; the run presets choose imagenet
+    pretrained: str = "none"
+    norm: str | None = None  # backbone normalisation: batch | group; None: batch when weights were loaded, else group
     input_width: int | None = None  # None: the working resolution, at most 160 pixels wide
     input_height: int | None = None  # None: from input_width and the frames' aspect ratio
     labels: str = "refined"  # initial (weak SfM labels) or refined (WFT-NeRF)
@@ -65,6 +73,8 @@ class PoseTrainConfig:
     # of magnitude above the pose loss's; unclipped, it wrecked Adam's moments and the run
     grad_clip: float = 1.0
     rotation_weight: float = 1.0  # posenet beta (normalised translations)
+    rotation: str | None = None  # one of ROTATIONS; None: the model's own (posenet quaternion, dfnet svd)
+    loss_weighting: str = "fixed"  # one of LOSS_WEIGHTINGS (posenet)
     hidden_dim: int = 1024
     dropout: float = 0.3
     if_pairs: int = 2  # frame pairs per step
@@ -100,6 +110,14 @@ class PoseTrainConfig:
             raise WsclocError(f"if_start must be in [0, 1], got {self.if_start}")
         if self.grad_clip < 0:
             raise WsclocError(f"grad_clip must be >= 0, got {self.grad_clip}")
+        if self.rotation is not None and self.rotation not in ROTATIONS:
+            raise WsclocError(f"rotation must be one of {', '.join(ROTATIONS)}, got {self.rotation!r}")
+        if self.loss_weighting not in LOSS_WEIGHTINGS:
+            raise WsclocError(f"loss weighting must be one of {', '.join(LOSS_WEIGHTINGS)}, got {self.loss_weighting!r}")
+        if self.pretrained is None:  # configurations written before the choice had a name
+            self.pretrained = "none"
+        if not self.pretrained:
+            raise WsclocError("pretrained must be imagenet, none or a weights file, got an empty value")
         if not self.lr > 0:
             raise WsclocError(f"learning rate must be > 0, got {self.lr}")
 
@@ -116,6 +134,7 @@ class PoseTrainConfig:
         return ModelConfig(
             name=self.model, backbone=self.backbone, pretrained=self.pretrained, input_width=width,
             input_height=height, norm=self.norm, hidden_dim=self.hidden_dim, dropout=self.dropout, rotation_weight=self.rotation_weight,
+            rotation=self.rotation, loss_weighting=self.loss_weighting,
         )
 
 

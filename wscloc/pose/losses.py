@@ -26,16 +26,34 @@ import torch
 from ..geometry import pose_compose, pose_inverse
 
 
+def quaternion_distance(q_pred, q_gt) -> torch.Tensor:
+    """(B,) ||q - q_hat / |q_hat| ||_2 for unnormalised q_pred (B, 4) and unit q_gt (B, 4) (wxyz).
+    q and -q are the same rotation, so each sample uses the nearer of +-q_gt (no hemisphere
+    discontinuity)."""
+    q_hat = q_pred / q_pred.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+    q_gt = q_gt.to(q_hat)
+    return torch.minimum((q_hat - q_gt).norm(dim=-1), (q_hat + q_gt).norm(dim=-1))
+
+
+def weighted_pose_loss(dt, dr, rotation_weight: float = 1.0, log_vars: torch.Tensor | None = None) -> torch.Tensor:
+    """Combine per-sample translation and rotation distances (B,).
+
+    Fixed weighting (PoseNet, 2015): mean(dt + beta dr).  Learned weighting (``log_vars`` =
+    (s_t, s_r), trained with the network; Kendall and Cipolla 2017, homoscedastic uncertainty):
+    mean(dt) exp(-s_t) + s_t + mean(dr) exp(-s_r) + s_r, so no beta has to be tuned per scene."""
+    if log_vars is None:
+        return (dt + rotation_weight * dr.to(dt)).mean()
+    s = log_vars.to(dt)
+    return dt.mean() * torch.exp(-s[0]) + s[0] + dr.to(dt).mean() * torch.exp(-s[1]) + s[1]
+
+
 def posenet_loss(t_pred, q_pred, t_gt, q_gt, rotation_weight: float = 1.0) -> torch.Tensor:
     """PoseNet loss, batch mean of ||t - t_hat||_2 + beta * ||q - q_hat / |q_hat| ||_2.
 
-    t_*: (B, 3); q_pred: (B, 4) unnormalised wxyz; q_gt: (B, 4) unit wxyz.  q and -q are the
-    same rotation, so each sample uses the nearer of +-q_gt (no hemisphere discontinuity)."""
-    q_hat = q_pred / q_pred.norm(dim=-1, keepdim=True).clamp_min(1e-8)
-    q_gt = q_gt.to(q_hat)
-    dq = torch.minimum((q_hat - q_gt).norm(dim=-1), (q_hat + q_gt).norm(dim=-1))
+    t_*: (B, 3); q_pred: (B, 4) unnormalised wxyz; q_gt: (B, 4) unit wxyz (sign-invariant, see
+    :func:`quaternion_distance`)."""
     dt = (t_pred - t_gt.to(t_pred)).norm(dim=-1)
-    return (dt + rotation_weight * dq).mean()
+    return weighted_pose_loss(dt, quaternion_distance(q_pred, q_gt), rotation_weight)
 
 
 def dfnet_loss(raw12, R_gt, t_gt) -> torch.Tensor:

@@ -25,17 +25,25 @@ Adding a model is one subclass plus ``@register_model``::
         def decode(self, raw): ...        # -> R (B, 3, 3), t_norm (B, 3)
         def pose_loss(self, raw, R_gt, t_gt_norm): ...
 
-Backbones are torchvision models built with ``weights=None`` (from scratch).  Pretrained
-ImageNet weights are loaded only from a local file the user names (a torchvision
-classification-model state dict, ``.pth`` read with ``weights_only=True`` or ``.safetensors``);
-nothing is ever downloaded.
+Backbones are torchvision models.  ``pretrained`` says where their initial weights come from:
+``"imagenet"`` takes torchvision's ImageNet weights of that architecture (its weight enum, e.g.
+``ResNet18_Weights.IMAGENET1K_V1``) through torch's hub cache, ``$TORCH_HOME/hub/checkpoints/``,
+exactly where torchvision keeps them (downloaded there when missing and the network allows;
+offline, one line says so and the backbone trains from scratch); ``"none"`` trains from scratch;
+anything else is a local file holding a torchvision classification-model state dict (``.pth``
+read with ``weights_only=True``, or ``.safetensors``).  ``ModelConfig.weights`` records which
+weights were actually used.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+import socket
+import sys
+import urllib.error
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
-from typing import ClassVar
+from typing import Callable, ClassVar
+from urllib.parse import urlparse
 
 import numpy as np
 import torch
@@ -46,7 +54,8 @@ from torch import nn
 from ..errors import WsclocError
 from ..geometry import matrix_to_quat_wxyz, project_to_so3, quat_wxyz_to_matrix
 from ..io import atomic_write_bytes, atomic_write_json, read_json
-from .losses import dfnet_loss, posenet_loss
+from .config import LOSS_WEIGHTINGS, ROTATIONS
+from .losses import dfnet_loss, quaternion_distance, weighted_pose_loss
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -68,7 +77,7 @@ def load_state_dict_file(path: str | Path) -> dict[str, torch.Tensor]:
     """Read a state dict from ``.safetensors`` or a torch file (``weights_only=True``)."""
     path = Path(path)
     if not path.is_file():
-        raise WsclocError(f"{path}: pretrained weights file not found (give a local file; nothing is downloaded)")
+        raise WsclocError(f"{path}: pretrained weights file not found (expected imagenet, none or a local state-dict file)")
     try:
         if path.suffix == ".safetensors":
 
@@ -103,11 +112,76 @@ def batchnorm_to_groupnorm(module: nn.Module, groups: int = 8) -> nn.Module:
     return module
 
 
-def build_backbone(name: str, pretrained: str | Path | None = None, norm: str = "batch") -> tuple[nn.Module, int]:
+PRETRAINED_IMAGENET = "imagenet"
+PRETRAINED_NONE = "none"
+OFFLINE_FALLBACK = "none (imagenet weights not available offline)"
+DOWNLOAD_TIMEOUT_S = 30.0  # a network that drops packets must not stall training for minutes
+
+# download URLs that failed in this process: the second model of a run does not wait again
+_UNAVAILABLE: set[str] = set()
+
+
+@dataclass
+class BackboneWeights:
+    """Initial weights of a backbone: the state dict of the full torchvision model (None: from
+    scratch) and the label model.json records ("imagenet (torchvision ResNet18_Weights.IMAGENET1K_V1)",
+    "none", "file PATH", or the offline fallback)."""
+
+    state_dict: dict[str, torch.Tensor] | None
+    label: str
+
+
+def imagenet_weights(name: str):
+    """torchvision's ImageNet weight enum member of backbone ``name`` (IMAGENET1K_V1)."""
+    if name not in BACKBONES:
+        raise WsclocError(f"unknown backbone {name!r}; known: {', '.join(sorted(BACKBONES))}")
+    return torchvision.models.get_model_weights(BACKBONES[name][0]).IMAGENET1K_V1
+
+
+def hub_cache_file(weights) -> Path:
+    """Where torchvision keeps the file of a weight enum member: torch's hub cache
+    ($TORCH_HOME/hub/checkpoints/) under the file name of its URL."""
+    return Path(torch.hub.get_dir()) / "checkpoints" / Path(urlparse(weights.url).path).name
+
+
+def _imagenet(name: str, log: Callable[[str], None]) -> BackboneWeights:
+    weights = imagenet_weights(name)
+    label = f"imagenet (torchvision {type(weights).__name__}.{weights.name})"
+    cached = hub_cache_file(weights)
+    if cached.is_file():
+        return BackboneWeights(load_state_dict_file(cached), label)
+    if weights.url not in _UNAVAILABLE:
+        previous = socket.getdefaulttimeout()
+        socket.setdefaulttimeout(DOWNLOAD_TIMEOUT_S)
+        try:  # torchvision's own download: same URL, same cache file, hash checked
+            torch.hub.load_state_dict_from_url(weights.url, progress=False, check_hash=True, map_location="cpu",
+                                               weights_only=True)
+        except (urllib.error.URLError, OSError, RuntimeError):
+            _UNAVAILABLE.add(weights.url)
+        finally:
+            socket.setdefaulttimeout(previous)
+    if cached.is_file():
+        return BackboneWeights(load_state_dict_file(cached), label)
+    log(f"pose: no ImageNet weights for {name} ({cached} is missing and cannot be downloaded); "
+        f"training from scratch")
+    return BackboneWeights(None, OFFLINE_FALLBACK)
+
+
+def backbone_weights(name: str, pretrained: str | Path | None, log: Callable[[str], None] | None = None) -> BackboneWeights:
+    """The initial weights ``pretrained`` names for backbone ``name``: "imagenet", "none" (or
+    None), or a local state-dict file (see the module docstring)."""
+    if pretrained is None or str(pretrained) == PRETRAINED_NONE:
+        return BackboneWeights(None, PRETRAINED_NONE)
+    if str(pretrained) == PRETRAINED_IMAGENET:
+        return _imagenet(name, log or (lambda m: print(m, file=sys.stderr)))
+    return BackboneWeights(load_state_dict_file(pretrained), f"file {pretrained}")
+
+
+def build_backbone(name: str, weights: BackboneWeights | None = None, norm: str = "batch") -> tuple[nn.Module, int]:
     """A torchvision feature extractor: module mapping (B, 3, H, W) -> (B, C, h, w), and C.
 
-    ``pretrained``: a local file holding the state dict of the full torchvision classification
-    model of that name (e.g. the ImageNet ``resnet34-*.pth``); the classifier part is dropped.
+    ``weights``: initial weights from :func:`backbone_weights` (None: from scratch); the
+    classifier part of the full model is dropped.
     ``norm``: "batch" keeps torchvision's BatchNorm; "group" swaps it for GroupNorm (8 groups).
     Why: trained from scratch on a few dozen small images, BatchNorm's running statistics do not
     match the batch statistics the network learned with, and eval-mode predictions collapse
@@ -121,12 +195,11 @@ def build_backbone(name: str, pretrained: str | Path | None = None, norm: str = 
         raise WsclocError(f"unknown backbone {name!r}; known: {', '.join(sorted(BACKBONES))}")
     ctor, channels, _ = BACKBONES[name]
     full = getattr(torchvision.models, ctor)(weights=None)
-    if pretrained is not None:
-        sd = load_state_dict_file(pretrained)
-        missing, unexpected = full.load_state_dict(sd, strict=False)
+    if weights is not None and weights.state_dict is not None:
+        missing, unexpected = full.load_state_dict(weights.state_dict, strict=False)
         if missing or unexpected:
             raise WsclocError(
-                f"{pretrained}: not a torchvision {ctor} state dict "
+                f"{weights.label}: not a torchvision {ctor} state dict "
                 f"(missing {len(missing)} keys, e.g. {missing[:3]}; unexpected {len(unexpected)}, e.g. {unexpected[:3]})"
             )
     if name.startswith("resnet"):
@@ -190,16 +263,16 @@ class ModelConfig:
 
     name: str = "posenet"
     backbone: str | None = None  # None: the model's default (posenet: resnet34, dfnet: vgg16)
-    pretrained: str | None = None  # local file of ImageNet weights for the backbone
+    pretrained: str | None = None  # initial backbone weights: imagenet | none | FILE (None: none)
     input_width: int = 160
     input_height: int = 120
     hidden_dim: int = 1024  # posenet: width of the fully connected layer before the two heads
     dropout: float = 0.3  # posenet: dropout on that layer during training
     rotation_weight: float = 1.0  # posenet: beta in ||t - t_hat|| + beta ||q - q_hat|| (normalised t)
-    norm: str | None = None  # backbone normalisation, batch | group; None: group from scratch, batch when pretrained
-
-    def resolved_norm(self) -> str:
-        return self.norm or ("batch" if self.pretrained else "group")
+    norm: str | None = None  # backbone normalisation, batch | group; None: batch when weights were loaded, else group
+    rotation: str | None = None  # posenet: quaternion | 6d | svd (config.ROTATIONS); None: quaternion
+    loss_weighting: str = "fixed"  # posenet: fixed (beta) | learned (config.LOSS_WEIGHTINGS)
+    weights: str | None = None  # set when built: the initial weights actually used (BackboneWeights.label)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -221,9 +294,8 @@ class PoseRegressor(nn.Module):
     default_backbone: ClassVar[str] = "resnet34"
     raw_dim: ClassVar[int] = 0
 
-    def __init__(self, config: ModelConfig):
+    def __init__(self, config: ModelConfig, log: Callable[[str], None] | None = None):
         super().__init__()
-        self.config = config
         backbone = config.backbone or self.default_backbone
         min_side = BACKBONES.get(backbone, ("", 0, 16))[2]
         if min(config.input_width, config.input_height) < min_side:
@@ -231,7 +303,11 @@ class PoseRegressor(nn.Module):
                 f"input size {config.input_width}x{config.input_height} is too small for backbone {backbone!r} "
                 f"(needs at least {min_side} pixels per side)"
             )
-        self.backbone, self.feature_dim = build_backbone(backbone, config.pretrained, config.resolved_norm())
+        weights = backbone_weights(backbone, config.pretrained, log)
+        # the norm follows the weights actually loaded: an offline fallback trains from scratch
+        norm = config.norm or ("batch" if weights.state_dict is not None else "group")
+        self.config = config = replace(config, norm=norm, weights=weights.label)
+        self.backbone, self.feature_dim = build_backbone(backbone, weights, norm)
         self.pool = nn.AdaptiveAvgPool2d(1)
         self.head = self.build_head(self.feature_dim)
         self.register_buffer("pixel_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1))
@@ -324,38 +400,86 @@ def model_class(name: str) -> type[PoseRegressor]:
     return MODELS[name]
 
 
-def build_model(config: ModelConfig) -> PoseRegressor:
-    return model_class(config.name)(config)
+def build_model(config: ModelConfig, log: Callable[[str], None] | None = None) -> PoseRegressor:
+    """The regressor ``config`` describes; ``log`` gets the one line of an offline ImageNet fallback."""
+    return model_class(config.name)(config, log)
 
 
 # -- the two models of the paper ------------------------------------------------------------
 
 
+# -- rotation representations --------------------------------------------------------------
+
+ROTATION_DIMS = {"quaternion": 4, "6d": 6, "svd": 9}  # values the head regresses for a rotation
+
+
+def rotation_from_6d(r: torch.Tensor) -> torch.Tensor:
+    """(B, 6) -> (B, 3, 3): the first two columns of R, made orthonormal by Gram-Schmidt (Zhou et
+    al. 2019, a representation continuous over all of SO(3), unlike quaternions or Euler angles)."""
+    a1, a2 = r[:, :3], r[:, 3:6]
+    b1 = a1 / a1.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+    a2 = a2 - (b1 * a2).sum(-1, keepdim=True) * b1
+    b2 = a2 / a2.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+    return torch.stack([b1, b2, torch.linalg.cross(b1, b2)], -1)
+
+
+def decode_rotation(kind: str, r: torch.Tensor) -> torch.Tensor:
+    """(B, ROTATION_DIMS[kind]) -> rotations (B, 3, 3), differentiably."""
+    if kind == "quaternion":
+        # a quaternion of norm ~0 has no rotation; keep the gradient finite
+        return quat_wxyz_to_matrix(r / r.norm(dim=-1, keepdim=True).clamp_min(1e-8))
+    if kind == "6d":
+        return rotation_from_6d(r)
+    return special_procrustes(r.reshape(-1, 3, 3))
+
+
+def rotation_distance(kind: str, r: torch.Tensor, R_gt: torch.Tensor) -> torch.Tensor:
+    """(B,) distance of the regressed values to the true rotations: quaternion distance (sign
+    invariant), Frobenius distance of the 6D decoding, or of the raw 3x3 matrix (as DFNet's
+    loss, before the projection)."""
+    if kind == "quaternion":
+        return quaternion_distance(r, matrix_to_quat_wxyz(R_gt))
+    M = rotation_from_6d(r) if kind == "6d" else r.reshape(-1, 3, 3)
+    return (M - R_gt.to(M)).flatten(1).norm(dim=-1)
+
+
 @register_model
 class PoseNet(PoseRegressor):
     """PoseNet (Kendall et al. 2015) on a ResNet: pooled features -> FC + ReLU + dropout ->
-    translation (3) and quaternion wxyz (4).  Loss ||t - t_hat|| + beta ||q - q_hat / |q_hat| ||,
-    with the sign of q chosen per sample to the nearer of +-q (q and -q are the same rotation)."""
+    translation (3) and rotation (``config.rotation``: a quaternion wxyz by default, or 6D, or
+    a 3x3 matrix).  Loss ||t - t_hat|| + beta d(R, R_hat) (d: see :func:`rotation_distance`), or
+    with ``config.loss_weighting == "learned"`` the two terms weighted by learned log-variances
+    (Kendall and Cipolla 2017; initialised as theirs, s_t = 0, s_r = -3)."""
 
     name = "posenet"
     default_backbone = "resnet34"
     raw_dim = 7
 
+    def __init__(self, config: ModelConfig, log: Callable[[str], None] | None = None):
+        rotation = config.rotation or "quaternion"
+        if rotation not in ROTATIONS or config.loss_weighting not in LOSS_WEIGHTINGS:
+            raise WsclocError(f"posenet: unknown rotation {rotation!r} or loss weighting {config.loss_weighting!r}; "
+                              f"expected one of {', '.join(ROTATIONS)} and one of {', '.join(LOSS_WEIGHTINGS)}")
+        self.rotation = rotation
+        self.raw_dim = 3 + ROTATION_DIMS[rotation]
+        super().__init__(config, log)
+        learned = config.loss_weighting == "learned"
+        self.log_vars = nn.Parameter(torch.tensor([0.0, -3.0])) if learned else None
+
     def build_head(self, feature_dim: int) -> nn.Module:
         c = self.config
         return nn.Sequential(
             nn.Linear(feature_dim, c.hidden_dim), nn.ReLU(inplace=True), nn.Dropout(c.dropout),
-            nn.Linear(c.hidden_dim, 7),
+            nn.Linear(c.hidden_dim, self.raw_dim),
         )
 
     def decode(self, raw):
-        q = raw[:, 3:7]
-        # a quaternion of norm ~0 has no rotation; keep the gradient finite
-        q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-8)
-        return quat_wxyz_to_matrix(q), raw[:, :3]
+        return decode_rotation(self.rotation, raw[:, 3:]), raw[:, :3]
 
     def pose_loss(self, raw, R_gt, t_gt_norm):
-        return posenet_loss(raw[:, :3], raw[:, 3:7], t_gt_norm, matrix_to_quat_wxyz(R_gt), self.config.rotation_weight)
+        dt = (raw[:, :3] - t_gt_norm.to(raw)).norm(dim=-1)
+        dr = rotation_distance(self.rotation, raw[:, 3:], R_gt)
+        return weighted_pose_loss(dt, dr, self.config.rotation_weight, self.log_vars)
 
 
 @register_model
@@ -368,6 +492,12 @@ class DFNet(PoseRegressor):
     name = "dfnet"
     default_backbone = "vgg16"
     raw_dim = 12
+
+    def __init__(self, config: ModelConfig, log: Callable[[str], None] | None = None):
+        if config.rotation not in (None, "svd") or config.loss_weighting != "fixed":
+            raise WsclocError(f"dfnet regresses [R | t] with its own MSE loss; rotation {config.rotation!r} and loss "
+                              f"weighting {config.loss_weighting!r} are PoseNet's options")
+        super().__init__(config, log)
 
     def decode(self, raw):
         M = raw.view(-1, 3, 4)
@@ -405,10 +535,12 @@ def load_model(directory: str | Path, device: str | torch.device = "cpu", stem: 
     meta = read_json(meta_path)
     if not isinstance(meta, dict) or "model" not in meta:
         raise WsclocError(f"{meta_path}: not a wscloc pose model description (no 'model' entry)")
-    config = ModelConfig.from_dict(meta["model"])
-    config.norm = config.resolved_norm()  # fixed before dropping the initialisation source
-    config.pretrained = None  # the saved weights replace any initialisation
-    model = build_model(config)
+    saved = ModelConfig.from_dict(meta["model"])
+    # models saved before the norm was resolved at build time: group from scratch, batch with a file
+    norm = saved.norm or ("batch" if saved.pretrained not in (None, PRETRAINED_NONE) else "group")
+    # the saved weights replace any initialisation; model.json's record of it is kept
+    model = build_model(replace(saved, norm=norm, pretrained=PRETRAINED_NONE))
+    model.config = replace(model.config, pretrained=saved.pretrained, weights=saved.weights)
     try:
         sd = load_file(str(weights_path))
         model.load_state_dict(sd, strict=True)

@@ -16,6 +16,9 @@ from ..errors import WsclocError
 from ..io import read_json
 from ..run_dir import CONFIG_JSON, METRICS_JSON, MODEL_JSON, RunDir
 
+BACKBONE_TITLES = {"resnet18": "ResNet-18", "resnet34": "ResNet-34", "resnet50": "ResNet-50", "vgg16": "VGG-16",
+                   "mobilenet_v2": "MobileNetV2", "mobilenet_v3_small": "MobileNetV3-Small"}
+
 # directories of RUN that belong to other stages: never searched for pose models
 _NOT_POSE = {"prepare", "labels", "nerf", "eval", "reference"}
 
@@ -51,8 +54,14 @@ class PoseModel:
 
     @property
     def architecture(self) -> str:
+        """The regressor's name; DFNet on another backbone than its VGG-16 says which, since it
+        is not the paper's DFNet ("DFNet (ResNet-18)")."""
         m = self.meta.get("model", {})
-        return {"posenet": "PoseNet", "dfnet": "DFNet"}.get(m.get("name"), str(m.get("name", "?")))
+        name = {"posenet": "PoseNet", "dfnet": "DFNet"}.get(m.get("name"), str(m.get("name", "?")))
+        backbone = m.get("backbone")
+        if m.get("name") == "dfnet" and backbone not in (None, "vgg16"):
+            return f"{name} ({BACKBONE_TITLES.get(backbone, backbone)})"
+        return name
 
     @property
     def kind(self) -> str:
@@ -66,7 +75,7 @@ class PoseModel:
         """e.g. 'WSCLoc (PoseNet)', 'PoseNet on initial labels', 'PoseNet, refined labels, RVS, no IF'."""
         a = self.architecture
         if self.is_wscloc:
-            return f"WSCLoc ({a})"
+            return f"WSCLoc ({a.replace(' (', ', ').rstrip(')')})" if " (" in a else f"WSCLoc ({a})"
         if self.is_baseline:
             return f"{a} on initial labels"
         return f"{a}, {self.labels} labels, {'RVS' if self.rvs else 'no RVS'}, {'IF' if self.interframe else 'no IF'}"
@@ -80,12 +89,17 @@ class PoseModel:
         m = self.meta.get("model", {})
         return {
             "dir": self.name, "title": self.title(), "kind": self.kind, "model": m.get("name"),
-            "backbone": m.get("backbone"), "labels": self.labels, "rvs": self.rvs, "interframe": self.interframe,
+            "backbone": m.get("backbone"), "weights": m.get("weights") or _weights_of_old_model(m), "labels": self.labels, "rvs": self.rvs, "interframe": self.interframe,
             "steps": self.config.get("steps"), "input_size": self.meta.get("input_size"),
             "train_frames": len(self.meta.get("train_frames") or []), "val_frames": len(self.meta.get("val_frames") or []),
             "synthetic_views": self.meta.get("synthetic_views"), "interframe_pairs": self.meta.get("interframe_pairs"),
             "train_seconds": self.meta.get("train_seconds"),
         }
+
+
+def _weights_of_old_model(model: dict) -> str:
+    """The initial weights of a model saved before model.json recorded them: a file, or none."""
+    return f"file {model['pretrained']}" if model.get("pretrained") else "none"
 
 
 def _is_pose_dir(d: Path) -> bool:

@@ -276,9 +276,9 @@ class PoseTrainer:
         torch.manual_seed(cfg.seed)
         # every precondition (labels, images, matches, the radiance field, a resumable
         # checkpoint) is loaded before anything is created under RUN/pose
-        st = self._setup()
+        st = self._setup(start)
         if start > 0:
-            self._resume(st.model, st.optimizer)
+            self._resume(st.optimizer)
             self.log(f"pose: resuming from step {start}")
         self._prepare_output(start)
 
@@ -323,9 +323,9 @@ class PoseTrainer:
         writer.close()
         return self._finish(st, last_val, history, time.time() - t_start if start == 0 else None)
 
-    def _setup(self) -> "_Setup":
-        """Frames, labels, images, validation split, normalisation, model, optimiser, view
-        synthesis and inter-frame pairs."""
+    def _setup(self, start: int = 0) -> "_Setup":
+        """Frames, labels, images, validation split, normalisation, model (from the checkpoint
+        when resuming at ``start`` > 0), optimiser, view synthesis and inter-frame pairs."""
         cfg = self.config
         frames, labels, solid = self._frames_and_labels()
         width, height = input_size(cfg, frames)
@@ -357,7 +357,10 @@ class PoseTrainer:
             except WsclocError as e:  # collinear centres: leave the note out
                 self.log(f"pose: no Sim(3) from labels to ground truth ({e})")
 
-        model = build_model(cfg.model_config(width, height))
+        if start > 0:  # the checkpoint's architecture and its record of the initial weights
+            model, _ = load_model(self.out, device=self.device, stem="checkpoint")
+        else:
+            model = build_model(cfg.model_config(width, height), log=self.log)
         model.set_normalisation(centre, scale)
         model.to(self.device).train()
         optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.lr,
@@ -530,9 +533,7 @@ class PoseTrainer:
             "median_translation_m": float(np.median(t) / units_per_metre),
         }
 
-    def _resume(self, model: PoseRegressor, optimizer: torch.optim.Optimizer) -> None:
-        saved, _ = load_model(self.out, device=self.device, stem="checkpoint")
-        model.load_state_dict(saved.state_dict())
+    def _resume(self, optimizer: torch.optim.Optimizer) -> None:
         path = self.out / "checkpoint_state.pt"
         try:  # weights_only: a checkpoint is data, never code to run
             state = torch.load(path, map_location=self.device, weights_only=True)

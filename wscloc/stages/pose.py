@@ -16,7 +16,7 @@ from pathlib import Path
 from ..config import (Option, StageCommand, add_torch_threads, apply_torch_threads, config_from_dict, merge, nest,
                       overrides_from_args)
 from ..presets import stage_preset
-from ..pose.config import PoseTrainConfig
+from ..pose.config import LOSS_WEIGHTINGS, ROTATIONS, PoseTrainConfig
 from ..pose.train import PoseTrainer
 from ..run_dir import RunDir
 
@@ -41,10 +41,12 @@ OPTIONS = (
            "'baseline' and 'wscloc'); default RUN/pose/", type=str),
     Option("--backbone", "backbone", "torchvision backbone instead of the model's default: resnet18, resnet34, "
            "resnet50, vgg16, mobilenet_v2, mobilenet_v3_small (small ones suit CPUs)", type=str),
-    Option("--pretrained", "pretrained", "local file with ImageNet weights of the backbone (torchvision state dict, "
-           ".pth or .safetensors); default: train from scratch. Nothing is downloaded", type=str, metavar="FILE"),
-    Option("--norm", "norm", "backbone normalisation (default: group when training from scratch, batch with "
-           "--pretrained; BatchNorm statistics are unreliable on a few dozen small images)", type=str,
+    Option("--pretrained", "pretrained", "initial backbone weights: imagenet (torchvision's ImageNet weights from "
+           "torch's hub cache, $TORCH_HOME/hub/checkpoints, downloaded there if missing; offline and not cached: "
+           "trains from scratch and says so), none (from scratch), or a local torchvision state dict (.pth or "
+           ".safetensors). Default: the preset's (imagenet)", type=str, metavar="{imagenet,none,FILE}"),
+    Option("--norm", "norm", "backbone normalisation (default: batch when weights were loaded, group when training "
+           "from scratch: BatchNorm statistics are unreliable on a few dozen small images)", type=str,
            choices=("batch", "group")),
     Option("--labels", "labels", "train on the weak SfM labels or the WFT-NeRF refined ones",
            choices=("initial", "refined")),
@@ -60,6 +62,11 @@ OPTIONS = (
     Option("--lr", "lr", "Adam learning rate, cosine-decayed"),
     Option("--rotation-weight", "rotation_weight", "posenet: beta of ||t - t_hat|| + beta ||q - q_hat||, "
            "translations normalised by the label spread"),
+    Option("--rotation", "rotation", "posenet: what the head regresses for the rotation: quaternion (default), 6d "
+           "(two matrix columns, Gram-Schmidt) or svd (a 3x3 matrix projected to a rotation, as DFNet)", type=str,
+           choices=ROTATIONS),
+    Option("--loss-weighting", "loss_weighting", "posenet: fixed (beta = --rotation-weight) or learned (translation and "
+           "rotation weights trained with the network, homoscedastic uncertainty)", type=str, choices=LOSS_WEIGHTINGS),
     Option("--rvs-translation", "rvs_config.translation_m", "view synthesis: per-axis translation range in metres",
            metavar="M"),
     Option("--rvs-rotation", "rvs_config.rotation_deg", "view synthesis: per-axis rotation range in degrees",
