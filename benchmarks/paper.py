@@ -19,12 +19,13 @@ from.  Work is reused: a run's finished stages are skipped (delete WORK/runK to 
 
     python benchmarks/paper.py [DATA] [--work /tmp/wscloc-paper] [--every 1 5 10]
                                [--models posenet dfnet] [--preset standard] [--no-ablations]
-                               [--dfnet-backbone resnet18] [--docs docs/RESULTS.md]
+                               [--dfnet-backbone BACKBONE] [--docs docs/RESULTS.md]
 
 DATA: a dataset path (7-Scenes scene, Cambridge scene, COLMAP project, transforms.json, ...);
 without it the built-in synthetic `room` scene is generated in WORK/room.scene (shared by all
-settings).  `--dfnet-backbone`: DFNet's head and loss on another torchvision backbone (its own
-VGG-16 costs several seconds per step on a 2-core CPU); the table says which was used.
+settings).  DFNet runs on its own VGG-16 (several seconds per step on a 2-core CPU);
+`--dfnet-backbone` puts DFNet's head and loss on another torchvision backbone, and those rows
+say so ("DFNet (ResNet-18)").
 """
 
 from __future__ import annotations
@@ -152,8 +153,9 @@ def main(argv=None) -> int:
     ap.add_argument("--every", type=int, nargs="+", default=[1, 5, 10])
     ap.add_argument("--models", nargs="+", default=["posenet", "dfnet"], choices=sorted(TITLES))
     ap.add_argument("--preset", default="standard", help="`wscloc run` preset (default standard)")
-    ap.add_argument("--dfnet-backbone", default="resnet18",
-                    help="DFNet backbone (default resnet18 on the CPU; 'vgg16' is DFNet's own)")
+    ap.add_argument("--dfnet-backbone", default=None,
+                    help="DFNet on another backbone than its own VGG-16 (e.g. resnet18, lighter on a CPU); its rows "
+                         "are then labelled 'DFNet (ResNet-18)', not DFNet")
     ap.add_argument("--no-ablations", action="store_true")
     ap.add_argument("--docs", default=str(ROOT / "docs" / "RESULTS.md"), help="Markdown output ('' = none)")
     args = ap.parse_args(argv)
@@ -239,6 +241,8 @@ def machine() -> str:
 
 
 def results_markdown(args, work: Path, everies, metrics, nerf_metrics, nerf_ablations, log: Log, total_s) -> str:
+    from wscloc.pose.run_models import BACKBONE_TITLES
+
     rel = lambda p: str(Path(p).relative_to(work))  # noqa: E731
     dataset = "room (built-in)" if not args.data else Path(args.data).name
     L = ["# Results: the paper's experiments", "",
@@ -249,7 +253,7 @@ def results_markdown(args, work: Path, everies, metrics, nerf_metrics, nerf_abla
          "    python benchmarks/paper.py " + shlex.join(
              ([args.data] if args.data else []) + ["--work", "WORK", "--every", *map(str, everies), "--models",
                                                    *args.models, "--preset", args.preset]
-             + (["--dfnet-backbone", args.dfnet_backbone] if "dfnet" in args.models else [])
+             + (["--dfnet-backbone", args.dfnet_backbone] if "dfnet" in args.models and args.dfnet_backbone else [])
              + (["--no-ablations"] if args.no_ablations else [])), "",
          "Errors are medians over the full test split, translation in metres / rotation in degrees, after the "
          "one Sim(3) from the label frame to ground truth estimated on the kept training frames (never on test "
@@ -269,11 +273,14 @@ def results_markdown(args, work: Path, everies, metrics, nerf_metrics, nerf_abla
                 e = m["models"].get(f"pose/{name}")
                 if not e:
                     continue
-                title = TITLES[model] if kind == "baseline" else f"WSCLoc ({TITLES[model]})"
-                if model == "dfnet" and e.get("backbone") and e["backbone"] != "vgg16":
+                arch = TITLES[model]
+                if model == "dfnet" and e.get("backbone") not in (None, "vgg16"):  # not the paper's DFNet
+                    arch = f"DFNet ({BACKBONE_TITLES.get(e['backbone'], e['backbone'])})"
+                title = arch if kind == "baseline" else f"WSCLoc ({arch})"
+                if model == "posenet" and e.get("backbone"):
                     title += f" [{e['backbone']}]"
-                elif model == "posenet" and e.get("backbone"):
-                    title += f" [{e['backbone']}]"
+                if e.get("weights"):
+                    title += f", {e['weights'].split(' (')[0]} weights"
                 under = next((f"{100 * t['fraction']:.0f} %" for t in e.get("thresholds", [])
                               if t["translation"] == 0.25 and t["rotation_deg"] == 2), "-")
                 secs = e.get("train_seconds")

@@ -21,7 +21,7 @@ quaternion, 6D, DFNet's 3x3 + SVD; loss weighting: fixed beta or learned), each 
 RUN/pose/sweep-NAME, then one `wscloc eval` of them all:
 
     python benchmarks/pose.py --sweep RUN [--points NAME ...] [--mode plain|wscloc]
-                              [--update-docs]
+                              [--pose-args ARGS] [--update-docs]
 
 `--mode plain` (default) trains the regressor alone on the refined labels (no view synthesis,
 no inter-frame loss: minutes a point on a CPU); `--mode wscloc` with both.  Each point reports
@@ -92,8 +92,9 @@ def sweep(args) -> int:
         raise SystemExit(f"pose.py: unknown sweep point(s) {', '.join(unknown)}; known: {', '.join(SWEEP_POINTS)}")
     commands = []
     for name in points:
+        # the point's own switches come last: they win over --pose-args for the factor they vary
         cmd = wscloc("pose", str(run), "--preset", args.preset, "--name", f"sweep-{name}", *SWEEP_MODES[args.mode],
-                     *SWEEP_POINTS[name], "--quiet")
+                     *shlex.split(args.pose_args), *SWEEP_POINTS[name], "--quiet")
         shown = shlex.join(["wscloc", *cmd[3:]]).replace(str(run), "RUN")
         print(f"$ {shown}", flush=True)
         t0 = time.perf_counter()
@@ -117,7 +118,9 @@ def sweep(args) -> int:
         update_section("pose_sweep", "\n".join([
             "## Stage 4: where the regressor's accuracy comes from (`benchmarks/pose.py --sweep`)", "",
             f"Command: `python benchmarks/pose.py --sweep RUN --mode {args.mode} --preset {args.preset} --points "
-            f"{' '.join(points)} --update-docs` (RUN: a finished `wscloc run` of the built-in room at 10 %), "
+            f"{' '.join(points)}"
+            + (f" --pose-args {shlex.quote(args.pose_args)}" if args.pose_args else "")
+            + " --update-docs` (RUN: a finished `wscloc run` of the built-in room at 10 %), "
             "which runs per point:", "", *[f"    {c['command']}" for c in commands], "",
             f"Machine: {machine()}. Mode {args.mode}: {' '.join(SWEEP_MODES[args.mode])}. Errors: medians over "
             "the full test split after eval's Sim(3) from the label frame to ground truth; gross: share of test "
@@ -137,6 +140,9 @@ def main(argv=None) -> int:
     ap.add_argument("--sweep", metavar="RUN", help="run the regressor sweep on this run directory instead")
     ap.add_argument("--points", nargs="+", metavar="NAME", help=f"sweep points (default all: {', '.join(SWEEP_POINTS)})")
     ap.add_argument("--mode", choices=sorted(SWEEP_MODES), default="plain", help="sweep: regressor alone or WSCLoc")
+    ap.add_argument("--pose-args", default="", metavar="ARGS",
+                    help="sweep: more `wscloc pose` switches for every point, e.g. '--steps 200 --threads 1' for a "
+                         "scaled-down sweep (a point's own switches win)")
     args = ap.parse_args(argv)
     if args.sweep:
         return sweep(args)
