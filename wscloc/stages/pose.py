@@ -44,7 +44,8 @@ OPTIONS = (
     Option("--pretrained", "pretrained", "initial backbone weights: imagenet (torchvision's ImageNet weights from "
            "torch's hub cache, $TORCH_HOME/hub/checkpoints, downloaded there if missing; offline and not cached: "
            "trains from scratch and says so), none (from scratch), or a local torchvision state dict (.pth or "
-           ".safetensors). Default: the preset's (imagenet)", type=str, metavar="{imagenet,none,FILE}"),
+           ".safetensors); default: imagenet (every run preset's)", type=str,
+           metavar="{imagenet,none,FILE}"),
     Option("--norm", "norm", "backbone normalisation (default: batch when weights were loaded, group when training "
            "from scratch: BatchNorm statistics are unreliable on a few dozen small images)", type=str,
            choices=("batch", "group")),
