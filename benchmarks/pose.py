@@ -120,8 +120,8 @@ def sweep(args) -> int:
             f"Command: `python benchmarks/pose.py --sweep RUN --mode {args.mode} --preset {args.preset} --points "
             f"{' '.join(points)}"
             + (f" --pose-args {shlex.quote(args.pose_args)}" if args.pose_args else "")
-            + " --update-docs` (RUN: a finished `wscloc run` of the built-in room at 10 %), "
-            "which runs per point:", "", *[f"    {c['command']}" for c in commands], "",
+            + f" --update-docs` (RUN: {args.sweep_note or 'a finished `wscloc run`'}), which runs per point:", "",
+            *[f"    {c['command']}" for c in commands], "",
             f"Machine: {machine()}. Mode {args.mode}: {' '.join(SWEEP_MODES[args.mode])}. Errors: medians over "
             "the full test split after eval's Sim(3) from the label frame to ground truth; gross: share of test "
             f"frames more than {GROSS_DEG:g} deg off; time: training only.", "",
@@ -140,6 +140,7 @@ def main(argv=None) -> int:
     ap.add_argument("--sweep", metavar="RUN", help="run the regressor sweep on this run directory instead")
     ap.add_argument("--points", nargs="+", metavar="NAME", help=f"sweep points (default all: {', '.join(SWEEP_POINTS)})")
     ap.add_argument("--mode", choices=sorted(SWEEP_MODES), default="plain", help="sweep: regressor alone or WSCLoc")
+    ap.add_argument("--sweep-note", default="", metavar="TEXT", help="sweep: what RUN is, for the docs")
     ap.add_argument("--pose-args", default="", metavar="ARGS",
                     help="sweep: more `wscloc pose` switches for every point, e.g. '--steps 200 --threads 1' for a "
                          "scaled-down sweep (a point's own switches win)")
