@@ -240,6 +240,15 @@ def machine() -> str:
             f"torch {torch.__version__}")
 
 
+def weights_phrase(weights: str) -> str:
+    """A model's initial backbone weights (model.json's record) as a table says it."""
+    if weights.startswith("imagenet"):
+        return "ImageNet weights"
+    if weights.startswith("file "):
+        return f"weights from {Path(weights[5:]).name}"
+    return "from scratch"
+
+
 def results_markdown(args, work: Path, everies, metrics, nerf_metrics, nerf_ablations, log: Log, total_s) -> str:
     from wscloc.pose.run_models import BACKBONE_TITLES
 
@@ -280,7 +289,7 @@ def results_markdown(args, work: Path, everies, metrics, nerf_metrics, nerf_abla
                 if model == "posenet" and e.get("backbone"):
                     title += f" [{e['backbone']}]"
                 if e.get("weights"):
-                    title += f", {e['weights'].split(' (')[0]} weights"
+                    title += ", " + weights_phrase(e["weights"])
                 under = next((f"{100 * t['fraction']:.0f} %" for t in e.get("thresholds", [])
                               if t["translation"] == 0.25 and t["rotation_deg"] == 2), "-")
                 secs = e.get("train_seconds")
