@@ -545,6 +545,6 @@ def load_model(directory: str | Path, device: str | torch.device = "cpu", stem: 
         sd = load_file(str(weights_path))
         model.load_state_dict(sd, strict=True)
     except Exception as e:
-        raise WsclocError(f"{weights_path}: cannot load weights into {config.name} ({e})") from None
+        raise WsclocError(f"{weights_path}: cannot load weights into {saved.name} ({e})") from None
     return model.to(device).eval(), meta
 
