@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import urllib.error
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -31,6 +32,7 @@ import torch
 from wscloc.cli import main
 from wscloc.features import Keypoints, save_features, save_matches
 from wscloc.formats.colmap import write_colmap_text
+from wscloc.geometry import axis_angle_to_matrix
 from wscloc.geometry.camera import Intrinsics, pixel_grid, pixel_to_ray, project, rotation_looking
 from wscloc.io import atomic_write_json, write_image
 from wscloc.run_dir import RunDir, RunFrame
@@ -124,6 +126,52 @@ class SynthRenderer:
         dirs = d_cam @ c2w[:, :3, :3].transpose(1, 2)
         origins = c2w[:, None, :3, 3].expand_as(dirs)
         return _trace_depth_torch(self.scene, origins.reshape(-1, 3), dirs.reshape(-1, 3)).reshape(uv.shape[:2])
+
+
+class ExactField:
+    """The calls the code makes of a trained field's renderer (`wscloc.nerf.api.NerfRenderer`),
+    answered by the synthetic room exactly (label frame = world).  Calling it returns itself,
+    so it can stand in for the renderer class as well.  Depth is read at whole pixels, which
+    is what the callers ask for."""
+
+    def __init__(self, scene: SynthScene, names=(), poses=None):
+        self.scene, self.names = scene, list(names)
+        self.poses = None if poses is None else np.asarray(poses)
+        self.depth_calls = 0
+
+    def __call__(self, *args, **kwargs):
+        return self
+
+    def refined_c2w(self, name=None):
+        return self.poses if name is None else self.poses[self.names.index(name)]
+
+    def codes_for_frame(self, name):
+        return None
+
+    def codes_from_image(self, image, like_frame=None):
+        return None
+
+    def codes_from_histogram(self, histogram, tau=None):
+        return None
+
+    def render(self, c2w, intrinsics, codes):
+        rgb, depth = render(self.scene, intrinsics, c2w)
+        return SimpleNamespace(rgb=rgb[None], depth=depth[None])
+
+    def depth_at(self, c2w, uv, intrinsics, codes, coarse_only=True):
+        self.depth_calls += 1
+        c2w = c2w if c2w.ndim == 3 else c2w[None]
+        uv = (uv if uv.ndim == 3 else uv[None])[0].numpy().astype(int)
+        depth = render(self.scene, intrinsics, c2w[0].numpy())[1]
+        return torch.from_numpy(depth[uv[:, 1], uv[:, 0]])[None]
+
+
+def offset_pose(c2w: np.ndarray, shift, axis_angle_deg) -> np.ndarray:
+    """c2w moved by ``shift`` (world) and turned by an axis-angle (degrees, camera frame)."""
+    out = c2w.copy()
+    out[:3, :3] = c2w[:3, :3] @ np.asarray(axis_angle_to_matrix(np.radians(axis_angle_deg)))
+    out[:3, 3] = c2w[:3, 3] + shift
+    return out
 
 
 class TinyRoom:

@@ -10,16 +10,14 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-import torch
 
-from wscloc.geometry import axis_angle_to_matrix, rotation_distance
+from wscloc.geometry import rotation_distance
 from wscloc.geometry.camera import Intrinsics
 from wscloc.pose import refine
 from wscloc.pose.refine import (
     FEATURES,
     FieldMap,
     Keyframes,
-    RefineConfig,
     Refiner,
     calibrate,
     fit_calibration,
@@ -28,41 +26,10 @@ from wscloc.pose.refine import (
 from wscloc.render_match import matching_size
 from wscloc.synth.renderer import render
 
+from conftest import ExactField
+from conftest import offset_pose as _offset
+
 K = Intrinsics(160, 120, 130.0, 130.0, 79.5, 59.5)
-
-
-class ExactField:
-    """The `NerfRenderer` calls `FieldMap` makes, answered by the synthetic room (label frame =
-    world): frames on an arc, exact renders and depth."""
-
-    def __init__(self, scene, names, poses):
-        self.scene, self.names, self.poses = scene, list(names), np.asarray(poses)
-
-    def refined_c2w(self, name=None):
-        return self.poses if name is None else self.poses[self.names.index(name)]
-
-    def codes_for_frame(self, name):
-        return None
-
-    def codes_from_image(self, image, like_frame=None):
-        return None
-
-    def render(self, c2w, intrinsics, codes):
-        rgb, depth = render(self.scene, intrinsics, c2w)
-        return SimpleNamespace(rgb=rgb[None], depth=depth[None])
-
-    def depth_at(self, c2w, uv, intrinsics, codes, coarse_only=True):
-        self.sparse_depth = getattr(self, "sparse_depth", 0) + 1
-        depth = render(self.scene, intrinsics, c2w[0].numpy())[1]
-        uv = uv[0].numpy().astype(int)
-        return torch.from_numpy(depth[uv[:, 1], uv[:, 0]])[None]
-
-
-def _offset(c2w, shift, axis_angle_deg):
-    out = c2w.copy()
-    out[:3, :3] = c2w[:3, :3] @ np.asarray(axis_angle_to_matrix(np.radians(axis_angle_deg)))
-    out[:3, 3] = c2w[:3, 3] + shift
-    return out
 
 
 def _image(scene, c2w):
@@ -85,7 +52,7 @@ def test_a_known_pose_offset_is_recovered_and_the_starts_agree(tiny_room, room_m
     start = _offset(truth, np.array([0.12, -0.08, 0.05]), np.array([3.0, -4.0, 2.0]))  # 15 cm, 5.4 deg off
     res = Refiner(room_map.map, room_map.keyframes, K).refine(image, start)
     assert res.refined and not res.reason and res.probability == 1.0  # uncalibrated: accepted or not
-    assert room_map.map.renderer.sparse_depth == 8  # kept frames' depth only where their keypoints are
+    assert room_map.map.renderer.depth_calls == 8  # kept frames' depth only where their keypoints are
     assert np.linalg.norm(res.c2w[:3, 3] - truth[:3, 3]) < 0.01
     assert rotation_distance(res.c2w[:3, :3], truth[:3, :3], degrees=True) < 0.3
     assert np.array_equal(res.regressor_c2w, start)

@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
-from wscloc.geometry import axis_angle_to_matrix, rotation_distance
+from wscloc.geometry import rotation_distance
 from wscloc.geometry.camera import Intrinsics
 from wscloc.render_match import RenderedView, RenderMatchConfig, matching_size, render_and_match
 from wscloc.synth.renderer import render
+
+from conftest import ExactField
+from conftest import offset_pose as _offset
 
 
 def _exact_map(scene):
@@ -22,13 +24,6 @@ def _exact_map(scene):
         return RenderedView(rgb, depth)
 
     return draw, calls
-
-
-def _offset(c2w: np.ndarray, shift: np.ndarray, axis_angle_deg: np.ndarray) -> np.ndarray:
-    out = c2w.copy()
-    out[:3, :3] = c2w[:3, :3] @ np.asarray(axis_angle_to_matrix(np.radians(axis_angle_deg)))
-    out[:3, 3] = c2w[:3, 3] + shift
-    return out
 
 
 @pytest.fixture(scope="module")
@@ -62,31 +57,6 @@ def test_render_and_match_refuses_when_the_render_shows_something_else(tiny_room
     assert res.to_dict()["accepted"] is False
 
 
-class _ExactField:
-    """Stands in for the trained field's renderer: the synthetic room, exact (label frame = world)."""
-
-    def __init__(self, scene):
-        self.scene = scene
-
-    def __call__(self, *args, **kwargs):
-        return self
-
-    def codes_from_histogram(self, histogram, tau=None):
-        return None
-
-    def render(self, c2w, K, codes):
-        rgb, depth = render(self.scene, K, c2w)
-        return SimpleNamespace(rgb=rgb[None], depth=depth[None])
-
-    def codes_for_frame(self, name):
-        return None
-
-    def depth_at(self, c2w, uv, K, codes, coarse_only=True):
-        from conftest import SynthRenderer
-
-        return SynthRenderer(self.scene).render_depth_at(c2w[None].double(), uv[None].double(), [K], None)
-
-
 def test_completion_places_an_interpolated_frame_and_drops_what_it_cannot(tiny_room, monkeypatch):
     from wscloc.features import luminance_histogram
     from wscloc.nerf import completion
@@ -112,7 +82,7 @@ def test_completion_places_an_interpolated_frame_and_drops_what_it_cannot(tiny_r
     monkeypatch.setattr(tr.rays, "sample", lambda g, frames, *a: drawn.append(frames.tolist()) or sample(g, frames, *a))
     tr.train_step()
     assert drawn == [[0, 1, 3]]  # frames with interpolated labels train nothing until placed
-    monkeypatch.setattr(completion, "NerfRenderer", _ExactField(tiny_room.scene))
+    monkeypatch.setattr(completion, "NerfRenderer", ExactField(tiny_room.scene))
     results = completion.complete_frames(tr)
     assert results["f2"].accepted and "f2" in tr.placements
     placed = tr.refined_c2w()[2]
@@ -147,7 +117,7 @@ def test_completion_places_frames_against_placed_ones_outward_along_the_sequence
                         histograms=np.stack([luminance_histogram(im) for im in images]), sequences=["s"] * 5,
                         time_indices=list(range(0, 50, 10)), flags=flags, points=None, match_pairs=pairs)
     tr = Trainer(data, make_config("tiny", steps=10), tensorboard=False)
-    monkeypatch.setattr(completion, "NerfRenderer", _ExactField(tiny_room.scene))
+    monkeypatch.setattr(completion, "NerfRenderer", ExactField(tiny_room.scene))
     monkeypatch.setattr(completion, "render_and_match", lambda *a, **k: pytest.fail("render-and-match was not needed"))
     results = completion.complete_frames(tr)
     assert results["f1"].accepted and results["f2"].accepted and tr.active.all()
