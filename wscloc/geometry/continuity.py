@@ -78,30 +78,42 @@ def _jump(turn: float, stride: float, gap: float, usual: _Motion) -> tuple[bool,
     return sharp or ratio > STRIDE_RATIO, ratio
 
 
-def _posed(seq: list, poses: dict[str, np.ndarray]):
-    """The posed frames of a sequence, their poses, and the sequence's usual motion (None
-    when the sequence cannot be judged: too few steps, or too coarse)."""
+@dataclass
+class _Path:
+    """The posed frames of a sequence in time order, their poses, each step's turn (deg), stride
+    (per time step) and time gap, and the sequence's usual motion (None when the sequence
+    cannot be judged: too few steps, or too coarse)."""
+
+    frames: list
+    c2w: list
+    turns: list
+    strides: list
+    gaps: list
+    usual: _Motion | None
+
+
+def _path(seq: list, poses: dict[str, np.ndarray]) -> _Path:
     posed = [f for f in seq if f.name in poses]
-    if len(posed) < MIN_STEPS + 1:
-        return posed, None, None
     c2w = [np.asarray(poses[f.name], dtype=np.float64) for f in posed]
-    steps = [_step(c2w[i], c2w[i + 1], posed[i + 1].time_index - posed[i].time_index) for i in range(len(posed) - 1)]
-    gaps = np.maximum(np.diff([float(f.time_index) for f in posed]), 1e-9)
-    usual = _Motion(float(np.median(np.array([t for t, _ in steps]) / gaps)), float(np.median([s for _, s in steps])))
-    return posed, c2w, (usual if usual.turn <= MAX_MEDIAN_TURN_DEG else None)
+    gaps = [float(b.time_index - a.time_index) for a, b in zip(posed, posed[1:])]
+    steps = [_step(c2w[i], c2w[i + 1], gaps[i]) for i in range(len(gaps))]
+    turns, strides = [t for t, _ in steps], [s for _, s in steps]
+    usual = None
+    if len(posed) >= MIN_STEPS + 1:
+        usual = _Motion(float(np.median(np.array(turns) / np.maximum(gaps, 1e-9))), float(np.median(strides)))
+        usual = usual if usual.turn <= MAX_MEDIAN_TURN_DEG else None
+    return _Path(posed, c2w, turns, strides, gaps, usual)
 
 
-def _sequence_breaks(seq: list, poses: dict[str, np.ndarray]) -> list[PoseBreak]:
-    posed, c2w, usual = _posed(seq, poses)
-    if usual is None:
+def _path_breaks(path: _Path) -> list[PoseBreak]:
+    if path.usual is None:
         return []
     out = []
-    for i in range(len(posed) - 1):
-        gap = posed[i + 1].time_index - posed[i].time_index
-        turn, stride = _step(c2w[i], c2w[i + 1], gap)
-        jump, ratio = _jump(turn, stride, gap, usual)
+    for i, (turn, stride, gap) in enumerate(zip(path.turns, path.strides, path.gaps)):
+        jump, ratio = _jump(turn, stride, gap, path.usual)
         if jump:
-            out.append(PoseBreak(posed[i].sequence, posed[i].name, posed[i + 1].name, turn, ratio))
+            a, b = path.frames[i], path.frames[i + 1]
+            out.append(PoseBreak(a.sequence, a.name, b.name, turn, ratio))
     return out
 
 
@@ -111,7 +123,7 @@ def pose_breaks(frames, poses: dict[str, np.ndarray]) -> list[PoseBreak]:
     frames: anything with ``name``, ``sequence`` and ``time_index`` (a run's frames); poses:
     name -> c2w (4, 4) for the frames that have one (the others are skipped, so a jump is
     judged between neighbouring posed frames)."""
-    return [b for seq in _by_sequence(frames).values() for b in _sequence_breaks(seq, poses)]
+    return [b for seq in _by_sequence(frames).values() for b in _path_breaks(_path(seq, poses))]
 
 
 def untrusted_frames(frames, poses: dict[str, np.ndarray]) -> dict[str, str]:
@@ -123,10 +135,11 @@ def untrusted_frames(frames, poses: dict[str, np.ndarray]) -> dict[str, str]:
     time between them, is no jump (the stretch beyond a wrongly placed one is often right)."""
     out: dict[str, str] = {}
     for seq in _by_sequence(frames).values():
-        breaks = _sequence_breaks(seq, poses)
+        path = _path(seq, poses)
+        breaks = _path_breaks(path)
         if not breaks:
             continue
-        posed, c2w, usual = _posed(seq, poses)
+        posed, c2w, usual = path.frames, path.c2w, path.usual
         cuts = {b.after: b for b in breaks}
         stretches: list[list[int]] = [[]]
         for i, f in enumerate(posed):
