@@ -106,7 +106,7 @@ def _resized(image: np.ndarray, K: Intrinsics) -> np.ndarray:
 
 def window_depth(depth_at: Callable[[np.ndarray], np.ndarray], uv: np.ndarray, K: Intrinsics) -> np.ndarray:
     """A depth image (H, W) of camera ``K`` known only in the 3 x 3 windows around pixels uv
-    (M, 2), NaN elsewhere: what `_lift` reads to lift those pixels, for a fraction of the rays
+    (M, 2), NaN elsewhere: what `lift_pixels` reads to lift those pixels, for a fraction of the rays
     of a full render.  ``depth_at`` maps integer pixels (P, 2) to their z-depths (P,)."""
     u = np.clip(np.round(uv[:, 0]).astype(int), 1, K.width - 2)
     v = np.clip(np.round(uv[:, 1]).astype(int), 1, K.height - 2)
@@ -119,19 +119,14 @@ def window_depth(depth_at: Callable[[np.ndarray], np.ndarray], uv: np.ndarray, K
 
 
 def lift_pixels(depth: np.ndarray, K: Intrinsics, c2w: np.ndarray, uv: np.ndarray, max_jump: float):
-    """Map points (M, 3) of pixels uv (M, 2) of a view at ``c2w`` with z-depth image ``depth``,
-    and the mask of the pixels that could be lifted (see `_lift`)."""
-    return _lift(RenderedView(np.zeros((0, 0, 3)), depth), K, c2w, uv, max_jump)
-
-
-def _lift(view: RenderedView, K: Intrinsics, c2w: np.ndarray, uv: np.ndarray, max_jump: float):
-    """World points (M, 3) of render pixels uv (M, 2) from the rendered depth, and the mask of
-    the pixels that could be lifted (depth known and smooth around the pixel)."""
-    H, W = view.depth.shape
+    """World points (M, 3) of pixels uv (M, 2) of a view at ``c2w`` from its z-depth image
+    ``depth`` (H, W), and the mask of the pixels that could be lifted (depth known and smooth
+    around the pixel)."""
+    H, W = depth.shape
     u = np.clip(np.round(uv[:, 0]).astype(int), 1, W - 2)
     v = np.clip(np.round(uv[:, 1]).astype(int), 1, H - 2)
-    win = np.stack([view.depth[v + dv, u + du] for dv in (-1, 0, 1) for du in (-1, 0, 1)], -1)
-    z = view.depth[v, u]
+    win = np.stack([depth[v + dv, u + du] for dv in (-1, 0, 1) for du in (-1, 0, 1)], -1)
+    z = depth[v, u]
     ok = np.all(np.isfinite(win), axis=1) & (z > 0)
     spread = np.where(ok[:, None], win, 0.0)  # only windows whose depths are all known count
     ok &= (spread.max(axis=1) - spread.min(axis=1)) <= max_jump * np.abs(np.where(ok, z, 0.0))
@@ -226,7 +221,7 @@ def render_and_match(image: np.ndarray, intrinsics: Intrinsics, c2w0: np.ndarray
         if len(m) < cfg.min_inliers:
             best.reason = best.reason if best.accepted else f"{len(m)} SIFT matches with the render (round {rnd})"
             break
-        X, ok = _lift(view, K, c2w, rk.xy[m[:, 1]].astype(np.float64), cfg.max_depth_jump)
+        X, ok = lift_pixels(view.depth, K, c2w, rk.xy[m[:, 1]].astype(np.float64), cfg.max_depth_jump)
         m, X = m[ok], X[ok]
         if len(m) < cfg.min_inliers:
             best.reason = best.reason if best.accepted else f"{len(m)} matches with rendered depth (round {rnd})"
