@@ -55,18 +55,25 @@ def _starts(tr: "Trainer", i: int, refined: np.ndarray) -> list[np.ndarray]:
 MAX_CENTRE_SPREAD = 0.005
 MAX_ROTATION_SPREAD_DEG = 0.5
 
-def partner_points(tr: "Trainer", renderer: NerfRenderer, i: int, refined: np.ndarray,
-                   max_depth_jump: float) -> tuple[np.ndarray, np.ndarray]:
+
+def partner_points(tr: "Trainer", renderer: NerfRenderer, i: int, refined: np.ndarray, max_depth_jump: float,
+                   lifted: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Frame i's verified matches with placed frames as PnP correspondences: the placed
     frames' keypoints lifted to label-frame points (M, 3) by the field's depth at their refined
-    poses, and frame i's keypoints as normalised image points (M, 2)."""
+    poses, and frame i's keypoints as normalised image points (M, 2).  ``lifted`` keeps each
+    match pair's correspondences across calls (a placed frame's pose does not change within a
+    completion round, so neither do they)."""
     d = tr.data
     X, xy = [], []
-    for a, b, pa, pb in d.match_pairs or []:
+    for p, (a, b, pa, pb) in enumerate(d.match_pairs or []):
         if i not in (a, b) or a == b:
             continue
         j, pj, pi = (b, pb, pa) if a == i else (a, pa, pb)
         if not tr.active[j] or len(pj) == 0:
+            continue
+        if lifted is not None and p in lifted:
+            X.append(lifted[p][0])
+            xy.append(lifted[p][1])
             continue
         c2w, Kj, codes = torch.as_tensor(refined[j], dtype=torch.float64), d.intrinsics[j], renderer.codes_for_frame(d.names[j])
 
@@ -76,9 +83,10 @@ def partner_points(tr: "Trainer", renderer: NerfRenderer, i: int, refined: np.nd
             return z[0].double().cpu().numpy()
 
         Xj, ok = lift_pixels(window_depth(depth_at, pj, Kj), Kj, refined[j], pj, max_depth_jump)
-        if ok.any():
-            X.append(Xj[ok])
-            xy.append(pixels_to_normalised(pi[ok], d.intrinsics[i].K, d.intrinsics[i].dist))
+        X.append(Xj[ok])
+        xy.append(pixels_to_normalised(pi[ok], d.intrinsics[i].K, d.intrinsics[i].dist))
+        if lifted is not None:
+            lifted[p] = (X[-1], xy[-1])
     if not X:
         return np.zeros((0, 3)), np.zeros((0, 2))
     return np.concatenate(X), np.concatenate(xy)
@@ -122,11 +130,12 @@ def complete_frames(tr: "Trainer") -> dict[str, MatchedPose]:
     was_training = tr.model.training
     tr.model.eval()
     try:
+        lifted: dict = {}  # match pair -> its lifted correspondences, kept across the passes
         placed_any = True
         while placed_any:
             placed_any = False
             for i in [j for j in range(len(d.names)) if not tr.active[j]]:
-                X, xy = partner_points(tr, renderer, i, refined, cfg.max_depth_jump)
+                X, xy = partner_points(tr, renderer, i, refined, cfg.max_depth_jump, lifted)
                 if len(X) == 0:
                     continue
                 res = _check_determined(pose_from_points(X, xy, d.intrinsics[i], cfg), d.intrinsics[i], cfg)
