@@ -231,8 +231,9 @@ def _background(opts: RunOptions) -> str | None:
 
 def _nerf(run: RunDir, opts: RunOptions) -> None:
     overrides = {"seed": opts.seed, **({"device": opts.device} if opts.device else {})}
-    if _background(opts):
-        overrides["background"] = _background(opts)
+    background = _background(opts)
+    if background:
+        overrides["background"] = background
     nerf_main(make_config(opts.preset, **overrides), run, progress=opts.progress, log=_log)
 
 
