@@ -153,9 +153,11 @@ def _imagenet(name: str, log: Callable[[str], None]) -> BackboneWeights:
     if weights.url not in _UNAVAILABLE:
         previous = socket.getdefaulttimeout()
         socket.setdefaulttimeout(DOWNLOAD_TIMEOUT_S)
-        try:  # torchvision's own download: same URL, same cache file, hash checked
-            torch.hub.load_state_dict_from_url(weights.url, progress=False, check_hash=True, map_location="cpu",
-                                               weights_only=True)
+        try:  # torch's hub download, as torchvision's: same URL, same cache file, hash prefix checked
+            cached.parent.mkdir(parents=True, exist_ok=True)
+            hash_prefix = torch.hub.HASH_REGEX.search(cached.name)
+            torch.hub.download_url_to_file(weights.url, str(cached), hash_prefix.group(1) if hash_prefix else None,
+                                           progress=False)
         except (urllib.error.URLError, OSError, RuntimeError):
             _UNAVAILABLE.add(weights.url)
         finally:
