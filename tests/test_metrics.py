@@ -237,7 +237,7 @@ def test_quality_counts_notes_and_formatting():
     assert q["alignment"]["conditioning"] < 0.1 and "nearly collinear" in q["note"]
     text = format_quality(label_quality(gt, gt), units="m")
     assert "5/5 kept frames labelled (0 registered, 0 interpolated, 5 given)" in text and "median 0.0000 m" in text
-    assert set(STATUSES) == {"registered", "interpolated", "given", "completed"}
+    assert set(STATUSES) == {"registered", "interpolated", "given", "completed", "dropped"}
     assert set(FIT_STATUSES) == {"registered", "given"}  # the labels a Sim(3) to ground truth rests on
     with pytest.raises(WsclocError, match="no ground truth for 1 labelled frame"):
         label_quality({"nope": gt["f0"]}, gt)
@@ -256,3 +256,10 @@ def test_label_status_comes_from_labels_json(tmp_path):
     (d / "labels.json").write_text(json.dumps({"frames": [
         {"name": "f0", "status": "registered"}, {"name": "f1", "status": "interpolated"}, {"name": "f2"}]}))
     assert label_status(d) == {"f0": "registered", "f1": "interpolated", "f2": "given"}
+    # refined labels list the frames they left out (no pose in the model) with the reason
+    (d / "labels.json").write_text(json.dumps({"frames": [{"name": "f0", "status": "registered"}],
+                                               "dropped": [{"name": "f9", "reason": "not placed"}]}))
+    assert label_status(d) == {"f0": "registered", "f9": "dropped"}
+    q = label_quality({n: gt for n, gt in zip(("f0", "f1", "f2"), _trajectory(3))},
+                      {f"f{i}": p for i, p in enumerate(_trajectory(10))}, label_status(d))
+    assert q["dropped"] == 1 and q["registered"] == 1 and q["given"] == 2

@@ -216,3 +216,25 @@ def test_eval_adds_refined_rows_with_recalls_and_confidence(big_run, tmp_path, m
     heads = [t[0] for t in tables(metrics)]
     assert "Test-time refinement" in heads and "Refinement: error against confidence" in heads
     assert "+ refinement" in evaluation.format_summary(metrics)
+
+
+def test_the_map_stores_only_verified_labels(big_run, tmp_path):
+    """A kept frame the refined labels dropped (no pose in the model, listed under "dropped")
+    or only interpolated gives no stored view: its pose in the field is an unverified guess."""
+    from wscloc.formats.colmap import read_colmap_poses, write_colmap_text
+    from wscloc.run_dir import RunDir
+
+    run, _ = big_run
+    copy = tmp_path / "run"
+    shutil.copytree(run.path, copy)
+    run = RunDir(copy)
+    names = [f.name for f in run.frames("train")]
+    d = run.labels_dir("refined")
+    assert refine.map_frames(run, names) == names
+    poses = read_colmap_poses(d)
+    kept = [(n, *poses[n]) for n in names[1:]]
+    write_colmap_text(d, kept, None)
+    (d / "labels.json").write_text(json.dumps({
+        "frames": [{"name": n, "status": "interpolated" if n == names[1] else "registered"} for n in names[1:]],
+        "dropped": [{"name": names[0], "reason": "not placed by the radiance field"}]}))
+    assert refine.map_frames(run, names) == names[2:]

@@ -29,8 +29,9 @@ from .run_dir import LABELS_JSON
 
 # The status of a label (labels.json): an SfM pose, a pose interpolated in time from registered
 # neighbours, a pose from the dataset / ground truth, or a pose the radiance field placed by
-# render-and-match (refined labels only).
-STATUSES = ("registered", "interpolated", "given", "completed")
+# render-and-match (refined labels only); "dropped": a kept frame the refined labels left out
+# (never placed, never trained on), listed in labels.json with the reason.
+STATUSES = ("registered", "interpolated", "given", "completed", "dropped")
 # The statuses whose labels a Sim(3) to ground truth is fitted on: SfM's and the data's own.
 # Interpolated and field-completed labels are measured, never trusted to fix the alignment.
 FIT_STATUSES = ("registered", "given")
@@ -66,14 +67,18 @@ def alignment_mask(solid, min_frames: int = MIN_ALIGNMENT_FRAMES) -> np.ndarray:
 
 def label_status(directory: str | Path) -> dict[str, str]:
     """Frame name -> status (one of `STATUSES`) of the labels in
-    ``directory`` (RUN/labels/KIND), from its labels.json; frames it does not list are "given".
+    ``directory`` (RUN/labels/KIND), from its labels.json, its "dropped" list included (those
+    frames have no label in the model); frames it does not list are "given".
 
     A label model without labels.json (a COLMAP model written by other means) gives its
     wscloc.json flags instead: "interpolated" for the flagged frames."""
     directory = Path(directory)
     path = directory / LABELS_JSON
     if path.is_file():
-        return {d["name"]: d.get("status", "given") for d in read_json(path).get("frames", [])}
+        doc = read_json(path)
+        status = {d["name"]: "dropped" for d in doc.get("dropped", [])}
+        status.update({d["name"]: d.get("status", "given") for d in doc.get("frames", [])})
+        return status
     if find_model(directory) is None:
         return {}
     return {n: "interpolated" for n, flags in read_colmap_flags(directory).items() if "interpolated" in flags}
@@ -188,12 +193,14 @@ def label_quality(
     missing = [n for n in names if n not in gt_c2w]
     if missing:
         raise WsclocError(f"label quality: no ground truth for {len(missing)} labelled frame(s): {', '.join(missing[:5])}")
+    dropped = sum(1 for n, st in (status or {}).items() if st == "dropped" and n not in label_c2w)
     status = {n: (status or {}).get(n, "given") for n in names}
     out: dict = {
         "frames": int(total if total is not None else len(gt_c2w)),
         "labelled": len(names),
         **{s: sum(1 for n in names if status[n] == s) for s in STATUSES},
     }
+    out["dropped"] += dropped  # frames without a label that the labels list as dropped
     if len(names) < MIN_ALIGNMENT_FRAMES:
         out["note"] = "fewer than 3 labelled frames: no Sim(3) alignment"
         return out

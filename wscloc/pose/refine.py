@@ -41,7 +41,7 @@ from ..errors import WsclocError
 from ..features import extract_sift
 from ..geometry import rotation_distance
 from ..geometry.camera import Intrinsics
-from ..formats.colmap import find_model
+from ..formats.colmap import find_model, read_colmap_poses
 from ..io import atomic_save_npz, atomic_write_json, read_image, read_json
 from ..metrics import label_status
 from ..nerf.api import NerfRenderer
@@ -437,10 +437,7 @@ def load_refiner(run: RunDir, localizer, cfg: RefineConfig | None = None, device
     field_map = field_map or FieldMap(NerfRenderer.load(run, device=device))
     K = query_intrinsics(run)
     train = {f.name: f for f in run.frames("train")}
-    # an interpolated label was never verified: its view would place queries as wrongly as it is
-    status = label_status(run.labels_dir("refined")) if find_model(run.labels_dir("refined")) else {}
-    images = {n: read_image(run.image_path(train[n])) for n in field_map.names
-              if n in train and status.get(n, "given") in MAP_STATUSES}
+    images = {n: read_image(run.image_path(train[n])) for n in map_frames(run, field_map.names)}
     keyframes = _stored_views(run, field_map, images, matching_size(K, cfg.match.width))
     meta = localizer.meta
     upm = float(meta.get("units_per_metre") or 1.0)
@@ -448,7 +445,7 @@ def load_refiner(run: RunDir, localizer, cfg: RefineConfig | None = None, device
     model_dir = meta.get("model_dir") or "pose"
     key = {"model_dir": model_dir, "model_steps": meta.get("steps"), "config": asdict(cfg),
            "field": str(latest_checkpoint(run.nerf_dir) or ""),
-           "units_per_metre": upm, "features": list(FEATURES)}
+           "units_per_metre": upm, "features": list(FEATURES), "map_frames": [kf.name for kf in keyframes.frames]}
     path = calibration_path(run, model_dir)
     stored = read_json(path) if path.is_file() else None
     if stored and stored.get("key") == _jsonable(key):
@@ -462,6 +459,20 @@ def load_refiner(run: RunDir, localizer, cfg: RefineConfig | None = None, device
                                        "what": "logistic regression of 'within success_m / success_deg of the "
                                                "refined label' on the answer's evidence, on kept training frames"}))
     return refiner
+
+
+def map_frames(run: RunDir, names) -> list[str]:
+    """The kept frames of ``names`` (the field's) whose views the map may store: those with a
+    refined label of a verified status.  An interpolated label was never verified, and a frame
+    the refined labels dropped is in the field only at its unverified guess: their views would
+    place queries as wrongly as they are."""
+    train = {f.name for f in run.frames("train")}
+    refined = run.labels_dir("refined")
+    if find_model(refined):
+        status, labelled = label_status(refined), set(read_colmap_poses(refined))
+    else:
+        status, labelled = {}, set(names)
+    return [n for n in names if n in train and n in labelled and status.get(n, "given") in MAP_STATUSES]
 
 
 def _stored_views(run: RunDir, field_map: FieldMap, images: dict, K: Intrinsics) -> Keyframes:
