@@ -2,7 +2,7 @@
 two frames and epipolar verification, and the run directory's feature/match files.
 
 Matching follows the classic recipe: OpenCV SIFT on the grayscale working-resolution image;
-exact k-d tree nearest neighbours (``scipy.spatial.cKDTree``) on the descriptors; Lowe's ratio
+exact nearest neighbours (an exhaustive search, `match_descriptors`) on the descriptors; Lowe's ratio
 test; a mutual nearest-neighbour check; robust estimation (OpenCV USAC, a RANSAC with local
 optimisation, by default) of the epipolar constraint (an essential matrix in
 normalised coordinates when the intrinsics are known, else a fundamental matrix in pixels).
@@ -38,7 +38,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from scipy.spatial import cKDTree
 
 from .errors import WsclocError
 from .geometry import pixels_to_normalised
@@ -46,6 +45,8 @@ from .io import atomic_save_npz
 from .run_dir import RunDir
 
 HISTOGRAM_BINS = 10
+# distances computed at once when matching descriptors (a float64 block of this many: 32 MB)
+_MATCH_BLOCK = 4_000_000
 
 # -- luminance histogram --------------------------------------------------------------------
 
@@ -217,24 +218,48 @@ class MatchConfig:
 
 
 def match_descriptors(desc1: np.ndarray, desc2: np.ndarray, ratio: float = 0.8, mutual: bool = True) -> np.ndarray:
-    """Putative matches between two descriptor sets by exact k-d tree nearest neighbours.
+    """Putative matches between two descriptor sets by exact nearest neighbours.
 
     desc1: (N1, D), desc2: (N2, D).  Keeps i -> j when j is i's nearest neighbour in desc2 and
     d(i, j) < ratio * d(i, second nearest); with ``mutual`` also i must be j's nearest
     neighbour in desc1.  Returns (M, 2) int32 index pairs (i, j), sorted by i.
+
+    The search is exhaustive, on the matrix of squared distances (one matrix product per block
+    of rows): in 128 dimensions a k-d tree visits most of its leaves anyway, and is 3-4x slower
+    at a thousand keypoints.  SIFT descriptors are integer-valued, so their squared distances
+    come out exact in float64; the mutual check reads the same matrix's columns.
     """
 
-    d1 = np.asarray(desc1, dtype=np.float32)
-    d2 = np.asarray(desc2, dtype=np.float32)
+    d1 = np.asarray(desc1, dtype=np.float64)
+    d2 = np.asarray(desc2, dtype=np.float64)
     if len(d1) == 0 or len(d2) < 2:  # the ratio test needs a second neighbour
         return np.zeros((0, 2), np.int32)
-    dist, nn = cKDTree(d2).query(d1, k=2)
-    keep = dist[:, 0] < ratio * dist[:, 1]
+    n2 = (d2 * d2).sum(1)
+    first = np.empty(len(d1), np.int64)
+    best = np.empty(len(d1))
+    second = np.empty(len(d1))
+    col_best = np.full(len(d2), np.inf)
+    col_arg = np.zeros(len(d2), np.int64)
+    rows = max(1, _MATCH_BLOCK // max(len(d2), 1))
+    for a in range(0, len(d1), rows):
+        blk = d1[a:a + rows]
+        sq = np.maximum((blk * blk).sum(1)[:, None] + n2[None, :] - 2.0 * (blk @ d2.T), 0.0)
+        top = np.argpartition(sq, 1, axis=1)[:, :2]
+        pair = np.take_along_axis(sq, top, 1)
+        swap = pair[:, 1] < pair[:, 0]
+        top[swap] = top[swap, ::-1]
+        pair[swap] = pair[swap, ::-1]
+        first[a:a + len(blk)], best[a:a + len(blk)], second[a:a + len(blk)] = top[:, 0], pair[:, 0], pair[:, 1]
+        if mutual:
+            arg = sq.argmin(0)
+            val = sq[arg, np.arange(len(d2))]
+            better = val < col_best
+            col_best[better], col_arg[better] = val[better], arg[better] + a
+    keep = np.sqrt(best) < ratio * np.sqrt(second)
     i = np.nonzero(keep)[0]
-    j = nn[keep, 0]
+    j = first[keep]
     if mutual and len(i):
-        _, back = cKDTree(d1).query(d2[j], k=1)
-        ok = back == i
+        ok = col_arg[j] == i
         i, j = i[ok], j[ok]
     return np.stack([i, j], 1).astype(np.int32).reshape(-1, 2)
 
