@@ -176,6 +176,33 @@ def test_ratio_and_mutual_tests_on_constructed_descriptors():
     assert match_descriptors(d1b, d2, ratio=0.8, mutual=True).tolist() == [[0, 3]]
 
 
+@pytest.mark.parametrize("block", [4_000_000, 1000])  # one block, and many blocks of rows
+def test_matching_agrees_with_a_k_d_tree_search(monkeypatch, block):
+    """The exhaustive search gives a k-d tree's exact nearest neighbours, on integer-valued
+    (SIFT-like) descriptors and on real-valued ones."""
+    from scipy.spatial import cKDTree
+
+    import wscloc.features as features
+
+    monkeypatch.setattr(features, "_MATCH_BLOCK", block)
+    rng = np.random.default_rng(3)
+
+    def pair(n, dim, noise, integer):
+        d2 = rng.normal(30, 10, (n, dim))
+        seen = d2[rng.permutation(n)[: n // 2]] + rng.normal(0, noise, (n // 2, dim))  # half of them seen again
+        d1 = np.vstack([seen, rng.normal(30, 10, (n // 3, dim))])
+        return (np.round(d1).clip(0), np.round(d2).clip(0)) if integer else (d1, d2)
+
+    for d1, d2 in (pair(400, 128, 8.0, True), pair(500, 8, 2.0, False)):
+        dist, nn = cKDTree(d2).query(d1, k=2)
+        keep = dist[:, 0] < 0.8 * dist[:, 1]
+        i, j = np.nonzero(keep)[0], nn[keep, 0]
+        assert match_descriptors(d1, d2, 0.8, mutual=False).tolist() == np.stack([i, j], 1).tolist()
+        back = cKDTree(d1).query(d2[j], k=1)[1]
+        expected = np.stack([i[back == i], j[back == i]], 1).tolist()
+        assert len(expected) > 20 and match_descriptors(d1, d2, 0.8, mutual=True).tolist() == expected
+
+
 # -- prepare on constructed scenes -----------------------------------------------------------
 
 def _plane_scene(root: Path, lengths=(7, 5), n_test=3, size=(320, 240), step=0.04) -> Scene:
