@@ -557,6 +557,32 @@ def test_training_refines_noisy_poses_and_raises_psnr():
     assert r1 < 0.75 * r0, (r0, r1)
 
 
+def test_the_anchor_holds_the_sfm_registered_frames_and_frees_the_others():
+    """Exact labels flagged "registered" (bundle-adjusted) and noisy ones "given": the anchor
+    holds the registered frames where they are (they fix the gauge) and the given ones still
+    come closer to the truth."""
+    from wscloc.geometry import rotation_distance
+
+    data = box_data(8, noise=(0.06, 4.0), matches=True)
+    exact = np.arange(8) % 2 == 0
+    data.init_c2w[exact] = data.gt_c2w[exact]
+    data.flags = {n: "registered" if e else "given" for n, e in zip(data.names, exact)}
+    tr = Trainer(data, _fit_cfg(steps=200, log_every=100, anchor_weight=100.0))
+    assert tr.anchored.tolist() == exact.tolist() and tr.poses.gauge == "none"
+    tr.train()
+
+    def errors(P):
+        return (np.array([np.linalg.norm(P[i, :3, 3] - data.gt_c2w[i, :3, 3]) for i in range(8)]),
+                np.array([rotation_distance(P[i, :3, :3], data.gt_c2w[i, :3, :3], degrees=True) for i in range(8)]))
+
+    (t0, r0), (t1, r1) = errors(data.init_c2w), errors(tr.refined_c2w())
+    assert t1[exact].max() < 0.005 and r1[exact].max() < 0.1, (t1[exact], r1[exact])  # noise: 6 cm / 4 deg
+    assert np.median(t1[~exact]) < 0.8 * np.median(t0[~exact]), (t0[~exact], t1[~exact])
+    assert np.median(r1[~exact]) < 0.75 * np.median(r0[~exact]), (r0[~exact], r1[~exact])
+    # without the anchor the mean gauge is kept
+    assert Trainer(data, _fit_cfg(steps=1)).poses.gauge == "mean"
+
+
 def test_resume_matches_uninterrupted(tmp_path):
     data = box_data(4, noise=(0.02, 2.0))
     cfg = _fit_cfg(steps=20, checkpoint_every=10, transient=True, time_encoding="sinusoidal")

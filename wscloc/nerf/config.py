@@ -61,6 +61,11 @@ class NerfConfig:
     use_scale: bool = True  # ablation: False = SE(3) corrections only
     gauge: str = "mean"  # mean | first | prior | none (see wscloc.nerf.poses)
     prior_weight: float = 0.0
+    # Pull of the SfM-registered frames toward their labels: anchor_weight * the mean of
+    # ||xi||^2 over them.  Bundle adjustment has already fitted those poses to every 2D-3D
+    # observation; the field's photometric pull at sparse views can move them off.  Interpolated,
+    # completed and given labels (the data's own, noisy ones) are free.
+    anchor_weight: float = 0.0
     correction_side: str = "left"  # P = Exp(xi) P0 (paper) | "right": P = P0 Exp(xi)
     beta_min: float = 0.1
     transient_weight: float = 0.01

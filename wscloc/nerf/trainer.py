@@ -99,8 +99,15 @@ class Trainer:
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(cfg.seed)
             self.model: WFTNeRF = build_model(cfg, data.histograms, np.asarray(tau)).to(self.device)
+        # the frames bundle adjustment placed, held by the anchor (cfg.anchor_weight); three or
+        # more of them fix the gauge themselves, so the mean gauge's projection, which would
+        # move them with every other frame's correction, is left out
+        self.anchored = torch.as_tensor([data.flags.get(n) == "registered" for n in data.names], dtype=torch.bool)
+        gauge = cfg.gauge
+        if cfg.anchor_weight > 0 and int(self.anchored.sum()) >= 3 and gauge == "mean":
+            gauge = "none"
         self.poses = PoseCorrections(self.norm.c2w_to_normalised(data.init_c2w), use_scale=cfg.use_scale,
-                                     gauge=cfg.gauge, side=cfg.correction_side).to(self.device)
+                                     gauge=gauge, side=cfg.correction_side).to(self.device)
         kps = None if cfg.uniform_rays else data.keypoints
         parts = None if cfg.uniform_rays else data.partners
         self.rays = TrainingRays(data.images, K, [k.dist for k in data.intrinsics], kps, parts)
@@ -251,6 +258,9 @@ class Trainer:
             loss = loss + terms["regularization"]
         if c.prior_weight > 0:  # the "prior" gauge's regulariser; with "mean" a pull toward the labels
             loss = loss + c.prior_weight * self.poses.prior().to(loss.dtype)
+        if c.anchor_weight > 0 and bool(self.anchored.any()):
+            terms["anchor"] = c.anchor_weight * self.poses.prior(self.anchored)
+            loss = loss + terms["anchor"].to(loss.dtype)
         return loss, terms, out, target
 
     def _update(self, loss: torch.Tensor, frames: torch.Tensor, p: float) -> None:
