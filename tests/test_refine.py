@@ -80,6 +80,28 @@ def test_a_query_from_elsewhere_falls_back_to_the_regressor(tiny_room, room_map)
     assert res.to_dict()["fell_back"] == res.reason and res.to_dict()["refined"] is False
 
 
+def test_the_regressor_start_renders_at_its_own_width(room_map):
+    """The regressor's start is the one that costs a render: it renders (and matches) at most
+    ``regressor_width`` wide, while the stored views match at the full matching width."""
+    sizes = []
+
+    class Recording(FieldMap):
+        def drawer(self, image, like_frame):
+            draw = super().drawer(image, like_frame)
+
+            def recorded(c2w, K_):
+                sizes.append((K_.width, K_.height))
+                return draw(c2w, K_)
+
+            return recorded
+
+    cfg = refine.RefineConfig(regressor_width=120)
+    everything = frozenset(room_map.names)  # no stored view as a start: the regressor's is the only one
+    res = Refiner(Recording(room_map.map.renderer), room_map.keyframes, K, cfg).refine(
+        room_map.images["f2"], room_map.poses[2], exclude=everything)
+    assert sizes == [(120, 90)] and res.start == "regressor" and res.inliers > 0
+
+
 def test_calibration_is_fitted_on_kept_frames_and_separates_good_from_bad(room_map):
     refiner = Refiner(room_map.map, room_map.keyframes, K)
     regressor = {n: _offset(P, np.array([0.05, 0.0, 0.02]), np.array([0.0, 2.0, 0.0]))

@@ -28,7 +28,7 @@ import json
 import math
 import re
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -68,14 +68,19 @@ FEATURES = ("log_inliers", "inlier_ratio", "reprojection_px", "log_agreeing_star
 class RefineConfig:
     """Settings of `Refiner`."""
 
-    # fewer inliers than label completion asks for: the calibration, not this count, decides
-    match: RenderMatchConfig = field(default_factory=lambda: RenderMatchConfig(width=160, min_inliers=20))
+    # fewer inliers than label completion asks for: the calibration, not this count, decides.
+    # 240 px wide: on the room's 320 x 240 frames, 160 px gave 0.039 m / 1.04 deg and 58 % within
+    # 25 cm / 2 deg, 240 px 0.026 m / 0.69 deg and 71 %, 320 px no better (docs/BENCHMARKS.md)
+    match: RenderMatchConfig = field(default_factory=lambda: RenderMatchConfig(width=240, min_inliers=20))
     retrieved: int = 16  # kept frames most like the query tried as starts (each costs a match, no render)
     pool: bool = True  # one more PnP on the inliers of all the starts that reached the best answer
     polish_rounds: int = 0  # render rounds at the best start's answer (each costs a render)
     # render at the regressor's pose also when a kept-frame start placed the query (else only
     # when none did: a render costs more than all the kept-frame starts together)
     always_regressor: bool = False
+    # the regressor's start renders and matches at most this wide: a render's cost grows with
+    # its pixels, and the stored views (real images, no render) carry the precision
+    regressor_width: int = 160
     success_m: float = 0.25  # what the confidence is the probability of: within this ...
     success_deg: float = 2.0  # ... and this; starts agree within the same tolerance
     min_probability: float = 0.5  # below: the regressor's pose is the answer
@@ -315,8 +320,9 @@ class Refiner:
         placed = [r for _, r in results if r.accepted]
         wanted = not placed or cfg.always_regressor
         if regressor_c2w is not None and wanted and not any(self._close(r.c2w, regressor_c2w) for r in placed):
-            results.append(("regressor", render_and_match(image, self.intrinsics, regressor_c2w, draw, one,
-                                                          query=query)))
+            small = replace(one, width=min(one.width, cfg.regressor_width))
+            results.append(("regressor", render_and_match(image, self.intrinsics, regressor_c2w, draw, small,
+                                                          query=query if small.width == one.width else None)))
         return results, query, draw
 
     def _pooled(self, results, best: MatchedPose) -> MatchedPose | None:
