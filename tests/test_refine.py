@@ -102,6 +102,23 @@ def test_the_regressor_start_renders_at_its_own_width(room_map):
     assert sizes == [(120, 90)] and res.start == "regressor" and res.inliers > 0
 
 
+def test_refiners_of_two_models_match_each_query_against_the_stored_views_once(tiny_room, room_map, monkeypatch):
+    truth = tiny_room.trajectory(3, start=0.1, span=0.8 * np.pi)[1]
+    image = _image(tiny_room.scene, truth)
+    starts = [_offset(truth, np.array([0.1, 0.0, 0.05]), np.array([2.0, 0.0, 1.0])),
+              _offset(truth, np.array([0.4, 0.2, 0.0]), np.array([0.0, 120.0, 0.0]))]
+    alone = [Refiner(room_map.map, room_map.keyframes, K).refine(image, P) for P in starts]
+    calls = []
+    counted = refine.render_and_match
+    monkeypatch.setattr(refine, "render_and_match", lambda *a, **k: calls.append(1) or counted(*a, **k))
+    shared: dict = {}
+    together = [Refiner(room_map.map, room_map.keyframes, K, shared_starts=shared).refine(image, P) for P in starts]
+    assert len(shared) == 1 and len(calls) == len(room_map.keyframes.frames)  # the second model: none
+    for a, b in zip(alone, together):
+        assert np.allclose(a.c2w, b.c2w) and (a.inliers, a.start, a.refined) == (b.inliers, b.start, b.refined)
+    assert together[1].seconds["match"] < together[0].seconds["match"]  # time not spent is not reported
+
+
 def test_calibration_is_fitted_on_kept_frames_and_separates_good_from_bad(room_map):
     refiner = Refiner(room_map.map, room_map.keyframes, K)
     regressor = {n: _offset(P, np.array([0.05, 0.0, 0.02]), np.array([0.0, 2.0, 0.0]))

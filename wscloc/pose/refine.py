@@ -24,6 +24,7 @@ Poses are rigid c2w in the map's frame (the run's label frame); distances in lab
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import re
@@ -295,11 +296,14 @@ class Refiner:
 
     def __init__(self, field_map: FieldMap, keyframes: Keyframes, intrinsics: Intrinsics,
                  cfg: RefineConfig | None = None, calibration: Calibration | None = None,
-                 units_per_metre: float = 1.0):
+                 units_per_metre: float = 1.0, shared_starts: dict | None = None):
         self.map, self.keyframes, self.intrinsics = field_map, keyframes, intrinsics
         self.cfg = cfg or RefineConfig()
         self.calibration = calibration
         self.units_per_metre = float(units_per_metre)
+        # the kept-frame starts of a query do not depend on the regressor: refiners of several
+        # models of one map that share this dict match each query against the stored views once
+        self.shared_starts = shared_starts
 
     def _close(self, a, b) -> bool:
         return pose_close(a, b, self.cfg.success_m, self.cfg.success_deg, self.units_per_metre)
@@ -310,13 +314,23 @@ class Refiner:
         ``always_regressor`` unless an answer already agrees with it."""
         cfg = self.cfg
         one = RenderMatchConfig(**{**asdict(cfg.match), "iterations": 1})
-        query = query_features(image, self.intrinsics, one)
-        near = self.keyframes.nearest(image, retrieved, exclude)
-        draw = self.map.drawer(image, near[0].name if near else None)
-        results: list[tuple[str, MatchedPose]] = []
-        for kf in near:
-            results.append((kf.name, render_and_match(image, self.intrinsics, kf.c2w, draw, one, query=query,
-                                                      first_view=kf.view)))
+        key = None
+        if self.shared_starts is not None:
+            image = np.ascontiguousarray(image)
+            key = (hashlib.sha1(image.tobytes()).hexdigest(), image.shape, exclude, retrieved, json.dumps(asdict(one)),
+                   tuple(kf.name for kf in self.keyframes.frames))
+        if key is not None and key in self.shared_starts:
+            kept, query, draw = self.shared_starts[key]
+            kept = [(n, replace(r, seconds={k: 0.0 for k in r.seconds})) for n, r in kept]  # not spent again
+        else:
+            query = query_features(image, self.intrinsics, one)
+            near = self.keyframes.nearest(image, retrieved, exclude)
+            draw = self.map.drawer(image, near[0].name if near else None)
+            kept = [(kf.name, render_and_match(image, self.intrinsics, kf.c2w, draw, one, query=query,
+                                               first_view=kf.view)) for kf in near]
+            if key is not None:
+                self.shared_starts[key] = (kept, query, draw)
+        results: list[tuple[str, MatchedPose]] = list(kept)
         placed = [r for _, r in results if r.accepted]
         wanted = not placed or cfg.always_regressor
         if regressor_c2w is not None and wanted and not any(self._close(r.c2w, regressor_c2w) for r in placed):
@@ -434,7 +448,8 @@ def read_query(path, K: Intrinsics) -> np.ndarray:
 
 
 def load_refiner(run: RunDir, localizer, cfg: RefineConfig | None = None, device=None,
-                 log: Callable[[str], None] = lambda m: None, field_map: FieldMap | None = None) -> Refiner:
+                 log: Callable[[str], None] = lambda m: None, field_map: FieldMap | None = None,
+                 shared_starts: dict | None = None) -> Refiner:
     """The refiner of RUN for the regressor ``localizer`` (a `wscloc.pose.localize.Localizer`):
     the run's radiance field, its kept frames' stored views, and the calibration, read from
     RUN/refine/ when it was fitted for this field, model and configuration, else fitted on the
@@ -447,7 +462,7 @@ def load_refiner(run: RunDir, localizer, cfg: RefineConfig | None = None, device
     keyframes = _stored_views(run, field_map, images, matching_size(K, cfg.match.width))
     meta = localizer.meta
     upm = float(meta.get("units_per_metre") or 1.0)
-    refiner = Refiner(field_map, keyframes, K, cfg, None, upm)
+    refiner = Refiner(field_map, keyframes, K, cfg, None, upm, shared_starts)
     model_dir = meta.get("model_dir") or "pose"
     key = {"model_dir": model_dir, "model_steps": meta.get("steps"), "config": asdict(cfg),
            "field": str(latest_checkpoint(run.nerf_dir) or ""),

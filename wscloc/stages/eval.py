@@ -231,6 +231,15 @@ class Evaluation:
     aligned_pred: dict = field(default_factory=dict)  # model name -> (M, 4, 4) in ground truth
     refined_pred: dict = field(default_factory=dict)  # model name -> (M, 4, 4) its refined answers, label frame
     renderer: object = None  # the radiance field (wscloc.nerf.api.NerfRenderer) when there is one
+    # refinement: one map for every model, and the kept-frame starts of each query, matched once
+    shared_starts: dict = field(default_factory=dict)
+    _field_map: object = None
+
+    @property
+    def field_map(self) -> FieldMap:
+        if self._field_map is None:
+            self._field_map = FieldMap(self.renderer)
+        return self._field_map
 
     @property
     def main(self) -> PoseModel:
@@ -434,7 +443,7 @@ def _refined_metrics(ev: Evaluation, m: PoseModel, log) -> None:
     localizer = _localizer(m, ev.device, ev.train)
     localizer.meta["model_dir"] = m.name
     refiner = load_refiner(ev.run, localizer, RefineConfig(), device=str(ev.device), log=log,
-                           field_map=FieldMap(ev.renderer))
+                           field_map=ev.field_map, shared_starts=ev.shared_starts)
     answers = [refiner.refine(read_query(ev.run.image_path(f), refiner.intrinsics), P)
                for f, P in zip(ev.test, ev.predictions[m.name])]
     ev.refined_pred[m.name] = np.stack([a.c2w for a in answers])
