@@ -221,6 +221,23 @@ def compute_normalization(
     return SceneNormalization(centre=centre, scale=scale, near=near, far=far, source=source)
 
 
+def frame_depths(c2w: np.ndarray, K: list[np.ndarray], sizes: list[tuple[int, int]], points: np.ndarray | None,
+                 norm: SceneNormalization, min_points: int = 10) -> np.ndarray:
+    """(F,) each camera's median z-depth of the `robust_scene_points` inside its image, in
+    normalised units; a camera that sees fewer than ``min_points`` gets the median of the
+    others, or the middle of near / far when none sees enough."""
+    fallback = 0.5 * (norm.near + norm.far)
+    pts = robust_scene_points(points, c2w) if points is not None and len(points) >= min_points else None
+    out = np.full(len(c2w), np.nan)
+    if pts is not None and len(pts) >= min_points:
+        for i, (P, Kk, size) in enumerate(zip(c2w, K, sizes)):
+            ok, z = _in_view(pts, Kk, P, size)
+            if int(ok.sum()) >= min_points:
+                out[i] = float(np.median(z[ok])) / norm.scale
+    seen = np.isfinite(out)
+    return np.where(seen, out, float(np.median(out[seen])) if seen.any() else fallback)
+
+
 # -- ray batches --------------------------------------------------------------------------------
 
 

@@ -35,7 +35,7 @@ from .model import WFTNeRF, build_model
 from .occupancy import render_rays_auto
 from .poses import PoseCorrections
 from .render import Rays, camera_rays
-from .sampling import RayBatch, SceneNormalization, TrainingRays, compute_normalization
+from .sampling import RayBatch, SceneNormalization, TrainingRays, compute_normalization, frame_depths
 
 
 class TrainingDiverged(WsclocError):
@@ -108,6 +108,8 @@ class Trainer:
             gauge = "none"
         self.poses = PoseCorrections(self.norm.c2w_to_normalised(data.init_c2w), use_scale=cfg.use_scale,
                                      gauge=gauge, side=cfg.correction_side).to(self.device)
+        self._anchor_depth = torch.as_tensor(frame_depths(data.init_c2w, K, sizes, data.points, self.norm),
+                                             dtype=torch.float64, device=self.device)
         kps = None if cfg.uniform_rays else data.keypoints
         parts = None if cfg.uniform_rays else data.partners
         self.rays = TrainingRays(data.images, K, [k.dist for k in data.intrinsics], kps, parts)
@@ -259,9 +261,20 @@ class Trainer:
         if c.prior_weight > 0:  # the "prior" gauge's regulariser; with "mean" a pull toward the labels
             loss = loss + c.prior_weight * self.poses.prior().to(loss.dtype)
         if c.anchor_weight > 0 and bool(self.anchored.any()):
-            terms["anchor"] = c.anchor_weight * self.poses.prior(self.anchored)
+            terms["anchor"] = c.anchor_weight * self.anchor_loss()
             loss = loss + terms["anchor"].to(loss.dtype)
         return loss, terms, out, target
+
+    def anchor_loss(self) -> torch.Tensor:
+        """Mean over the anchored frames of the image motion their corrections cause, squared:
+        the camera centre's shift over the frame's median scene depth, and the rotation (rad).
+        In these units one weight holds a room and a street alike (a normalised unit is 2 m of
+        the room and 50 m of the street)."""
+        a = self.anchored.to(self.device)
+        P, P0 = self.poses.c2w()[a], self.poses.init_c2w[a]
+        shift = ((P[:, :3, 3] - P0[:, :3, 3]).norm(dim=-1) / self._anchor_depth[a]) ** 2
+        turn = (self.poses.xi()[a, 3:6] ** 2).sum(-1)
+        return (shift + turn).mean()
 
     def _update(self, loss: torch.Tensor, frames: torch.Tensor, p: float) -> None:
         """One optimiser step of the field and, once pose updates have begun, of the
