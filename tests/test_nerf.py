@@ -24,8 +24,8 @@ from wscloc.nerf.config import NerfConfig, make_config
 from wscloc.nerf.data import TrainingData
 from wscloc.nerf.losses import nerfw_loss
 from wscloc.nerf.render import Rays, camera_rays, render_rays, sample_pdf
-from wscloc.nerf.sampling import (TrainingRays, bilinear, compute_normalization, match_table, robust_scene_points,
-                                  triangulate_matches)
+from wscloc.nerf.sampling import (SceneNormalization, TrainingRays, bilinear, compute_normalization, frame_depths,
+                                  match_table, robust_scene_points, triangulate_matches)
 from wscloc.metrics import aligned_pose_errors
 from wscloc.nerf.trainer import Trainer, TrainingDiverged
 
@@ -448,6 +448,24 @@ def test_normalization_ignores_far_outliers_and_points_behind_the_cameras(scene6
     # the selection drops exactly the outliers: without it they would stretch the box a hundredfold
     kept = robust_scene_points(np.concatenate([points, far, behind]), P)
     assert np.array_equal(kept, robust_scene_points(points, P))
+
+
+def test_frame_depths_are_the_median_depth_of_the_points_each_camera_sees():
+    """Two cameras facing a wall of points 4 units ahead, one 6 units ahead of it; a third
+    facing away sees nothing and takes the median of the others."""
+    from wscloc.geometry.camera import Intrinsics
+
+    K = Intrinsics(40, 30, 30.0, 30.0, 19.5, 14.5)
+    P = np.stack([np.eye(4)] * 3)
+    P[1, :3, 3] = [0.5, 0.0, -2.0]
+    P[2, :3, :3] = np.diag([1.0, -1.0, -1.0])  # facing -z: the wall is behind it
+    g = np.linspace(-1.5, 1.5, 15)
+    wall = np.stack(np.meshgrid(g, g, [4.0]), -1).reshape(-1, 3)
+    norm = SceneNormalization(np.zeros(3), 2.0, 0.1, 5.0)
+    d = frame_depths(P, [K.K] * 3, [(40, 30)] * 3, wall, norm)
+    assert d[0] == pytest.approx(4.0 / 2.0) and d[1] == pytest.approx(6.0 / 2.0)
+    assert d[2] == pytest.approx(np.median(d[:2]))
+    assert np.allclose(frame_depths(P, [K.K] * 3, [(40, 30)] * 3, None, norm), 0.5 * (0.1 + 5.0))
 
 
 def test_ray_batches_keypoints_and_colours(scene6):
