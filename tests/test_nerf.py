@@ -598,7 +598,7 @@ def test_the_anchor_holds_the_sfm_registered_frames_and_frees_the_others():
     assert np.median(t1[~exact]) < 0.8 * np.median(t0[~exact]), (t0[~exact], t1[~exact])
     assert np.median(r1[~exact]) < 0.75 * np.median(r0[~exact]), (r0[~exact], r1[~exact])
     # without the anchor the mean gauge is kept
-    assert Trainer(data, _fit_cfg(steps=1)).poses.gauge == "mean"
+    assert Trainer(data, _fit_cfg(steps=1, anchor_weight=0.0)).poses.gauge == "mean"
 
 
 def test_resume_matches_uninterrupted(tmp_path):

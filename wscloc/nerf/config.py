@@ -61,11 +61,13 @@ class NerfConfig:
     use_scale: bool = True  # ablation: False = SE(3) corrections only
     gauge: str = "mean"  # mean | first | prior | none (see wscloc.nerf.poses)
     prior_weight: float = 0.0
-    # Pull of the SfM-registered frames toward their labels: anchor_weight * the mean of
-    # ||xi||^2 over them.  Bundle adjustment has already fitted those poses to every 2D-3D
-    # observation; the field's photometric pull at sparse views can move them off.  Interpolated,
-    # completed and given labels (the data's own, noisy ones) are free.
-    anchor_weight: float = 0.0
+    # Beyond the paper: a pull of the SfM-registered frames toward their labels, anchor_weight *
+    # the mean over them of the squared image motion of their corrections (Trainer.anchor_loss).
+    # Bundle adjustment has already fitted those poses to every 2D-3D observation, and at sparse
+    # views the field's photometric pull moved them off: without it the registered frames ended
+    # 1.5x (room), 3x (object) and 4x (street) worse than SfM's.  Interpolated, completed and
+    # given labels (the data's own, noisy ones) are free.  The paper preset sets 0.
+    anchor_weight: float = 1000.0
     correction_side: str = "left"  # P = Exp(xi) P0 (paper) | "right": P = P0 Exp(xi)
     beta_min: float = 0.1
     transient_weight: float = 0.01
