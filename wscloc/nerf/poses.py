@@ -157,11 +157,9 @@ class PoseCorrections(nn.Module):
             if self.use_scale:
                 self.sigma.sub_(delta[:, 6:])
 
-    def prior(self, frames: torch.Tensor | None = None) -> torch.Tensor:
-        """mean ||xi||^2 over the free frames (the ``prior`` gauge's regulariser), or over the
-        frames of the (F,) bool mask ``frames``."""
-        sq = (self.xi() ** 2).sum(-1)
-        return sq.mean() if frames is None else sq[frames.to(sq.device)].mean()
+    def prior(self) -> torch.Tensor:
+        """mean ||xi||^2 over the free frames (the ``prior`` gauge's regulariser)."""
+        return (self.xi() ** 2).sum(-1).mean()
 
     def update_size(self) -> dict:
         """Size of the current corrections (normalised units and degrees): mean and max."""

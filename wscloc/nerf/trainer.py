@@ -108,8 +108,10 @@ class Trainer:
             gauge = "none"
         self.poses = PoseCorrections(self.norm.c2w_to_normalised(data.init_c2w), use_scale=cfg.use_scale,
                                      gauge=gauge, side=cfg.correction_side).to(self.device)
-        self._anchor_depth = torch.as_tensor(frame_depths(data.init_c2w, K, sizes, data.points, self.norm),
-                                             dtype=torch.float64, device=self.device)
+        self._anchor_depth = None  # (F,) median scene depth per frame, what the anchor divides a shift by
+        if cfg.anchor_weight > 0 and bool(self.anchored.any()):
+            self._anchor_depth = torch.as_tensor(frame_depths(data.init_c2w, K, sizes, data.points, self.norm),
+                                                 dtype=torch.float64, device=self.device)
         kps = None if cfg.uniform_rays else data.keypoints
         parts = None if cfg.uniform_rays else data.partners
         self.rays = TrainingRays(data.images, K, [k.dist for k in data.intrinsics], kps, parts)
@@ -260,18 +262,18 @@ class Trainer:
             loss = loss + terms["regularization"]
         if c.prior_weight > 0:  # the "prior" gauge's regulariser; with "mean" a pull toward the labels
             loss = loss + c.prior_weight * self.poses.prior().to(loss.dtype)
-        if c.anchor_weight > 0 and bool(self.anchored.any()):
-            terms["anchor"] = c.anchor_weight * self.anchor_loss()
+        if self._anchor_depth is not None:
+            terms["anchor"] = c.anchor_weight * self.anchor_loss(c2w_all)
             loss = loss + terms["anchor"].to(loss.dtype)
         return loss, terms, out, target
 
-    def anchor_loss(self) -> torch.Tensor:
+    def anchor_loss(self, c2w_all: torch.Tensor) -> torch.Tensor:
         """Mean over the anchored frames of the image motion their corrections cause, squared:
         the camera centre's shift over the frame's median scene depth, and the rotation (rad).
         In these units one weight holds a room and a street alike (a normalised unit is 2 m of
-        the room and 50 m of the street)."""
+        the room and 50 m of the street).  ``c2w_all``: the corrected poses (`PoseCorrections.c2w`)."""
         a = self.anchored.to(self.device)
-        P, P0 = self.poses.c2w()[a], self.poses.init_c2w[a]
+        P, P0 = c2w_all[a], self.poses.init_c2w[a]
         shift = ((P[:, :3, 3] - P0[:, :3, 3]).norm(dim=-1) / self._anchor_depth[a]) ** 2
         turn = (self.poses.xi()[a, 3:6] ** 2).sum(-1)
         return (shift + turn).mean()
