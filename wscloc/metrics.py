@@ -193,14 +193,15 @@ def label_quality(
     missing = [n for n in names if n not in gt_c2w]
     if missing:
         raise WsclocError(f"label quality: no ground truth for {len(missing)} labelled frame(s): {', '.join(missing[:5])}")
-    dropped = sum(1 for n, st in (status or {}).items() if st == "dropped" and n not in label_c2w)
-    status = {n: (status or {}).get(n, "given") for n in names}
+    listed = status or {}
+    status = {n: listed.get(n, "given") for n in names}
     out: dict = {
         "frames": int(total if total is not None else len(gt_c2w)),
         "labelled": len(names),
-        **{s: sum(1 for n in names if status[n] == s) for s in STATUSES},
+        **{s: sum(1 for n in names if status[n] == s) for s in STATUSES if s != "dropped"},
+        # dropped frames have no label: they are counted from the statuses given
+        "dropped": sum(1 for st in listed.values() if st == "dropped"),
     }
-    out["dropped"] += dropped  # frames without a label that the labels list as dropped
     if len(names) < MIN_ALIGNMENT_FRAMES:
         out["note"] = "fewer than 3 labelled frames: no Sim(3) alignment"
         return out
