@@ -49,11 +49,17 @@ def _summary(t: np.ndarray, r: np.ndarray) -> dict:
             "recalls": {f"{a:g}m/{b:g}deg": float(np.mean((t < a) & (r < b))) for a, b in RECALLS}}
 
 
-def measure(run: RunDir, model: str | None, every: int, cfg: RefineConfig, log) -> dict:
+def map_alignment(run: RunDir) -> dict | None:
+    """The Sim(3) to ground truth of the map's own labels (RUN/labels/refined/quality.json)."""
+    path = run.labels_dir("refined") / "quality.json"
+    return json.loads(path.read_text()).get("alignment") if path.is_file() else None
+
+
+def measure(run: RunDir, model: str | None, every: int, cfg: RefineConfig, log, align: str = "model") -> dict:
     localizer = Localizer.from_run(run, device="cpu", name=model)
-    sim3 = localizer.meta.get("label_to_gt")
+    sim3 = localizer.meta.get("label_to_gt") if align == "model" else map_alignment(run)
     if not sim3:
-        raise SystemExit(f"{run.path}: the model has no Sim(3) to ground truth; nothing to measure against")
+        raise SystemExit(f"{run.path}: no Sim(3) to ground truth ({align}); nothing to measure against")
     tick = time.perf_counter()
     refiner = load_refiner(run, localizer, cfg, device="cpu", log=log)
     setup = time.perf_counter() - tick
@@ -73,6 +79,7 @@ def measure(run: RunDir, model: str | None, every: int, cfg: RefineConfig, log) 
     seconds = {k: float(np.mean([a.seconds[k] for a in answers])) for k in ("total", "render", "match", "pnp")}
     return {
         "run": str(run.path), "model": localizer.meta.get("model_dir"), "queries": len(test), "every": every,
+        "align": align,
         "config": asdict(cfg), "setup_seconds": setup, "threads": torch.get_num_threads(),
         "errors": {k: _summary(*v) for k, v in rows.items()},
         "refined": int(sum(a.refined for a in answers)),
@@ -82,6 +89,7 @@ def measure(run: RunDir, model: str | None, every: int, cfg: RefineConfig, log) 
         "seconds_per_query": seconds,
         "per_frame": [{"name": f.name, "probability": a.probability, "refined": a.refined, "start": a.start,
                        "inliers": a.inliers, "agreeing_starts": a.agreeing_starts,
+                       "centre_spread_m": a.centre_spread_m,
                        "regressor": [float(rows["regressor"][0][i]), float(rows["regressor"][1][i])],
                        "refined_pose": [float(rows["refined pose"][0][i]), float(rows["refined pose"][1][i])]}
                       for i, (f, a) in enumerate(zip(test, answers))],
@@ -114,6 +122,9 @@ def main(argv=None) -> int:
     ap.add_argument("--width", type=int, default=None, help="matching width (default: RefineConfig's)")
     ap.add_argument("--min-inliers", type=int, default=None, help="PnP inliers to accept a pose")
     ap.add_argument("--out", default=None, help="JSON results")
+    ap.add_argument("--align", choices=("model", "map"), default="model",
+                    help="the Sim(3) to ground truth: the pose model's training labels' (as eval), or the map's "
+                         "refined labels' (for a map trained apart from the model's labels)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     cfg = RefineConfig()
@@ -125,7 +136,8 @@ def main(argv=None) -> int:
         cfg.match.width = args.width
     if args.min_inliers is not None:
         cfg.match.min_inliers = args.min_inliers
-    res = measure(RunDir(args.run), args.model, args.every, cfg, lambda m: print(m, file=sys.stderr, flush=True))
+    res = measure(RunDir(args.run), args.model, args.every, cfg, lambda m: print(m, file=sys.stderr, flush=True),
+                  args.align)
     print(report(res))
     if args.out:
         Path(args.out).write_text(json.dumps(res, indent=1))

@@ -58,6 +58,8 @@ def test_a_known_pose_offset_is_recovered_and_the_starts_agree(tiny_room, room_m
     assert np.array_equal(res.regressor_c2w, start)
     assert res.inliers >= 25 and res.inlier_ratio > 0.5 and res.reprojection_px < 1.0
     assert res.agreeing_starts >= 1 and set(res.seconds) >= {"render", "match", "pnp", "total"}
+    # the inliers pin the centre to well under the 1 cm the answer is off
+    assert res.accepted and 0 < res.centre_spread_m < 0.005
     # the nearest kept frames by the global descriptor are the nearest along the arc
     assert [kf.name for kf in room_map.keyframes.nearest(room_map.images["f3"], 3)][0] == "f3"
     assert "f3" not in [kf.name for kf in room_map.keyframes.nearest(room_map.images["f3"], 3, frozenset(["f3"]))]
@@ -78,6 +80,7 @@ def test_a_query_from_elsewhere_falls_back_to_the_regressor(tiny_room, room_map)
     assert not res.refined and res.probability < 0.5 and res.reason
     assert np.array_equal(res.c2w, start)  # the answer is the regressor's pose, and says so
     assert res.to_dict()["fell_back"] == res.reason and res.to_dict()["refined"] is False
+    assert not res.accepted and res.to_dict()["centre_spread_m"] is None  # no inliers, no spread
 
 
 def test_the_regressor_start_renders_at_its_own_width(room_map):
@@ -124,11 +127,14 @@ def test_calibration_is_fitted_on_kept_frames_and_separates_good_from_bad(room_m
     regressor = {n: _offset(P, np.array([0.05, 0.0, 0.02]), np.array([0.0, 2.0, 0.0]))
                  for n, P in zip(room_map.names, room_map.poses)}
     cal, rows = calibrate(refiner, room_map.images, regressor)
-    assert len(rows) == 2 * len(room_map.names) and cal.samples == len(rows)
+    assert len(rows) == 3 * len(room_map.names) and {r["kind"] for r in rows} == {"query", "farther", "elsewhere"}
+    # only accepted answers are fitted: the others fall back whatever the calibration says
+    assert cal.samples == sum(r["accepted"] for r in rows)
     assert 0 < cal.positives < cal.samples  # placed as queries: within; as from elsewhere: mostly not
     assert all(r["within"] for r in rows if r["kind"] == "query")
-    good = [cal.probability(np.array([r[f] for f in FEATURES])) for r in rows if r["within"]]
-    bad = [cal.probability(np.array([r[f] for f in FEATURES])) for r in rows if not r["within"]]
+    fitted = [r for r in rows if r["accepted"]]
+    good = [cal.probability(np.array([r[f] for f in FEATURES])) for r in fitted if r["within"]]
+    bad = [cal.probability(np.array([r[f] for f in FEATURES])) for r in fitted if not r["within"]]
     # the room's textures repeat, so a wrong pose can gather support: most, not all, are told apart
     assert np.mean(np.array(good) > 0.5) >= 0.75 and np.mean(np.array(bad) < 0.5) >= 0.75
     assert np.mean(good) > np.mean(bad) + 0.4

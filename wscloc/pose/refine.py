@@ -54,6 +54,7 @@ from ..render_match import (
     RenderMatchConfig,
     matching_size,
     pose_from_points,
+    pose_spread,
     query_features,
     render_and_match,
     window_depth,
@@ -62,7 +63,14 @@ from ..run_dir import RunDir
 
 # the kept frames whose refined poses the map's views are trusted at (not "interpolated")
 MAP_STATUSES = ("registered", "given", "completed")
-FEATURES = ("log_inliers", "inlier_ratio", "reprojection_px", "log_agreeing_starts")
+# log_centre_spread: how loosely the inliers fix the camera centre (`pose_spread`, metres).
+# Points all far along the view (a street's far end) fix the rotation but not the position:
+# on the street such answers had 60-170 inliers and were 0.5-1.5 m off.
+FEATURES = ("log_inliers", "inlier_ratio", "reprojection_px", "log_agreeing_starts", "log_centre_spread")
+# how calibrate() places each kept frame (part of a stored calibration's key)
+CALIBRATION_KINDS = ("query", "farther", "elsewhere")
+# the spread of an answer with no inlier correspondences (the worst the feature takes)
+MAX_SPREAD_M = 10.0
 
 
 @dataclass
@@ -245,12 +253,14 @@ class RefinedPose:
     regressor_c2w: np.ndarray
     refined_c2w: np.ndarray  # the best refined pose (kept even when it fell back)
     refined: bool  # the answer is the refined pose
+    accepted: bool  # the best refined pose passed PnP's checks (if not, it fell back whatever its probability)
     probability: float
     inliers: int
     matches: int
     reprojection_px: float
     agreement: float  # share of the starts with an accepted answer whose answer is the best one's
     agreeing_starts: int  # other starts that reached the best answer (within the tolerance)
+    centre_spread_m: float  # first-order standard deviation of the camera centre from the inliers (metres)
     start: str  # where the best answer started: "regressor" or a kept frame's name
     reason: str  # why it fell back ("" when refined)
     seconds: dict
@@ -260,7 +270,8 @@ class RefinedPose:
         return self.inliers / self.matches if self.matches else 0.0
 
     def features(self) -> np.ndarray:
-        return evidence(self.inliers, self.inlier_ratio, self.reprojection_px, self.agreeing_starts)
+        return evidence(self.inliers, self.inlier_ratio, self.reprojection_px, self.agreeing_starts,
+                        self.centre_spread_m)
 
     def to_dict(self) -> dict:
         r = self.reprojection_px
@@ -268,13 +279,29 @@ class RefinedPose:
                 "matches": int(self.matches), "inlier_ratio": self.inlier_ratio,
                 "reprojection_px": r if math.isfinite(r) else None, "agreement": float(self.agreement),
                 "agreeing_starts": int(self.agreeing_starts),
+                "centre_spread_m": float(self.centre_spread_m) if math.isfinite(self.centre_spread_m) else None,
                 "start": self.start, "fell_back": (self.reason or None) if not self.refined else None,
                 "seconds": {k: round(v, 4) for k, v in self.seconds.items()}}
 
 
-def evidence(inliers: int, ratio: float, reprojection_px: float, agreeing: int, ransac_px: float = 2.0) -> np.ndarray:
+def evidence(inliers: int, ratio: float, reprojection_px: float, agreeing: int, centre_spread_m: float,
+             ransac_px: float = 2.0) -> np.ndarray:
     reproj = reprojection_px if math.isfinite(reprojection_px) else ransac_px  # no inliers: the worst
-    return np.array([math.log1p(inliers), ratio, min(reproj, ransac_px), math.log1p(agreeing)], np.float64)
+    spread = min(centre_spread_m, MAX_SPREAD_M) if math.isfinite(centre_spread_m) else MAX_SPREAD_M
+    return np.array([math.log1p(inliers), ratio, min(reproj, ransac_px), math.log1p(agreeing),
+                     math.log(spread + 1e-3)], np.float64)
+
+
+def centre_spread(res: MatchedPose, intrinsics: Intrinsics, width: int, units_per_metre: float) -> float:
+    """`pose_spread`'s camera-centre standard deviation of an answer, in metres, for image noise
+    at its median reprojection error (inf without inlier correspondences)."""
+    if not res.accepted or res.inlier_points is None or len(res.inlier_points[0]) < 4:
+        return math.inf
+    X, xy = res.inlier_points
+    K = matching_size(intrinsics, width)
+    sigma = max(float(res.reprojection_px), 0.1) / float(np.sqrt(K.fx * K.fy))
+    centre, _ = pose_spread(X, xy, res.c2w, sigma)
+    return centre / units_per_metre
 
 
 def pose_close(a: np.ndarray, b: np.ndarray, metres: float, degrees: float, units_per_metre: float) -> bool:
@@ -389,39 +416,49 @@ class Refiner:
             answers.append(np.asarray(regressor_c2w))
         agreeing = max(0, int(sum(self._close(P, best.c2w) for P in answers)) - 1) if best.accepted else 0
         agreement = (agreeing + 1) / len(answers) if best.accepted else 0.0
-        x = evidence(best.inliers, best.inlier_ratio, best.reprojection_px, agreeing, cfg.match.ransac_px)
+        width = min(cfg.match.width, cfg.regressor_width) if best_name == "regressor" else cfg.match.width
+        spread = centre_spread(best, self.intrinsics, width, self.units_per_metre)
+        x = evidence(best.inliers, best.inlier_ratio, best.reprojection_px, agreeing, spread, cfg.match.ransac_px)
         prob = (self.calibration.probability(x) if self.calibration else float(best.accepted)) if best.accepted else 0.0
         refined = bool(best.accepted and prob >= cfg.min_probability)
         reason = "" if refined else (best.reason or f"confidence {prob:.2f} below {cfg.min_probability:g}")
         seconds["total"] = time.perf_counter() - tick
-        return RefinedPose(best.c2w if refined else raw, raw, best.c2w, refined, prob, best.inliers, best.matches,
-                           best.reprojection_px, agreement, agreeing, best_name or "", reason, seconds)
+        return RefinedPose(best.c2w if refined else raw, raw, best.c2w, refined, bool(best.accepted), prob, best.inliers, best.matches,
+                           best.reprojection_px, agreement, agreeing, spread, best_name or "", reason, seconds)
 
 
 def calibrate(refiner: Refiner, images: dict[str, np.ndarray], regressor_c2w: dict[str, np.ndarray],
               frames: int = 0) -> tuple[Calibration, list[dict]]:
     """Fit the calibration on the kept training frames, never test frames.  Each frame is placed
-    twice, its own stored view left out: as a query is (its regressor pose, the kept frames most
-    like it), and as a query from elsewhere looks (the regressor pose of the kept frame facing
-    farthest from it, only kept frames facing more than 60 deg away from it as starts).
-    Truth: the frame's refined pose."""
+    three times, its own stored view left out: as a query is (its regressor pose, the kept
+    frames most like it); farther from the map (its two nearest kept frames left out too, so that
+    it is placed from views as far as a sparse map's, where answers can be accepted and wrong);
+    and as a query from elsewhere looks (the regressor pose of the kept frame facing farthest
+    from it, only kept frames facing more than 60 deg away from it as starts).  Truth: the
+    frame's refined pose.  Only accepted answers are fitted: the others fall back whatever the
+    calibration says."""
     kfs = [kf for kf in refiner.keyframes.frames if kf.name in images and kf.name in regressor_c2w]
     if frames and len(kfs) > frames:
         kfs = [kfs[j] for j in np.linspace(0, len(kfs) - 1, frames).round().astype(int)]
     every = refiner.keyframes.frames
     facing = np.stack([kf.c2w[:3, 2] for kf in every])
+    centres = np.stack([kf.c2w[:3, 3] for kf in every])
     X, y, rows = [], [], []
     for kf in kfs:
         cos = facing @ kf.c2w[:3, 2]
         far = every[int(np.argmin(cos))]
-        near = frozenset(f.name for f, c in zip(every, cos) if c > math.cos(math.radians(60.0)))
+        away = frozenset(f.name for f, c in zip(every, cos) if c > math.cos(math.radians(60.0)))
+        nearest = frozenset(every[j].name for j in np.argsort(np.linalg.norm(centres - kf.c2w[:3, 3], axis=1))[:6])
         for kind, res in (("query", refiner.refine(images[kf.name], regressor_c2w[kf.name], frozenset([kf.name]))),
-                          ("elsewhere", refiner.refine(images[kf.name], regressor_c2w.get(far.name, far.c2w), near))):
+                          ("farther", refiner.refine(images[kf.name], regressor_c2w[kf.name], nearest | {kf.name})),
+                          ("elsewhere", refiner.refine(images[kf.name], regressor_c2w.get(far.name, far.c2w), away))):
             ok = bool(res.inliers > 0 and refiner._close(res.refined_c2w, kf.c2w))
-            X.append(res.features())
-            y.append(ok)
-            rows.append({"frame": kf.name, "kind": kind, "within": ok, **dict(zip(FEATURES, res.features().tolist()))})
-    return fit_calibration(np.array(X).reshape(len(y), len(FEATURES)), np.array(y)), rows
+            if res.accepted:
+                X.append(res.features())
+                y.append(ok)
+            rows.append({"frame": kf.name, "kind": kind, "accepted": bool(res.accepted), "within": ok,
+                         **dict(zip(FEATURES, res.features().tolist()))})
+    return fit_calibration(np.array(X).reshape(len(y), len(FEATURES)), np.array(y, dtype=bool)), rows
 
 
 # -- a run's refiner ------------------------------------------------------------------------------
@@ -466,7 +503,7 @@ def load_refiner(run: RunDir, localizer, cfg: RefineConfig | None = None, device
     model_dir = meta.get("model_dir") or "pose"
     key = {"model_dir": model_dir, "model_steps": meta.get("steps"), "config": asdict(cfg),
            "field": str(latest_checkpoint(run.nerf_dir) or ""),
-           "units_per_metre": upm, "features": list(FEATURES), "map_frames": [kf.name for kf in keyframes.frames]}
+           "units_per_metre": upm, "features": list(FEATURES), "samples": list(CALIBRATION_KINDS), "map_frames": [kf.name for kf in keyframes.frames]}
     path = calibration_path(run, model_dir)
     stored = read_json(path) if path.is_file() else None
     if stored and stored.get("key") == _jsonable(key):
