@@ -47,6 +47,9 @@ RINGS = ("dino", "phone")  # noise scaled to the ring's radius
 LEVELS = {"low": (0.1, 5.0), "high": (0.3, 15.0)}
 LABELS = ("sfm", "noisy-low", "noisy-high")
 DEFAULT_DATASETS = ("room", "street", "object", "dino", "phone")
+# what `wscloc run` sets for a built-in scene (wscloc.stages.run): the open street's rays that
+# leave the volume see the sky
+NERF_ARGS = {"street": ["--background", "sky"]}
 
 
 def make_phone(out: Path) -> None:
@@ -240,6 +243,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--labels", nargs="+", default=list(LABELS), choices=LABELS)
     ap.add_argument("--nerf-preset", default="standard", help="the NeRF the rows train (a run or NeRF preset)")
     ap.add_argument("--labels-only", action="store_true", help="measure the initial labels, train no NeRF")
+    ap.add_argument("--threads", type=int, default=0, help="torch threads of each NeRF (default: torch's own)")
     ap.add_argument("--update-docs", action="store_true", help="write the table into docs/BENCHMARKS.md")
     args = ap.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "2")
@@ -253,7 +257,9 @@ def main(argv: list[str] | None = None) -> int:
         for every in args.every:
             for labels in args.labels:
                 print(f"[{name} every {every}] {labels} ...", flush=True)
-                nerf_args = None if args.labels_only else ["--preset", args.nerf_preset]
+                nerf_args = None if args.labels_only else ["--preset", args.nerf_preset, *NERF_ARGS.get(name, [])]
+                if nerf_args and args.threads:
+                    nerf_args += ["--threads", str(args.threads)]
                 rows.append(one_row(args.work, name, every, labels, nerf_args))
                 print("    " + table(rows[-1:]).splitlines()[-1], flush=True)
     md = table(rows)
