@@ -502,14 +502,16 @@ def test_epipolar_loss_zero_at_true_poses_with_finite_difference_gradients():
     is well above that at 3 deg of rotation noise (about 2 px here), and its pose gradients are the finite
     differences'."""
     data = box_data(5, matches=True)
-    tr = Trainer(data, make_config("tiny", epipolar_weight=1.0, gauge="none"), tensorboard=False)
+    # the labels as given (rotation averaging would start from the pairs' rotations instead)
+    tr = Trainer(data, make_config("tiny", epipolar_weight=1.0, gauge="none", rotation_averaging=False),
+                 tensorboard=False)
     with torch.no_grad():
         assert float(tr.epipolar_loss(tr.poses.c2w())) < 1e-10
         tr.poses.sigma.fill_(0.3)  # one scale for every frame: epipolar geometry unchanged
         assert float(tr.epipolar_loss(tr.poses.c2w())) < 1e-10
         tr.poses.sigma.zero_()
     noisy = Trainer(dataclasses.replace(data, init_c2w=perturb(data.gt_c2w, 0.0, 3.0)),
-                    make_config("tiny", epipolar_weight=1.0, gauge="none"), tensorboard=False)
+                    make_config("tiny", epipolar_weight=1.0, gauge="none", rotation_averaging=False), tensorboard=False)
     with torch.no_grad():
         assert float(noisy.epipolar_loss(noisy.poses.c2w())) > 0.05
     g = torch.Generator().manual_seed(0)
@@ -532,7 +534,7 @@ def test_epipolar_loss_alone_recovers_relative_rotations():
     """From 6 deg of rotation noise, the epipolar loss of exact matches alone (no field) brings
     the frame-to-frame rotation errors down to a small fraction."""
     data = box_data(6, noise=(0.03, 6.0), matches=True)
-    tr = Trainer(data, make_config("tiny", epipolar_weight=1.0), tensorboard=False)
+    tr = Trainer(data, make_config("tiny", epipolar_weight=1.0, rotation_averaging=False), tensorboard=False)
     opt = torch.optim.Adam([tr.poses.rho, tr.poses.phi], lr=1e-2)
     for _ in range(1000):
         opt.zero_grad()
@@ -562,9 +564,10 @@ def rotation_errors_best_rotation(est: np.ndarray, gt: np.ndarray) -> np.ndarray
 def test_training_refines_noisy_poses_and_raises_psnr():
     """Noisy initial poses (8 cm / 6 deg, about 3-4 pixels at 40 x 30, in a 2 x 1.6 x 1.2 box)
     and exact adjacent-frame matches (as prepare's SIFT gives): within 300 steps the label
-    errors go down and the training PSNR goes up."""
+    errors go down and the training PSNR goes up (the joint optimisation's own work: from the
+    labels' rotations, not from their average over the pairs)."""
     data = box_data(8, noise=(0.08, 6.0), matches=True)
-    tr = Trainer(data, _fit_cfg(steps=300, log_every=100))
+    tr = Trainer(data, _fit_cfg(steps=300, log_every=100, rotation_averaging=False))
     e0 = aligned_pose_errors(data.init_c2w, data.gt_c2w)["summary"]
     r0 = np.median(rotation_errors_best_rotation(data.init_c2w, data.gt_c2w))
     hist = tr.train()
@@ -599,6 +602,32 @@ def test_the_anchor_holds_the_sfm_registered_frames_and_frees_the_others():
     assert np.median(r1[~exact]) < 0.75 * np.median(r0[~exact]), (r0[~exact], r1[~exact])
     # without the anchor the mean gauge is kept
     assert Trainer(data, _fit_cfg(steps=1, anchor_weight=0.0)).poses.gauge == "mean"
+
+
+def test_given_rotations_start_from_the_verified_pairs_and_registered_frames_are_held():
+    """Given labels 8 deg off: the corrections start from the rotations that the pairs' verified
+    matches say, with the camera centres as labelled; registered frames keep
+    their labels exactly.  rotation_averaging=False starts from the labels."""
+    from wscloc.geometry import rotation_distance
+
+    data = box_data(8, noise=(0.05, 8.0), matches=True)
+    exact = np.arange(8) % 3 == 0
+    data.init_c2w[exact] = data.gt_c2w[exact]
+    data.flags = {n: "registered" if e else "given" for n, e in zip(data.names, exact)}
+
+    def start(**kw):
+        return Trainer(data, _fit_cfg(steps=1, **kw)).refined_c2w()  # corrections still zero
+
+    def turn(P):
+        return np.array([rotation_distance(P[i, :3, :3], data.gt_c2w[i, :3, :3], degrees=True) for i in range(8)])
+
+    P = start()
+    assert np.allclose(P[exact], data.init_c2w[exact], atol=1e-9)
+    assert np.allclose(P[:, :3, 3], data.init_c2w[:, :3, 3], atol=1e-9)
+    # 40 x 30 pixels: a pixel is 1.7 deg, so a pair's rotation is good to a few degrees
+    before, after = turn(data.init_c2w)[~exact], turn(P)[~exact]
+    assert np.median(after) < 0.4 * np.median(before) and after.max() < 0.5 * before.max(), (before, after)
+    assert np.allclose(start(rotation_averaging=False), data.init_c2w, atol=1e-9)
 
 
 def test_resume_matches_uninterrupted(tmp_path):

@@ -68,6 +68,13 @@ class NerfConfig:
     # 1.5x (room), 3x (object) and 4x (street) worse than SfM's.  Interpolated, completed and
     # given labels (the data's own, noisy ones) are free.  The paper preset sets 0.
     anchor_weight: float = 1000.0
+    # Beyond the paper: the rotations of given labels (the data's own, noisy ones) start from the
+    # robust average of the relative rotations of prepare's verified pairs
+    # (wscloc.geometry.rotation_averaging), camera centres kept.  Along the street, from labels
+    # 5 deg off, the joint optimisation turned the rotation error into a translation error (0.10 m
+    # -> 0.35 m); the average is 0.7 deg off from 5 deg and 15 deg alike.  SfM-registered frames
+    # are held and fix the gauge.  The paper preset sets False.
+    rotation_averaging: bool = True
     correction_side: str = "left"  # P = Exp(xi) P0 (paper) | "right": P = P0 Exp(xi)
     beta_min: float = 0.1
     transient_weight: float = 0.01

@@ -24,6 +24,7 @@ from tqdm import tqdm
 from .. import distributed
 from ..device import pick_device
 from ..errors import WsclocError
+from ..geometry.rotation_averaging import average_rotations, relative_rotations
 from . import checkpoint
 from .completion import complete_frames
 from .config import NerfConfig
@@ -106,7 +107,14 @@ class Trainer:
         gauge = cfg.gauge
         if cfg.anchor_weight > 0 and int(self.anchored.sum()) >= 3 and gauge == "mean":
             gauge = "none"
-        self.poses = PoseCorrections(self.norm.c2w_to_normalised(data.init_c2w), use_scale=cfg.use_scale,
+        # Frames with an interpolated initial label train nothing until render-and-match places
+        # them (wscloc.nerf.completion): a label tens of degrees off would corrupt the field.
+        self.active = torch.as_tensor(data.fit_frames(), dtype=torch.bool)
+        if int(self.active.sum()) < 2:
+            self.active[:] = True
+        self.rotation_averaging: dict | None = None
+        start = self._averaged_rotations() if cfg.rotation_averaging else data.init_c2w
+        self.poses = PoseCorrections(self.norm.c2w_to_normalised(start), use_scale=cfg.use_scale,
                                      gauge=gauge, side=cfg.correction_side).to(self.device)
         self._anchor_depth = None  # (F,) median scene depth per frame, what the anchor divides a shift by
         if cfg.anchor_weight > 0 and bool(self.anchored.any()):
@@ -115,11 +123,6 @@ class Trainer:
         kps = None if cfg.uniform_rays else data.keypoints
         parts = None if cfg.uniform_rays else data.partners
         self.rays = TrainingRays(data.images, K, [k.dist for k in data.intrinsics], kps, parts)
-        # Frames with an interpolated initial label train nothing until render-and-match places
-        # them (wscloc.nerf.completion): a label tens of degrees off would corrupt the field.
-        self.active = torch.as_tensor(data.fit_frames(), dtype=torch.bool)
-        if int(self.active.sum()) < 2:
-            self.active[:] = True
         self.placements: dict[str, dict] = {}  # frame name -> render-and-match outcome (placed)
         self.failed_placements: dict[str, dict] = {}  # frame name -> the last failed try
         self._build_epipolar()
@@ -141,6 +144,25 @@ class Trainer:
         self._forward = distributed.data_parallel(_JointModules(self.model, self.poses), self.device,
                                                   find_unused_parameters=True)
         self.last_checkpoint: Path | None = None
+
+    def _averaged_rotations(self) -> np.ndarray:
+        """The labels (F, 4, 4) with the given frames' rotations replaced by the robust average
+        of the verified pairs' relative rotations (`average_rotations`), SfM-registered frames
+        held; the camera centres, and frames in no pair, as labelled."""
+        d = self.data
+        free = self.active.numpy() & ~self.anchored.numpy()
+        if not free.any() or not d.match_pairs:
+            return d.init_c2w
+        on = self.active.numpy()
+        pairs = [p for p in d.match_pairs if on[p[0]] and on[p[1]]]
+        rel = relative_rotations(pairs, d.intrinsics, prior=d.init_c2w[:, :3, :3], seed=self.cfg.seed)
+        R, info = average_rotations(d.init_c2w[:, :3, :3], rel, fixed=~free)
+        start = d.init_c2w.copy()
+        start[:, :3, :3] = R
+        self.rotation_averaging = info
+        self.log(f"nerf: rotations of {info['frames']} given labels averaged over {info['pairs']} verified pairs: "
+                 f"median change {info['median_change_deg']:.2f} deg, pair residual {info['median_residual_deg']:.2f} deg")
+        return start
 
     def _build_epipolar(self) -> None:
         """The epipolar loss's matches: the verified pairs between active frames."""

@@ -1,0 +1,141 @@
+"""Rotation averaging: camera rotations from the relative rotations of matched frame pairs.
+
+Given labels that are off by several degrees (noisy ground truth, a user's own poses) are a
+bad start for the joint field-and-pose optimisation on some scenes: along a street, where the
+cameras move on a line and most points are far, the epipolar and photometric terms trade a
+rotation error for a translation error, and the translations drift (docs/BENCHMARKS.md).  The
+relative rotation of two frames, though, is fixed by their verified matches alone (the
+essential matrix), and the rotations of many overlapping pairs over-determine every camera's.
+So the labels' rotations are replaced by the robust average of the pairs' (an L1-like
+iteratively reweighted chordal mean, as in Hartley et al., "Rotation averaging", IJCV 2013),
+which does not depend on how far off they were; the camera centres are kept.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .camera import Intrinsics, pixels_to_normalised
+
+
+@dataclass
+class RelativeRotation:
+    i: int
+    j: int
+    R: np.ndarray  # (3, 3) R_j^T R_i of the c2w rotations: camera i's axes in camera j's frame
+    inliers: int
+
+
+def _angle_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def _nearest_rotation(M: np.ndarray) -> np.ndarray:
+    U, _, Vt = np.linalg.svd(M)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ D @ Vt
+
+
+def _support(R: np.ndarray, t: np.ndarray, xi: np.ndarray, xj: np.ndarray, threshold: float) -> int:
+    """Matches (normalised points) that the motion x_j ~ R x_i + t explains within ``threshold``:
+    the Sampson distance to its essential matrix, or with no translation the transfer x_j ~ R x_i."""
+    X1 = np.c_[xi, np.ones(len(xi))]
+    X2 = np.c_[xj, np.ones(len(xj))]
+    n = np.linalg.norm(t)
+    if n < 1e-9:
+        p = X1 @ R.T
+        return int(np.sum(np.linalg.norm(p[:, :2] / p[:, 2:3] - xj, axis=1) < threshold))
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]]) / n
+    E = tx @ R
+    Ex1, Etx2 = X1 @ E.T, X2 @ E
+    num = np.sum(X2 * Ex1, axis=1) ** 2
+    den = Ex1[:, 0] ** 2 + Ex1[:, 1] ** 2 + Etx2[:, 0] ** 2 + Etx2[:, 1] ** 2
+    return int(np.sum(num / np.maximum(den, 1e-18) < threshold ** 2))
+
+
+def relative_rotations(pairs, intrinsics: list[Intrinsics], prior: np.ndarray | None = None, min_inliers: int = 15,
+                       threshold_px: float = 1.0, seed: int = 0) -> list[RelativeRotation]:
+    """The relative rotation of each matched pair (i, j, pixels in i (M, 2), pixels in j (M, 2)):
+    the motions of its essential matrix (RANSAC at ``threshold_px``, then the cheirality check)
+    and of its homography's decompositions are candidates, and those the matches support
+    about as well as the best (95 % of its inliers) are equally good.  Matches on one plane (a
+    facade, a wall) fit several motions exactly; among them, the one nearest the relative
+    rotation of ``prior`` (F, 3, 3), the labels' c2w rotations, is taken.  Pairs with fewer than
+    ``min_inliers`` supporting matches give none."""
+    cv2.setRNGSeed(seed)
+    out = []
+    for i, j, pi, pj in pairs:
+        if i == j or len(pi) < max(min_inliers, 5):
+            continue
+        Ki, Kj = intrinsics[i], intrinsics[j]
+        xi = pixels_to_normalised(np.asarray(pi, np.float64), Ki.K, Ki.dist)
+        xj = pixels_to_normalised(np.asarray(pj, np.float64), Kj.K, Kj.dist)
+        thr = threshold_px / (0.5 * (np.sqrt(Ki.fx * Ki.fy) + np.sqrt(Kj.fx * Kj.fy)))
+        candidates = []
+        E, mask = cv2.findEssentialMat(xi, xj, np.eye(3), method=cv2.RANSAC, prob=0.999, threshold=thr)
+        if E is not None and E.shape == (3, 3):
+            _, R, t, _ = cv2.recoverPose(E, xi, xj, np.eye(3), mask=mask)
+            candidates.append((R, t.ravel()))
+        H, _ = cv2.findHomography(xi, xj, cv2.RANSAC, thr)
+        if H is not None:
+            _, Rs, ts, _ = cv2.decomposeHomographyMat(H, np.eye(3))
+            candidates += [(R, t.ravel()) for R, t in zip(Rs, ts)]
+        if not candidates:
+            continue
+        support = [_support(R, t, xi, xj, thr) for R, t in candidates]
+        good = [k for k, n in enumerate(support) if n >= 0.95 * max(support)]
+        if prior is not None:
+            want = prior[j].T @ prior[i]
+            good.sort(key=lambda k: _angle_deg(want.T @ candidates[k][0]))
+        k = good[0]
+        if support[k] >= min_inliers:
+            out.append(RelativeRotation(int(i), int(j), candidates[k][0], support[k]))
+    return out
+
+
+def average_rotations(init: np.ndarray, relative: list[RelativeRotation], fixed: np.ndarray | None = None,
+                      max_residual_deg: float = 20.0, floor_deg: float = 0.5, iterations: int = 100,
+                      warmup: int = 10, tol_deg: float = 1e-4) -> tuple[np.ndarray, dict]:
+    """Camera rotations (F, 3, 3) (c2w) that fit the pairs' relative rotations, from ``init``.
+
+    Each sweep sets every free frame's rotation to the weighted chordal mean of what its pairs
+    say it is, given the other frames' current rotations; a pair's weight is 1 / its residual
+    (at least ``floor_deg``), which makes the mean L1-like, and after the first
+    ``warmup`` sweeps a pair off by more than ``max_residual_deg`` counts for nothing (from
+    the start it would cut every pair of a frame that starts that far off).  ``fixed`` frames (bool (F,)) keep their rotation;
+    with none fixed, the result is turned as a whole onto ``init`` (the average fixes the
+    rotations up to one global rotation).  Frames in no pair keep theirs.  Returns the rotations
+    and a summary (pairs used, median residual, median change)."""
+    R = np.array(init, dtype=np.float64, copy=True)
+    F = len(R)
+    fixed = np.zeros(F, bool) if fixed is None else np.asarray(fixed, bool)
+    edges: list[list[tuple[int, np.ndarray]]] = [[] for _ in range(F)]  # frame -> (other, R_i = R_other @ M)
+    for r in relative:
+        edges[r.i].append((r.j, r.R))
+        edges[r.j].append((r.i, r.R.T))
+    free = [i for i in range(F) if edges[i] and not fixed[i]]
+    for sweep in range(iterations):
+        cutoff = max_residual_deg if sweep >= warmup else 180.0
+        change = 0.0
+        for i in free:
+            estimates = [R[k] @ M for k, M in edges[i]]
+            residual = np.array([_angle_deg(R[i].T @ E) for E in estimates])
+            w = np.where(residual <= cutoff, 1.0 / np.maximum(residual, floor_deg), 0.0)
+            if w.sum() == 0:
+                continue
+            new = _nearest_rotation(np.einsum("k,kab->ab", w, np.stack(estimates)))
+            change = max(change, _angle_deg(R[i].T @ new))
+            R[i] = new
+        if change < tol_deg and sweep >= warmup:
+            break
+    if not fixed.any() and free:
+        G = _nearest_rotation(sum(init[i] @ R[i].T for i in free))  # the global turn back onto init
+        R[free] = G @ R[free]
+    residuals = [_angle_deg((R[r.j].T @ R[r.i]).T @ r.R) for r in relative]
+    changes = [_angle_deg(init[i].T @ R[i]) for i in free]
+    return R, {"pairs": len(relative), "frames": len(free),
+               "median_residual_deg": float(np.median(residuals)) if residuals else 0.0,
+               "median_change_deg": float(np.median(changes)) if changes else 0.0}
