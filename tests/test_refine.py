@@ -152,6 +152,9 @@ def test_fit_calibration_is_monotone_in_the_support_and_constant_with_one_class(
     assert p[0] < 0.2 < p[1] < p[2] and p[2] > 0.9
     one = fit_calibration(X[:10], np.ones(10, bool))
     assert one.positives == 10 and 0.9 < one.probability(X[0]) == one.probability(X[5])
+    # no accepted answer to fit (a map that placed none of its own frames): an even chance
+    none = fit_calibration(np.zeros((0, len(FEATURES))), np.zeros(0, bool))
+    assert none.samples == 0 and none.probability(np.zeros(len(FEATURES))) == pytest.approx(0.5)
 
 
 def test_global_descriptor_is_a_unit_vector_that_ignores_exposure(room_map):

@@ -225,8 +225,9 @@ class Calibration:
 
 def fit_calibration(X: np.ndarray, y: np.ndarray, l2: float = 1.0) -> Calibration:
     """L2-regularised logistic regression on standardised features; with one class only, a
-    constant probability (the smoothed share of positives)."""
-    X, y = np.asarray(X, np.float64).reshape(len(y), -1), np.asarray(y, np.float64)
+    constant probability (the smoothed share of positives; 0.5 with no samples at all)."""
+    X, y = np.asarray(X, np.float64), np.asarray(y, np.float64)
+    X = X.reshape(len(y), X.shape[-1] if X.ndim == 2 else len(FEATURES))  # no samples: (0, features)
     mean, std = X.mean(0) if len(X) else np.zeros(len(FEATURES)), X.std(0) if len(X) else np.ones(len(FEATURES))
     std = np.where(std > 1e-9, std, 1.0)
     pos = int(y.sum())
