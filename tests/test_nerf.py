@@ -602,6 +602,14 @@ def test_the_anchor_holds_the_sfm_registered_frames_and_frees_the_others():
     assert np.median(r1[~exact]) < 0.75 * np.median(r0[~exact]), (r0[~exact], r1[~exact])
     # without the anchor the mean gauge is kept
     assert Trainer(data, _fit_cfg(steps=1, anchor_weight=0.0)).poses.gauge == "mean"
+    # given_weight holds the given labels' centres too (not their rotations): they stay put
+    held = Trainer(data, _fit_cfg(steps=200, log_every=100, anchor_weight=100.0, given_weight=1e5,
+                                  rotation_averaging=False))
+    held.train()
+    (t2, r2) = errors(held.refined_c2w())
+    shift = np.linalg.norm(held.refined_c2w()[:, :3, 3] - data.init_c2w[:, :3, 3], axis=1)
+    assert shift[~exact].max() < 0.2 * np.median(t0[~exact]), shift
+    assert np.abs(r2 - r0)[~exact].max() > 0.3, (r0[~exact], r2[~exact])  # their rotations still move
 
 
 def test_given_rotations_start_from_the_verified_pairs_and_registered_frames_are_held():

@@ -68,6 +68,12 @@ class NerfConfig:
     # 1.5x (room), 3x (object) and 4x (street) worse than SfM's.  Interpolated, completed and
     # given labels (the data's own, noisy ones) are free.  The paper preset sets 0.
     anchor_weight: float = 1000.0
+    # The same pull for given labels (your own poses, noisy ones), on their camera centres only:
+    # for input poses you trust more than the images' evidence.  Measured at 100 from labels
+    # 0.1 m / 5 deg off: the street's translations 0.055 m instead of 0.18 (the field's optimum
+    # there lies 0.13 m along the view from the truth), the room's 0.055 instead of 0.014 (its
+    # images place the cameras better than the labels did).  No weight suits both, so 0.
+    given_weight: float = 0.0
     # Beyond the paper: the rotations of given labels (the data's own, noisy ones) start from the
     # robust average of the relative rotations of prepare's verified pairs
     # (wscloc.geometry.rotation_averaging), camera centres kept.  Along the street, from labels

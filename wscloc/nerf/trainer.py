@@ -117,7 +117,9 @@ class Trainer:
         self.poses = PoseCorrections(self.norm.c2w_to_normalised(start), use_scale=cfg.use_scale,
                                      gauge=gauge, side=cfg.correction_side).to(self.device)
         self._anchor_depth = None  # (F,) median scene depth per frame, what the anchor divides a shift by
-        if cfg.anchor_weight > 0 and bool(self.anchored.any()):
+        given = self.active & ~self.anchored
+        self._hold = torch.where(self.anchored, cfg.anchor_weight, torch.where(given, cfg.given_weight, 0.0)).double()
+        if bool((self._hold > 0).any()):
             self._anchor_depth = torch.as_tensor(frame_depths(data.init_c2w, K, sizes, data.points, self.norm),
                                                  dtype=torch.float64, device=self.device)
         kps = None if cfg.uniform_rays else data.keypoints
@@ -285,20 +287,23 @@ class Trainer:
         if c.prior_weight > 0:  # the "prior" gauge's regulariser; with "mean" a pull toward the labels
             loss = loss + c.prior_weight * self.poses.prior().to(loss.dtype)
         if self._anchor_depth is not None:
-            terms["anchor"] = c.anchor_weight * self.anchor_loss(c2w_all)
+            terms["anchor"] = self.anchor_loss(c2w_all)
             loss = loss + terms["anchor"].to(loss.dtype)
         return loss, terms, out, target
 
     def anchor_loss(self, c2w_all: torch.Tensor) -> torch.Tensor:
-        """Mean over the anchored frames of the image motion their corrections cause, squared:
-        the camera centre's shift over the frame's median scene depth, and the rotation (rad).
+        """Mean over the held frames of the image motion their corrections cause, squared and
+        weighted: the camera centre's shift over the frame's median scene depth, and for the
+        SfM-registered frames (``anchor_weight``) also the rotation (rad); given labels
+        (``given_weight``) are held by their centres alone.
         In these units one weight holds a room and a street alike (a normalised unit is 2 m of
         the room and 50 m of the street).  ``c2w_all``: the corrected poses (`PoseCorrections.c2w`)."""
-        a = self.anchored.to(self.device)
+        a = (self._hold > 0).to(self.device)
+        w = self._hold.to(self.device)[a]
         P, P0 = c2w_all[a], self.poses.init_c2w[a]
         shift = ((P[:, :3, 3] - P0[:, :3, 3]).norm(dim=-1) / self._anchor_depth[a]) ** 2
-        turn = (self.poses.xi()[a, 3:6] ** 2).sum(-1)
-        return (shift + turn).mean()
+        turn = (self.poses.xi()[a, 3:6] ** 2).sum(-1) * self.anchored.to(self.device)[a]
+        return (w * (shift + turn)).mean()
 
     def _update(self, loss: torch.Tensor, frames: torch.Tensor, p: float) -> None:
         """One optimiser step of the field and, once pose updates have begun, of the
