@@ -41,6 +41,9 @@ def test_the_relative_rotation_of_a_pair_is_its_essential_matrix_s():
     truth = P[1][:3, :3].T @ P[0][:3, :3]  # camera 0's axes in camera 1's frame
     assert (r.i, r.j) == (0, 1) and r.inliers > 180
     assert _angle(r.R, truth) < 0.5  # 0.3 px of noise, 30 deg apart
+    # the same matches through a 10x longer lens cover a few degrees of the view: no rotation
+    tele = Intrinsics(320, 240, 2500.0, 2500.0, 159.5, 119.5)
+    assert relative_rotations([(0, 1, pix[0], pix[1])], [tele, tele]) == []
 
 
 def test_averaging_recovers_the_rotations_from_any_start_and_ignores_a_wrong_pair():

@@ -56,15 +56,27 @@ def _support(R: np.ndarray, t: np.ndarray, xi: np.ndarray, xj: np.ndarray, thres
     return int(np.sum(num / np.maximum(den, 1e-18) < threshold ** 2))
 
 
+def view_span_deg(x: np.ndarray) -> float:
+    """How much of the view normalised points (M, 2) cover: twice the angle of their 90th
+    percentile distance from their median (deg)."""
+    if len(x) == 0:
+        return 0.0
+    dev = np.linalg.norm(x - np.median(x, 0), axis=1)
+    return float(np.degrees(2.0 * np.arctan(np.percentile(dev, 90))))
+
+
 def relative_rotations(pairs, intrinsics: list[Intrinsics], prior: np.ndarray | None = None, min_inliers: int = 15,
-                       threshold_px: float = 1.0, seed: int = 0) -> list[RelativeRotation]:
+                       threshold_px: float = 1.0, min_span_deg: float = 12.0, seed: int = 0) -> list[RelativeRotation]:
     """The relative rotation of each matched pair (i, j, pixels in i (M, 2), pixels in j (M, 2)):
     the motions of its essential matrix (RANSAC at ``threshold_px``, then the cheirality check)
     and of its homography's decompositions are candidates, and those the matches support
     about as well as the best (95 % of its inliers) are equally good.  Matches on one plane (a
     facade, a wall) fit several motions exactly; among them, the one nearest the relative
     rotation of ``prior`` (F, 3, 3), the labels' c2w rotations, is taken.  Pairs with fewer than
-    ``min_inliers`` supporting matches give none."""
+    ``min_inliers`` supporting matches give none, and so do pairs whose matches cover less than
+    ``min_span_deg`` of the view: there a turn of the camera trades against a shift (on the dino
+    ring's 7-9 deg, pairs that ground truth fits to 0.2 px came out 13-15 deg off; the synthetic
+    scenes' pairs cover 14-60 deg)."""
     cv2.setRNGSeed(seed)
     out = []
     for i, j, pi, pj in pairs:
@@ -73,6 +85,8 @@ def relative_rotations(pairs, intrinsics: list[Intrinsics], prior: np.ndarray | 
         Ki, Kj = intrinsics[i], intrinsics[j]
         xi = pixels_to_normalised(np.asarray(pi, np.float64), Ki.K, Ki.dist)
         xj = pixels_to_normalised(np.asarray(pj, np.float64), Kj.K, Kj.dist)
+        if min(view_span_deg(xi), view_span_deg(xj)) < min_span_deg:
+            continue
         thr = threshold_px / (0.5 * (np.sqrt(Ki.fx * Ki.fy) + np.sqrt(Kj.fx * Kj.fy)))
         candidates = []
         E, mask = cv2.findEssentialMat(xi, xj, np.eye(3), method=cv2.RANSAC, prob=0.999, threshold=thr)

@@ -158,6 +158,10 @@ class Trainer:
         on = self.active.numpy()
         pairs = [p for p in d.match_pairs if on[p[0]] and on[p[1]]]
         rel = relative_rotations(pairs, d.intrinsics, prior=d.init_c2w[:, :3, :3], seed=self.cfg.seed)
+        if not rel:
+            self.log("nerf: rotation averaging: no verified pair fixes its relative rotation (too few matches, or "
+                     "matches over too narrow a view); the given rotations are kept")
+            return d.init_c2w
         R, info = average_rotations(d.init_c2w[:, :3, :3], rel, fixed=~free)
         start = d.init_c2w.copy()
         start[:, :3, :3] = R
