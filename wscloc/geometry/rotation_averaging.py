@@ -19,6 +19,8 @@ import cv2
 import numpy as np
 
 from .camera import Intrinsics, pixels_to_normalised
+from .rotations import project_to_so3, rotation_distance
+from .twoview import essential_from_motion, homogeneous, sampson_distances
 
 
 @dataclass
@@ -29,31 +31,14 @@ class RelativeRotation:
     inliers: int
 
 
-def _angle_deg(R: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
-
-
-def _nearest_rotation(M: np.ndarray) -> np.ndarray:
-    U, _, Vt = np.linalg.svd(M)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    return U @ D @ Vt
-
-
 def _support(R: np.ndarray, t: np.ndarray, xi: np.ndarray, xj: np.ndarray, threshold: float) -> int:
     """Matches (normalised points) that the motion x_j ~ R x_i + t explains within ``threshold``:
     the Sampson distance to its essential matrix, or with no translation the transfer x_j ~ R x_i."""
-    X1 = np.c_[xi, np.ones(len(xi))]
-    X2 = np.c_[xj, np.ones(len(xj))]
     n = np.linalg.norm(t)
     if n < 1e-9:
-        p = X1 @ R.T
+        p = homogeneous(xi) @ R.T
         return int(np.sum(np.linalg.norm(p[:, :2] / p[:, 2:3] - xj, axis=1) < threshold))
-    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]]) / n
-    E = tx @ R
-    Ex1, Etx2 = X1 @ E.T, X2 @ E
-    num = np.sum(X2 * Ex1, axis=1) ** 2
-    den = Ex1[:, 0] ** 2 + Ex1[:, 1] ** 2 + Etx2[:, 0] ** 2 + Etx2[:, 1] ** 2
-    return int(np.sum(num / np.maximum(den, 1e-18) < threshold ** 2))
+    return int(np.sum(sampson_distances(essential_from_motion(R, t / n), xi, xj) < threshold))
 
 
 def view_span_deg(x: np.ndarray) -> float:
@@ -103,7 +88,7 @@ def relative_rotations(pairs, intrinsics: list[Intrinsics], prior: np.ndarray | 
         good = [k for k, n in enumerate(support) if n >= 0.95 * max(support)]
         if prior is not None:
             want = prior[j].T @ prior[i]
-            good.sort(key=lambda k: _angle_deg(want.T @ candidates[k][0]))
+            good.sort(key=lambda k: float(rotation_distance(want, candidates[k][0], degrees=True)))
         k = good[0]
         if support[k] >= min_inliers:
             out.append(RelativeRotation(int(i), int(j), candidates[k][0], support[k]))
@@ -135,21 +120,21 @@ def average_rotations(init: np.ndarray, relative: list[RelativeRotation], fixed:
         cutoff = max_residual_deg if sweep >= warmup else 180.0
         change = 0.0
         for i in free:
-            estimates = [R[k] @ M for k, M in edges[i]]
-            residual = np.array([_angle_deg(R[i].T @ E) for E in estimates])
+            estimates = np.stack([R[k] @ M for k, M in edges[i]])
+            residual = np.asarray(rotation_distance(R[i], estimates, degrees=True))
             w = np.where(residual <= cutoff, 1.0 / np.maximum(residual, floor_deg), 0.0)
             if w.sum() == 0:
                 continue
-            new = _nearest_rotation(np.einsum("k,kab->ab", w, np.stack(estimates)))
-            change = max(change, _angle_deg(R[i].T @ new))
+            new = project_to_so3(np.einsum("k,kab->ab", w, estimates))
+            change = max(change, float(rotation_distance(R[i], new, degrees=True)))
             R[i] = new
         if change < tol_deg and sweep >= warmup:
             break
     if not fixed.any() and free:
-        G = _nearest_rotation(sum(init[i] @ R[i].T for i in free))  # the global turn back onto init
+        G = project_to_so3(sum(init[i] @ R[i].T for i in free))  # the global turn back onto init
         R[free] = G @ R[free]
-    residuals = [_angle_deg((R[r.j].T @ R[r.i]).T @ r.R) for r in relative]
-    changes = [_angle_deg(init[i].T @ R[i]) for i in free]
+    residuals = [float(rotation_distance(R[r.j].T @ R[r.i], r.R, degrees=True)) for r in relative]
+    changes = [float(rotation_distance(init[i], R[i], degrees=True)) for i in free]
     return R, {"pairs": len(relative), "frames": len(free),
                "median_residual_deg": float(np.median(residuals)) if residuals else 0.0,
                "median_change_deg": float(np.median(changes)) if changes else 0.0}
