@@ -102,10 +102,10 @@ def average_rotations(init: np.ndarray, relative: list[RelativeRotation], fixed:
 
     Each sweep sets every free frame's rotation to the weighted chordal mean of what its pairs
     say it is, given the other frames' current rotations; a pair's weight is 1 / its residual
-    (at least ``floor_deg``), which makes the mean L1-like, and after the first
-    ``warmup`` sweeps a pair off by more than ``max_residual_deg`` counts for nothing (from
-    the start it would cut every pair of a frame that starts that far off).  ``fixed`` frames (bool (F,)) keep their rotation;
-    with none fixed, the result is turned as a whole onto ``init`` (the average fixes the
+    (at least ``floor_deg``), which makes the mean L1-like, and after the first ``warmup``
+    sweeps a pair off by more than ``max_residual_deg`` counts for nothing (from the start it
+    would cut every pair of a frame that starts that far off).  ``fixed`` frames (bool (F,))
+    keep their rotation; with none fixed, the result is turned as a whole onto ``init`` (the average fixes the
     rotations up to one global rotation).  Frames in no pair keep theirs.  Returns the rotations
     and a summary (pairs used, median residual, median change)."""
     R = np.array(init, dtype=np.float64, copy=True)

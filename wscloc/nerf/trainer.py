@@ -112,12 +112,11 @@ class Trainer:
         self.active = torch.as_tensor(data.fit_frames(), dtype=torch.bool)
         if int(self.active.sum()) < 2:
             self.active[:] = True
-        self.rotation_averaging: dict | None = None
-        start = self._averaged_rotations() if cfg.rotation_averaging else data.init_c2w
+        given = self.active & ~self.anchored  # the data's own labels (noisy ones, a user's), in training
+        start = self._averaged_rotations(given.numpy()) if cfg.rotation_averaging else data.init_c2w
         self.poses = PoseCorrections(self.norm.c2w_to_normalised(start), use_scale=cfg.use_scale,
                                      gauge=gauge, side=cfg.correction_side).to(self.device)
         self._anchor_depth = None  # (F,) median scene depth per frame, what the anchor divides a shift by
-        given = self.active & ~self.anchored
         self._hold = torch.where(self.anchored, cfg.anchor_weight, torch.where(given, cfg.given_weight, 0.0)).double()
         if bool((self._hold > 0).any()):
             self._anchor_depth = torch.as_tensor(frame_depths(data.init_c2w, K, sizes, data.points, self.norm),
@@ -147,12 +146,11 @@ class Trainer:
                                                   find_unused_parameters=True)
         self.last_checkpoint: Path | None = None
 
-    def _averaged_rotations(self) -> np.ndarray:
-        """The labels (F, 4, 4) with the given frames' rotations replaced by the robust average
-        of the verified pairs' relative rotations (`average_rotations`), SfM-registered frames
-        held; the camera centres, and frames in no pair, as labelled."""
+    def _averaged_rotations(self, free: np.ndarray) -> np.ndarray:
+        """The labels (F, 4, 4) with the rotations of the ``free`` frames (bool (F,)) replaced by
+        the robust average of the verified pairs' relative rotations (`average_rotations`), the
+        other frames in training held; the camera centres, and frames in no pair, as labelled."""
         d = self.data
-        free = self.active.numpy() & ~self.anchored.numpy()
         if not free.any() or not d.match_pairs:
             return d.init_c2w
         on = self.active.numpy()
@@ -165,7 +163,6 @@ class Trainer:
         R, info = average_rotations(d.init_c2w[:, :3, :3], rel, fixed=~free)
         start = d.init_c2w.copy()
         start[:, :3, :3] = R
-        self.rotation_averaging = info
         self.log(f"nerf: rotations of {info['frames']} given labels averaged over {info['pairs']} verified pairs: "
                  f"median change {info['median_change_deg']:.2f} deg, pair residual {info['median_residual_deg']:.2f} deg")
         return start

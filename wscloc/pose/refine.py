@@ -67,8 +67,10 @@ MAP_STATUSES = ("registered", "given", "completed")
 # Points all far along the view (a street's far end) fix the rotation but not the position:
 # on the street such answers had 60-170 inliers and were 0.5-1.5 m off.
 FEATURES = ("log_inliers", "inlier_ratio", "reprojection_px", "log_agreeing_starts", "log_centre_spread")
-# how calibrate() places each kept frame (part of a stored calibration's key)
+# how calibrate() places each kept frame (part of a stored calibration's key), and how many of
+# its nearest kept frames (by camera centre) the "farther" placement leaves out besides itself
 CALIBRATION_KINDS = ("query", "farther", "elsewhere")
+FARTHER_LEFT_OUT = 5
 # the spread of an answer with no inlier correspondences (the worst the feature takes)
 MAX_SPREAD_M = 10.0
 
@@ -424,16 +426,18 @@ class Refiner:
         refined = bool(best.accepted and prob >= cfg.min_probability)
         reason = "" if refined else (best.reason or f"confidence {prob:.2f} below {cfg.min_probability:g}")
         seconds["total"] = time.perf_counter() - tick
-        return RefinedPose(best.c2w if refined else raw, raw, best.c2w, refined, bool(best.accepted), prob, best.inliers, best.matches,
-                           best.reprojection_px, agreement, agreeing, spread, best_name or "", reason, seconds)
+        return RefinedPose(best.c2w if refined else raw, raw, best.c2w, refined, bool(best.accepted), prob,
+                           best.inliers, best.matches, best.reprojection_px, agreement, agreeing, spread,
+                           best_name or "", reason, seconds)
 
 
 def calibrate(refiner: Refiner, images: dict[str, np.ndarray], regressor_c2w: dict[str, np.ndarray],
               frames: int = 0) -> tuple[Calibration, list[dict]]:
     """Fit the calibration on the kept training frames, never test frames.  Each frame is placed
     three times, its own stored view left out: as a query is (its regressor pose, the kept
-    frames most like it); farther from the map (its two nearest kept frames left out too, so that
-    it is placed from views as far as a sparse map's, where answers can be accepted and wrong);
+    frames most like it); farther from the map (its ``FARTHER_LEFT_OUT`` nearest kept frames left
+    out too, so that it is placed from views as far as a sparse map's, where answers can be
+    accepted and wrong);
     and as a query from elsewhere looks (the regressor pose of the kept frame facing farthest
     from it, only kept frames facing more than 60 deg away from it as starts).  Truth: the
     frame's refined pose.  Only accepted answers are fitted: the others fall back whatever the
@@ -449,7 +453,8 @@ def calibrate(refiner: Refiner, images: dict[str, np.ndarray], regressor_c2w: di
         cos = facing @ kf.c2w[:3, 2]
         far = every[int(np.argmin(cos))]
         away = frozenset(f.name for f, c in zip(every, cos) if c > math.cos(math.radians(60.0)))
-        nearest = frozenset(every[j].name for j in np.argsort(np.linalg.norm(centres - kf.c2w[:3, 3], axis=1))[:6])
+        by_distance = np.argsort(np.linalg.norm(centres - kf.c2w[:3, 3], axis=1))  # itself first
+        nearest = frozenset(every[j].name for j in by_distance[: FARTHER_LEFT_OUT + 1])
         for kind, res in (("query", refiner.refine(images[kf.name], regressor_c2w[kf.name], frozenset([kf.name]))),
                           ("farther", refiner.refine(images[kf.name], regressor_c2w[kf.name], nearest | {kf.name})),
                           ("elsewhere", refiner.refine(images[kf.name], regressor_c2w.get(far.name, far.c2w), away))):
@@ -504,7 +509,8 @@ def load_refiner(run: RunDir, localizer, cfg: RefineConfig | None = None, device
     model_dir = meta.get("model_dir") or "pose"
     key = {"model_dir": model_dir, "model_steps": meta.get("steps"), "config": asdict(cfg),
            "field": str(latest_checkpoint(run.nerf_dir) or ""),
-           "units_per_metre": upm, "features": list(FEATURES), "samples": list(CALIBRATION_KINDS), "map_frames": [kf.name for kf in keyframes.frames]}
+           "units_per_metre": upm, "features": list(FEATURES), "samples": list(CALIBRATION_KINDS),
+           "map_frames": [kf.name for kf in keyframes.frames]}
     path = calibration_path(run, model_dir)
     stored = read_json(path) if path.is_file() else None
     if stored and stored.get("key") == _jsonable(key):
