@@ -105,7 +105,7 @@ def dense_label_errors(run: Path, dense: Path, kind: str) -> dict | None:
     both (an interpolated guess can be a metre off and would tilt the fit, as in label quality),
     errors over every frame both have."""
     from wscloc.geometry import align_poses_sim3, pose_errors, umeyama
-    from wscloc.metrics import label_status, summarize_errors
+    from wscloc.metrics import FIT_STATUSES, label_status, summarize_errors
     from wscloc.pose.data import load_labels
     from wscloc.run_dir import RunDir
 
@@ -116,8 +116,8 @@ def dense_label_errors(run: Path, dense: Path, kind: str) -> dict | None:
         own_status = label_status(RunDir(run).labels_dir("initial"))  # the refined labels keep these frames' status
     except Exception:
         return None
-    names = sorted(n for n in est if n in ref and ref_status.get(n) != "interpolated")
-    fit = np.array([own_status.get(n) != "interpolated" for n in names], dtype=bool)
+    names = sorted(n for n in est if n in ref and ref_status.get(n, "given") in FIT_STATUSES)
+    fit = np.array([own_status.get(n, "given") in FIT_STATUSES for n in names], dtype=bool)
     if fit.sum() < 3:
         return None
     a, b = np.stack([est[n] for n in names]), np.stack([ref[n] for n in names])

@@ -169,7 +169,8 @@ def one_row(work: Path, name: str, every: int, labels: str, nerf_args: list[str]
     if q0:
         row["frames"] = q0.get("frames")
         row["registered"] = q0.get("registered", 0)
-        row["interpolated"] = q0.get("interpolated", 0)
+        row["interpolated"] = q0.get("interpolated", 0) + q0.get("oriented", 0)  # oriented: interpolated centre
+        row["oriented"] = q0.get("oriented", 0)
     refined = _read(run / "labels" / "refined" / "labels.json") or {}
     row["completed"] = sum(1 for f in refined.get("frames", []) if f.get("status") == "completed")
     row["dropped"] = len(refined.get("dropped", []))
@@ -206,7 +207,8 @@ def table(rows: list[dict]) -> str:
             lines.append(f"| {r['dataset']} | {kept} | {r['labels']} | {r['error']} | | | | | | |")
             continue
         counts = (f"{r.get('registered', 0)} / {r.get('interpolated', 0)} -> {r.get('completed', 0)} / "
-                  f"{r.get('dropped', 0)}" if r["labels"] == "sfm" else f"{r.get('frames', '-')} given")
+                  f"{r.get('dropped', 0)}" + (f" ({r['oriented']} oriented)" if r.get("oriented") else "")
+                  if r["labels"] == "sfm" else f"{r.get('frames', '-')} given")
         reg = (f"{_e(r.get('initial_registered', {}))} -> {_e(r.get('refined_registered', {}))}"
                if r["labels"] == "sfm" else "")
         left = _e(r.get("refined_left_out", {})) if r["labels"] == "sfm" else ""

@@ -285,3 +285,39 @@ def test_frame_without_sfm_pose_is_interpolated_and_flagged(tiny_run, tmp_path):
     before = (run / "labels" / "initial" / "labels.json").read_bytes()
     assert main(["label", str(run), "--init", "sfm", "--require-all", "--overwrite"]) == 2
     assert (run / "labels" / "initial" / "labels.json").read_bytes() == before
+
+
+def test_a_frame_sfm_knows_the_rotation_of_but_not_the_position_gets_an_oriented_label(tiny_run, tmp_path,
+                                                                                       monkeypatch):
+    """Where SfM gives a rotation without a position (`SfmResult.oriented`), the label takes
+    that rotation with the centre interpolated in time, status "oriented"."""
+    import shutil
+
+    import wscloc.stages.label as label_stage
+    from wscloc.io import read_image
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run, ignore=shutil.ignore_patterns("labels"))
+    frames = RunDir(run).frames("train")
+    victim = frames[5]
+    img = read_image(RunDir(run).image_path(victim))
+    write_image(RunDir(run).image_path(victim), np.full_like(img, 120))
+    turn = _rot([0, 1, 0], 5)
+    real = label_stage.run_sfm
+
+    def with_rotation(*args, **kwargs):
+        res = real(*args, **kwargs)
+        res.oriented[victim.name] = (turn @ res.poses[frames[4].name][:3, :3], "a test's rotation")
+        return res
+
+    monkeypatch.setattr(label_stage, "run_sfm", with_rotation)
+    assert main(["label", str(run), "--init", "sfm"]) == 0
+    poses, status, labels = _read_labels(run)
+    entry = {f["name"]: f for f in labels["frames"]}[victim.name]
+    assert status[victim.name] == "oriented" and "rotation from a test's rotation" in entry["reason"]
+    pose = poses[victim.name][1]
+    np.testing.assert_allclose(pose[:3, :3], turn @ poses[frames[4].name][1][:3, :3], atol=1e-9)
+    centre = interpolate_pose(poses[frames[4].name][1], poses[frames[6].name][1], 0.5)[:3, 3]
+    np.testing.assert_allclose(pose[:3, 3], centre, atol=1e-9)
+    q = json.loads((run / "labels" / "initial" / "quality.json").read_text())
+    assert q["oriented"] == 1 and q["interpolated"] == 0 and q["alignment"]["fit_frames"] == len(frames) - 1

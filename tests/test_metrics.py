@@ -15,6 +15,7 @@ from wscloc.formats.colmap import write_colmap_text
 from wscloc.geometry.camera import Intrinsics
 from wscloc.metrics import (
     FIT_STATUSES,
+    ROTATION_ONLY_STATUSES,
     MIN_ALIGNMENT_FRAMES,
     STATUSES,
     aligned_pose_errors,
@@ -237,8 +238,13 @@ def test_quality_counts_notes_and_formatting():
     assert q["alignment"]["conditioning"] < 0.1 and "nearly collinear" in q["note"]
     text = format_quality(label_quality(gt, gt), units="m")
     assert "5/5 kept frames labelled (0 registered, 0 interpolated, 5 given)" in text and "median 0.0000 m" in text
-    assert set(STATUSES) == {"registered", "interpolated", "given", "completed", "dropped"}
+    assert set(STATUSES) == {"registered", "interpolated", "given", "completed", "oriented", "dropped"}
     assert set(FIT_STATUSES) == {"registered", "given"}  # the labels a Sim(3) to ground truth rests on
+    # a rotation-only label is counted and measured, and fixes no part of the alignment
+    assert set(ROTATION_ONLY_STATUSES) == {"oriented"}
+    q = label_quality(gt, gt, status={"f0": "oriented", **{f"f{i}": "registered" for i in range(1, 5)}})
+    assert q["oriented"] == 1 and q["registered"] == 4 and q["alignment"]["fit_frames"] == 4
+    assert "(4 registered, 0 interpolated, 0 given, 1 oriented)" in format_quality(q)
     with pytest.raises(WsclocError, match="no ground truth for 1 labelled frame"):
         label_quality({"nope": gt["f0"]}, gt)
 

@@ -9,7 +9,7 @@ import numpy as np
 import pycolmap
 import pytest
 
-from wscloc.geometry import so3_exp
+from wscloc.geometry import rotation_distance, so3_exp
 from wscloc.geometry.camera import Intrinsics, look_at, project
 from wscloc.geometry.twoview import (
     closest_point_to_rays,
@@ -30,7 +30,7 @@ from wscloc.sfm.database import (
 )
 from wscloc.sfm.link import add_posed_images, link_poses
 from wscloc.sfm.mapping import c2w_by_image_name
-from wscloc.sfm.merge import anchored_scale, anchored_sim3, sim3_pose
+from wscloc.sfm.merge import anchored_scale, anchored_sim3, shared_frame_rotations, sim3_pose
 
 K_SMALL = Intrinsics(64, 48, 60.0, 60.0, 31.5, 23.5)
 
@@ -154,6 +154,25 @@ def test_anchored_merge_scale_is_not_fixed_by_the_anchor_nor_by_two_peaks():
     assert anchored_scale(src["anchor"], world["anchor"], [], max_px=1.0)[1:] == (0, 0)
 
 
+def test_an_unmerged_models_frames_get_their_rotation_through_the_shared_frames():
+    world, src, _, _, _ = _anchored_case()
+    opt = SfmOptions()
+    main = {n: world[n] for n in ("anchor", "m1", "m2")}
+    rot = shared_frame_rotations(src, main, ["n1", "n2"], opt)
+    assert sorted(rot) == ["n1", "n2"]
+    for n in ("n1", "n2"):  # whatever the sub-model's scale, its rotations carry over exactly
+        assert rotation_distance(rot[n][0], world[n][:3, :3], degrees=True) < 1e-6
+    # a second shared frame that agrees: the same rotations
+    src2 = {**src, "m1": sim3_pose(world["m1"], 1 / 0.4, _rot([1, 2, 3], 35.0).T, np.zeros(3))}
+    src2["m1"][:3, :3] = src["anchor"][:3, :3] @ world["anchor"][:3, :3].T @ world["m1"][:3, :3]
+    rot2 = shared_frame_rotations(src2, main, ["n1"], opt)
+    assert rotation_distance(rot2["n1"][0], world["n1"][:3, :3], degrees=True) < 1e-6
+    # one that disagrees by 10 deg: the models contradict each other, no rotation is given
+    src2["m1"][:3, :3] = _rot([0, 0, 1], 10.0) @ src2["m1"][:3, :3]
+    assert shared_frame_rotations(src2, main, ["n1"], opt) == {}
+    assert shared_frame_rotations({n: src[n] for n in ("n1", "n2")}, main, ["n1", "n2"], opt) == {}
+
+
 # -- two-view geometry -----------------------------------------------------------------------
 
 def test_fundamental_from_poses_satisfies_projections():
@@ -242,9 +261,15 @@ def test_link_poses_refuse_cameras_on_a_line_and_a_dropped_frame_goes_back_into_
     db = work / "database.db"
     for victim in (frames[3].image, frames[6].image):
         model.deregister_frame(model.find_image_with_name(victim).frame_id)
-        linked, why = link_poses(db, run.images_dir, model, images, [victim], verified_matches(db), SfmOptions(), {})
+        linked, why, rotated = link_poses(db, run.images_dir, model, images, [victim], verified_matches(db),
+                                          SfmOptions(), {})
         assert victim not in linked
         assert "parallax" in why[victim] or "fix the position to" in why[victim], why[victim]
+        if "fix the position to" in why[victim]:  # a rotation without a position: an orientation
+            R, how = rotated[victim]
+            assert rotation_distance(R, before[victim][:3, :3], degrees=True) < 1.5, how
+        else:
+            assert victim not in rotated
         add_posed_images(model, db, {victim: before[victim]})
         np.testing.assert_allclose(c2w_by_image_name(model)[victim], before[victim], atol=1e-9)
     out = tmp_path / "tri"

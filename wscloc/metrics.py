@@ -29,9 +29,15 @@ from .run_dir import LABELS_JSON
 
 # The status of a label (labels.json): an SfM pose, a pose interpolated in time from registered
 # neighbours, a pose from the dataset / ground truth, or a pose the radiance field placed by
-# render-and-match (refined labels only); "dropped": a kept frame the refined labels left out
-# (never placed, never trained on), listed in labels.json with the reason.
-STATUSES = ("registered", "interpolated", "given", "completed", "dropped")
+# render-and-match (refined labels only); "oriented": a frame whose rotation verified geometry
+# fixes (a smaller SfM model sharing a frame with the main one, or the essential matrix with a
+# registered frame) but not its position, which is interpolated in time; "dropped": a kept frame
+# the refined labels left out (never placed, never trained on), listed in labels.json with the
+# reason.
+STATUSES = ("registered", "interpolated", "given", "completed", "oriented", "dropped")
+# The statuses whose rotation alone is a label: the regressor learns their rotation, not their
+# position, and nothing renders or triangulates from them.
+ROTATION_ONLY_STATUSES = ("oriented",)
 # The statuses whose labels a Sim(3) to ground truth is fitted on: SfM's and the data's own.
 # Interpolated and field-completed labels are measured, never trusted to fix the alignment.
 FIT_STATUSES = ("registered", "given")
@@ -254,7 +260,8 @@ def _alignment_conditioning(centres: np.ndarray) -> float:
 def format_quality(q: dict, units: str = "m") -> str:
     """One or two lines for the terminal."""
     head = (f"labels: {q['labelled']}/{q['frames']} kept frames labelled "
-            f"({q['registered']} registered, {q['interpolated']} interpolated, {q['given']} given)")
+            f"({q['registered']} registered, {q['interpolated']} interpolated, {q['given']} given"
+            + (f", {q['oriented']} oriented" if q.get("oriented") else "") + ")")
     if "errors" not in q:
         return head + (f"; {q['note']}" if "note" in q else "")
     e = q["errors"]

@@ -202,17 +202,20 @@ def _where_rays_meet(frames: _Frames, rot: _Rotation, R_n: np.ndarray,
 
 def link_poses(db_path: Path, image_dir: Path, rec, images: list[SfmImage], missing: list[str],
                verified: dict[tuple[str, str], np.ndarray], opt: SfmOptions, dense: dict,
-               display: dict[str, str] | None = None) -> tuple[dict[str, tuple[np.ndarray, str]], dict[str, str]]:
+               display: dict[str, str] | None = None
+               ) -> tuple[dict[str, tuple[np.ndarray, str]], dict[str, str], dict[str, tuple[np.ndarray, str]]]:
     """Poses for frames ``missing`` from ``rec`` (left out by COLMAP, or dropped by the pose
     check), from relative poses to its registered frames (the module docstring says how).
 
     ``verified``: (image name a, image name b) -> (M, 2) verified keypoint pairs; ``dense``
     caches the denser SIFT pass's keypoints per image name; ``display`` maps image names to the
-    names used in messages.  Returns ({image name: (c2w, how)}, {image name: why not})."""
+    names used in messages.  Returns ({image name: (c2w, how)}, {image name: why not}, {image
+    name: (camera-to-world rotation, how)} of the frames it found a rotation but no position for)."""
     frames = _frames(db_path, image_dir, rec, images, missing, opt, dense, display)
     show = frames.show
     linked: dict[str, tuple[np.ndarray, str]] = {}
     why: dict[str, str] = {}
+    rotated: dict[str, tuple[np.ndarray, str]] = {}
     for n in missing:
         rot = _rotation(frames, n, verified, opt)
         if not isinstance(rot, _Rotation):
@@ -221,6 +224,7 @@ def link_poses(db_path: Path, image_dir: Path, rec, images: list[SfmImage], miss
         R_n = frames.c2w[rot.partner][:3, :3] @ rot.R  # camera-to-world rotation of n
         links, weak = _second_rays(frames, n, rot, R_n, opt)
         start = f"rotation from {show(rot.partner)} ({rot.inliers} matches), but"
+        rotated[n] = (R_n, f"the relative pose to {show(rot.partner)} ({rot.inliers} verified matches)")
         if not links:
             best = max(weak, default=None)
             best = f"{best[0]} with {show(best[1])}" if best else "none"
@@ -230,9 +234,10 @@ def link_poses(db_path: Path, image_dir: Path, rec, images: list[SfmImage], miss
         pose, refused = _where_rays_meet(frames, rot, R_n, links, opt)
         if pose is not None:
             linked[n] = pose
+            rotated.pop(n)
         else:
             why[n] = f"{start} no ray pair fixes its position: " + "; ".join(refused)
-    return linked, why
+    return linked, why, rotated
 
 
 def add_posed_images(rec, db_path: Path, poses: dict[str, np.ndarray]) -> None:

@@ -9,6 +9,7 @@ import math
 import numpy as np
 
 from .._pycolmap import import_pycolmap
+from ..geometry import project_to_so3, rotation_distance
 from ..geometry.align import align_poses_sim3
 from ..geometry.twoview import fundamental_from_poses, sampson_distances
 from .checks import epipolar_agreement
@@ -66,7 +67,8 @@ def _sim3_from_points(pairs: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]
 
 
 def merge_models(main_rec, others: list, verified: dict[tuple[str, str], np.ndarray], opt: SfmOptions,
-                 display: dict[str, str] | None = None) -> tuple[dict[str, np.ndarray], np.ndarray, list[str], dict[str, str]]:
+                 display: dict[str, str] | None = None
+                 ) -> tuple[dict[str, np.ndarray], np.ndarray, list[str], dict[str, str], dict[str, tuple[np.ndarray, str]]]:
     """Bring smaller models into the main model's frame and take their extra poses.
 
     First one Sim(3) from 3D-3D correspondences (`_correspondences_3d`, `_sim3_from_points`).
@@ -74,12 +76,14 @@ def merge_models(main_rec, others: list, verified: dict[tuple[str, str], np.ndar
     (`_merge_anchored`).  Either way the moved frames must then fit their verified matches
     with the main model's frames.
     Returns (image name -> c2w in the main frame, points (Q, 3), one note per smaller model
-    with new frames, {image name: why its model was not merged}); ``display`` maps image names
-    to the names used in those messages."""
+    with new frames, {image name: why its model was not merged}, {image name: (camera-to-world
+    rotation in the main frame, how)} of the new frames of models that were not merged but share
+    frames with the main model (`shared_frame_rotations`)); ``display`` maps image names to the
+    names used in those messages."""
     target = point_lookup(main_rec)
     main_xyz = np.array([p.xyz for p in main_rec.points3D.values()], dtype=np.float64).reshape(-1, 3)
     if len(main_xyz) < 4:
-        return {}, np.zeros((0, 3)), [], {}
+        return {}, np.zeros((0, 3)), [], {}, {}
     # Inlier threshold relative to the scene's size in the main model's units.
     spread = float(np.median(np.linalg.norm(main_xyz - np.median(main_xyz, 0), axis=1)))
     known = set(target)
@@ -87,6 +91,7 @@ def merge_models(main_rec, others: list, verified: dict[tuple[str, str], np.ndar
     merged_pts: list[np.ndarray] = []
     notes: list[str] = []
     not_merged: dict[str, str] = {}
+    oriented: dict[str, tuple[np.ndarray, str]] = {}
     for rec in others:
         source = point_lookup(rec)
         new = sorted(set(source) - known)
@@ -112,6 +117,10 @@ def merge_models(main_rec, others: list, verified: dict[tuple[str, str], np.ndar
             notes.append(f"a model of {len(src_c2w)} frames not merged ({why})")
             for n in new:
                 not_merged.setdefault(n, f"it is in {notes[-1]}")
+            if opt.orient_unplaced:
+                for n, rot in shared_frame_rotations(src_c2w, c2w_by_image_name(main_rec), new, opt,
+                                                     display).items():
+                    oriented.setdefault(n, rot)
             continue
         notes.append(f"a model of {len(src_c2w)} frames merged ({how}): {len(new)} poses")
         added.update({n: moved[n] for n in new})
@@ -121,7 +130,30 @@ def merge_models(main_rec, others: list, verified: dict[tuple[str, str], np.ndar
         s_, R_, t_ = sim
         xyz = np.array([p.xyz for p in rec.points3D.values()], dtype=np.float64).reshape(-1, 3)
         merged_pts.append(s_ * xyz @ R_.T + t_)
-    return added, (np.concatenate(merged_pts) if merged_pts else np.zeros((0, 3))), notes, not_merged
+    for n in added:
+        oriented.pop(n, None)
+    return added, (np.concatenate(merged_pts) if merged_pts else np.zeros((0, 3))), notes, not_merged, oriented
+
+
+def shared_frame_rotations(src_c2w: dict[str, np.ndarray], main_c2w: dict[str, np.ndarray], new: list[str],
+                           opt: SfmOptions, display: dict[str, str] | None = None) -> dict[str, tuple[np.ndarray, str]]:
+    """Rotations in the main frame of the ``new`` frames of a model whose scale (and so their
+    positions) nothing fixes, from the frames it shares with the main model: rotations do not
+    depend on the scale, so each shared frame a maps frame n to R_main(a) R_src(a)^T R_src(n).
+    With several shared frames their estimates must agree within
+    ``opt.orient_max_disagreement_deg`` (else the models disagree and no frame gets one); the
+    result is their chordal mean.  Returns {image name: (rotation (3, 3), how)}."""
+    shared = sorted(set(src_c2w) & set(main_c2w))
+    if not shared:
+        return {}
+    turns = [main_c2w[a][:3, :3] @ src_c2w[a][:3, :3].T for a in shared]  # src frame -> main frame
+    mean = project_to_so3(np.sum(turns, axis=0))
+    spread = max(rotation_distance(T, mean, degrees=True) for T in turns)
+    if spread > opt.orient_max_disagreement_deg:
+        return {}
+    listed = ", ".join((display or {}).get(a, a) for a in shared)
+    how = f"a model of {len(src_c2w)} frames sharing {listed} with the main model (its scale, so its positions, unfixed)"
+    return {n: (mean @ src_c2w[n][:3, :3], how) for n in new if n in src_c2w}
 
 
 def sim3_pose(c2w: np.ndarray, s: float, R: np.ndarray, t: np.ndarray) -> np.ndarray:

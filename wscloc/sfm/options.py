@@ -103,6 +103,12 @@ class SfmOptions:
     link_rotation_std: float = 0.5
     link_min_parallax: float = 2.0  # median angle between a match's two viewing rays, degrees
     link_max_gap: float = 0.05
+    # Frames whose rotation verified geometry fixes but not their position ("oriented" labels):
+    # from a smaller model sharing frames with the main one whose scale nothing fixes, and from
+    # the relative-pose step's rotation.  Where both (or several shared frames) give one, they
+    # must agree within this many degrees, else the frame gets none.
+    orient_unplaced: bool = True
+    orient_max_disagreement_deg: float = 3.0
     refine_intrinsics: bool = False
     num_threads: int = -1
     seed: int = 0
@@ -144,6 +150,8 @@ class SfmResult:
     unregistered: dict[str, str]  # frame name -> reason
     merged: list[str] = field(default_factory=list)  # names whose pose came from a merged model
     linked: list[str] = field(default_factory=list)  # names first posed from relative poses (`link.link_poses`)
+    # names without a pose whose rotation is known -> ((3, 3) camera-to-world rotation in the SfM frame, how)
+    oriented: dict[str, tuple[np.ndarray, str]] = field(default_factory=dict)
     steps: list[SfmStep] = field(default_factory=list)
     model_sizes: list[int] = field(default_factory=list)  # images per model of the first pass
 

@@ -18,6 +18,7 @@ import numpy as np
 
 from .._pycolmap import import_pycolmap
 from ..errors import WsclocError
+from ..geometry import project_to_so3, rotation_distance
 from ..geometry.camera import Intrinsics
 from .checks import contradicted_poses, explain_unregistered
 from .database import (
@@ -66,6 +67,11 @@ class SfmState:
     contradicted: dict[str, str] = field(default_factory=dict)  # image name -> why the pose check dropped it
     linked: list[str] = field(default_factory=list)  # posed from relative poses
     not_linked: dict[str, str] = field(default_factory=dict)  # image name -> why relative poses gave none
+    # image name -> (c2w rotation, how) of frames without a pose whose rotation is known: from a
+    # smaller model that was not merged, and from the relative-pose step
+    merge_rotations: dict[str, tuple[np.ndarray, str]] = field(default_factory=dict)
+    merge_frame: dict[str, np.ndarray] = field(default_factory=dict)  # the main model's poses they are in
+    link_rotations: dict[str, tuple[np.ndarray, str]] = field(default_factory=dict)
     dense: dict = field(default_factory=dict)  # the relative-pose step's denser SIFT keypoints, by image name
     posed_before_link: set[str] | None = None  # None: the relative-pose step did not run
     reasons: dict[str, str] = field(default_factory=dict)  # image name -> why it has no pose
@@ -193,8 +199,9 @@ def merge_smaller_models(state: SfmState) -> None:
     if not opt.merge_models or len(state.models) < 2 or len(state.poses) >= len(state.images):
         return
     t0 = time.perf_counter()
-    added, state.merged_points, notes, state.not_merged = merge_models(state.main, state.models[1:], state.verified,
-                                                                       opt, state.name_of)
+    added, state.merged_points, notes, state.not_merged, state.merge_rotations = merge_models(
+        state.main, state.models[1:], state.verified, opt, state.name_of)
+    state.merge_frame = c2w_by_image_name(state.main)
     state.merged = sorted(added)
     state.poses.update(added)
     detail = f"{len(added)} poses from smaller models" + "".join(f"; {n}" for n in notes)
@@ -227,8 +234,9 @@ def _link_round(state: SfmState, round_: int, notes: list[str]) -> bool:
     missing = [im.image for im in state.images if im.image not in state.poses]
     if not missing:
         return False
-    linked, state.not_linked = link_poses(db_path, image_dir, state.main, state.images, missing, state.verified, opt,
-                                          state.dense, state.name_of)
+    linked, state.not_linked, rotated = link_poses(db_path, image_dir, state.main, state.images, missing,
+                                                   state.verified, opt, state.dense, state.name_of)
+    state.link_rotations.update(rotated)
     if not linked:
         return False
     add_posed_images(state.main, db_path, {n: c2w for n, (c2w, _) in linked.items()})
@@ -307,6 +315,35 @@ def explain_unposed(state: SfmState) -> None:
     state.reasons = reasons
 
 
+def oriented_frames(state: SfmState) -> dict[str, tuple[np.ndarray, str]]:
+    """The frames still without a pose whose rotation is known (image name -> (c2w rotation,
+    how)): a smaller model's where one exists (bundle-adjusted), else the relative-pose step's.
+    Where both exist they must agree within ``orient_max_disagreement_deg``, else neither is
+    trusted and the frame is left out (the reason is added to its explanation)."""
+    opt = state.opt
+    out: dict[str, tuple[np.ndarray, str]] = {}
+    if not opt.orient_unplaced:
+        return out
+    # the main model's frame may have turned since the merge (the relative-pose step maps on):
+    # the merge's rotations follow the turn of the frames registered then and now
+    now = {n: c2w for n, c2w in state.poses.items() if n in state.merge_frame}
+    turn = project_to_so3(sum(now[n][:3, :3] @ state.merge_frame[n][:3, :3].T for n in now)) if now else np.eye(3)
+    for n in [im.image for im in state.images if im.image not in state.poses]:
+        merged, linked = state.merge_rotations.get(n), state.link_rotations.get(n)
+        if merged is not None:
+            merged = (turn @ merged[0], merged[1])
+        if merged is not None and linked is not None:
+            off = rotation_distance(merged[0], linked[0], degrees=True)
+            if off > opt.orient_max_disagreement_deg:
+                state.reasons[n] = (state.reasons.get(n, "") + f"; its rotations from {merged[1]} and from "
+                                    f"{linked[1]} disagree by {off:.1f} deg: none is used")
+                continue
+            out[n] = (merged[0], f"{merged[1]}; agrees with {linked[1]} to {off:.2f} deg")
+        elif merged is not None or linked is not None:
+            out[n] = merged or linked
+    return out
+
+
 STEPS: tuple[Callable[[SfmState], None], ...] = (
     extract_features,
     match_and_verify,
@@ -327,6 +364,7 @@ def sfm_result(state: SfmState) -> SfmResult:
     for frames in the model; the given ones for merged frames), the model's points plus the
     merged models' (grey, no error), and the reasons."""
     main, name_of = state.main, state.name_of
+    oriented = oriented_frames(state)  # first: it adds to the reasons of the frames it refuses
     template = {im.name: im.intrinsics for im in state.images}
     cams = {cid: cam for cid, cam in main.cameras.items()}
     intrinsics: dict[str, Intrinsics] = {}
@@ -353,6 +391,7 @@ def sfm_result(state: SfmState) -> SfmResult:
         unregistered={name_of[k]: v for k, v in state.reasons.items()},
         merged=[name_of[k] for k in state.merged],
         linked=[name_of[k] for k in state.linked if k in state.poses],
+        oriented={name_of[k]: v for k, v in oriented.items() if k in name_of},
         steps=state.steps, model_sizes=state.model_sizes,
     )
 

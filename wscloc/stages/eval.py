@@ -384,7 +384,7 @@ def _label_metrics(ev: Evaluation) -> None:
         q = _label_quality(ev.run, kind, ev.train) if ev.gt_train else None
         ev.quality[kind] = q
         if q is not None:
-            entry = {k: q[k] for k in ("frames", "labelled", "registered", "interpolated", "given") if k in q}
+            entry = {k: q[k] for k in ("frames", "labelled", "registered", "interpolated", "oriented", "given") if k in q}
             entry.update({"errors": q.get("errors"), "errors_registered": q.get("errors_registered"),
                           "alignment": q.get("alignment"), "note": q.get("note")})
             ev.metrics["labels"][kind] = entry

@@ -7,9 +7,10 @@ succeeds):
   frames (images named by frame name; SfM points when there are any, which the NeRF stage
   uses to normalise the scene), plus wscloc.json (how the labels were made);
 * labels.json: per frame its status (``registered``: an SfM pose; ``interpolated``: no SfM
-  pose, interpolated in time from registered neighbours of its sequence; ``given``: from the
-  dataset or ground truth), the reason a frame was not registered, frames dropped, and the
-  SfM steps with their timings;
+  pose, interpolated in time from registered neighbours of its sequence; ``oriented``: no SfM
+  pose, but a rotation verified geometry fixes, with the centre interpolated in time -- a
+  rotation-only label; ``given``: from the dataset or ground truth), the reason a frame was not
+  registered, frames dropped, and the SfM steps with their timings;
 * config.json: the `LabelConfig` it ran with;
 * quality.json when every kept frame has ground truth: see `wscloc.metrics.label_quality`.
 
@@ -215,7 +216,9 @@ def main(config: LabelConfig, run: str | Path | RunDir, *, overwrite: bool = Fal
     else:
         n_reg = sum(1 for s in status.values() if s == "registered")
         n_int = sum(1 for s in status.values() if s == "interpolated")
-        log(f"labels: {len(ordered)}/{len(frames)} kept frames labelled ({n_reg} registered, {n_int} interpolated); "
+        n_or = sum(1 for s in status.values() if s == "oriented")
+        log(f"labels: {len(ordered)}/{len(frames)} kept frames labelled ({n_reg} registered, {n_int} interpolated"
+            f"{f', {n_or} oriented' if n_or else ''}); "
             f"no ground truth, no quality report")
     log(f"label: wrote {out_dir}")
     labels["quality"] = quality
@@ -259,6 +262,14 @@ def _sfm_labelling(run: RunDir, frames: list[RunFrame], cfg: LabelConfig, tmp: P
         filled = interpolate_in_time(frames, poses)
         lab.poses.update(filled)
         lab.status.update({n: "interpolated" for n in filled})
+        # a rotation verified geometry fixes replaces the interpolated one; the centre stays
+        # interpolated, so the label is a rotation only ("oriented")
+        for n, (R, how) in res.oriented.items():
+            if lab.status.get(n) == "interpolated":
+                lab.poses[n] = lab.poses[n].copy()
+                lab.poses[n][:3, :3] = R
+                lab.status[n] = "oriented"
+                lab.reasons[n] += f"; rotation from {how}, position unknown (interpolated in time)"
     for n, why in lab.reasons.items():
         if n not in lab.poses:
             lab.dropped.append({"name": n, "reason": why if cfg.drop_unregistered else
@@ -273,7 +284,7 @@ def _sfm_labelling(run: RunDir, frames: list[RunFrame], cfg: LabelConfig, tmp: P
     }
     for n, why in lab.reasons.items():
         said = why if n in res.poses else f"not registered: {why}"
-        log(f"label: {n}: {said}" + (" -> interpolated" if lab.status.get(n) == "interpolated" else " -> dropped"))
+        log(f"label: {n}: {said} -> {lab.status[n] if n in lab.status else 'dropped'}")
     return lab
 
 
