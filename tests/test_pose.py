@@ -175,6 +175,29 @@ def test_dfnet_loss_is_mse_over_the_twelve_values():
     assert float(losses.dfnet_loss(target, R, t)) == 0.0
 
 
+@pytest.mark.parametrize("name", ["posenet", "dfnet"])
+def test_a_rotation_only_label_trains_the_rotation_and_leaves_the_translation_free(name):
+    torch.manual_seed(0)
+    m = models.build_model(models.ModelConfig(name=name, input_width=32, input_height=24, **SMALL))
+    rng = np.random.default_rng(4)
+    target = torch.eye(4, dtype=torch.float64).repeat(3, 1, 1)
+    target[:, :3, :3] = torch.as_tensor(random_rotations(rng, 3))
+    target[:, :3, 3] = torch.as_tensor(rng.normal(size=(3, 3)))
+    raw = m(torch.rand(3, 3, 24, 32)).detach().requires_grad_(True)
+    positioned = torch.tensor([True, False, True])
+    far = target.clone()
+    far[1, :3, 3] += 100.0  # the rotation-only label's centre is no label: moving it changes nothing
+    loss = m.loss(raw, target, positioned)
+    assert float(loss) == pytest.approx(float(m.loss(raw, far, positioned)), rel=1e-12)
+    assert float(loss) < float(m.loss(raw, target))  # its translation term is gone
+    loss.backward()
+    t_cols = slice(0, 3) if name == "posenet" else [3, 7, 11]
+    assert torch.all(raw.grad[1, t_cols] == 0) and torch.any(raw.grad[1] != 0)  # rotation only
+    assert torch.any(raw.grad[0, t_cols] != 0)
+    all_true = torch.ones(3, dtype=torch.bool)
+    assert float(m.loss(raw, target, all_true)) == pytest.approx(float(m.loss(raw, target)), rel=1e-12)
+
+
 def test_gaussian_kl_matches_torch_distributions():
     rng = np.random.default_rng(4)
     A = torch.as_tensor(rng.normal(size=(3, 3, 3)))
@@ -633,6 +656,28 @@ def test_interpolated_labels_are_left_out_of_the_baseline_and_of_the_alignment(t
     assert frames[2].name in fit and not np.allclose(t_, 0, atol=1e-3)  # the far-off guess tilts it
     forced = pose_main(PoseTrainConfig(labels="initial", use_interpolated=True, **cfg, name="c"), run, progress=False, log=lambda m: None)
     assert len(forced["train_frames"]) == 6
+
+
+def test_an_oriented_label_trains_its_rotation_only(tiny_room, tmp_path):
+    run, poses = tiny_room.make_run(tmp_path / "run", n=6)
+    frames = run.frames("train")
+    labels = poses.copy()
+    labels[2, :3, 3] += [0.5, -0.3, 0.2]  # its centre is an interpolated guess; its rotation is known
+    write_colmap_text(run.labels_dir("initial"), [(f.name, tiny_room.intrinsics, p) for f, p in zip(frames, labels)])
+    (run.labels_dir("initial") / "labels.json").write_text(json.dumps({"frames": [
+        {"name": f.name, "status": "oriented" if k == 2 else "registered"} for k, f in enumerate(frames)]}))
+    logs = []
+    cfg = PoseTrainConfig(labels="initial", input_width=24, rvs=False, interframe=False, steps=1, val_fraction=0.2,
+                          name="o", **SMALL)
+    out = pose_main(cfg, run, progress=False, log=logs.append)
+    assert frames[2].name in out["train_frames"] and out["rotation_only_frames"] == [frames[2].name]
+    assert frames[2].name not in out["val_frames"]
+    assert any("1 frames with a rotation-only" in m for m in logs)
+    assert out["label_to_gt"]["frames"] == 5 and out["label_to_gt"]["scale"] == pytest.approx(1.0, abs=1e-9)
+    # the translations are normalised over the frames with a position only
+    model, _ = models.load_model(run.pose_dir("o"))
+    train = [k for k, f in enumerate(frames) if f.name in out["train_frames"] and k != 2]
+    np.testing.assert_allclose(model.t_centre.numpy(), labels[train, :3, 3].mean(0), atol=1e-9)
 
 
 # -- initial backbone weights: imagenet | none | FILE -----------------------------------------

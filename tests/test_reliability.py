@@ -530,9 +530,9 @@ def test_a_nan_stops_pose_training_naming_the_last_good_checkpoint(tiny_room, tm
     real_loss = models.PoseRegressor.loss
     calls = []
 
-    def poisoned(self, raw, target):
+    def poisoned(self, raw, target, positioned=None):
         calls.append(1)
-        loss = real_loss(self, raw, target)
+        loss = real_loss(self, raw, target, positioned)
         if len(calls) != 4:  # the 4th step (step 3) comes after the checkpoint of step 2
             return loss
         if where_nan == "loss":

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from wscloc.geometry import rotation_distance
 from wscloc.geometry.camera import Intrinsics
@@ -93,6 +94,35 @@ def test_completion_places_an_interpolated_frame_and_drops_what_it_cannot(tiny_r
     assert status == {"f0": "registered", "f1": "registered", "f2": "completed", "f3": "registered"}
     assert [d["name"] for d in dropped] == ["f4"]
     assert "not placed by the radiance field: only 0 SIFT keypoints" in dropped[0]["reason"]
+    # a frame whose rotation alone is known stays a (rotation-only) label, never trained on here
+    tr.data.flags["f4"] = "oriented"
+    status, dropped = refined_status(tr)
+    assert status["f4"] == "oriented" and dropped == [] and not bool(tr.active[4])
+
+
+def test_completion_starts_once_per_distinct_pose_and_first_from_a_known_rotation():
+    from types import SimpleNamespace
+
+    from wscloc.nerf.completion import _starts
+
+    poses = np.stack([np.eye(4)] * 4)
+    for k in range(4):
+        poses[k, :3, 3] = [0.1 * k, 0.0, 0.0]
+    known = _offset(poses[0], np.zeros(3), np.array([0.0, 20.0, 0.0]))
+    init = poses.copy()
+    init[0] = known
+    data = SimpleNamespace(names=["a", "b", "c", "d"], sequences=["s"] * 4, time_indices=[0, 10, 20, 30],
+                           init_c2w=init, flags={"a": "interpolated"})
+    tr = SimpleNamespace(data=data, active=torch.tensor([False, True, True, True]))
+    # before the first placed frame the interpolation is that frame's pose: one start, not two
+    starts = _starts(tr, 0, poses)
+    assert len(starts) == 1 and np.allclose(starts[0], poses[1])
+    data.flags["a"] = "oriented"  # its rotation is known: tried first, at the interpolated centre
+    starts = _starts(tr, 0, poses)
+    assert len(starts) == 2
+    np.testing.assert_allclose(starts[0][:3, :3], known[:3, :3])
+    np.testing.assert_allclose(starts[0][:3, 3], poses[1][:3, 3])
+    assert np.allclose(starts[1], poses[1])
 
 
 def test_completion_places_frames_against_placed_ones_outward_along_the_sequence(tiny_room, monkeypatch):

@@ -26,6 +26,7 @@ import torch
 
 from ..geometry.camera import pixels_to_normalised
 from ..geometry.interpolation import interpolate_in_time
+from ..metrics import ROTATION_ONLY_STATUSES
 from ..render_match import (MatchedPose, RenderedView, RenderMatchConfig, lift_pixels, matching_size,
                             pose_from_points, pose_spread, render_and_match, window_depth)
 from .api import NerfRenderer
@@ -36,7 +37,9 @@ if TYPE_CHECKING:  # the trainer imports this module
 
 def _starts(tr: "Trainer", i: int, refined: np.ndarray) -> list[np.ndarray]:
     """Starting poses for frame i: time interpolation between placed frames, then the placed
-    frame of its sequence nearest in time (each start costs renders of the field)."""
+    frame of its sequence nearest in time (each start costs renders of the field).  A frame
+    whose label is a known rotation (`ROTATION_ONLY_STATUSES`) starts with that rotation at
+    the first start's centre first."""
     d = tr.data
     placed = {d.names[j]: refined[j] for j in range(len(d.names)) if tr.active[j]}
     frames = [SimpleNamespace(name=n, sequence=s, time_index=t) for n, s, t in zip(d.names, d.sequences, d.time_indices)]
@@ -47,7 +50,16 @@ def _starts(tr: "Trainer", i: int, refined: np.ndarray) -> list[np.ndarray]:
     same = [j for j in range(len(d.names)) if tr.active[j] and d.sequences[j] == d.sequences[i]]
     same.sort(key=lambda j: abs(d.time_indices[j] - d.time_indices[i]))
     out.extend(refined[j] for j in same[:1])
-    return out
+    if out and d.flags.get(d.names[i]) in ROTATION_ONLY_STATUSES:
+        oriented = out[0].copy()
+        oriented[:3, :3] = d.init_c2w[i][:3, :3]
+        out.insert(0, oriented)
+    # at a sequence's end the interpolation is the nearest placed frame itself: render it once
+    unique: list[np.ndarray] = []
+    for P in out:
+        if not any(np.allclose(P, Q, rtol=0.0, atol=1e-9) for Q in unique):
+            unique.append(P)
+    return unique
 
 
 # A placement must fix the pose, not only fit its points: at most this standard deviation of

@@ -326,8 +326,11 @@ class PoseRegressor(nn.Module):
         """raw (B, D) -> (R (B, 3, 3), t_norm (B, 3)), differentiable."""
         raise NotImplementedError
 
-    def pose_loss(self, raw: torch.Tensor, R_gt: torch.Tensor, t_gt_norm: torch.Tensor) -> torch.Tensor:
-        """Supervised loss of raw (B, D) against rotations (B, 3, 3) and normalised translations (B, 3)."""
+    def pose_loss(self, raw: torch.Tensor, R_gt: torch.Tensor, t_gt_norm: torch.Tensor,
+                  positioned: torch.Tensor | None = None) -> torch.Tensor:
+        """Supervised loss of raw (B, D) against rotations (B, 3, 3) and normalised translations
+        (B, 3); ``positioned`` (B,) bool: False where the label is a rotation alone (its
+        translation term is left out), None: every label has a position."""
         raise NotImplementedError
 
     def decode_for_inference(self, raw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -365,12 +368,13 @@ class PoseRegressor(nn.Module):
         R, t_norm = self.decode(raw)
         return self._compose(R, t_norm)
 
-    def loss(self, raw: torch.Tensor, target_c2w: torch.Tensor) -> torch.Tensor:
-        """The model's pose loss against camera-to-world labels (B, 4, 4) in the label frame."""
+    def loss(self, raw: torch.Tensor, target_c2w: torch.Tensor, positioned: torch.Tensor | None = None) -> torch.Tensor:
+        """The model's pose loss against camera-to-world labels (B, 4, 4) in the label frame;
+        ``positioned`` (B,) bool marks the labels whose translation counts (None: all)."""
         target_c2w = target_c2w.to(raw.device)
         R_gt = target_c2w[:, :3, :3].to(raw.dtype)
         t_gt = self.normalise_translation(target_c2w[:, :3, 3].to(self.t_centre.dtype)).to(raw.dtype)
-        return self.pose_loss(raw, R_gt, t_gt)
+        return self.pose_loss(raw, R_gt, t_gt, None if positioned is None else positioned.to(raw.device))
 
     @torch.inference_mode()
     def predict(self, images: torch.Tensor) -> torch.Tensor:
@@ -478,8 +482,10 @@ class PoseNet(PoseRegressor):
     def decode(self, raw):
         return decode_rotation(self.rotation, raw[:, 3:]), raw[:, :3]
 
-    def pose_loss(self, raw, R_gt, t_gt_norm):
+    def pose_loss(self, raw, R_gt, t_gt_norm, positioned=None):
         dt = (raw[:, :3] - t_gt_norm.to(raw)).norm(dim=-1)
+        if positioned is not None:
+            dt = torch.where(positioned, dt, torch.zeros_like(dt))
         dr = rotation_distance(self.rotation, raw[:, 3:], R_gt)
         return weighted_pose_loss(dt, dr, self.config.rotation_weight, self.log_vars)
 
@@ -509,7 +515,9 @@ class DFNet(PoseRegressor):
         M = raw.view(-1, 3, 4)
         return M[:, :, :3], M[:, :, 3]
 
-    def pose_loss(self, raw, R_gt, t_gt_norm):
+    def pose_loss(self, raw, R_gt, t_gt_norm, positioned=None):
+        if positioned is not None:  # a rotation-only label: the regressed translation is its own target
+            t_gt_norm = torch.where(positioned[:, None], t_gt_norm.to(raw), raw.view(-1, 3, 4)[:, :, 3].detach())
         return dfnet_loss(raw, R_gt, t_gt_norm)
 
 

@@ -37,7 +37,7 @@ from ..errors import WsclocError
 from ..features import load_features, load_matches
 from ..geometry import pose_errors, umeyama
 from ..io import atomic_write_bytes, atomic_write_json, read_image, read_json
-from ..metrics import FIT_STATUSES, MIN_ALIGNMENT_FRAMES, alignment_mask, label_status
+from ..metrics import FIT_STATUSES, MIN_ALIGNMENT_FRAMES, ROTATION_ONLY_STATUSES, alignment_mask, label_status
 from ..run_dir import CONFIG_JSON, MODEL_JSON, RunDir, RunFrame
 from . import data
 from .config import NON_SEMANTIC, PoseTrainConfig
@@ -127,6 +127,7 @@ class _Setup:
     first: RunFrame  # a kept frame: its size is the size query images should have
     train_frames: list[RunFrame]
     train_c2w: np.ndarray  # (N, 4, 4) labels
+    train_positioned: np.ndarray  # (N,) bool: False for rotation-only labels (their centre is no label)
     val_frames: list[RunFrame]
     val_c2w: np.ndarray
     real_images: torch.Tensor  # (N, 3, H, W) uint8
@@ -245,16 +246,17 @@ class PoseTrainer:
             self.out.mkdir(parents=True, exist_ok=True)
             atomic_write_json(self.out / CONFIG_JSON, self.config.to_dict())
 
-    def _frames_and_labels(self) -> tuple[list[RunFrame], np.ndarray, np.ndarray]:
-        """Kept training frames with a label, their labels (N, 4, 4), and which of them were
+    def _frames_and_labels(self) -> tuple[list[RunFrame], np.ndarray, np.ndarray, np.ndarray]:
+        """Kept training frames with a label, their labels (N, 4, 4), which of them were
         registered or given rather than interpolated (N,) bool: those fix the Sim(3) to ground
-        truth, as in the label stage's quality report."""
+        truth, as in the label stage's quality report; and which have a position (N,) bool:
+        rotation-only labels (`ROTATION_ONLY_STATUSES`) train the rotation alone."""
         cfg = self.config
         frames = self.run.frames("train")
         labels = data.load_labels(self.run, cfg.labels)
         status = label_status(self.run.labels_dir(cfg.labels))
         use_interp = bool(cfg.use_interpolated)
-        kept, poses, solid, missing, dropped = [], [], [], [], []
+        kept, poses, solid, positioned, missing, dropped = [], [], [], [], [], []
         for f in frames:
             c2w = data.frame_label(labels, f)
             interp = status.get(f.name) == "interpolated"
@@ -266,18 +268,23 @@ class PoseTrainer:
                 kept.append(f)
                 poses.append(c2w)
                 solid.append(status.get(f.name, "given") in FIT_STATUSES)
+                positioned.append(status.get(f.name) not in ROTATION_ONLY_STATUSES)
         if missing:
             self.log(f"pose: {len(missing)} of {len(frames)} kept frames have no {cfg.labels} label "
                      f"(not registered), left out: {', '.join(missing[:5])}{' ...' if len(missing) > 5 else ''}")
         if dropped:
             self.log(f"pose: {len(dropped)} frames with interpolated {cfg.labels} labels left out "
                      f"(SfM did not register them): {', '.join(dropped[:5])}{' ...' if len(dropped) > 5 else ''}")
-        if len(kept) < 2:
+        n_rot = len(kept) - sum(positioned)
+        if n_rot:
+            self.log(f"pose: {n_rot} frames with a rotation-only ({', '.join(ROTATION_ONLY_STATUSES)}) label train "
+                     f"their rotation alone: {', '.join(f.name for f, p in zip(kept, positioned) if not p)}")
+        if sum(positioned) < 2:
             raise WsclocError(
-                f"{self.run.labels_dir(cfg.labels)}: only {len(kept)} of the {len(frames)} kept training frames "
-                f"have a usable label; need at least 2 to train a pose regressor"
+                f"{self.run.labels_dir(cfg.labels)}: only {sum(positioned)} of the {len(frames)} kept training "
+                f"frames have a usable label with a position; need at least 2 to train a pose regressor"
             )
-        return kept, np.stack(poses), np.array(solid)
+        return kept, np.stack(poses), np.array(solid), np.array(positioned)
 
     def _renderer_or_load(self) -> Renderer:
         if self._renderer is None:
@@ -348,20 +355,22 @@ class PoseTrainer:
         """Frames, labels, images, validation split, normalisation, model (from the checkpoint
         when resuming at ``start`` > 0), optimiser, view synthesis and inter-frame pairs."""
         cfg = self.config
-        frames, labels, solid = self._frames_and_labels()
+        frames, labels, solid, positioned = self._frames_and_labels()
         width, height = input_size(cfg, frames)
+        # validation among the frames with a position (its error is measured in both)
         is_val = np.zeros(len(frames), bool)
-        is_val[validation_indices(len(frames), cfg.val_fraction)] = True
+        is_val[np.flatnonzero(positioned)[validation_indices(int(positioned.sum()), cfg.val_fraction)]] = True
         train_frames = [f for f, v in zip(frames, is_val) if not v]
         val_frames = [f for f, v in zip(frames, is_val) if v]
         train_c2w, val_c2w = labels[~is_val], labels[is_val]
+        train_positioned = positioned[~is_val]
         self.log(f"pose: {cfg.model} on {len(train_frames)} frames with {cfg.labels} labels "
                  f"({len(val_frames)} held out for validation), input {width}x{height}, device {self.device}")
 
         def load(fs):
             return data.to_tensor(np.stack([data.resize_rgb(read_image(self.run.image_path(f)), width, height) for f in fs]))
 
-        centres = train_c2w[:, :3, 3]
+        centres = train_c2w[train_positioned, :3, 3]
         centre = centres.mean(0)
         scale = float(np.sqrt(np.mean(np.sum((centres - centre) ** 2, -1)))) if len(centres) > 1 else 1.0
         scale = scale if scale > 1e-9 else 1.0
@@ -386,12 +395,14 @@ class PoseTrainer:
         model.to(self.device).train()
         optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.lr,
                                      weight_decay=cfg.weight_decay)
-        st = _Setup(frames[0], train_frames, train_c2w, val_frames, val_c2w, load(train_frames),
+        st = _Setup(frames[0], train_frames, train_c2w, train_positioned, val_frames, val_c2w, load(train_frames),
                     load(val_frames) if val_frames else None, width, height, scale, units_per_metre, units_source,
                     label_to_gt, model, optimizer, distributed.data_parallel(model, self.device, find_unused_parameters=True))
         st.synth = self._synthesizer(st)
         if cfg.interframe:
-            st.pairs = load_pairs(self.run, [f.name for f in train_frames], cfg.if_min_matches)
+            # depth rendered at a rotation-only frame's pose means nothing: its pairs are left out
+            st.pairs = [p for p in load_pairs(self.run, [f.name for f in train_frames], cfg.if_min_matches)
+                        if train_positioned[p.i] and train_positioned[p.j]]
             if not st.pairs:
                 self.log("pose: no pair of consecutive training frames has enough verified matches; "
                          "inter-frame loss off")
@@ -414,13 +425,15 @@ class PoseTrainer:
         if vpf <= 0:
             return None
         renderer = self._renderer_or_load()
+        # views are rendered about frames with a position only
+        around = [f for f, p in zip(st.train_frames, st.train_positioned) if p]
         synth = ViewSynthesizer(
-            renderer, [f.name for f in st.train_frames], st.train_c2w,
-            [f.intrinsics.scaled(st.width, st.height) for f in st.train_frames], cfg.rvs_config, vpf,
+            renderer, [f.name for f in around], st.train_c2w[st.train_positioned],
+            [f.intrinsics.scaled(st.width, st.height) for f in around], cfg.rvs_config, vpf,
             st.units_per_metre, self.out / "rvs", identity=str(getattr(renderer, "identity", "")),
             store_dir=self.run.pose_dir() / STORE_DIR,
         )
-        self.log(f"pose: view synthesis x{vpf} per frame ({vpf * len(st.train_frames)} views), "
+        self.log(f"pose: view synthesis x{vpf} per frame ({vpf * len(around)} views), "
                  f"+-{cfg.rvs_config.translation_m:g} m = +-{synth.translation:.4g} label units "
                  f"({st.units_source}), +-{cfg.rvs_config.rotation_deg:g} deg, redrawn every "
                  f"{cfg.rvs_config.refresh_epochs} epochs")
@@ -447,9 +460,11 @@ class PoseTrainer:
         real, syn = idx[idx < n_real], idx[idx >= n_real] - n_real
         parts = [st.real_images[real]]
         targets = [torch.as_tensor(st.train_c2w[real])]
+        positioned = [torch.as_tensor(st.train_positioned[real])]
         if len(syn):
             parts.append(st.views_images[syn])
             targets.append(torch.as_tensor(st.views.c2w[syn]))
+            positioned.append(torch.ones(len(syn), dtype=torch.bool))
         use_if = bool(st.pairs) and step >= int(cfg.if_start * cfg.steps)
         chosen: list[InterFramePair] = []
         if use_if:
@@ -460,14 +475,16 @@ class PoseTrainer:
             a, b = [p.i for p in chosen], [p.j for p in chosen]
             parts += [st.real_images[a], st.real_images[b]]
             targets += [torch.as_tensor(st.train_c2w[a]), torch.as_tensor(st.train_c2w[b])]
+            positioned.append(torch.ones(2 * len(a), dtype=torch.bool))
         images = data.to_float(torch.cat(parts), self.device)
         target = torch.cat(targets).to(self.device)
+        positioned = torch.cat(positioned).to(self.device)
 
         lr = cfg.lr * (cfg.lr_final + (1 - cfg.lr_final) * 0.5 * (1 + math.cos(math.pi * step / cfg.steps)))
         for g in st.optimizer.param_groups:
             g["lr"] = lr
         raw = st.forward(images)
-        pose_loss = st.model.loss(raw, target)
+        pose_loss = st.model.loss(raw, target, None if bool(positioned.all()) else positioned)
         loss = pose_loss
         terms = None
         if use_if:
@@ -502,11 +519,14 @@ class PoseTrainer:
 
     def _finish(self, st: "_Setup", last_val: dict, history: list, seconds: float | None) -> dict:
         cfg = self.config
-        fit = self._evaluate(st.model, st.real_images, st.train_c2w, st.units_per_metre)
+        # the fit of the frames with a position; rotation-only frames have no translation to miss
+        keep = torch.as_tensor(st.train_positioned)
+        fit = self._evaluate(st.model, st.real_images[keep], st.train_c2w[st.train_positioned], st.units_per_metre)
         result = {
             "labels": cfg.labels, "input_size": [st.width, st.height], "steps": cfg.steps,
             "source_size": [st.first.intrinsics.width, st.first.intrinsics.height],
             "train_frames": [f.name for f in st.train_frames], "val_frames": [f.name for f in st.val_frames],
+            "rotation_only_frames": [f.name for f, p in zip(st.train_frames, st.train_positioned) if not p],
             "label_scale": st.scale, "units_per_metre": st.units_per_metre, "units_per_metre_from": st.units_source,
             "label_to_gt": st.label_to_gt, "train_fit": fit, "val": last_val, "val_history": history,
             "synthetic_views": st.pool - len(st.train_frames), "interframe_pairs": len(st.pairs),

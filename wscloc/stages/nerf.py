@@ -29,7 +29,7 @@ from ..config import Option, StageCommand, add_training_processes, apply_torch_t
 from ..device import pick_device
 from ..formats.colmap import write_colmap_text
 from ..io import atomic_directory, atomic_write_json
-from ..metrics import format_quality, label_quality
+from ..metrics import ROTATION_ONLY_STATUSES, format_quality, label_quality
 from ..nerf.checkpoint import checkpoints_dir
 from ..nerf.config import DEFAULT_PRESET, NerfConfig, make_config
 from ..nerf.data import load_training_data
@@ -119,12 +119,14 @@ def _peak_memory_mb(device: torch.device) -> float:
 
 def refined_status(tr: Trainer) -> tuple[dict[str, str], list[dict]]:
     """Each kept frame's refined status (its initial one, or "completed" when render-and-match
-    placed it), and the frames dropped: never placed, so never trained on, with the reason."""
+    placed it), and the frames dropped: never placed, so never trained on, with the reason.  A
+    rotation-only frame (`ROTATION_ONLY_STATUSES`) the field did not place keeps its status:
+    its rotation is still a label for the regressor."""
     status, dropped = {}, []
     for i, n in enumerate(tr.data.names):
         if n in tr.placements:
             status[n] = "completed"
-        elif bool(tr.active[i]):
+        elif bool(tr.active[i]) or tr.data.flags.get(n) in ROTATION_ONLY_STATUSES:
             status[n] = tr.data.flags.get(n, "given")
         else:
             why = tr.failed_placements.get(n, {}).get("reason") or "render-and-match was not tried (complete_at is empty)"
@@ -139,6 +141,10 @@ def write_refined_labels(run: RunDir, tr: Trainer, metrics: dict, log=print) -> 
     keep = [i for i, n in enumerate(data.names) if n in status]
     names = [data.names[i] for i in keep]
     refined = tr.refined_c2w()[keep]
+    # a rotation-only frame the field never trained on keeps its initial label (same frame)
+    for k, i in enumerate(keep):
+        if not bool(tr.active[i]) and status[data.names[i]] in ROTATION_ONLY_STATUSES:
+            refined[k] = data.init_c2w[i]
     scales = tr.refined_scales()[keep]
     with atomic_directory(run.labels_dir("refined"), overwrite=True) as tmp:
         write_colmap_text(tmp, list(zip(names, [data.intrinsics[i] for i in keep], refined)), None,
