@@ -143,7 +143,9 @@ class _Setup:
     forward: torch.nn.Module  # the model, in DistributedDataParallel under torchrun
     synth: ViewSynthesizer | None = None
     pairs: list[InterFramePair] = field(default_factory=list)
-    pool: int = 0  # real frames + synthetic views
+    pool: int = 0  # real frames + synthetic views + the repeats of rotation-only frames
+    n_views: int = 0  # synthetic views in the pool
+    repeats: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # real-frame index per repeat
     steps_per_epoch: int = 1
     views: object = None  # the current round of SyntheticViews
     views_images: torch.Tensor | None = None
@@ -411,7 +413,12 @@ class PoseTrainer:
                 self.log(f"pose: inter-frame loss on {len(st.pairs)} frame pairs "
                          f"(median {int(np.median([len(p.uv_i) for p in st.pairs]))} matches), from step "
                          f"{int(cfg.if_start * cfg.steps)}")
-        pool = len(train_frames) + (len(st.synth.frames) * st.synth.views_per_frame if st.synth else 0)
+        st.n_views = len(st.synth.frames) * st.synth.views_per_frame if st.synth else 0
+        if st.synth:
+            # every kept frame weighs the same in an epoch: a frame with a position comes with its
+            # synthetic views, a rotation-only frame has none, so its own image comes that often
+            st.repeats = np.repeat(np.flatnonzero(~train_positioned), st.synth.views_per_frame)
+        pool = len(train_frames) + st.n_views + len(st.repeats)
         st.pool = pool
         st.steps_per_epoch = max(1, math.ceil(pool / cfg.batch_size))
         return st
@@ -457,7 +464,8 @@ class PoseTrainer:
         idx = perm[pos:pos + cfg.batch_size]
         if len(idx) >= distributed.world_size():  # else every rank takes the whole (last, short) batch
             idx = distributed.shard(idx)
-        real, syn = idx[idx < n_real], idx[idx >= n_real] - n_real
+        real = np.concatenate([idx[idx < n_real], st.repeats[idx[idx >= n_real + st.n_views] - n_real - st.n_views]])
+        syn = idx[(idx >= n_real) & (idx < n_real + st.n_views)] - n_real
         parts = [st.real_images[real]]
         targets = [torch.as_tensor(st.train_c2w[real])]
         positioned = [torch.as_tensor(st.train_positioned[real])]
@@ -529,7 +537,7 @@ class PoseTrainer:
             "rotation_only_frames": [f.name for f, p in zip(st.train_frames, st.train_positioned) if not p],
             "label_scale": st.scale, "units_per_metre": st.units_per_metre, "units_per_metre_from": st.units_source,
             "label_to_gt": st.label_to_gt, "train_fit": fit, "val": last_val, "val_history": history,
-            "synthetic_views": st.pool - len(st.train_frames), "interframe_pairs": len(st.pairs),
+            "synthetic_views": st.n_views, "interframe_pairs": len(st.pairs),
             "train_seconds": None if seconds is None else round(seconds, 1),
         }
         save_model(self.out, st.model, result)  # model.json last: marks the finished model
