@@ -254,10 +254,9 @@ def test_sfm_labels_on_tiny_scene_register_and_match_ground_truth(tiny_run, tmp_
     assert cfg["init"] == "sfm" and labels["sfm"]["steps"]
 
 
-def test_frame_without_sfm_pose_is_interpolated_and_flagged(tiny_run, tmp_path):
-    """A kept frame COLMAP cannot register (its image replaced by a flat grey one) gets a pose
-    interpolated from its neighbours, flagged in the model and the report; with
-    --drop-unregistered it is left out; with --require-all the command fails."""
+def _run_with_a_blank_frame(tiny_run, tmp_path):
+    """A copy of the tiny run, unlabelled, whose 6th kept frame is a flat grey image (COLMAP
+    cannot register it): (run path, kept frames, that frame)."""
     import shutil
 
     from wscloc.io import read_image
@@ -268,6 +267,14 @@ def test_frame_without_sfm_pose_is_interpolated_and_flagged(tiny_run, tmp_path):
     victim = frames[5]
     img = read_image(RunDir(run).image_path(victim))
     write_image(RunDir(run).image_path(victim), np.full_like(img, 120))
+    return run, frames, victim
+
+
+def test_frame_without_sfm_pose_is_interpolated_and_flagged(tiny_run, tmp_path):
+    """A kept frame COLMAP cannot register (its image replaced by a flat grey one) gets a pose
+    interpolated from its neighbours, flagged in the model and the report; with
+    --drop-unregistered it is left out; with --require-all the command fails."""
+    run, frames, victim = _run_with_a_blank_frame(tiny_run, tmp_path)
     assert main(["label", str(run), "--init", "sfm"]) == 0
     poses, flags, labels = _read_labels(run)
     status = {f["name"]: f for f in labels["frames"]}
@@ -291,17 +298,9 @@ def test_a_frame_sfm_knows_the_rotation_of_but_not_the_position_gets_an_oriented
                                                                                        monkeypatch):
     """Where SfM gives a rotation without a position (`SfmResult.oriented`), the label takes
     that rotation with the centre interpolated in time, status "oriented"."""
-    import shutil
-
     import wscloc.stages.label as label_stage
-    from wscloc.io import read_image
 
-    run = tmp_path / "run"
-    shutil.copytree(tiny_run, run, ignore=shutil.ignore_patterns("labels"))
-    frames = RunDir(run).frames("train")
-    victim = frames[5]
-    img = read_image(RunDir(run).image_path(victim))
-    write_image(RunDir(run).image_path(victim), np.full_like(img, 120))
+    run, frames, victim = _run_with_a_blank_frame(tiny_run, tmp_path)
     turn = _rot([0, 1, 0], 5)
     real = label_stage.run_sfm
 
