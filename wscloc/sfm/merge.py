@@ -92,6 +92,7 @@ def merge_models(main_rec, others: list, verified: dict[tuple[str, str], np.ndar
     notes: list[str] = []
     not_merged: dict[str, str] = {}
     oriented: dict[str, tuple[np.ndarray, str]] = {}
+    main_c2w = c2w_by_image_name(main_rec)
     for rec in others:
         source = point_lookup(rec)
         new = sorted(set(source) - known)
@@ -118,8 +119,7 @@ def merge_models(main_rec, others: list, verified: dict[tuple[str, str], np.ndar
             for n in new:
                 not_merged.setdefault(n, f"it is in {notes[-1]}")
             if opt.orient_unplaced:
-                for n, rot in shared_frame_rotations(src_c2w, c2w_by_image_name(main_rec), new, opt,
-                                                     display).items():
+                for n, rot in shared_frame_rotations(src_c2w, main_c2w, new, opt, display).items():
                     oriented.setdefault(n, rot)
             continue
         notes.append(f"a model of {len(src_c2w)} frames merged ({how}): {len(new)} poses")

@@ -72,6 +72,7 @@ class SfmState:
     merge_rotations: dict[str, tuple[np.ndarray, str]] = field(default_factory=dict)
     merge_frame: dict[str, np.ndarray] = field(default_factory=dict)  # the main model's poses they are in
     link_rotations: dict[str, tuple[np.ndarray, str]] = field(default_factory=dict)
+    oriented: dict[str, tuple[np.ndarray, str]] = field(default_factory=dict)  # what `orient_unposed` trusts
     dense: dict = field(default_factory=dict)  # the relative-pose step's denser SIFT keypoints, by image name
     posed_before_link: set[str] | None = None  # None: the relative-pose step did not run
     reasons: dict[str, str] = field(default_factory=dict)  # image name -> why it has no pose
@@ -315,15 +316,15 @@ def explain_unposed(state: SfmState) -> None:
     state.reasons = reasons
 
 
-def oriented_frames(state: SfmState) -> dict[str, tuple[np.ndarray, str]]:
-    """The frames still without a pose whose rotation is known (image name -> (c2w rotation,
-    how)): a smaller model's where one exists (bundle-adjusted), else the relative-pose step's.
-    Where both exist they must agree within ``orient_max_disagreement_deg``, else neither is
-    trusted and the frame is left out (the reason is added to its explanation)."""
+def orient_unposed(state: SfmState) -> None:
+    """The frames still without a pose whose rotation is known (``state.oriented``: image name
+    -> (c2w rotation, how)): a smaller model's where one exists (bundle-adjusted), else the
+    relative-pose step's.  Where both exist they must agree within
+    ``orient_max_disagreement_deg``, else neither is trusted and the frame is left out (the
+    reason is added to its explanation, so this step comes after `explain_unposed`)."""
     opt = state.opt
-    out: dict[str, tuple[np.ndarray, str]] = {}
     if not opt.orient_unplaced:
-        return out
+        return
     # the main model's frame may have turned since the merge (the relative-pose step maps on):
     # the merge's rotations follow the turn of the frames registered then and now
     now = {n: c2w for n, c2w in state.poses.items() if n in state.merge_frame}
@@ -338,10 +339,9 @@ def oriented_frames(state: SfmState) -> dict[str, tuple[np.ndarray, str]]:
                 state.reasons[n] = (state.reasons.get(n, "") + f"; its rotations from {merged[1]} and from "
                                     f"{linked[1]} disagree by {off:.1f} deg: none is used")
                 continue
-            out[n] = (merged[0], f"{merged[1]}; agrees with {linked[1]} to {off:.2f} deg")
+            state.oriented[n] = (merged[0], f"{merged[1]}; agrees with {linked[1]} to {off:.2f} deg")
         elif merged is not None or linked is not None:
-            out[n] = merged or linked
-    return out
+            state.oriented[n] = merged or linked
 
 
 STEPS: tuple[Callable[[SfmState], None], ...] = (
@@ -356,6 +356,7 @@ STEPS: tuple[Callable[[SfmState], None], ...] = (
     link_leftovers,
     check_linked_poses,
     explain_unposed,
+    orient_unposed,
 )
 
 
@@ -364,7 +365,6 @@ def sfm_result(state: SfmState) -> SfmResult:
     for frames in the model; the given ones for merged frames), the model's points plus the
     merged models' (grey, no error), and the reasons."""
     main, name_of = state.main, state.name_of
-    oriented = oriented_frames(state)  # first: it adds to the reasons of the frames it refuses
     template = {im.name: im.intrinsics for im in state.images}
     cams = {cid: cam for cid, cam in main.cameras.items()}
     intrinsics: dict[str, Intrinsics] = {}
@@ -391,7 +391,7 @@ def sfm_result(state: SfmState) -> SfmResult:
         unregistered={name_of[k]: v for k, v in state.reasons.items()},
         merged=[name_of[k] for k in state.merged],
         linked=[name_of[k] for k in state.linked if k in state.poses],
-        oriented={name_of[k]: v for k, v in oriented.items() if k in name_of},
+        oriented={name_of[k]: v for k, v in state.oriented.items() if k in name_of},
         steps=state.steps, model_sizes=state.model_sizes,
     )
 
