@@ -22,7 +22,7 @@ from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
 from .. import distributed
-from ..device import pick_device
+from ..device import adam, pick_device
 from ..errors import WsclocError
 from ..geometry.rotation_averaging import average_rotations, relative_rotations
 from . import checkpoint
@@ -131,7 +131,7 @@ class Trainer:
                                    device=self.device)
         self.large_corrections: dict[int, str] = {}  # frame index -> the first limit it passed
         self.generator = torch.Generator().manual_seed(cfg.seed)
-        self.field_opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr_field)
+        self.field_opt = adam(self.model.parameters(), lr=cfg.lr_field)
         pose_groups = [{"params": [self.poses.rho], "lr": cfg.lr_rho, "name": "rho"},
                        {"params": [self.poses.phi], "lr": cfg.lr_phi, "name": "phi"}]
         if cfg.use_scale:

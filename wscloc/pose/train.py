@@ -32,7 +32,7 @@ from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
 from .. import distributed
-from ..device import pick_device
+from ..device import adam, pick_device
 from ..errors import WsclocError
 from ..features import load_features, load_matches
 from ..geometry import pose_errors, umeyama
@@ -395,8 +395,7 @@ class PoseTrainer:
             model = build_model(cfg.model_config(width, height), log=self.log)
         model.set_normalisation(centre, scale)
         model.to(self.device).train()
-        optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.lr,
-                                     weight_decay=cfg.weight_decay)
+        optimizer = adam([p for p in model.parameters() if p.requires_grad], lr=cfg.lr, weight_decay=cfg.weight_decay)
         st = _Setup(frames[0], train_frames, train_c2w, train_positioned, val_frames, val_c2w, load(train_frames),
                     load(val_frames) if val_frames else None, width, height, scale, units_per_metre, units_source,
                     label_to_gt, model, optimizer, distributed.data_parallel(model, self.device, find_unused_parameters=True))
