@@ -4,6 +4,7 @@ resume, bad input, the run-directory stage and the rendering API."""
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import math
@@ -901,6 +902,39 @@ def test_pick_device(monkeypatch):
     with pytest.raises(WsclocError, match="'cuda:1'.*CUDA is not available"):
         pick_device("cuda:1")
 
+
+def test_adam_is_fused_with_torch_adams_updates_and_resumes_its_state():
+    """The trainers' optimizer: fused where it can be, the same updates as torch's Adam, and it
+    continues from a plain Adam's state dict (a checkpoint written before it existed)."""
+    from wscloc.device import adam
+
+    torch.manual_seed(0)
+    w0 = torch.randn(50, 7)
+    target = torch.randn(50, 7)
+
+    def steps(opt, w, n):
+        for _ in range(n):
+            opt.zero_grad()
+            ((w - target) ** 2 * torch.arange(1.0, 8.0)).sum().backward()
+            opt.step()
+
+    a = w0.clone().requires_grad_(True)
+    fused = adam([a], lr=1e-2, weight_decay=1e-3)
+    assert fused.param_groups[0]["fused"]
+    b = w0.clone().requires_grad_(True)
+    plain = torch.optim.Adam([b], lr=1e-2, weight_decay=1e-3)
+    steps(fused, a, 5)
+    steps(plain, b, 5)
+    torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    c = b.detach().clone().requires_grad_(True)
+    resumed = adam([c], lr=1e-2, weight_decay=1e-3)
+    resumed.load_state_dict(copy.deepcopy(plain.state_dict()))  # (as from a file: no shared moments)
+    steps(plain, b, 5)
+    steps(resumed, c, 5)
+    torch.testing.assert_close(b, c, rtol=1e-5, atol=1e-6)
+    assert float((b - w0).abs().max()) > 0.05  # it moved
+    # parameter groups as dicts too
+    assert adam([{"params": [torch.zeros(3, requires_grad=True)], "lr": 1.0}]).param_groups[0]["fused"]
 
 
 @pytest.mark.parametrize("resolution", [64, 300])
