@@ -180,8 +180,10 @@ def test_localize_uses_the_runs_main_model_and_skips_depth_maps(complete_run, tm
     loc = localize_run(copy, [folder], tmp_path / "a.txt")
     assert loc.model_dir == best and loc.skipped == 1 and [Path(n).name for n in loc.names] == ["frame-000000.color.png"]
     pred = read_hloc_ref(copy / "eval" / metrics["models"][best]["predictions"])
+    # the same model's answer; float32 convolutions round differently for a batch of one than in
+    # eval's batches (oneDNN picks its kernels by shape), so equal to float32 precision, not bitwise
     assert np.allclose(read_hloc_ref(tmp_path / "a.txt")[str(folder / "frame-000000.color.png")], pred[frame.name],
-                       atol=1e-9)
+                       atol=1e-5)
     # with ground truth, the same poses in metres beside them (the model's training Sim(3))
     sim3 = json.loads((copy / best / "model.json").read_text())["label_to_gt"]
     metres = read_hloc_ref(tmp_path / "a_gt.txt")[str(folder / "frame-000000.color.png")]
