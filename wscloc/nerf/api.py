@@ -31,7 +31,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from ..device import pick_device
+from ..device import adam, pick_device
 from ..errors import WsclocError
 from ..features import luminance_histogram
 from ..geometry.camera import Intrinsics, pixels_to_normalised
@@ -280,7 +280,7 @@ class NerfRenderer:
         H, W = img.shape[:2]
         P0 = rigid_to_normalised(np.asarray(c2w), self.norm, self.device)
         xi = torch.zeros(6, dtype=torch.float64, device=self.device, requires_grad=True)
-        opt = torch.optim.Adam([xi], lr=lr)
+        opt = adam([xi], lr=lr)
         app, trn, tim = self._encode(codes)
         for _ in range(steps):
             idx = torch.randint(0, H * W, (rays,), generator=g)

@@ -136,7 +136,7 @@ class Trainer:
                        {"params": [self.poses.phi], "lr": cfg.lr_phi, "name": "phi"}]
         if cfg.use_scale:
             pose_groups.append({"params": [self.poses.sigma], "lr": cfg.lr_sigma, "name": "sigma"})
-        self.pose_opt = torch.optim.Adam(pose_groups)
+        self.pose_opt = adam(pose_groups)
         self.step = 0
         self.history: list[dict] = []
         self._writer = None
