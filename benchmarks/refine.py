@@ -7,7 +7,7 @@ settings.  Reported:
 * errors (after the model's own training-label Sim(3) to ground truth) of the regressor, of
   the refined pose and of the answer (the refined pose, or the regressor's when it fell back);
   the recalls at 5 cm / 5 deg, 25 cm / 2 deg and 50 cm / 5 deg;
-* the share of frames whose refined pose is more than 0.5 m off that are flagged low-confidence;
+* the share of frames whose refined pose is more than 0.5 m off that are flagged (fell back: a low confidence, or evidence outside the calibration's support);
 * time per query with its breakdown (render, match: SIFT and matching, PnP), and the one-off
   set-up (stored views of the kept frames, the calibration) apart from it.
 
@@ -74,7 +74,7 @@ def measure(run: RunDir, model: str | None, every: int, cfg: RefineConfig, log, 
     gt = np.stack([f.gt_c2w for f in test])
     rows = {"regressor": _errors(pred, gt, sim3), "refined pose": _errors(np.stack([a.refined_c2w for a in answers]), gt, sim3),
             "answer": _errors(np.stack([a.c2w for a in answers]), gt, sim3)}
-    prob = np.array([a.probability for a in answers])
+    refined = np.array([a.refined for a in answers])
     far = rows["refined pose"][0] > 0.5
     seconds = {k: float(np.mean([a.seconds[k] for a in answers])) for k in ("total", "render", "match", "pnp")}
     return {
@@ -84,11 +84,13 @@ def measure(run: RunDir, model: str | None, every: int, cfg: RefineConfig, log, 
         "errors": {k: _summary(*v) for k, v in rows.items()},
         "refined": int(sum(a.refined for a in answers)),
         "far_frames": int(far.sum()),
-        "far_flagged": float(np.mean(prob[far] < cfg.min_probability)) if far.any() else None,
-        "confident_but_off": int(np.sum(~far & (prob >= cfg.min_probability) & (rows["refined pose"][0] > 0.25))),
+        "far_flagged": float(np.mean(~refined[far])) if far.any() else None,
+        "outside_support": int(sum(a.accepted and a.probability >= cfg.min_probability and not a.refined
+                                   for a in answers)),
+        "confident_but_off": int(np.sum(~far & refined & (rows["refined pose"][0] > 0.25))),
         "seconds_per_query": seconds,
         "per_frame": [{"name": f.name, "probability": a.probability, "refined": a.refined, "start": a.start,
-                       "inliers": a.inliers, "agreeing_starts": a.agreeing_starts,
+                       "inliers": a.inliers, "agreeing_starts": a.agreeing_starts, "weaker": list(a.weaker),
                        "centre_spread_m": a.centre_spread_m,
                        "regressor": [float(rows["regressor"][0][i]), float(rows["regressor"][1][i])],
                        "refined_pose": [float(rows["refined pose"][0][i]), float(rows["refined pose"][1][i])]}
@@ -104,7 +106,8 @@ def report(res: dict) -> str:
         lines.append(f"  {name:13s} median {e['trans_median']:.3f} m / {e['rot_median_deg']:.2f} deg; {rec}")
     ff = res["far_flagged"]
     lines.append(f"  refined {res['refined']} of {res['queries']}; refined poses > 0.5 m off: {res['far_frames']}, "
-                 f"flagged low-confidence: {'-' if ff is None else f'{100 * ff:.0f}%'}")
+                 f"flagged: {'-' if ff is None else f'{100 * ff:.0f}%'}; "
+                 f"{res['outside_support']} fell back outside the calibration's support")
     s = res["seconds_per_query"]
     lines.append(f"  per query {s['total']:.2f} s (render {s['render']:.2f}, match {s['match']:.2f}, PnP {s['pnp']:.3f}); "
                  f"set-up {res['setup_seconds']:.1f} s; {res['machine']}")

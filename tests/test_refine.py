@@ -145,16 +145,77 @@ def test_calibration_is_fitted_on_kept_frames_and_separates_good_from_bad(room_m
 def test_fit_calibration_is_monotone_in_the_support_and_constant_with_one_class():
     rng = np.random.default_rng(1)
     inl = rng.uniform(0, 200, 200)
-    X = np.stack([np.log1p(inl), np.full(200, 0.5), np.ones(200), np.full(200, 0.5)], 1)
+    X = np.stack([np.log1p(inl), np.full(200, 0.5), np.ones(200), np.full(200, 0.5), np.full(200, -3.0)], 1)
     y = inl + rng.normal(0, 20, 200) > 60
     cal = fit_calibration(X, y)
-    p = [cal.probability(np.array([np.log1p(n), 0.5, 1.0, 0.5])) for n in (5, 60, 150)]
+    p = [cal.probability(np.array([np.log1p(n), 0.5, 1.0, 0.5, -3.0])) for n in (5, 60, 150)]
     assert p[0] < 0.2 < p[1] < p[2] and p[2] > 0.9
     one = fit_calibration(X[:10], np.ones(10, bool))
     assert one.positives == 10 and 0.9 < one.probability(X[0]) == one.probability(X[5])
     # no accepted answer to fit (a map that placed none of its own frames): an even chance
     none = fit_calibration(np.zeros((0, len(FEATURES))), np.zeros(0, bool))
     assert none.samples == 0 and none.probability(np.zeros(len(FEATURES))) == pytest.approx(0.5)
+    assert none.support is None and none.weaker(np.zeros(len(FEATURES))) == []
+
+
+def test_support_edges_are_the_right_placements_quantiles_in_the_weak_direction():
+    rng = np.random.default_rng(2)
+    X = rng.normal(size=(300, len(FEATURES)))
+    y = rng.uniform(size=300) < 0.7
+    cal = fit_calibration(X, y)
+    q = refine.SUPPORT_QUANTILE
+    # inliers, inlier ratio, agreeing starts: fewer is weaker; reprojection error, centre spread: more
+    expected = [np.quantile(X[y, j], q if w < 0 else 1 - q) for j, w in enumerate(refine.WEAKER)]
+    assert np.allclose(cal.support, expected) and cal.positives == y.sum()
+    assert [FEATURES[j] for j, w in enumerate(refine.WEAKER) if w > 0] == ["reprojection_px", "log_centre_spread"]
+    # about 5 % of the right placements beyond each edge, so two at once rarely
+    beyond = np.array([len(cal.weaker(x)) for x in X[y]])
+    assert 0.0 < np.mean(beyond >= 1) < 0.35 and np.mean(beyond >= 2) < 0.05
+    inside = np.array(cal.support) - 0.01 * np.array(refine.WEAKER)
+    assert cal.weaker(inside) == []
+    x = inside.copy()
+    x[0] -= 1.0  # fewer inliers
+    x[4] += 1.0  # a looser centre
+    assert cal.weaker(x) == ["log_inliers", "log_centre_spread"]
+    assert cal.weaker(x, min_right=int(y.sum()) + 1) == []  # too few right placements: no rule
+    again = refine.Calibration.from_dict(json.loads(json.dumps(cal.to_dict())))
+    assert again.support == pytest.approx(cal.support) and again.weaker(x) == cal.weaker(x)
+    with pytest.raises(refine.WsclocError, match="one per feature"):
+        refine.Calibration.from_dict({**cal.to_dict(), "support": [0.0, 1.0]})
+
+
+def test_a_confident_answer_outside_the_calibrations_support_falls_back(tiny_room, room_map):
+    """A logistic calibration that never saw a wrong accepted placement calls everything
+    accepted right; the support rule still refuses evidence weaker than its right placements."""
+    truth = tiny_room.trajectory(3, start=0.1, span=0.8 * np.pi)[1]
+    image = _image(tiny_room.scene, truth)
+    start = _offset(truth, np.array([0.12, -0.08, 0.05]), np.array([3.0, -4.0, 2.0]))
+    plain = Refiner(room_map.map, room_map.keyframes, K).refine(image, start)
+    x = plain.features()
+    sure = dict(weights=[0.0] * len(FEATURES), bias=8.0, mean=[0.0] * len(FEATURES), std=[1.0] * len(FEATURES),
+                samples=40, positives=40)
+    # the answer's evidence just inside every edge: refined
+    inside = refine.Calibration(**sure, support=(x + 0.01 * np.array(refine.WEAKER)).tolist())
+    res = Refiner(room_map.map, room_map.keyframes, K, calibration=inside).refine(image, start)
+    assert res.refined and res.weaker == () and np.allclose(res.c2w, plain.c2w)
+    # weaker than the edges in inliers and inlier ratio: the regressor's pose, and why
+    edges = x + 0.01 * np.array(refine.WEAKER)
+    edges[:2] = x[:2] + 0.1
+    outside = refine.Calibration(**sure, support=edges.tolist())
+    res = Refiner(room_map.map, room_map.keyframes, K, calibration=outside).refine(image, start)
+    assert res.accepted and res.probability > 0.99 and not res.refined
+    assert res.weaker == ("log_inliers", "inlier_ratio") and np.array_equal(res.c2w, start)
+    assert "outside the calibration's support" in res.reason and "log_inliers, inlier_ratio" in res.reason
+    assert np.allclose(res.refined_c2w, plain.c2w)  # the refined pose is kept beside the answer
+    d = res.to_dict()
+    assert d["weaker_than_calibration"] == ["log_inliers", "inlier_ratio"] and d["fell_back"] == res.reason
+    # one measure weaker is not enough; nor are edges from fewer right placements than the floor
+    edges[1] = x[1] - 0.1
+    one = refine.Calibration(**sure, support=edges.tolist())
+    assert Refiner(room_map.map, room_map.keyframes, K, calibration=one).refine(image, start).refined
+    few = refine.Calibration(**{**sure, "positives": 5}, support=outside.support)
+    res = Refiner(room_map.map, room_map.keyframes, K, calibration=few).refine(image, start)
+    assert res.refined and res.weaker == ()
 
 
 def test_global_descriptor_is_a_unit_vector_that_ignores_exposure(room_map):
@@ -216,11 +277,11 @@ def test_localize_refines_by_default_and_writes_the_sidecar(big_run, tmp_path, m
     note = json.loads((tmp_path / "a.txt.json").read_text())
     assert json.loads((tmp_path / "raw.txt.json").read_text())["refinement"] is None
     side = note["refinement"]
-    assert (copy / side["calibration"]).is_file() and side["min_probability"] == 0.5
+    assert (copy / side["calibration"]).is_file() and side["min_probability"] == 0.5 and side["support_weaker"] == 2
     assert list(side["images"]) == names == images
     for i, (n, entry) in enumerate(side["images"].items()):
         assert set(entry) >= {"refined", "probability", "inliers", "matches", "inlier_ratio", "reprojection_px",
-                              "agreement", "start", "fell_back", "regressor", "seconds"}
+                              "agreement", "start", "fell_back", "regressor", "seconds", "weaker_than_calibration"}
         assert np.allclose(_hloc_values(raw[i]), entry["regressor"], atol=1e-6)  # the raw regressor pose
         if entry["refined"]:
             assert entry["fell_back"] is None and entry["probability"] >= 0.5
@@ -261,9 +322,26 @@ def test_eval_adds_refined_rows_with_recalls_and_confidence(big_run, tmp_path, m
     assert row["thresholds"][0]["fraction"] == 1.0  # under 5 cm / 5 deg
     assert all(f["probability"] >= 0.5 and f["refined"] for f in row["per_frame"])
     assert sum(b["frames"] for b in row["confidence"]["bins"]) == 3
+    assert row["confidence"]["outside_support"] == 0 and all(f["outside_support"] is False for f in row["per_frame"])
     heads = [t[0] for t in tables(metrics)]
     assert "Test-time refinement" in heads and "Refinement: error against confidence" in heads
     assert "+ refinement" in evaluation.format_summary(metrics)
+
+
+def test_flagged_means_fell_back_whatever_the_probability():
+    from wscloc.stages.eval import confidence_summary
+
+    def frame(t, p, refined, outside=False):
+        return {"probability": p, "refined": refined, "refined_translation": t, "refined_rotation_deg": 1.0,
+                "outside_support": outside}
+
+    rows = [frame(0.01, 0.9, True), frame(0.9, 0.8, False, outside=True), frame(1.2, 0.2, False),
+            frame(0.7, 0.95, True)]
+    c = confidence_summary(rows)
+    # three far answers: one fell back on its confidence, one outside the support, one refined
+    assert c["far_frames"] == 3 and c["far_flagged"] == pytest.approx(2 / 3)
+    assert c["confident_frames"] == 2 and c["outside_support"] == 1
+    assert [b["frames"] for b in c["bins"]] == [1, 0, 0, 3]
 
 
 def test_the_map_stores_only_verified_labels(big_run, tmp_path):

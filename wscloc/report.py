@@ -401,8 +401,9 @@ def _refinement_tables(m: dict) -> list:
     out = [("Test-time refinement", head, rows,
             "Each prediction placed against the radiance field (render, SIFT match, PnP) from the regressor's pose "
             "and the kept frames most like the image; below the calibrated confidence threshold the answer falls "
-            "back to the regressor's pose. Flagged: share of the frames whose refined pose is more than 0.5 off that "
-            "got a confidence below the threshold.")]
+            "back to the regressor's pose, as it does when the evidence is weaker than nearly all of the "
+            "calibration's right placements on two or more measures. Flagged: share of the frames whose refined pose "
+            "is more than 0.5 off that fell back.")]
     bins_head = ["model", "confidence", "frames", f"median t ({u})", "median r (deg)"]
     bins = [[v["title"], f"{b['probability'][0]:g}-{b['probability'][1]:g}", str(b["frames"]),
              _f(b["trans_median"], ".3g"), _f(b["rot_median_deg"], ".3g")]

@@ -44,7 +44,7 @@ from ..run_dir import RunDir
 from ..scene import natural_key
 from . import data
 from .models import PoseRegressor, load_model
-from .refine import calibration_path, load_refiner, read_query
+from .refine import SUPPORT_QUANTILE, calibration_path, load_refiner, read_query
 from .run_models import main_model
 
 # PIL modes of colour images; others (I;16 depth maps, L masks) are not queries
@@ -228,10 +228,13 @@ def _refine(run: RunDir, localizer: Localizer, loc: Localization, cfg, device, l
     entry = {
         "what": "each pose placed against the run's radiance field from the regressor's pose and the kept frames "
                 "most like the image (render, SIFT match, PnP); probability: the calibrated chance that the refined "
-                f"pose is within {c.success_m:g} m / {c.success_deg:g} deg; below {c.min_probability:g} the answer is "
-                "the regressor's pose (refined: false, fell_back says why)",
+                f"pose is within {c.success_m:g} m / {c.success_deg:g} deg; below {c.min_probability:g}, or with "
+                f"evidence weaker than {100 * (1 - SUPPORT_QUANTILE):.0f} % of the calibration's right placements on "
+                f"{c.support_weaker} or more measures (weaker_than_calibration), the answer is the regressor's pose "
+                "(refined: false, fell_back says why)",
         "calibration": str(calibration_path(run, localizer.meta.get("model_dir") or "pose").relative_to(run.path)),
         "min_probability": c.min_probability,
+        "support_weaker": c.support_weaker,
         "refined": int(sum(a.refined for a in answers)),
         "images": {n: {**a.to_dict(), "regressor": [float(v) for v in format_hloc_line(n, P).split()[1:]]}
                    for n, a, P in zip(loc.names, answers, loc.c2w)},

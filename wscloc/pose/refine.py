@@ -16,7 +16,11 @@ at its own pose (``polish_rounds``, a render each).  Its evidence (inliers, inli
 reached the same pose) goes through a logistic calibration (`Calibration`), fitted on the kept
 training frames, each placed with itself left out of the stored views (`calibrate`): the
 probability that the pose is within 0.25 m / 2 deg.  Below ``min_probability`` the answer is
-the regressor's pose, and says so.
+the regressor's pose, and says so.  So is an answer outside the calibration's support: one whose
+evidence is weaker than nearly all (``SUPPORT_QUANTILE``) of the calibration's right placements
+on ``support_weaker`` or more of the measures.  A logistic fit extrapolates there, and a map
+whose own frames were all placed right (the kept frames lie where the map is) teaches it that
+"accepted" means "right"; queries from an unmapped part then come out confident and wrong.
 
 Poses are rigid c2w in the map's frame (the run's label frame); distances in label units, with
 ``units_per_metre`` to turn the metric tolerances into them.
@@ -73,6 +77,13 @@ CALIBRATION_KINDS = ("query", "farther", "elsewhere")
 FARTHER_LEFT_OUT = 5
 # the spread of an answer with no inlier correspondences (the worst the feature takes)
 MAX_SPREAD_M = 10.0
+# which way each feature weakens (-1: smaller is weaker), and the share of the calibration's
+# right placements allowed beyond the support edge of each feature
+WEAKER = (-1, -1, +1, -1, +1)
+SUPPORT_QUANTILE = 0.05
+# RefineConfig fields that decide on an answer's evidence but do not change it (not part of a
+# stored calibration's key)
+DECISION_FIELDS = ("min_probability", "support_min_right", "support_weaker")
 
 
 @dataclass
@@ -95,6 +106,12 @@ class RefineConfig:
     success_m: float = 0.25  # what the confidence is the probability of: within this ...
     success_deg: float = 2.0  # ... and this; starts agree within the same tolerance
     min_probability: float = 0.5  # below: the regressor's pose is the answer
+    # the support rule: an answer weaker than the calibration's support edge on this many of the
+    # measures falls back, when the calibration saw at least support_min_right right placements
+    # (with fewer, the 5 % edge is one or two samples: on the object, 7 of 16 right answers
+    # would have fallen back with one)
+    support_weaker: int = 2
+    support_min_right: int = 20
     calibration_frames: int = 0  # kept frames placed to fit the calibration (0: all)
 
 
@@ -209,10 +226,21 @@ class Calibration:
     samples: int = 0
     positives: int = 0
     features: tuple = FEATURES
+    # per feature, the evidence that SUPPORT_QUANTILE of the accepted right placements are weaker
+    # than (`support_edges`); None without right placements
+    support: list | None = None
 
     def probability(self, x: np.ndarray) -> float:
         z = (np.asarray(x, np.float64) - np.asarray(self.mean)) / np.asarray(self.std)
         return float(1.0 / (1.0 + math.exp(-float(np.clip(z @ np.asarray(self.weights) + self.bias, -50, 50)))))
+
+    def weaker(self, x: np.ndarray, min_right: int = 0) -> list[str]:
+        """The features on which evidence ``x`` is weaker than the support edge; none when the
+        calibration saw fewer than ``min_right`` right placements."""
+        if self.support is None or self.positives < min_right:
+            return []
+        beyond = (np.asarray(x, np.float64) - np.asarray(self.support)) * np.asarray(WEAKER) > 0
+        return [f for f, b in zip(self.features, beyond) if b]
 
     def to_dict(self) -> dict:
         return {**asdict(self), "features": list(self.features)}
@@ -221,8 +249,24 @@ class Calibration:
     def from_dict(cls, d: dict) -> "Calibration":
         if list(d.get("features", [])) != list(FEATURES):
             raise WsclocError(f"calibration features {d.get('features')} are not {list(FEATURES)}; refit it")
+        support = d.get("support")
+        if support is not None and len(support) != len(FEATURES):
+            raise WsclocError(f"calibration support has {len(support)} values, not one per feature {list(FEATURES)}")
         return cls(d["weights"], float(d["bias"]), d["mean"], d["std"], int(d.get("samples", 0)),
-                   int(d.get("positives", 0)))
+                   int(d.get("positives", 0)), support=None if support is None else [float(v) for v in support])
+
+
+def support_edges(X_right: np.ndarray) -> list | None:
+    """Per feature, the value that ``SUPPORT_QUANTILE`` of the right placements' evidence
+    ``X_right`` (n, features) is weaker than: its low quantile where smaller is weaker, its high
+    one where larger is."""
+    X_right = np.asarray(X_right, np.float64)
+    if not len(X_right):
+        return None
+    if X_right.ndim != 2 or X_right.shape[1] != len(FEATURES):
+        raise WsclocError(f"support_edges: evidence of shape {X_right.shape}, expected (n, {len(FEATURES)})")
+    lo, hi = np.quantile(X_right, SUPPORT_QUANTILE, axis=0), np.quantile(X_right, 1 - SUPPORT_QUANTILE, axis=0)
+    return np.where(np.asarray(WEAKER) > 0, hi, lo).tolist()
 
 
 def fit_calibration(X: np.ndarray, y: np.ndarray, l2: float = 1.0) -> Calibration:
@@ -233,9 +277,10 @@ def fit_calibration(X: np.ndarray, y: np.ndarray, l2: float = 1.0) -> Calibratio
     mean, std = X.mean(0) if len(X) else np.zeros(len(FEATURES)), X.std(0) if len(X) else np.ones(len(FEATURES))
     std = np.where(std > 1e-9, std, 1.0)
     pos = int(y.sum())
+    support = support_edges(X[y.astype(bool)])
     if pos == 0 or pos == len(y):
         w, b = np.zeros(X.shape[1]), math.log((pos + 0.5) / (len(y) - pos + 0.5))
-        return Calibration(w.tolist(), b, mean.tolist(), std.tolist(), len(y), pos)
+        return Calibration(w.tolist(), b, mean.tolist(), std.tolist(), len(y), pos, support=support)
     Z = (X - mean) / std
 
     def loss(p):
@@ -245,7 +290,8 @@ def fit_calibration(X: np.ndarray, y: np.ndarray, l2: float = 1.0) -> Calibratio
         return nll + 0.5 * l2 * p[:-1] @ p[:-1], np.append(Z.T @ grad_s + l2 * p[:-1], grad_s.sum())
 
     res = minimize(loss, np.zeros(X.shape[1] + 1), jac=True, method="L-BFGS-B")
-    return Calibration(res.x[:-1].tolist(), float(res.x[-1]), mean.tolist(), std.tolist(), len(y), pos)
+    return Calibration(res.x[:-1].tolist(), float(res.x[-1]), mean.tolist(), std.tolist(), len(y), pos,
+                       support=support)
 
 
 @dataclass
@@ -267,6 +313,9 @@ class RefinedPose:
     start: str  # where the best answer started: "regressor" or a kept frame's name
     reason: str  # why it fell back ("" when refined)
     seconds: dict
+    # the features on which the evidence is weaker than the calibration's support edge
+    # (`Calibration.weaker`); with support_weaker of them or more it fell back
+    weaker: tuple = ()
 
     @property
     def inlier_ratio(self) -> float:
@@ -284,6 +333,7 @@ class RefinedPose:
                 "agreeing_starts": int(self.agreeing_starts),
                 "centre_spread_m": float(self.centre_spread_m) if math.isfinite(self.centre_spread_m) else None,
                 "start": self.start, "fell_back": (self.reason or None) if not self.refined else None,
+                "weaker_than_calibration": list(self.weaker),
                 "seconds": {k: round(v, 4) for k, v in self.seconds.items()}}
 
 
@@ -423,12 +473,20 @@ class Refiner:
         spread = centre_spread(best, self.intrinsics, width, self.units_per_metre)
         x = evidence(best.inliers, best.inlier_ratio, best.reprojection_px, agreeing, spread, cfg.match.ransac_px)
         prob = (self.calibration.probability(x) if self.calibration else float(best.accepted)) if best.accepted else 0.0
-        refined = bool(best.accepted and prob >= cfg.min_probability)
-        reason = "" if refined else (best.reason or f"confidence {prob:.2f} below {cfg.min_probability:g}")
+        weaker = tuple(self.calibration.weaker(x, cfg.support_min_right)) if self.calibration and best.accepted else ()
+        supported = len(weaker) < cfg.support_weaker
+        refined = bool(best.accepted and prob >= cfg.min_probability and supported)
+        if refined:
+            reason = ""
+        elif not best.accepted or prob < cfg.min_probability:
+            reason = best.reason or f"confidence {prob:.2f} below {cfg.min_probability:g}"
+        else:
+            reason = (f"outside the calibration's support: {', '.join(weaker)} weaker than "
+                      f"{100 * (1 - SUPPORT_QUANTILE):.0f} % of its right placements")
         seconds["total"] = time.perf_counter() - tick
         return RefinedPose(best.c2w if refined else raw, raw, best.c2w, refined, bool(best.accepted), prob,
                            best.inliers, best.matches, best.reprojection_px, agreement, agreeing, spread,
-                           best_name or "", reason, seconds)
+                           best_name or "", reason, seconds, weaker)
 
 
 def calibrate(refiner: Refiner, images: dict[str, np.ndarray], regressor_c2w: dict[str, np.ndarray],
@@ -507,7 +565,8 @@ def load_refiner(run: RunDir, localizer, cfg: RefineConfig | None = None, device
     upm = float(meta.get("units_per_metre") or 1.0)
     refiner = Refiner(field_map, keyframes, K, cfg, None, upm, shared_starts)
     model_dir = meta.get("model_dir") or "pose"
-    key = {"model_dir": model_dir, "model_steps": meta.get("steps"), "config": asdict(cfg),
+    samples_cfg = {k: v for k, v in asdict(cfg).items() if k not in DECISION_FIELDS}  # what changes the samples
+    key = {"model_dir": model_dir, "model_steps": meta.get("steps"), "config": samples_cfg,
            "field": str(latest_checkpoint(run.nerf_dir) or ""),
            "units_per_metre": upm, "features": list(FEATURES), "samples": list(CALIBRATION_KINDS),
            "map_frames": [kf.name for kf in keyframes.frames]}

@@ -463,18 +463,21 @@ def _refined_metrics(ev: Evaluation, m: PoseModel, log) -> None:
     for row, b in zip(entry["per_frame"], best["per_frame"]):
         a = by_name[row["name"]]
         row.update(probability=a.probability, refined=a.refined, refined_translation=b["translation"],
-                   refined_rotation_deg=b["rotation_deg"])
-    entry["confidence"] = confidence_summary(entry["per_frame"], refiner.cfg.min_probability)
+                   refined_rotation_deg=b["rotation_deg"], weaker_than_calibration=list(a.weaker),
+                   outside_support=bool(a.accepted and a.probability >= refiner.cfg.min_probability and not a.refined))
+    entry["confidence"] = confidence_summary(entry["per_frame"])
     e = entry["errors"]
     log(f"eval: {entry['title']}: median {e['trans_median']:.4g} / {e['rot_median_deg']:.3g} deg; "
         f"{entry['refined']} of {len(answers)} refined, the others fell back to {m.name}")
 
 
-def confidence_summary(per_frame: list[dict], min_probability: float, far: float = 0.5) -> dict:
+def confidence_summary(per_frame: list[dict], far: float = 0.5) -> dict:
     """Error against confidence: per probability bin, the frames and the median error of their
     refined pose; and the share of frames whose refined pose is more than ``far`` off that are
-    flagged low-confidence (below ``min_probability``)."""
+    flagged: fell back to the regressor (a confidence below the threshold, or evidence outside
+    the calibration's support)."""
     p = np.array([r["probability"] for r in per_frame])
+    refined = np.array([bool(r["refined"]) for r in per_frame])
     t = np.array([r["refined_translation"] for r in per_frame])
     r = np.array([r["refined_rotation_deg"] for r in per_frame])
     bins = []
@@ -485,8 +488,9 @@ def confidence_summary(per_frame: list[dict], min_probability: float, far: float
                      "rot_median_deg": float(np.median(r[sel])) if sel.any() else None})
     off = t > far
     return {"bins": bins, "far": far, "far_frames": int(off.sum()),
-            "far_flagged": float(np.mean(p[off] < min_probability)) if off.any() else None,
-            "confident_frames": int((p >= min_probability).sum())}
+            "far_flagged": float(np.mean(~refined[off])) if off.any() else None,
+            "confident_frames": int(refined.sum()),
+            "outside_support": int(sum(bool(r.get("outside_support")) for r in per_frame))}
 
 
 def _write(ev: Evaluation, log, t0: float) -> None:
@@ -620,7 +624,7 @@ def _refined_summary(metrics: dict) -> list[str]:
             continue
         fr = " ".join(f"{100 * t['fraction']:.0f}%" if t["fraction"] is not None else "-" for t in r["thresholds"])
         flagged = "" if c.get("far_flagged") is None else \
-            f"; {100 * c['far_flagged']:.0f}% of the {c['far_frames']} frames > {c['far']:g} off flagged low-confidence"
+            f"; {100 * c['far_flagged']:.0f}% of the {c['far_frames']} frames > {c['far']:g} off flagged (fell back)"
         lines.append(f"  {r['title']} ({name}): median {e['trans_median']:.4g} / {e['rot_median_deg']:.3g} deg, "
                      f"under thresholds {fr}; {r['refined']} of {r['frames']} refined{flagged}")
     return lines
