@@ -83,26 +83,51 @@ def test_a_query_from_elsewhere_falls_back_to_the_regressor(tiny_room, room_map)
     assert not res.accepted and res.to_dict()["centre_spread_m"] is None  # no inliers, no spread
 
 
-def test_the_regressor_start_renders_at_its_own_width(room_map):
-    """The regressor's start is the one that costs a render: it renders (and matches) at most
+class _Recording(FieldMap):
+    """The map, recording the size of every render it is asked for."""
+
+    def __init__(self, renderer):
+        super().__init__(renderer)
+        self.sizes = []
+
+    def drawer(self, image, like_frame):
+        draw = super().drawer(image, like_frame)
+
+        def recorded(c2w, K_):
+            self.sizes.append((K_.width, K_.height))
+            return draw(c2w, K_)
+
+        return recorded
+
+
+def test_the_regressor_start_is_the_stored_views_nearest_its_pose_with_no_render(tiny_room, room_map):
+    truth = tiny_room.trajectory(3, start=0.1, span=0.8 * np.pi)[1]
+    near = _offset(truth, np.array([0.04, 0.0, 0.02]), np.array([1.0, 2.0, 0.0]))
+    kf = room_map.keyframes
+    # by centre and look-at point: the arc's frames in order of their distance from the pose
+    centre_d = np.linalg.norm(kf.centres - near[:3, 3], axis=1)
+    look_d = np.linalg.norm(kf.centres + kf.look_depth * kf.axes - (near[:3, 3] + kf.look_depth * near[:3, 2]), axis=1)
+    order = [kf.frames[j].name for j in np.argsort(centre_d + look_d)]
+    assert [f.name for f in kf.nearest_pose(near, 3)] == order[:3]
+    assert [f.name for f in kf.nearest_pose(near, 2, frozenset(order[:1]))] == order[1:3]
+    assert 0.5 < kf.look_depth < 10.0  # the tiny room is a few metres across
+    recording = _Recording(room_map.map.renderer)
+    # no retrieved start, so the regressor's start alone places the query
+    res = Refiner(recording, kf, K).refine(_image(tiny_room.scene, truth), near, retrieved=0)
+    assert res.refined and res.start in order[:2] and recording.sizes == []
+    assert np.linalg.norm(res.c2w[:3, 3] - truth[:3, 3]) < 0.02
+    assert res.seconds["render"] < 1e-3  # the stored view is taken, not rendered
+
+
+def test_a_rendered_regressor_start_renders_at_its_own_width(room_map):
+    """With ``render_regressor`` the regressor's start costs a render: at most
     ``regressor_width`` wide, while the stored views match at the full matching width."""
-    sizes = []
-
-    class Recording(FieldMap):
-        def drawer(self, image, like_frame):
-            draw = super().drawer(image, like_frame)
-
-            def recorded(c2w, K_):
-                sizes.append((K_.width, K_.height))
-                return draw(c2w, K_)
-
-            return recorded
-
-    cfg = refine.RefineConfig(regressor_width=120)
+    recording = _Recording(room_map.map.renderer)
+    cfg = refine.RefineConfig(regressor_width=120, render_regressor=True)
     everything = frozenset(room_map.names)  # no stored view as a start: the regressor's is the only one
-    res = Refiner(Recording(room_map.map.renderer), room_map.keyframes, K, cfg).refine(
+    res = Refiner(recording, room_map.keyframes, K, cfg).refine(
         room_map.images["f2"], room_map.poses[2], exclude=everything)
-    assert sizes == [(120, 90)] and res.start == "regressor" and res.inliers > 0
+    assert recording.sizes == [(120, 90)] and res.start == "regressor" and res.inliers > 0
 
 
 def test_refiners_of_two_models_match_each_query_against_the_stored_views_once(tiny_room, room_map, monkeypatch):
@@ -161,6 +186,7 @@ def test_fit_calibration_is_monotone_in_the_support_and_constant_with_one_class(
 def test_support_edges_are_the_right_placements_quantiles_in_the_weak_direction():
     rng = np.random.default_rng(2)
     X = rng.normal(size=(300, len(FEATURES)))
+    X[:, 3] = rng.uniform(0.5, 2.5, 300)  # log(1 + agreeing starts): every placement agreed with another
     y = rng.uniform(size=300) < 0.7
     cal = fit_calibration(X, y)
     q = refine.SUPPORT_QUANTILE
@@ -178,6 +204,16 @@ def test_support_edges_are_the_right_placements_quantiles_in_the_weak_direction(
     x[4] += 1.0  # a looser centre
     assert cal.weaker(x) == ["log_inliers", "log_centre_spread"]
     assert cal.weaker(x, min_right=int(y.sum()) + 1) == []  # too few right placements: no rule
+    # no other start reached the answer: weak, though no right placement's count is below it
+    alone = inside.copy()
+    alone[3] = 0.0
+    assert cal.support[3] > 0.5 and cal.weaker(alone) == ["log_agreeing_starts"]
+    some_alone = X.copy()
+    some_alone[::5, 3] = 0.0  # a fifth of the placements stood alone: the count's 5 % edge is its floor
+    low = fit_calibration(some_alone, y)
+    assert low.support[3] == 0.0
+    assert low.weaker(np.where(np.arange(5) == 3, 0.0, np.array(low.support) - 0.01 * np.array(refine.WEAKER))) == \
+        ["log_agreeing_starts"]
     again = refine.Calibration.from_dict(json.loads(json.dumps(cal.to_dict())))
     assert again.support == pytest.approx(cal.support) and again.weaker(x) == cal.weaker(x)
     with pytest.raises(refine.WsclocError, match="one per feature"):

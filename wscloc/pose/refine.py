@@ -7,8 +7,11 @@ A query is placed by `wscloc.render_match` from several starting poses:
   round needs no render: each kept frame's stored view is its real image with the map's depth
   at its refined pose (`Keyframes`, depth rendered once, at its SIFT keypoints only), so real
   SIFT matches real SIFT;
-* the regressor's pose: a render of the map there, matched when no kept frame placed the
-  query (``always_regressor``: always).
+* the regressor's pose, when no kept frame placed the query (``always_regressor``: always):
+  the stored views of the kept frames nearest that pose (``regressor_views``, by camera centre
+  and the point the camera looks at), again no render; with ``render_regressor``, a render of
+  the map at the pose itself.  On the room, the street and the object the rendered start never
+  gave an answer (docs/BENCHMARKS.md) and cost three quarters of `wscloc eval`.
 
 The answer with the most verified support (PnP inliers) is solved again on the inliers of
 every start that reached it (``pool``), and can then be polished by render rounds
@@ -100,8 +103,12 @@ class RefineConfig:
     # render at the regressor's pose also when a kept-frame start placed the query (else only
     # when none did: a render costs more than all the kept-frame starts together)
     always_regressor: bool = False
-    # the regressor's start renders and matches at most this wide: a render's cost grows with
-    # its pixels, and the stored views (real images, no render) carry the precision
+    # the regressor's start: the stored views of this many kept frames nearest its pose (not
+    # already tried), or with render_regressor a render of the map at the pose itself
+    regressor_views: int = 2
+    render_regressor: bool = False
+    # a rendered regressor start renders and matches at most this wide: a render's cost grows
+    # with its pixels, and the stored views (real images, no render) carry the precision
     regressor_width: int = 160
     success_m: float = 0.25  # what the confidence is the probability of: within this ...
     success_deg: float = 2.0  # ... and this; starts agree within the same tolerance
@@ -190,6 +197,13 @@ class Keyframes:
             raise WsclocError("refinement needs kept training frames with refined poses; the map has none")
         self.frames = frames
         self.descriptors = np.stack([f.descriptor for f in frames])
+        self.centres = np.stack([f.c2w[:3, 3] for f in frames])
+        self.axes = np.stack([f.c2w[:3, 2] for f in frames])
+        # how far the kept frames look: their median map depth (where pose distances compare
+        # the points the cameras look at)
+        depths = np.concatenate([np.ravel(f.view.depth) for f in frames])
+        depths = depths[np.isfinite(depths) & (depths > 0)]
+        self.look_depth = float(np.median(depths)) if len(depths) else 1.0
 
     @classmethod
     def build(cls, field_map: FieldMap, images: dict[str, np.ndarray], K: Intrinsics,
@@ -208,6 +222,15 @@ class Keyframes:
             view = RenderedView(rgb, depth, sift)
             out.append(RenderedKeyframe(name, P[i], view, global_descriptor(rgb)))
         return cls(out)
+
+    def nearest_pose(self, c2w: np.ndarray, k: int, exclude: frozenset = frozenset()) -> list[RenderedKeyframe]:
+        """The ``k`` kept frames nearest pose ``c2w`` (not in ``exclude``): by the distance of
+        the camera centres plus that of the points the cameras look at, ``look_depth`` ahead."""
+        c, axis = np.asarray(c2w)[:3, 3], np.asarray(c2w)[:3, 2]
+        d = (np.linalg.norm(self.centres - c, axis=1)
+             + np.linalg.norm(self.centres + self.look_depth * self.axes - (c + self.look_depth * axis), axis=1))
+        order = np.argsort(d, kind="stable")
+        return [self.frames[j] for j in order if self.frames[j].name not in exclude][:k]
 
     def nearest(self, image: np.ndarray, k: int, exclude: frozenset = frozenset()) -> list[RenderedKeyframe]:
         sim = self.descriptors @ global_descriptor(image)
@@ -239,7 +262,12 @@ class Calibration:
         calibration saw fewer than ``min_right`` right placements."""
         if self.support is None or self.positives < min_right:
             return []
-        beyond = (np.asarray(x, np.float64) - np.asarray(self.support)) * np.asarray(WEAKER) > 0
+        x = np.asarray(x, np.float64)
+        beyond = (x - np.asarray(self.support)) * np.asarray(WEAKER) > 0
+        # no other start reached the answer: the count's floor, which is its 5 % edge on any
+        # map where more than 5 % of the right placements stood alone, so "beyond" never holds
+        # there.  Right test answers stand alone 5-6 % of the time, far ones 80-100 %.
+        beyond[self.features.index("log_agreeing_starts")] |= bool(x[self.features.index("log_agreeing_starts")] <= 0)
         return [f for f, b in zip(self.features, beyond) if b]
 
     def to_dict(self) -> dict:
@@ -390,8 +418,9 @@ class Refiner:
 
     def _starts(self, image, regressor_c2w, exclude, retrieved):
         """Round one from every start: stored kept-frame views first (no render), then the
-        regressor's pose (a render) when none of them placed the query, or always with
-        ``always_regressor`` unless an answer already agrees with it."""
+        regressor's start (the stored views nearest its pose, or a render there) when none of
+        them placed the query, or always with ``always_regressor`` unless an answer already
+        agrees with it."""
         cfg = self.cfg
         one = RenderMatchConfig(**{**asdict(cfg.match), "iterations": 1})
         key = None
@@ -414,9 +443,15 @@ class Refiner:
         placed = [r for _, r in results if r.accepted]
         wanted = not placed or cfg.always_regressor
         if regressor_c2w is not None and wanted and not any(self._close(r.c2w, regressor_c2w) for r in placed):
-            small = replace(one, width=min(one.width, cfg.regressor_width))
-            results.append(("regressor", render_and_match(image, self.intrinsics, regressor_c2w, draw, small,
-                                                          query=query if small.width == one.width else None)))
+            if cfg.render_regressor:
+                small = replace(one, width=min(one.width, cfg.regressor_width))
+                results.append(("regressor", render_and_match(image, self.intrinsics, regressor_c2w, draw, small,
+                                                              query=query if small.width == one.width else None)))
+            else:
+                tried = exclude | {name for name, _ in results}
+                for kf in self.keyframes.nearest_pose(regressor_c2w, cfg.regressor_views, frozenset(tried)):
+                    results.append((kf.name, render_and_match(image, self.intrinsics, kf.c2w, draw, one, query=query,
+                                                              first_view=kf.view)))
         return results, query, draw
 
     def _pooled(self, results, best: MatchedPose) -> MatchedPose | None:
