@@ -193,7 +193,11 @@ def test_matching_agrees_with_a_k_d_tree_search(monkeypatch, block):
         d1 = np.vstack([seen, rng.normal(30, 10, (n // 3, dim))])
         return (np.round(d1).clip(0), np.round(d2).clip(0)) if integer else (d1, d2)
 
-    for d1, d2 in (pair(400, 128, 8.0, True), pair(500, 8, 2.0, False)):
+    cases = (pair(400, 128, 8.0, True), pair(500, 8, 2.0, False))
+    # integer-valued with small norms: float32 distances, exact; otherwise float64
+    assert features._distance_dtype(*cases[0]) is np.float32 and features._distance_dtype(*cases[1]) is np.float64
+    assert features._distance_dtype(cases[0][0] * 64) is np.float64  # squared norms past 2^22
+    for d1, d2 in cases + ((cases[0][0] * 64, cases[0][1] * 64),):
         dist, nn = cKDTree(d2).query(d1, k=2)
         keep = dist[:, 0] < 0.8 * dist[:, 1]
         i, j = np.nonzero(keep)[0], nn[keep, 0]

@@ -45,7 +45,7 @@ from .io import atomic_save_npz
 from .run_dir import RunDir
 
 HISTOGRAM_BINS = 10
-# distances computed at once when matching descriptors (a float64 block of this many: 32 MB)
+# distances computed at once when matching descriptors (a block of this many: 16-32 MB)
 _MATCH_BLOCK = 4_000_000
 
 # -- luminance histogram --------------------------------------------------------------------
@@ -217,6 +217,16 @@ class MatchConfig:
             raise WsclocError(f"robust method must be one of {sorted(ROBUST_METHODS)}, got {self.robust_method!r}")
 
 
+def _distance_dtype(*descs: np.ndarray):
+    """float32 when it computes the squared distances exactly (integer-valued descriptors with
+    squared norms at most 2^22: every product, sum and difference is then an integer below
+    2^24), else float64.  OpenCV's SIFT descriptors are integers with norms about 512."""
+    for d in descs:
+        if len(d) and (not np.array_equal(d, np.rint(d)) or float(np.einsum("ij,ij->i", d, d).max()) > 2.0 ** 22):
+            return np.float64
+    return np.float32
+
+
 def match_descriptors(desc1: np.ndarray, desc2: np.ndarray, ratio: float = 0.8, mutual: bool = True) -> np.ndarray:
     """Putative matches between two descriptor sets by exact nearest neighbours.
 
@@ -227,14 +237,16 @@ def match_descriptors(desc1: np.ndarray, desc2: np.ndarray, ratio: float = 0.8, 
     The search is exhaustive, on the matrix of squared distances (one matrix product per block
     of rows): in 128 dimensions a k-d tree visits most of its leaves anyway, and is 3-4x slower
     at a thousand keypoints.  SIFT descriptors are integer-valued, so their squared distances
-    come out exact in float64; the mutual check reads the same matrix's columns.
+    come out exact in float32 (`_distance_dtype`; float64 otherwise); the nearest and second
+    nearest are two minimum passes, and the mutual check reads the same matrix's columns.
     """
 
-    d1 = np.asarray(desc1, dtype=np.float64)
-    d2 = np.asarray(desc2, dtype=np.float64)
-    if len(d1) == 0 or len(d2) < 2:  # the ratio test needs a second neighbour
+    if len(desc1) == 0 or len(desc2) < 2:  # the ratio test needs a second neighbour
         return np.zeros((0, 2), np.int32)
-    n2 = (d2 * d2).sum(1)
+    d1, d2 = np.asarray(desc1), np.asarray(desc2)
+    dtype = _distance_dtype(d1, d2)
+    d1, d2 = d1.astype(dtype, copy=False), d2.astype(dtype, copy=False)
+    n1, n2 = np.einsum("ij,ij->i", d1, d1), np.einsum("ij,ij->i", d2, d2)
     first = np.empty(len(d1), np.int64)
     best = np.empty(len(d1))
     second = np.empty(len(d1))
@@ -243,18 +255,21 @@ def match_descriptors(desc1: np.ndarray, desc2: np.ndarray, ratio: float = 0.8, 
     rows = max(1, _MATCH_BLOCK // max(len(d2), 1))
     for a in range(0, len(d1), rows):
         blk = d1[a:a + rows]
-        sq = np.maximum((blk * blk).sum(1)[:, None] + n2[None, :] - 2.0 * (blk @ d2.T), 0.0)
-        top = np.argpartition(sq, 1, axis=1)[:, :2]
-        pair = np.take_along_axis(sq, top, 1)
-        swap = pair[:, 1] < pair[:, 0]
-        top[swap] = top[swap, ::-1]
-        pair[swap] = pair[swap, ::-1]
-        first[a:a + len(blk)], best[a:a + len(blk)], second[a:a + len(blk)] = top[:, 0], pair[:, 0], pair[:, 1]
+        sq = blk @ d2.T
+        sq *= -2.0
+        sq += n1[a:a + len(blk), None]
+        sq += n2[None, :]
+        np.maximum(sq, 0.0, out=sq)
+        r = np.arange(len(blk))
+        arg = sq.argmin(1)
+        first[a:a + len(blk)], best[a:a + len(blk)] = arg, sq[r, arg]
         if mutual:
-            arg = sq.argmin(0)
-            val = sq[arg, np.arange(len(d2))]
+            col = sq.argmin(0)
+            val = sq[col, np.arange(len(d2))]
             better = val < col_best
-            col_best[better], col_arg[better] = val[better], arg[better] + a
+            col_best[better], col_arg[better] = val[better], col[better] + a
+        sq[r, arg] = np.inf
+        second[a:a + len(blk)] = sq.min(1)
     keep = np.sqrt(best) < ratio * np.sqrt(second)
     i = np.nonzero(keep)[0]
     j = first[keep]
