@@ -23,6 +23,7 @@ from wscloc.nerf.poses import PoseCorrections
 from wscloc.nerf.checkpoint import read_checkpoint
 from wscloc.nerf.config import NerfConfig, make_config
 from wscloc.nerf.data import TrainingData
+from wscloc.nerf.evaluation import training_view_psnr, trainer_renderer
 from wscloc.nerf.losses import nerfw_loss
 from wscloc.nerf.render import Rays, camera_rays, render_rays, sample_pdf
 from wscloc.nerf.sampling import (SceneNormalization, TrainingRays, bilinear, compute_normalization, frame_depths,
@@ -483,6 +484,26 @@ def test_ray_batches_keypoints_and_colours(scene6):
         uv = np.array([xy[0] * K.fx + K.cx, xy[1] * K.fy + K.cy])
         assert np.min(np.linalg.norm(kps[0] - uv, axis=1)) < 1e-9
         assert torch.allclose(b.rgb[r], bilinear(img, torch.tensor(uv)[None])[0])
+    # uniform rays: at pixel centres, their colour that pixel's
+    for r in torch.nonzero(~b.is_keypoint).flatten():
+        f = int(b.frame[r])
+        uv = b.xy[r].numpy() * [K.fx, K.fy] + [K.cx, K.cy]
+        assert np.allclose(uv, np.round(uv), atol=1e-9)
+        u, v = np.round(uv).astype(int)
+        assert torch.equal(b.rgb[r], tr.images[f][v, u])
+    # a distorted camera: the ray's coordinates are its pixel's undistorted ones
+    from wscloc.geometry.camera import pixels_to_normalised
+    dist = [(), (), (0.1, -0.05, 0.0, 0.0)]
+    td = TrainingRays(images[:3], [K.K] * 3, dist, kps)
+    bd = td.sample(g, torch.tensor([2, 0]), 40, 0.5)
+    assert bd.frame.tolist() == [2] * 40 + [0] * 40 and int(bd.is_keypoint.sum()) == 20  # frame 2: none
+    grid = np.stack(np.meshgrid(np.arange(40.0), np.arange(30.0)), -1).reshape(-1, 2)
+    undist = pixels_to_normalised(grid, K.K, dist[2])
+    for r in range(40):
+        j = int(np.argmin(np.linalg.norm(undist - bd.xy[r].numpy(), axis=1)))
+        assert np.linalg.norm(undist[j] - bd.xy[r].numpy()) < 1e-12
+        assert torch.equal(bd.rgb[r], td.images[2][int(grid[j, 1]), int(grid[j, 0])])
+    assert not np.allclose(undist, (grid - [K.cx, K.cy]) / [K.fx, K.fy])  # the distortion matters
     # bilinear at an integer pixel is that pixel
     assert torch.allclose(bilinear(img, torch.tensor([[10.0, 7.0]])), img[7, 10][None])
     assert torch.allclose(bilinear(img, torch.tensor([[3.5, 4.0]])), 0.5 * (img[4, 3] + img[4, 4])[None])
@@ -571,10 +592,16 @@ def test_training_refines_noisy_poses_and_raises_psnr():
     tr = Trainer(data, _fit_cfg(steps=300, log_every=100, rotation_averaging=False))
     e0 = aligned_pose_errors(data.init_c2w, data.gt_c2w)["summary"]
     r0 = np.median(rotation_errors_best_rotation(data.init_c2w, data.gt_c2w))
+    # whole training images at the refined poses: a logged step's PSNR is one batch's, and
+    # its gain over 300 steps varied 1.2-5.1 dB between seeds
+    p0 = training_view_psnr(trainer_renderer(tr), data, 8)["psnr_mean"]
     hist = tr.train()
+    p1 = training_view_psnr(trainer_renderer(tr), data, 8)["psnr_mean"]
     e1 = aligned_pose_errors(tr.refined_c2w(), data.gt_c2w)["summary"]
     r1 = np.median(rotation_errors_best_rotation(tr.refined_c2w(), data.gt_c2w))
-    assert hist[-1]["psnr"] > hist[0]["psnr"] + 3.0
+    # seeds 0-4: 9.2-10.2 dB before, 17.5-20.8 after
+    assert p0 < 11.0 and p1 > 16.5 and p1 > p0 + 6.0, (p0, p1)
+    assert hist[-1]["psnr"] > hist[0]["psnr"]
     assert e1["trans_median"] < 0.7 * e0["trans_median"], (e0["trans_median"], e1["trans_median"])
     assert r1 < 0.75 * r0, (r0, r1)
 

@@ -282,12 +282,37 @@ class TrainingRays:
                 sel = fr == j
                 xy[sel] = self.undistort(int(j), uv[sel])
             self.partner_xy[i] = torch.from_numpy(xy)
-        self._xy_maps: list[torch.Tensor | None] = [None] * self.n
-        for i in range(self.n):
-            if any(abs(c) > 0 for c in self.dist[i]):
-                h, w = self.images[i].shape[:2]
-                grid = np.stack(np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64)), -1)
-                self._xy_maps[i] = torch.from_numpy(self.undistort(i, grid.reshape(-1, 2)).reshape(h, w, 2))
+        # Flat tables over all frames, so that a batch is drawn with a few indexing ops rather
+        # than a dozen per frame: pixels (each frame's rows at an offset), the undistorted
+        # coordinates of distorted frames' pixels, and per keypoint its colour, undistorted
+        # coordinates and partner (keypoints do not move, so these are computed once).
+        sizes = [im.shape[:2] for im in self.images]
+        hw = torch.tensor([h * w for h, w in sizes], dtype=torch.long)
+        self._width = torch.tensor([w for _, w in sizes], dtype=torch.long)
+        self._hw = hw
+        self._pix_off = torch.cumsum(hw, 0) - hw
+        self._pixels = torch.cat([im.reshape(-1, im.shape[-1]) for im in self.images]) if self.n else torch.zeros(0, 3)
+        self.images = [self._pixels[o:o + n].view(h, w, -1) for o, n, (h, w) in zip(self._pix_off.tolist(), hw.tolist(), sizes)]
+        self._K = torch.from_numpy(np.stack(self.K)) if self.n else torch.zeros(0, 3, 3, dtype=torch.float64)
+        distorted = [i for i in range(self.n) if any(abs(c) > 0 for c in self.dist[i])]
+        self._xy_off = torch.full((self.n,), -1, dtype=torch.long)
+        maps, at = [], 0
+        for i in distorted:
+            h, w = sizes[i]
+            grid = np.stack(np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64)), -1)
+            maps.append(torch.from_numpy(self.undistort(i, grid.reshape(-1, 2))))
+            self._xy_off[i] = at
+            at += h * w
+        self._xy_maps = torch.cat(maps) if maps else torch.zeros(0, 2, dtype=torch.float64)
+        counts = torch.tensor([len(k) for k in self.keypoints], dtype=torch.long)
+        self._kp_count = counts
+        self._kp_off = torch.cumsum(counts, 0) - counts
+        self._kp_rgb = torch.cat([bilinear(im, k) if len(k) else im.new_zeros(0, im.shape[-1])
+                                  for im, k in zip(self.images, self.keypoints)]) if self.n else torch.zeros(0, 3)
+        self._kp_xy = torch.cat([torch.from_numpy(self.undistort(i, k.numpy())) if len(k) else torch.zeros(0, 2, dtype=torch.float64)
+                                 for i, k in enumerate(self.keypoints)]) if self.n else torch.zeros(0, 2, dtype=torch.float64)
+        self._kp_partner = torch.cat(self.partner) if self.n else torch.zeros(0, dtype=torch.long)
+        self._kp_partner_xy = torch.cat(self.partner_xy) if self.n else torch.zeros(0, 2, dtype=torch.float64)
 
     def undistort(self, i: int, uv: np.ndarray) -> np.ndarray:
         """Pixels (M, 2) of frame i -> normalised camera coordinates (M, 2) (undistorted)."""
@@ -300,37 +325,37 @@ class TrainingRays:
     def sample(self, generator: torch.Generator, frames: torch.Tensor, rays_per_frame: int,
                keypoint_fraction: float) -> RayBatch:
         """``rays_per_frame`` rays from each frame in ``frames`` (long (B,)); a
-        ``keypoint_fraction`` of them at keypoints (when the frame has any)."""
-        fr, xy, rgb, kp, part, part_xy = [], [], [], [], [], []
-        for f in frames.tolist():
-            img = self.images[f]
-            h, w = img.shape[:2]
-            kpts = self.keypoints[f]
-            n_kp = int(round(rays_per_frame * keypoint_fraction)) if len(kpts) else 0
-            n_uni = rays_per_frame - n_kp
-            if n_uni:
-                idx = torch.randint(0, h * w, (n_uni,), generator=generator)
-                v, u = idx // w, idx % w
-                rgb.append(img[v, u])
-                if self._xy_maps[f] is not None:
-                    xy.append(self._xy_maps[f][v, u])
-                else:
-                    K = self.K[f]
-                    xy.append(torch.stack([(u.double() - K[0, 2]) / K[0, 0], (v.double() - K[1, 2]) / K[1, 1]], -1))
-                kp.append(torch.zeros(n_uni, dtype=torch.bool))
-                part.append(torch.full((n_uni,), -1, dtype=torch.long))
-                part_xy.append(torch.zeros(n_uni, 2, dtype=torch.float64))
-            if n_kp:
-                sel = torch.randint(0, len(kpts), (n_kp,), generator=generator)
-                uv = kpts[sel]
-                rgb.append(bilinear(img, uv))
-                xy.append(torch.from_numpy(self.undistort(f, uv.numpy())))
-                kp.append(torch.ones(n_kp, dtype=torch.bool))
-                part.append(self.partner[f][sel])
-                part_xy.append(self.partner_xy[f][sel])
-            fr.append(torch.full((rays_per_frame,), f, dtype=torch.long))
-        return RayBatch(frame=torch.cat(fr), xy=torch.cat(xy), rgb=torch.cat(rgb), is_keypoint=torch.cat(kp),
-                        partner=torch.cat(part), partner_xy=torch.cat(part_xy))
+        ``keypoint_fraction`` of them at keypoints (when the frame has any).  Rays come
+        grouped by frame, in the order of ``frames``: the uniform ones, then the keypoints."""
+        frames = torch.as_tensor(frames, dtype=torch.long).reshape(-1)
+        n_kp = torch.where(self._kp_count[frames] > 0, int(round(rays_per_frame * keypoint_fraction)), 0)
+        fr = frames.repeat_interleave(rays_per_frame)
+        slot = torch.arange(rays_per_frame).repeat(len(frames))
+        is_kp = slot >= (rays_per_frame - n_kp).repeat_interleave(rays_per_frame)
+        r = torch.rand(len(fr), generator=generator, dtype=torch.float64)
+        rgb = torch.empty(len(fr), self._pixels.shape[-1], dtype=self._pixels.dtype)
+        xy = torch.empty(len(fr), 2, dtype=torch.float64)
+        partner = torch.full((len(fr),), -1, dtype=torch.long)
+        partner_xy = torch.zeros(len(fr), 2, dtype=torch.float64)
+        uni = torch.nonzero(~is_kp).squeeze(1)
+        if len(uni):
+            f = fr[uni]
+            idx = (r[uni] * self._hw[f]).long().clamp_(max=self._hw[f] - 1)  # pixel index in its frame
+            rgb[uni] = self._pixels[self._pix_off[f] + idx]
+            w = self._width[f]
+            u, v = (idx % w).double(), (idx // w).double()
+            K = self._K[f]
+            xy[uni] = torch.stack([(u - K[:, 0, 2]) / K[:, 0, 0], (v - K[:, 1, 2]) / K[:, 1, 1]], -1)
+            mapped = self._xy_off[f] >= 0
+            if bool(mapped.any()):
+                xy[uni[mapped]] = self._xy_maps[self._xy_off[f[mapped]] + idx[mapped]]
+        kp = torch.nonzero(is_kp).squeeze(1)
+        if len(kp):
+            f = fr[kp]
+            k = self._kp_off[f] + (r[kp] * self._kp_count[f]).long().clamp_(max=self._kp_count[f] - 1)
+            rgb[kp], xy[kp] = self._kp_rgb[k], self._kp_xy[k]
+            partner[kp], partner_xy[kp] = self._kp_partner[k], self._kp_partner_xy[k]
+        return RayBatch(frame=fr, xy=xy, rgb=rgb, is_keypoint=is_kp, partner=partner, partner_xy=partner_xy)
 
 
 def bilinear(img: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
