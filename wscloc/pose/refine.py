@@ -100,8 +100,8 @@ class RefineConfig:
     retrieved: int = 16  # kept frames most like the query tried as starts (each costs a match, no render)
     pool: bool = True  # one more PnP on the inliers of all the starts that reached the best answer
     polish_rounds: int = 0  # render rounds at the best start's answer (each costs a render)
-    # render at the regressor's pose also when a kept-frame start placed the query (else only
-    # when none did: a render costs more than all the kept-frame starts together)
+    # try the regressor's start also when a kept-frame start placed the query (else only when
+    # none did)
     always_regressor: bool = False
     # the regressor's start: the stored views of this many kept frames nearest its pose (not
     # already tried), or with render_regressor a render of the map at the pose itself
