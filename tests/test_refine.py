@@ -77,7 +77,7 @@ def test_a_query_from_elsewhere_falls_back_to_the_regressor(tiny_room, room_map)
     noise = np.random.default_rng(0).integers(0, 256, (120, 160, 3), dtype=np.uint8)
     start = room_map.poses[2]
     res = Refiner(room_map.map, room_map.keyframes, K).refine(noise, start)
-    assert not res.refined and res.probability < 0.5 and res.reason
+    assert not res.refined and res.probability < 0.5 and res.reason and not res.outside_support
     assert np.array_equal(res.c2w, start)  # the answer is the regressor's pose, and says so
     assert res.to_dict()["fell_back"] == res.reason and res.to_dict()["refined"] is False
     assert not res.accepted and res.to_dict()["centre_spread_m"] is None  # no inliers, no spread
@@ -233,14 +233,14 @@ def test_a_confident_answer_outside_the_calibrations_support_falls_back(tiny_roo
     # the answer's evidence just inside every edge: refined
     inside = refine.Calibration(**sure, support=(x + 0.01 * np.array(refine.WEAKER)).tolist())
     res = Refiner(room_map.map, room_map.keyframes, K, calibration=inside).refine(image, start)
-    assert res.refined and res.weaker == () and np.allclose(res.c2w, plain.c2w)
+    assert res.refined and res.weaker == () and not res.outside_support and np.allclose(res.c2w, plain.c2w)
     # weaker than the edges in inliers and inlier ratio: the regressor's pose, and why
     edges = x + 0.01 * np.array(refine.WEAKER)
     edges[:2] = x[:2] + 0.1
     outside = refine.Calibration(**sure, support=edges.tolist())
     res = Refiner(room_map.map, room_map.keyframes, K, calibration=outside).refine(image, start)
     assert res.accepted and res.probability > 0.99 and not res.refined
-    assert res.weaker == ("log_inliers", "inlier_ratio") and np.array_equal(res.c2w, start)
+    assert res.weaker == ("log_inliers", "inlier_ratio") and np.array_equal(res.c2w, start) and res.outside_support
     assert "outside the calibration's support" in res.reason and "log_inliers, inlier_ratio" in res.reason
     assert np.allclose(res.refined_c2w, plain.c2w)  # the refined pose is kept beside the answer
     d = res.to_dict()

@@ -344,6 +344,7 @@ class RefinedPose:
     # the features on which the evidence is weaker than the calibration's support edge
     # (`Calibration.weaker`); with support_weaker of them or more it fell back
     weaker: tuple = ()
+    outside_support: bool = False  # fell back for that reason alone (accepted, confident enough)
 
     @property
     def inlier_ratio(self) -> float:
@@ -509,11 +510,12 @@ class Refiner:
         x = evidence(best.inliers, best.inlier_ratio, best.reprojection_px, agreeing, spread, cfg.match.ransac_px)
         prob = (self.calibration.probability(x) if self.calibration else float(best.accepted)) if best.accepted else 0.0
         weaker = tuple(self.calibration.weaker(x, cfg.support_min_right)) if self.calibration and best.accepted else ()
-        supported = len(weaker) < cfg.support_weaker
-        refined = bool(best.accepted and prob >= cfg.min_probability and supported)
+        confident = bool(best.accepted and prob >= cfg.min_probability)
+        outside = confident and len(weaker) >= cfg.support_weaker
+        refined = confident and not outside
         if refined:
             reason = ""
-        elif not best.accepted or prob < cfg.min_probability:
+        elif not confident:
             reason = best.reason or f"confidence {prob:.2f} below {cfg.min_probability:g}"
         else:
             reason = (f"outside the calibration's support: {', '.join(weaker)} weaker than "
@@ -521,7 +523,7 @@ class Refiner:
         seconds["total"] = time.perf_counter() - tick
         return RefinedPose(best.c2w if refined else raw, raw, best.c2w, refined, bool(best.accepted), prob,
                            best.inliers, best.matches, best.reprojection_px, agreement, agreeing, spread,
-                           best_name or "", reason, seconds, weaker)
+                           best_name or "", reason, seconds, weaker, outside)
 
 
 def calibrate(refiner: Refiner, images: dict[str, np.ndarray], regressor_c2w: dict[str, np.ndarray],

@@ -464,7 +464,7 @@ def _refined_metrics(ev: Evaluation, m: PoseModel, log) -> None:
         a = by_name[row["name"]]
         row.update(probability=a.probability, refined=a.refined, refined_translation=b["translation"],
                    refined_rotation_deg=b["rotation_deg"], weaker_than_calibration=list(a.weaker),
-                   outside_support=bool(a.accepted and a.probability >= refiner.cfg.min_probability and not a.refined))
+                   outside_support=a.outside_support)
     entry["confidence"] = confidence_summary(entry["per_frame"])
     e = entry["errors"]
     log(f"eval: {entry['title']}: median {e['trans_median']:.4g} / {e['rot_median_deg']:.3g} deg; "
