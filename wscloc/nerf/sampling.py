@@ -266,30 +266,29 @@ class TrainingRays:
         self.K = [np.asarray(k, dtype=np.float64) for k in K]
         self.dist = dist or [()] * self.n
         kps = keypoints or [np.zeros((0, 2))] * self.n
-        self.keypoints = [torch.from_numpy(np.asarray(k, dtype=np.float64).reshape(-1, 2)) for k in kps]
+        kp_uv = [torch.from_numpy(np.asarray(k, dtype=np.float64).reshape(-1, 2)) for k in kps]
         # partners[i] = (frame (Ni,), pixel (Ni, 2)): where keypoint row k of frame i is matched
-        self.partner = [torch.full((len(k),), -1, dtype=torch.long) for k in self.keypoints]
-        self.partner_xy = [torch.zeros(len(k), 2, dtype=torch.float64) for k in self.keypoints]
+        partner = [torch.full((len(k),), -1, dtype=torch.long) for k in kp_uv]
+        partner_xy = [torch.zeros(len(k), 2, dtype=torch.float64) for k in kp_uv]
         for i, pr in enumerate(partners or []):
             if pr is None or len(pr[0]) == 0:
                 continue
             fr, uv = np.asarray(pr[0]).reshape(-1), np.asarray(pr[1], dtype=np.float64).reshape(-1, 2)
-            if len(fr) != len(self.keypoints[i]):
-                raise ValueError(f"frame {i}: {len(fr)} partners for {len(self.keypoints[i])} keypoints")
-            self.partner[i] = torch.from_numpy(fr.astype(np.int64))
+            if len(fr) != len(kp_uv[i]):
+                raise ValueError(f"frame {i}: {len(fr)} partners for {len(kp_uv[i])} keypoints")
+            partner[i] = torch.from_numpy(fr.astype(np.int64))
             xy = np.zeros_like(uv)
             for j in np.unique(fr):
                 sel = fr == j
                 xy[sel] = self.undistort(int(j), uv[sel])
-            self.partner_xy[i] = torch.from_numpy(xy)
+            partner_xy[i] = torch.from_numpy(xy)
         # Flat tables over all frames, so that a batch is drawn with a few indexing ops rather
         # than a dozen per frame: pixels (each frame's rows at an offset), the undistorted
         # coordinates of distorted frames' pixels, and per keypoint its colour, undistorted
         # coordinates and partner (keypoints do not move, so these are computed once).
         sizes = [im.shape[:2] for im in self.images]
-        hw = torch.tensor([h * w for h, w in sizes], dtype=torch.long)
+        self._hw = hw = torch.tensor([h * w for h, w in sizes], dtype=torch.long)
         self._width = torch.tensor([w for _, w in sizes], dtype=torch.long)
-        self._hw = hw
         self._pix_off = torch.cumsum(hw, 0) - hw
         self._pixels = torch.cat([im.reshape(-1, im.shape[-1]) for im in self.images]) if self.n else torch.zeros(0, 3)
         self.images = [self._pixels[o:o + n].view(h, w, -1) for o, n, (h, w) in zip(self._pix_off.tolist(), hw.tolist(), sizes)]
@@ -304,15 +303,14 @@ class TrainingRays:
             self._xy_off[i] = at
             at += h * w
         self._xy_maps = torch.cat(maps) if maps else torch.zeros(0, 2, dtype=torch.float64)
-        counts = torch.tensor([len(k) for k in self.keypoints], dtype=torch.long)
-        self._kp_count = counts
+        self._kp_count = counts = torch.tensor([len(k) for k in kp_uv], dtype=torch.long)
         self._kp_off = torch.cumsum(counts, 0) - counts
         self._kp_rgb = torch.cat([bilinear(im, k) if len(k) else im.new_zeros(0, im.shape[-1])
-                                  for im, k in zip(self.images, self.keypoints)]) if self.n else torch.zeros(0, 3)
+                                  for im, k in zip(self.images, kp_uv)]) if self.n else torch.zeros(0, 3)
         self._kp_xy = torch.cat([torch.from_numpy(self.undistort(i, k.numpy())) if len(k) else torch.zeros(0, 2, dtype=torch.float64)
-                                 for i, k in enumerate(self.keypoints)]) if self.n else torch.zeros(0, 2, dtype=torch.float64)
-        self._kp_partner = torch.cat(self.partner) if self.n else torch.zeros(0, dtype=torch.long)
-        self._kp_partner_xy = torch.cat(self.partner_xy) if self.n else torch.zeros(0, 2, dtype=torch.float64)
+                                 for i, k in enumerate(kp_uv)]) if self.n else torch.zeros(0, 2, dtype=torch.float64)
+        self._kp_partner = torch.cat(partner) if self.n else torch.zeros(0, dtype=torch.long)
+        self._kp_partner_xy = torch.cat(partner_xy) if self.n else torch.zeros(0, 2, dtype=torch.float64)
 
     def undistort(self, i: int, uv: np.ndarray) -> np.ndarray:
         """Pixels (M, 2) of frame i -> normalised camera coordinates (M, 2) (undistorted)."""
