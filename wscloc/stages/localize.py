@@ -57,6 +57,7 @@ def register(sub) -> None:
                         "evaluation measured better, else the WSCLoc one)")
     q.add_argument("--no-refine", dest="refine", action="store_false",
                    help="the regressor's poses as they are (default: each refined against the run's radiance field, "
-                        "with a calibrated confidence; a pose below it falls back to the regressor's)")
+                        "with a calibrated confidence; a pose below it, or with evidence weaker than the calibration's "
+                        "right placements, falls back to the regressor's)")
     q.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
     q.set_defaults(func=_localize)
