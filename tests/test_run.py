@@ -9,6 +9,7 @@ import shutil
 
 import numpy as np
 import pytest
+import torch
 
 from wscloc.pose.train import PoseTrainer
 from wscloc import presets
@@ -54,10 +55,24 @@ def assert_test_errors_follow_from_the_predictions(run, metrics) -> None:
         assert e["rot_median_deg"] == pytest.approx(np.median(rot), rel=1e-6, abs=1e-9), name
 
 
-def test_run_builtin_scene_all_stages_then_skips_and_adds_a_model(tmp_path, capsys):
+@pytest.fixture
+def two_torch_threads():
+    n = torch.get_num_threads()
+    torch.set_num_threads(2)
+    yield
+    torch.set_num_threads(n)
+
+
+def test_run_builtin_scene_all_stages_then_skips_and_adds_a_model(tmp_path, capfd, two_torch_threads):
     run = tmp_path / "wscloc-run"
     metrics = run_all(opts(run))
-    out = capsys.readouterr()
+    out = capfd.readouterr()
+    # with two threads the baseline trains in a second process (its log lines carry its name)
+    # beside the field, and this process has both threads back afterwards
+    assert "run: pose (baseline) ... beside the other stages, in a process of its own (1 of 2 torch threads" in out.err
+    assert "[baseline] pose: " in out.err and "run: pose (baseline): done in" in out.err
+    assert out.err.index("run: nerf ...") < out.err.index("run: pose (baseline): done in") < out.err.index("run: pose (wscloc) ...")
+    assert "beside the others" in out.out and torch.get_num_threads() == 2
     assert (tmp_path / "wscloc-run.scene" / "synth.json").is_file()  # the built-in scene beside RUN
     for part in ("prepare/config.json", "labels/initial/labels.json", "labels/refined/labels.json",
                  "pose/baseline/model.json", "pose/wscloc/model.json", "eval/metrics.json", "eval/report.html"):
@@ -78,7 +93,7 @@ def test_run_builtin_scene_all_stages_then_skips_and_adds_a_model(tmp_path, caps
     # again, with DFNet added: finished stages are skipped, DFNet trains beside PoseNet
     mtime = (run / "pose" / "wscloc" / "model.json").stat().st_mtime_ns
     metrics = run_all(opts(run, models=("posenet", "dfnet"), backbone="mobilenet_v3_small"))
-    err = capsys.readouterr().err
+    err = capfd.readouterr().err
     for stage in ("synth", "prepare", "label", "nerf", "pose (baseline)", "pose (wscloc)"):
         assert f"run: {stage}: complete, skipped" in err
     assert "run: pose (dfnet-wscloc) ..." in err
@@ -111,6 +126,35 @@ def test_run_interrupted_stage_resumes_and_keeps_finished_ones(tiny_preset_run, 
     assert refined.stat().st_mtime_ns == mtime  # the NeRF stage was not redone
     assert set(metrics["models"]) == {"pose/baseline", "pose/wscloc"}
     assert_test_errors_follow_from_the_predictions(run, metrics)
+
+
+def test_run_a_baseline_failing_beside_the_field_stops_the_run_with_its_error(tiny_preset_run, tmp_path,
+                                                                            two_torch_threads):
+    run = tmp_path / "run"
+    shutil.copytree(tiny_preset_run.parent / "data", builtin_scene_path(run))
+    shutil.copytree(tiny_preset_run, run)
+    with pytest.raises(WsclocError, match=r"pose \(baseline\), trained beside the other stages: unknown backbone"):
+        run_all(opts(run, backbone="nosuchnet"))
+    # the field went on beside it and is kept; the threads are back
+    assert (run / "labels" / "refined" / "labels.json").is_file() and not (run / "pose" / "baseline" / "model.json").exists()
+    assert torch.get_num_threads() == 2
+
+
+def test_lent_threads_come_back_when_the_work_beside_ends():
+    from wscloc import threads
+
+    n = torch.get_num_threads()
+    ended = []
+    threads.lend(1, lambda: bool(ended))
+    try:
+        assert torch.get_num_threads() == 1 and threads.lent()
+        assert not threads.reclaim() and torch.get_num_threads() == 1
+        ended.append(True)
+        assert threads.reclaim() and torch.get_num_threads() == n and not threads.lent()
+        assert not threads.reclaim()  # nothing lent any more
+    finally:
+        threads.reclaim(now=True)
+        torch.set_num_threads(n)
 
 
 def test_run_on_data_without_a_test_split_reports_held_out_frames_and_keeps_its_data(tiny_preset_run, tmp_path,

@@ -21,7 +21,7 @@ from torch import nn
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
-from .. import distributed
+from .. import distributed, threads
 from ..device import adam, pick_device
 from ..errors import WsclocError
 from ..geometry.rotation_averaging import average_rotations, relative_rotations
@@ -368,6 +368,7 @@ class Trainer:
         completion_steps = self.completion_steps()
         try:
             while self.step < target:
+                threads.reclaim()  # the threads lent to a stage beside this one, once it ends
                 if self.step in completion_steps and not bool(self.active.all()):
                     if distributed.is_main():
                         complete_frames(self)

@@ -51,6 +51,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from .. import threads
 from ..errors import WsclocError
 from ..geometry import axis_angle_to_matrix, umeyama
 from ..geometry.camera import Intrinsics
@@ -242,6 +243,7 @@ class ViewSynthesizer:
 
             it = tqdm(batches, desc=f"view synthesis (round {r})", unit="batch", leave=False)
         for b in it:
+            threads.reclaim()  # the threads lent to a stage beside this one, once it ends
             K = self.intrinsics[source[b[0]]]
             rgb = self.renderer.render_rgb(torch.as_tensor(poses[b]), K, [self.frames[source[i]] for i in b])
             if tuple(rgb.shape) != (len(b), K.height, K.width, 3):

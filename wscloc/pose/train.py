@@ -31,7 +31,7 @@ import torch
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
-from .. import distributed
+from .. import distributed, threads
 from ..device import adam, pick_device
 from ..errors import WsclocError
 from ..features import load_features, load_matches
@@ -321,6 +321,7 @@ class PoseTrainer:
         last_val: dict = {}
         history = []
         for step in range(start, cfg.steps):
+            threads.reclaim()  # the threads lent to a stage beside this one, once it ends
             loss, pose_loss, terms, lr = self._step(st, step)
             if step % cfg.log_every == 0 or step == cfg.steps - 1:
                 batch = distributed.mean_record({"total": loss, "pose": pose_loss})  # the whole batch's

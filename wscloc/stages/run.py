@@ -5,6 +5,11 @@ synthetic scene (`room`, or the synth preset ``--scene`` names: `street`, `objec
 placed beside RUN first, as ``RUN.scene/``: linked from the user's cache, where it is generated
 once per version and seed (``wscloc.synth.cache``).
 
+The baseline regressors need neither the refined labels nor the field: on the CPU with two or
+more torch threads they train in a second process beside the field (`_Beside`), with half the
+threads, which this process takes back when they end (`wscloc.threads`); ``--serial`` trains
+them in turn instead.
+
 A stage whose outputs are complete is skipped: every stage writes its outputs atomically and
 its last file marks it finished (prepare: ``prepare/frames.json``; label:
 ``labels/initial/labels.json``; nerf: ``labels/refined/labels.json``; pose:
@@ -29,6 +34,7 @@ import os
 import re
 import sys
 import time
+import traceback
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -36,8 +42,11 @@ from typing import Callable
 
 import torch
 
+from .. import threads
 from ..config import apply_torch_threads, with_overrides
 from ..dense_reference import REFERENCES
+from ..device import pick_device
+from ..distributed import launched_world_size
 from ..errors import WsclocError
 from ..io import read_json
 from ..lock import run_lock
@@ -107,6 +116,9 @@ class RunOptions:
     reference: str | None = None  # eval's --reference (dense: a dense-SfM reference)
     scene: str | None = None  # the built-in scene's synth preset; None: the run preset's (room)
     background: str | None = None  # the field's background; None: sky for an open built-in scene, else none
+    # train the pose models that need no field (the baselines) in a second process beside the
+    # field, on the CPU with 2 or more threads; False: every stage in turn
+    beside: bool = True
 
 
 def _log(msg: str) -> None:
@@ -118,6 +130,7 @@ def _stage(name: str, done: bool, fn, timings: dict) -> None:
         _log(f"run: {name}: complete, skipped")
         timings[name] = 0.0
         return
+    threads.reclaim()
     _log(f"run: {name} ...")
     t0 = time.perf_counter()
     fn()
@@ -153,6 +166,7 @@ def run_all(opts: RunOptions) -> dict:
     if flags:
         prepare_cfg = with_overrides(prepare_cfg, flags)
     timings: dict[str, float] = {}
+    t_stages = time.perf_counter()
 
     if opts.data is None or opts.data == BUILTIN:
         data = builtin_scene_path(run_path)
@@ -182,23 +196,115 @@ def run_all(opts: RunOptions) -> dict:
     _stage("prepare", prepared(), lambda: prepare_main(prepare_cfg, run, progress=opts.progress), timings)
     label_cfg = LabelConfig(**{**stage_preset("label", opts.preset), "init": opts.init, "seed": opts.seed})
     _stage("label", run.finished("label"), lambda: label_main(label_cfg, run, progress=opts.progress), timings)
-    _stage("nerf", run.finished("nerf"), lambda: _nerf(run, opts), timings)
-    for model in opts.models:
-        for kind, switches in POSE_RUNS.items():
-            name = pose_run_name(model, kind)
+    pose_runs = [(model, pose_run_name(model, kind), switches) for model in opts.models
+                 for kind, switches in POSE_RUNS.items()]
+    beside = _start_beside(run, opts, pose_runs)
+    try:
+        _stage("nerf", run.finished("nerf"), lambda: _nerf(run, opts), timings)
+        for model, name, switches in pose_runs:
+            if beside is not None and name in beside.names:
+                timings[f"pose ({name})"] = beside.wait(name)
+                continue
             _stage(f"pose ({name})", run.finished("pose", name),
                    lambda model=model, name=name, switches=switches: _pose(run, model, name, switches, opts),
                    timings)
+    finally:
+        if beside is not None:
+            beside.stop()
     result: dict = {}
     _stage("eval", False, lambda: result.update(metrics=_eval(run, opts.reference)), timings)
     metrics = result["metrics"]
+    # the stages beside the others overlapped them: the total is the wall time of the stages
+    timings["total"] = time.perf_counter() - t_stages
     if metrics.get("failed"):
-        timings["total"] = sum(timings.values())
         _log(f"run: finished without a report: {metrics['failed']}")
         return metrics
-    timings["total"] = sum(timings.values())
-    print(summary_table(metrics, timings))
+    print(summary_table(metrics, timings, beside.names if beside is not None else ()))
     return metrics
+
+
+def _needs_no_field(switches: dict) -> bool:
+    """A pose model trained on the initial labels without view synthesis or the inter-frame
+    loss (a baseline) reads nothing the field stage writes."""
+    return switches.get("labels") == "initial" and not switches.get("rvs") and not switches.get("interframe")
+
+
+def _start_beside(run: RunDir, opts: RunOptions, pose_runs: list) -> "_Beside | None":
+    """Start the unfinished pose models that need no field in a second process when other
+    stages are left to run beside them, on the CPU with two or more threads; None otherwise."""
+    todo = [job for job in pose_runs if not run.finished("pose", job[1])]
+    alone = [job for job in todo if _needs_no_field(job[2])]
+    others_left = not run.finished("nerf") or len(alone) < len(todo)
+    n = torch.get_num_threads()
+    if (not opts.beside or not alone or not others_left or n < 2 or launched_world_size() > 1
+            or pick_device(opts.device).type != "cpu"):
+        return None
+    beside = _Beside(run, [_pose_config(model, name, switches, opts) for model, name, switches in alone], n // 2)
+    threads.lend(n - n // 2, beside.ended)
+    _log(f"run: {', '.join(f'pose ({name})' for name in beside.names)} ... beside the other stages, in a process "
+         f"of its own ({n // 2} of {n} torch threads; `--serial`: one stage at a time)")
+    return beside
+
+
+def _train_beside(run_path: str, configs: list[PoseTrainConfig], n_threads: int, results) -> None:
+    """The second process of `_Beside`: train the pose models of ``configs`` in turn, one
+    (name, seconds, error or None) on ``results`` each."""
+    torch.set_num_threads(n_threads)
+    run = RunDir(run_path)
+    for cfg in configs:
+        name = cfg.name
+        t0 = time.perf_counter()
+        try:
+            pose_main(cfg, run, log=lambda m, name=name: _log(f"[{name}] {m}"), progress=False)
+        except WsclocError as e:
+            results.put((name, time.perf_counter() - t0, str(e)))
+            return
+        except BaseException as e:  # a bug or an interrupt: the run says what, with where
+            results.put((name, time.perf_counter() - t0, f"{type(e).__name__}: {e}\n{traceback.format_exc()}"))
+            raise
+        results.put((name, time.perf_counter() - t0, None))
+
+
+class _Beside:
+    """Pose models training in a second (spawned) process while this one goes on."""
+
+    def __init__(self, run: RunDir, configs: list[PoseTrainConfig], n_threads: int):
+        ctx = multiprocessing.get_context("spawn")  # not fork: a forked child inherits torch's thread pools
+        self.names = [cfg.name for cfg in configs]
+        self._results = ctx.SimpleQueue()
+        self._got: dict[str, tuple[float, str | None]] = {}
+        self._process = ctx.Process(target=_train_beside, args=(str(run.path), configs, n_threads, self._results),
+                                    name="wscloc-beside")
+        self._process.start()
+
+    def ended(self) -> bool:
+        return not self._process.is_alive()
+
+    def wait(self, name: str) -> float:
+        """Seconds model ``name`` took, once it is trained; its error as a WsclocError."""
+        t0 = time.perf_counter()
+        while name not in self._got:
+            if not self._results.empty():
+                n, seconds, error = self._results.get()
+                self._got[n] = (seconds, error)
+            elif self.ended() and self._results.empty():
+                raise WsclocError(f"run: pose ({name}): its process ended without finishing it (exit code "
+                                  f"{self._process.exitcode})")
+            else:
+                time.sleep(0.2)
+        seconds, error = self._got[name]
+        if error is not None:
+            raise WsclocError(f"run: pose ({name}), trained beside the other stages: {error}")
+        _log(f"run: pose ({name}): done in {seconds:.0f} s, beside the other stages "
+             f"(waited {time.perf_counter() - t0:.0f} s for it)")
+        return seconds
+
+    def stop(self) -> None:
+        """End the second process if it still runs (this one failed) and take its threads back."""
+        if self._process.is_alive():
+            self._process.terminate()
+        self._process.join()
+        threads.reclaim(now=True)
 
 
 def _builtin_preset(opts: RunOptions) -> str:
@@ -245,9 +351,12 @@ def pose_config(model: str, preset_name: str, switches: dict, backbone: str | No
     return cfg
 
 
+def _pose_config(model: str, name: str, switches: dict, opts: RunOptions) -> PoseTrainConfig:
+    return pose_config(model, opts.preset, switches, opts.backbone, seed=opts.seed, device=opts.device, name=name)
+
+
 def _pose(run: RunDir, model: str, name: str, switches: dict, opts: RunOptions) -> None:
-    cfg = pose_config(model, opts.preset, switches, opts.backbone, seed=opts.seed, device=opts.device, name=name)
-    pose_main(cfg, run, log=_log, progress=opts.progress)
+    pose_main(_pose_config(model, name, switches, opts), run, log=_log, progress=opts.progress)
 
 
 def _eval(run: RunDir, reference: str | None = None) -> dict:
@@ -269,9 +378,12 @@ def _eval(run: RunDir, reference: str | None = None) -> dict:
                           f"`wscloc eval {run.path}`"}
 
 
-def summary_table(metrics: dict, timings: dict) -> str:
-    """The table `wscloc run` ends with: eval's summary plus where the time went."""
-    spent = ", ".join(f"{k} {v:.0f} s" for k, v in timings.items() if k != "total" and v)
+def summary_table(metrics: dict, timings: dict, beside=()) -> str:
+    """The table `wscloc run` ends with: eval's summary plus where the time went (``beside``:
+    the pose models that trained beside the other stages)."""
+    beside_names = {f"pose ({name})" for name in beside}
+    spent = ", ".join(f"{k} {v:.0f} s" + (" beside the others" if k in beside_names else "")
+                      for k, v in timings.items() if k != "total" and v)
     return f"\nWSCLoc run summary\n{format_summary(metrics)}\ntime: {timings.get('total', 0):.0f} s ({spent})"
 
 
@@ -415,7 +527,7 @@ def _command(args) -> int:
         prepare={k: getattr(args, k) for k in PREPARE_FLAGS if k != "every"},
         models=tuple(args.model), backbone=args.backbone,
         seed=args.seed, device=args.device, progress=not args.quiet, reference=args.reference,
-        scene=args.scene, background=args.background,
+        scene=args.scene, background=args.background, beside=not args.serial,
     )
     plans = plan_runs(args.paths)
     if len(plans) == 1:
@@ -481,5 +593,8 @@ def register(sub) -> None:
     p.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
     p.add_argument("--threads", type=int, default=0,
                    help="torch CPU threads (0 = torch's default; use 1 when other jobs share the cores)")
+    p.add_argument("--serial", action="store_true",
+                   help="one stage at a time (default: on the CPU with 2 or more threads, the baseline regressor "
+                        "trains beside the radiance field in a second process)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_command)
