@@ -23,60 +23,50 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
-from wscloc.geometry.align import umeyama
-from wscloc.io import atomic_write_json, atomic_write_text, read_json
-from wscloc.run_dir import RUN_JSON, RunDir
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from beside import fresh_copy  # noqa: E402
 
-def _read_images_txt(path: Path) -> tuple[list[str], dict[str, tuple[int, np.ndarray]]]:
-    """COLMAP images.txt: its lines and, per image name, (line index, camera-to-world)."""
-    lines = path.read_text().split("\n")
-    poses = {}
-    for i, line in enumerate(lines):
-        v = line.split()
-        if len(v) == 10 and not line.startswith("#"):
-            qw, qx, qy, qz, tx, ty, tz = (float(x) for x in v[1:8])
-            w2c = np.eye(4)
-            w2c[:3, :3] = Rotation.from_quat([qx, qy, qz, qw]).as_matrix()
-            w2c[:3, 3] = (tx, ty, tz)
-            poses[v[9]] = (i, np.linalg.inv(w2c))
-    return lines, poses
+from wscloc._pycolmap import import_pycolmap  # noqa: E402
+from wscloc.formats.colmap import read_colmap_flags, read_colmap_poses, write_colmap_text  # noqa: E402
+from wscloc.formats.common import read_sidecar  # noqa: E402
+from wscloc.geometry.align import umeyama  # noqa: E402
+from wscloc.io import atomic_write_json, read_json  # noqa: E402
 
 
 def complete_labels(src: Path, dst: Path, model: str) -> list[str]:
     """Copy ``src`` into ``dst`` with the frames SfM left out labelled from ground truth; returns
     their names."""
-    shutil.rmtree(dst, ignore_errors=True)
-    dst.mkdir(parents=True)
-    shutil.copytree(src / "prepare", dst / "prepare")
-    shutil.copy(src / RUN_JSON, dst / RUN_JSON)
-    shutil.copytree(src / "labels" / "initial", dst / "labels" / "initial")
+    run = fresh_copy(src, dst)
     shutil.copytree(src / model, dst / model)
-    run = RunDir(dst)
     frames = {f.name: f for f in run.frames("train")}
     labels_dir = dst / "labels" / "initial"
     meta = read_json(labels_dir / "labels.json")
     status = {f["name"]: f["status"] for f in meta["frames"]}
-    lines, poses = _read_images_txt(labels_dir / "images.txt")
+    poses = read_colmap_poses(labels_dir)
     registered = [n for n in poses if status.get(n) == "registered" and frames[n].gt_c2w is not None]
     s, R, t = umeyama(np.stack([poses[n][1][:3, 3] for n in registered]),
                       np.stack([frames[n].gt_c2w[:3, 3] for n in registered]))
     left = [n for n in poses if status.get(n) != "registered" and frames[n].gt_c2w is not None]
-    for name in left:
+    for name in left:  # the inverse of the Sim(3) gt = s R x + t
         gt = frames[name].gt_c2w
         c2w = np.eye(4)
         c2w[:3, :3] = R.T @ gt[:3, :3]
         c2w[:3, 3] = R.T @ (gt[:3, 3] - t) / s
-        w2c = np.linalg.inv(c2w)
-        qx, qy, qz, qw = Rotation.from_matrix(w2c[:3, :3]).as_quat()
-        v = lines[poses[name][0]].split()
-        lines[poses[name][0]] = " ".join([v[0], *(f"{x:.17g}" for x in (qw, qx, qy, qz, *w2c[:3, 3])), v[8], v[9]])
+        poses[name] = (poses[name][0], c2w)
+    rec = import_pycolmap().Reconstruction(str(labels_dir))
+    points = [p for _, p in sorted(rec.points3D.items())]
+    sidecar = read_sidecar(labels_dir)
+    flags = {n: v for n, v in read_colmap_flags(labels_dir).items() if n not in left}
+    sidecar.pop("flags", None)
+    write_colmap_text(labels_dir, [(n, intr, c2w) for n, (intr, c2w) in poses.items()],
+                      np.array([p.xyz for p in points]).reshape(-1, 3),
+                      colors=np.array([p.color for p in points], np.uint8).reshape(-1, 3), flags=flags or None,
+                      sidecar=sidecar)
     for f in meta["frames"]:
         if f["name"] in left:
             f["status"] = "registered"
-    atomic_write_text(labels_dir / "images.txt", "\n".join(lines))
     atomic_write_json(labels_dir / "labels.json", meta)
     return left
 
