@@ -525,7 +525,7 @@ def test_epipolar_loss_zero_at_true_poses_with_finite_difference_gradients():
     differences'."""
     data = box_data(5, matches=True)
     # the labels as given (rotation averaging would start from the pairs' rotations instead)
-    tr = Trainer(data, make_config("tiny", epipolar_weight=1.0, gauge="none", rotation_averaging=False),
+    tr = Trainer(data, make_config("tiny", epipolar_weight=1.0, gauge="none", rotation_averaging=False, bundle_adjustment=False),
                  tensorboard=False)
     with torch.no_grad():
         assert float(tr.epipolar_loss(tr.poses.c2w())) < 1e-10
@@ -533,7 +533,7 @@ def test_epipolar_loss_zero_at_true_poses_with_finite_difference_gradients():
         assert float(tr.epipolar_loss(tr.poses.c2w())) < 1e-10
         tr.poses.sigma.zero_()
     noisy = Trainer(dataclasses.replace(data, init_c2w=perturb(data.gt_c2w, 0.0, 3.0)),
-                    make_config("tiny", epipolar_weight=1.0, gauge="none", rotation_averaging=False), tensorboard=False)
+                    make_config("tiny", epipolar_weight=1.0, gauge="none", rotation_averaging=False, bundle_adjustment=False), tensorboard=False)
     with torch.no_grad():
         assert float(noisy.epipolar_loss(noisy.poses.c2w())) > 0.05
     g = torch.Generator().manual_seed(0)
@@ -556,7 +556,7 @@ def test_epipolar_loss_alone_recovers_relative_rotations():
     """From 6 deg of rotation noise, the epipolar loss of exact matches alone (no field) brings
     the frame-to-frame rotation errors down to a small fraction."""
     data = box_data(6, noise=(0.03, 6.0), matches=True)
-    tr = Trainer(data, make_config("tiny", epipolar_weight=1.0, rotation_averaging=False), tensorboard=False)
+    tr = Trainer(data, make_config("tiny", epipolar_weight=1.0, rotation_averaging=False, bundle_adjustment=False), tensorboard=False)
     opt = torch.optim.Adam([tr.poses.rho, tr.poses.phi], lr=1e-2)
     for _ in range(1000):
         opt.zero_grad()
@@ -589,7 +589,7 @@ def test_training_refines_noisy_poses_and_raises_psnr():
     errors go down and the training PSNR goes up (the joint optimisation's own work: from the
     labels' rotations, not from their average over the pairs)."""
     data = box_data(8, noise=(0.08, 6.0), matches=True)
-    tr = Trainer(data, _fit_cfg(steps=300, log_every=100, rotation_averaging=False))
+    tr = Trainer(data, _fit_cfg(steps=300, log_every=100, rotation_averaging=False, bundle_adjustment=False))
     e0 = aligned_pose_errors(data.init_c2w, data.gt_c2w)["summary"]
     r0 = np.median(rotation_errors_best_rotation(data.init_c2w, data.gt_c2w))
     # whole training images at the refined poses: a logged step's PSNR is one batch's, and
@@ -616,7 +616,8 @@ def test_the_anchor_holds_the_sfm_registered_frames_and_frees_the_others():
     exact = np.arange(8) % 2 == 0
     data.init_c2w[exact] = data.gt_c2w[exact]
     data.flags = {n: "registered" if e else "given" for n, e in zip(data.names, exact)}
-    tr = Trainer(data, _fit_cfg(steps=200, log_every=100, anchor_weight=100.0))
+    # (bundle adjustment off: it would place the given labels too, and the anchor hold them)
+    tr = Trainer(data, _fit_cfg(steps=200, log_every=100, anchor_weight=100.0, bundle_adjustment=False))
     assert tr.anchored.tolist() == exact.tolist() and tr.poses.gauge == "none"
     tr.train()
 
@@ -629,10 +630,10 @@ def test_the_anchor_holds_the_sfm_registered_frames_and_frees_the_others():
     assert np.median(t1[~exact]) < 0.8 * np.median(t0[~exact]), (t0[~exact], t1[~exact])
     assert np.median(r1[~exact]) < 0.75 * np.median(r0[~exact]), (r0[~exact], r1[~exact])
     # without the anchor the mean gauge is kept
-    assert Trainer(data, _fit_cfg(steps=1, anchor_weight=0.0)).poses.gauge == "mean"
+    assert Trainer(data, _fit_cfg(steps=1, anchor_weight=0.0, bundle_adjustment=False)).poses.gauge == "mean"
     # given_weight holds the given labels' centres too (not their rotations): they stay put
     held = Trainer(data, _fit_cfg(steps=200, log_every=100, anchor_weight=100.0, given_weight=1e5,
-                                  rotation_averaging=False))
+                                  rotation_averaging=False, bundle_adjustment=False))
     held.train()
     (t2, r2) = errors(held.refined_c2w())
     shift = np.linalg.norm(held.refined_c2w()[:, :3, 3] - data.init_c2w[:, :3, 3], axis=1)
@@ -652,6 +653,7 @@ def test_given_rotations_start_from_the_verified_pairs_and_registered_frames_are
     data.flags = {n: "registered" if e else "given" for n, e in zip(data.names, exact)}
 
     def start(**kw):
+        kw.setdefault("bundle_adjustment", False)
         return Trainer(data, _fit_cfg(steps=1, **kw)).refined_c2w()  # corrections still zero
 
     def turn(P):
@@ -663,7 +665,27 @@ def test_given_rotations_start_from_the_verified_pairs_and_registered_frames_are
     # 40 x 30 pixels: a pixel is 1.7 deg, so a pair's rotation is good to a few degrees
     before, after = turn(data.init_c2w)[~exact], turn(P)[~exact]
     assert np.median(after) < 0.4 * np.median(before) and after.max() < 0.5 * before.max(), (before, after)
-    assert np.allclose(start(rotation_averaging=False), data.init_c2w, atol=1e-9)
+    assert np.allclose(start(rotation_averaging=False, bundle_adjustment=False), data.init_c2w, atol=1e-9)
+
+
+def test_given_labels_are_bundle_adjusted_and_the_frames_it_places_are_anchored():
+    """Given labels 5 cm / 8 deg off, with exact matches between neighbours: bundle adjustment
+    (`wscloc.sfm.adjust`) starts the corrections closer to the truth and the anchor holds the
+    frames it placed (the mean gauge off, as with SfM's frames); off, nothing is anchored."""
+    from wscloc.metrics import aligned_pose_errors
+
+    data = box_data(8, noise=(0.05, 8.0), matches=True)
+    logs: list[str] = []
+    tr = Trainer(data, _fit_cfg(steps=1), log=logs.append)
+    assert tr.bundle_adjusted.sum() >= 6, logs
+    assert tr.anchored.numpy().tolist() == tr.bundle_adjusted.tolist() and tr.poses.gauge == "none"
+    assert any("bundle adjustment placed" in m for m in logs), logs
+    before = aligned_pose_errors(data.init_c2w, data.gt_c2w)
+    after = aligned_pose_errors(tr.refined_c2w(), data.gt_c2w)  # corrections still zero: the start
+    assert np.median(after["trans_err"]) < 0.75 * np.median(before["trans_err"]), (before, after)
+    assert np.median(after["rot_err_deg"]) < 0.5 * np.median(before["rot_err_deg"]), (before, after)
+    off = Trainer(data, _fit_cfg(steps=1, bundle_adjustment=False))
+    assert not off.bundle_adjusted.any() and not off.anchored.any() and off.poses.gauge == "mean"
 
 
 def test_resume_matches_uninterrupted(tmp_path):

@@ -46,7 +46,7 @@ PRESETS: dict[str, dict[str, dict]] = {
         "paper": dict(backend="mlp", field_options=dict(depth=8, width=128, skip=4, xyz_freqs=10, dir_freqs=4),
                       n_coarse=64, n_fine=64, rays_per_step=1536, frames_per_step=1, steps=100_000,
                       match_weight=0.0, epipolar_weight=0.0, anchor_weight=0.0,
-                      rotation_averaging=False, checkpoint_every=5000, log_every=100),
+                      rotation_averaging=False, bundle_adjustment=False, checkpoint_every=5000, log_every=100),
         # The paper's MLP field at CPU size: same structure, smaller everything.
         "small": dict(backend="mlp", field_options=dict(depth=4, width=64, skip=2, xyz_freqs=8, dir_freqs=4,
                                                         colour_width=32, transient_depth=2),

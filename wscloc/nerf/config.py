@@ -81,6 +81,13 @@ class NerfConfig:
     # -> 0.35 m); the average is 0.7 deg off from 5 deg and 15 deg alike.  SfM-registered frames
     # are held and fix the gauge.  The paper preset sets False.
     rotation_averaging: bool = True
+    # Beyond the paper: then the given labels are bundle-adjusted on those matches, chained into
+    # tracks, with a prior at each labelled camera centre (wscloc.sfm.adjust); the frames it
+    # places are held by the anchor like SfM's.  From labels 0.1 m / 5 deg off, the street's
+    # translations were made worse by the field alone (0.10 -> 0.18 m; with it 0.048 m): the
+    # field cannot fix a camera's position along its view, the points its matches see can
+    # (docs/BENCHMARKS.md, "Noisy labels, bundle-adjusted first").  The paper preset sets False.
+    bundle_adjustment: bool = True
     correction_side: str = "left"  # P = Exp(xi) P0 (paper) | "right": P = P0 Exp(xi)
     beta_min: float = 0.1
     transient_weight: float = 0.01

@@ -25,6 +25,7 @@ from .. import distributed, threads
 from ..device import adam, pick_device
 from ..errors import WsclocError
 from ..geometry.rotation_averaging import average_rotations, relative_rotations
+from ..sfm.adjust import adjust_given_poses
 from . import checkpoint
 from .completion import complete_frames
 from .config import NerfConfig
@@ -100,20 +101,26 @@ class Trainer:
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(cfg.seed)
             self.model: WFTNeRF = build_model(cfg, data.histograms, np.asarray(tau)).to(self.device)
-        # the frames bundle adjustment placed, held by the anchor (cfg.anchor_weight); three or
-        # more of them fix the gauge themselves, so the mean gauge's projection, which would
-        # move them with every other frame's correction, is left out
-        self.anchored = torch.as_tensor([data.flags.get(n) == "registered" for n in data.names], dtype=torch.bool)
-        gauge = cfg.gauge
-        if cfg.anchor_weight > 0 and int(self.anchored.sum()) >= 3 and gauge == "mean":
-            gauge = "none"
         # Frames with an interpolated initial label train nothing until render-and-match places
         # them (wscloc.nerf.completion): a label tens of degrees off would corrupt the field.
         self.active = torch.as_tensor(data.fit_frames(), dtype=torch.bool)
         if int(self.active.sum()) < 2:
             self.active[:] = True
+        # the frames bundle adjustment placed (SfM's, and given labels that `_bundle_adjusted`
+        # placed), held by the anchor (cfg.anchor_weight)
+        self.anchored = torch.as_tensor([data.flags.get(n) == "registered" for n in data.names], dtype=torch.bool)
         given = self.active & ~self.anchored  # the data's own labels (noisy ones, a user's), in training
         start = self._averaged_rotations(given.numpy()) if cfg.rotation_averaging else data.init_c2w
+        self.bundle_adjusted = np.zeros(len(data.names), bool)
+        if cfg.bundle_adjustment:
+            start = self._bundle_adjusted(start, given.numpy())
+            self.anchored |= torch.as_tensor(self.bundle_adjusted)
+            given &= ~self.anchored
+        # three or more anchored frames fix the gauge themselves, so the mean gauge's projection,
+        # which would move them with every other frame's correction, is left out
+        gauge = cfg.gauge
+        if cfg.anchor_weight > 0 and int(self.anchored.sum()) >= 3 and gauge == "mean":
+            gauge = "none"
         self.poses = PoseCorrections(self.norm.c2w_to_normalised(start), use_scale=cfg.use_scale,
                                      gauge=gauge, side=cfg.correction_side).to(self.device)
         self._anchor_depth = None  # (F,) median scene depth per frame, what the anchor divides a shift by
@@ -166,6 +173,29 @@ class Trainer:
         self.log(f"nerf: rotations of {info['frames']} given labels averaged over {info['pairs']} verified pairs: "
                  f"median change {info['median_change_deg']:.2f} deg, pair residual {info['median_residual_deg']:.2f} deg")
         return start
+
+    def _bundle_adjusted(self, start: np.ndarray, free: np.ndarray) -> np.ndarray:
+        """``start`` (F, 4, 4) with the ``free`` frames (the given labels in training) bundle-adjusted
+        on the verified pairs (`wscloc.sfm.adjust`); sets ``self.bundle_adjusted`` to the frames
+        it placed, which the anchor then holds like SfM's."""
+        d = self.data
+        if not free.any() or not d.match_pairs:
+            return start
+        res = adjust_given_poses(start, d.intrinsics, d.match_pairs, free, self.active.numpy(), d.sequences,
+                                 d.time_indices)
+        if "skipped" in res.info:
+            self.log(f"nerf: bundle adjustment of the given labels skipped: {res.info['skipped']}")
+            return start
+        i = res.info
+        self.bundle_adjusted = res.adjusted
+        held = [f"{i[k]} {why}" for k, why in (("held_narrow", "with matches over a narrow view"),
+                                                ("held_few", "with too few matches"),
+                                                ("rejected", "turned or moved far more than the others")) if i[k]]
+        self.log(f"nerf: bundle adjustment placed {i['adjusted']} of {int(free.sum())} given labels on {i['points']} "
+                 f"points of prepare's verified matches (median change {i['median_shift']:.3g} units / "
+                 f"{i['median_turn_deg']:.2f} deg; centre priors {i['prior_sigma']:.3g} units)"
+                 + (f"; kept as given: {', '.join(held)}" if held else ""))
+        return res.c2w
 
     def _build_epipolar(self) -> None:
         """The epipolar loss's matches: the verified pairs between active frames."""
