@@ -361,7 +361,11 @@ def test_eval_adds_refined_rows_with_recalls_and_confidence(big_run, tmp_path, m
     assert row["confidence"]["outside_support"] == 0 and all(f["outside_support"] is False for f in row["per_frame"])
     heads = [t[0] for t in tables(metrics)]
     assert "Test-time refinement" in heads and "Refinement: error against confidence" in heads
-    assert "+ refinement" in evaluation.format_summary(metrics)
+    summary = evaluation.format_summary(metrics)
+    assert "+ refinement" in summary
+    # the far-off regressor started none of the answers: they came from the kept frames, and
+    # the summary says so (the reason two models' refined rows can be the same)
+    assert row["from_regressor"] == 0 and "3 of 3 refined (0 from the regressor's pose)" in summary
 
 
 def test_flagged_means_fell_back_whatever_the_probability():

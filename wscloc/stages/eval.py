@@ -449,6 +449,9 @@ def _refined_metrics(ev: Evaluation, m: PoseModel, log) -> None:
     ev.refined_pred[m.name] = np.stack([a.c2w for a in answers])
     entry = {"title": refined_title(m), "from": m.name, "predictions": f"predictions_{ev.stem_of[m.name]}_refined.txt",
              "refined": int(sum(a.refined for a in answers)), "frames": len(answers),
+             # the refined answers whose best start was the regressor's pose; the others started
+             # from kept frames most like the query, which do not depend on the model
+             "from_regressor": int(sum(bool(a.refined) and a.start == "regressor" for a in answers)),
              "seconds_per_query": float(np.mean([a.seconds["total"] for a in answers])),
              "min_probability": refiner.cfg.min_probability}
     ev.metrics["refinement"][m.name] = entry
@@ -468,7 +471,8 @@ def _refined_metrics(ev: Evaluation, m: PoseModel, log) -> None:
     entry["confidence"] = confidence_summary(entry["per_frame"])
     e = entry["errors"]
     log(f"eval: {entry['title']}: median {e['trans_median']:.4g} / {e['rot_median_deg']:.3g} deg; "
-        f"{entry['refined']} of {len(answers)} refined, the others fell back to {m.name}")
+        f"{entry['refined']} of {len(answers)} refined ({entry['from_regressor']} of them from the model's own pose, the "
+        f"rest from the kept frames most like the query); the others fell back to {m.name}")
 
 
 def confidence_summary(per_frame: list[dict], far: float = 0.5) -> dict:
@@ -625,8 +629,9 @@ def _refined_summary(metrics: dict) -> list[str]:
         fr = " ".join(f"{100 * t['fraction']:.0f}%" if t["fraction"] is not None else "-" for t in r["thresholds"])
         flagged = "" if c.get("far_flagged") is None else \
             f"; {100 * c['far_flagged']:.0f}% of the {c['far_frames']} frames > {c['far']:g} off flagged (fell back)"
+        start = "" if r.get("from_regressor") is None else f" ({r['from_regressor']} from the regressor's pose)"
         lines.append(f"  {r['title']} ({name}): median {e['trans_median']:.4g} / {e['rot_median_deg']:.3g} deg, "
-                     f"under thresholds {fr}; {r['refined']} of {r['frames']} refined{flagged}")
+                     f"under thresholds {fr}; {r['refined']} of {r['frames']} refined{start}{flagged}")
     return lines
 
 
