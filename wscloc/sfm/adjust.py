@@ -36,10 +36,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .._pycolmap import import_pycolmap
+from ..geometry.align import align_poses_sim3
 from ..geometry.camera import Intrinsics, pixels_to_normalised
 from ..geometry.rotation_averaging import view_span_deg
 from ..geometry.rotations import rotation_distance
-from .database import c2w_from_cam_from_world
+from .database import c2w_from_cam_from_world, cam_from_world_from_c2w
 
 pycolmap = import_pycolmap()
 
@@ -180,11 +181,6 @@ def _triangulate(c2w: np.ndarray, frames: np.ndarray, xn: np.ndarray, tracks: li
     return kept, points
 
 
-def _rigid3d(c2w: np.ndarray):
-    w2c = np.linalg.inv(c2w)
-    return pycolmap.Rigid3d(pycolmap.Rotation3d(w2c[:3, :3]), w2c[:3, 3])
-
-
 def _solve(c2w: np.ndarray, K: list[np.ndarray], frames: np.ndarray, xn: np.ndarray, tracks: list[np.ndarray],
            points: np.ndarray, free: np.ndarray, trusted: np.ndarray, prior: np.ndarray, sigma: float, loss_px: float,
            opt: AdjustOptions) -> np.ndarray:
@@ -208,7 +204,7 @@ def _solve(c2w: np.ndarray, K: list[np.ndarray], frames: np.ndarray, xn: np.ndar
         rec.add_camera_with_trivial_rig(cam)
         image = pycolmap.Image(name=str(f), keypoints=np.asarray(uv[f]).reshape(-1, 2), camera_id=f + 1,
                                image_id=f + 1)
-        rec.add_image_with_trivial_frame(image, _rigid3d(c2w[f]))
+        rec.add_image_with_trivial_frame(image, cam_from_world_from_c2w(c2w[f]))
     for t, X in zip(tracks, points):
         track = pycolmap.Track()
         for o in t:
@@ -254,9 +250,7 @@ def _solve(c2w: np.ndarray, K: list[np.ndarray], frames: np.ndarray, xn: np.ndar
         span = np.linalg.norm(out[b, :3, 3] - out[a, :3, 3])
         scale = np.linalg.norm(c2w[b, :3, 3] - c2w[a, :3, 3]) / span if span > 0 else 1.0
         t = c2w[a, :3, 3] - scale * R @ out[a, :3, 3]
-        for f in used:
-            out[f, :3, :3] = R @ out[f, :3, :3]
-            out[f, :3, 3] = scale * R @ out[f, :3, 3] + t
+        out[used] = align_poses_sim3(out[used], scale, R, t)
         out[held] = c2w[held]
     return out
 
@@ -342,7 +336,7 @@ def adjust_given_poses(c2w: np.ndarray, intrinsics: list[Intrinsics], pairs, fre
         # room's seq-04 stretch, 80 deg, from labels 15 deg off): a frame that turned or moved
         # far more than the others is left out, and the last rounds run again without it.
         moved = np.linalg.norm(cur[:, :3, 3] - start[:, :3, 3], axis=1)
-        turned = np.array([rotation_distance(cur[f, :3, :3], start[f, :3, :3], degrees=True) for f in range(n)])
+        turned = rotation_distance(cur[:, :3, :3], start[:, :3, :3], degrees=True)
         far = placed & ((turned > max(opt.outlier_factor * np.median(turned[placed]), opt.outlier_turn_deg))
                         | (moved > max(opt.outlier_factor * np.median(moved[placed]), opt.outlier_factor * sigma)))
         if again or not far.any():
@@ -353,7 +347,7 @@ def adjust_given_poses(c2w: np.ndarray, intrinsics: list[Intrinsics], pairs, fre
         schedule = [opt.final_px, opt.final_px]
     cur[~placed] = start[~placed]  # what the last round could not place keeps its label
     moved = np.linalg.norm(cur[:, :3, 3] - start[:, :3, 3], axis=1)[placed]
-    turned = np.array([rotation_distance(cur[f, :3, :3], start[f, :3, :3], degrees=True) for f in np.flatnonzero(placed)])
+    turned = rotation_distance(cur[placed, :3, :3], start[placed, :3, :3], degrees=True)
     info.update(adjusted=int(placed.sum()), held_few=int((free & ~narrow & ~placed & ~rejected).sum()),
                 rejected=int(rejected.sum()), median_shift=float(np.median(moved)),
                 median_turn_deg=float(np.median(turned)), prior_sigma=sigma)

@@ -53,6 +53,12 @@ def intrinsics_from_colmap(camera, template: Intrinsics) -> Intrinsics:
     return Intrinsics(int(camera.width), int(camera.height), float(fx), float(fy), float(cx), float(cy), dist)
 
 
+def cam_from_world_from_c2w(c2w: np.ndarray):
+    """A pycolmap Rigid3d (world-to-camera) from a (4, 4) camera-to-world pose."""
+    w2c = np.linalg.inv(c2w)
+    return pycolmap.Rigid3d(pycolmap.Rotation3d(w2c[:3, :3]), w2c[:3, 3])
+
+
 def c2w_from_cam_from_world(cam_from_world) -> np.ndarray:
     """(4, 4) camera-to-world from a pycolmap Rigid3d (world-to-camera)."""
     m = np.asarray(cam_from_world.matrix(), dtype=np.float64)  # (3, 4)

@@ -29,7 +29,7 @@ from ..geometry.twoview import (
     translation_given_rotation,
 )
 from ..io import read_image
-from .database import COLMAP_PIXEL_OFFSET, intrinsics_from_colmap
+from .database import COLMAP_PIXEL_OFFSET, cam_from_world_from_c2w, intrinsics_from_colmap
 from .mapping import c2w_by_image_name
 from .options import SfmImage, SfmOptions
 
@@ -246,8 +246,7 @@ def add_posed_images(rec, db_path: Path, poses: dict[str, np.ndarray]) -> None:
     try:
         for name, c2w in poses.items():
             img_db = db.read_image_with_name(name)
-            w2c = np.linalg.inv(c2w)
-            pose = pycolmap.Rigid3d(pycolmap.Rotation3d(w2c[:3, :3]), w2c[:3, 3])
+            pose = cam_from_world_from_c2w(c2w)
             if rec.exists_image(img_db.image_id):  # in the model but not registered (dropped)
                 img = rec.image(img_db.image_id)
                 rec.frame(img.frame_id).set_cam_from_world(img.camera_id, pose)
