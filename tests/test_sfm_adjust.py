@@ -10,7 +10,8 @@ from wscloc.geometry.camera import Intrinsics, look_at, project
 from wscloc.geometry.lie import so3_exp
 from wscloc.geometry.rotations import rotation_distance
 from wscloc.metrics import aligned_pose_errors
-from wscloc.sfm.adjust import adjust_given_poses
+from wscloc.geometry.align import align_poses_sim3
+from wscloc.sfm.adjust import _label_gauge, adjust_given_poses
 
 K = Intrinsics(320, 240, 280.0, 280.0, 159.5, 119.5)
 
@@ -114,3 +115,76 @@ def test_nothing_to_adjust_comes_back_unchanged_with_the_reason():
     assert np.array_equal(res.c2w, P0) and not res.adjusted.any()
     rot = [rotation_distance(a[:3, :3], b[:3, :3], degrees=True) for a, b in zip(res.c2w, P0)]
     assert max(rot) == 0.0
+
+
+LONG = Intrinsics(320, 240, 1400.0, 1400.0, 159.5, 119.5)  # a 13-deg view, like the dino ring's long lens
+
+
+def long_lens_walk(n: int = 8):
+    """n cameras 0.4 apart looking at a small cloud 4-5 units ahead, which fills a long lens's view."""
+    rng = np.random.default_rng(5)
+    X = rng.uniform([-0.45, -0.35, 4.0], [0.45, 0.35, 5.0], size=(600, 3))
+    P = np.stack([look_at(np.array([0.4 * i - 1.4, 0.05 * math.sin(i), 0.1 * math.cos(i)]), np.array([0.0, 0.0, 4.5]),
+                          np.array([0.0, -1.0, 0.0])) for i in range(n)])
+    return X, P
+
+
+def pairs_through(X, P, K_, links):
+    """The exact matches of the frame pairs ``links``, as prepare's pairs."""
+    uv, ok = [], []
+    for c in P:
+        u, z = project(X, K_.K, c)
+        uv.append(u)
+        ok.append((z > 0) & (u[:, 0] >= 0) & (u[:, 0] <= K_.width - 1) & (u[:, 1] >= 0) & (u[:, 1] <= K_.height - 1))
+    return [(i, j, uv[i][ok[i] & ok[j]], uv[j][ok[i] & ok[j]]) for i, j in links]
+
+
+def test_a_long_lens_whose_whole_view_is_narrow_is_still_adjusted():
+    # the view-span guard is a share of the field of view and the first threshold an angle: a
+    # 13-deg lens with labels 2 deg off (50 px) comes back to the exact geometry
+    X, P = long_lens_walk(8)
+    P0 = noisy(P, 0.05, 2.0, seed=6)
+    links = [(i, j) for i in range(8) for j in range(i + 1, min(i + 3, 8))]
+    res = adjust_given_poses(P0, [LONG] * 8, pairs_through(X, P, LONG, links), np.ones(8, bool), np.ones(8, bool),
+                             ["s"] * 8, list(range(8)))
+    assert res.adjusted.all() and res.info["held_narrow"] == 0, res.info
+    assert res.info["start_px"] > 20.0  # labels 2 deg off leave tens of pixels at this focal
+    after = aligned_pose_errors(res.c2w, P)
+    assert np.max(after["rot_err_deg"]) < 0.05 and np.max(after["trans_err"]) < 5e-3, after
+    assert np.median(aligned_pose_errors(P0, P)["rot_err_deg"]) > 1.5
+
+
+def test_a_two_frame_group_over_a_narrow_view_keeps_its_labels():
+    # frames 6 and 7 match only each other: two-view geometry over a long lens's 13 deg, where
+    # a turn trades against a shift, so they are held; frames 0-5 are adjusted
+    X, P = long_lens_walk(8)
+    P0 = noisy(P, 0.05, 2.0, seed=7)
+    links = [(i, j) for i in range(6) for j in range(i + 1, min(i + 3, 6))] + [(6, 7)]
+    res = adjust_given_poses(P0, [LONG] * 8, pairs_through(X, P, LONG, links), np.ones(8, bool), np.ones(8, bool),
+                             ["s"] * 8, list(range(8)))
+    assert res.adjusted.tolist() == [True] * 6 + [False] * 2, res.info
+    assert res.info["held_pair"] == 2 and np.array_equal(res.c2w[6:], P0[6:])
+    after = aligned_pose_errors(res.c2w, P, fit_mask=res.adjusted)
+    assert np.max(after["rot_err_deg"][:6]) < 0.05
+
+
+def test_the_label_gauge_recovers_a_similarity_that_collinear_centres_leave_free():
+    # a group's gauge from its labels: centres on one line fix no turn about it, the labels'
+    # rotations do; with exact labels the similarity comes back exactly
+    Rg = so3_exp(np.array([0.3, -0.5, 0.2]))
+    s, t = 1.7, np.array([0.5, -2.0, 1.0])
+    rng = np.random.default_rng(8)
+    A = np.stack([np.eye(4) for _ in range(4)])
+    for i in range(4):
+        A[i, :3, :3] = so3_exp(rng.normal(size=3) * 0.3)
+        A[i, :3, 3] = [0.7 * i, 0.0, 0.0]
+    L = align_poses_sim3(A, s, Rg, t)
+    s_, R_, t_ = _label_gauge(A, L, sigma=0.1)
+    assert abs(s_ - s) < 1e-9 and rotation_distance(R_, Rg, degrees=True) < 1e-6 and np.allclose(t_, t, atol=1e-9)
+    # label rotations 5 deg off each: the gauge's turn is their mean, far better than any one
+    Ln = L.copy()
+    for i in range(4):
+        Ln[i, :3, :3] = so3_exp(rng.normal(size=3) * math.radians(5.0) / math.sqrt(3)) @ L[i, :3, :3]
+    _, R_, _ = _label_gauge(A, Ln, sigma=0.1)
+    one = np.median(rotation_distance(Ln[:, :3, :3], L[:, :3, :3], degrees=True))
+    assert rotation_distance(R_, Rg, degrees=True) < one

@@ -190,6 +190,7 @@ class Trainer:
         self.bundle_adjusted = res.adjusted
         held = [f"{i[k]} {why}" for k, why in (("held_narrow", "with matches over a narrow view"),
                                                 ("held_few", "with too few matches"),
+                                                ("held_pair", "in two-frame groups over a narrow view"),
                                                 ("rejected", "turned or moved far more than the others")) if i[k]]
         self.log(f"nerf: bundle adjustment placed {i['adjusted']} of {int(free.sum())} given labels on {i['points']} "
                  f"points of prepare's verified matches (median change {i['median_shift']:.3g} units / "

@@ -11,15 +11,19 @@ pycolmap), they place the cameras as well as SfM would.  Two things differ from 
   matches leave free (the direction of travel along a street, a stretch seen by one sequence
   only) near its label, where plain bundle adjustment would let it drift;
 * the start.  The first triangulation accepts reprojection errors of three times the median
-  error that the labels' own triangulation leaves (within 4-50 px: labels several degrees off
-  leave tens of pixels), with a robust loss of a quarter of that scale; each later round
+  error that the labels' own triangulation leaves (at least 4 px, at most what 10 deg of the
+  view spans at the camera's focal length: labels several degrees off leave tens of pixels at
+  7-Scenes' focal and hundreds at a long lens's), with a robust loss of a quarter of that scale; each later round
   triangulates again with the adjusted poses at a threshold 2.5 times smaller, down to 4 px.
 
 Every frame moves; a frame counts as placed (and the NeRF's anchor then holds it) when it keeps
 30 observations at 4 px.  Two guards keep a wrong answer out:
 
-* a frame whose matches cover a narrow view (under 12 deg, where two-view geometry trades a turn
-  for a shift; the same guard as `wscloc.geometry.rotation_averaging`) is held at its label;
+* a frame whose matches cover a narrow part of its view (under a fifth of its horizontal field
+  of view: 12 deg of 7-Scenes' 57) is held at its label.  The share, not an absolute angle as in
+  the two-view rotations of `wscloc.geometry.rotation_averaging`, because a long lens sees all
+  of its scene in a few degrees (the dino ring: 11), and its tracks, seen by several cameras,
+  still fix its rotations to a degree (docs/BENCHMARKS.md);
 * a part of the scene that few matches tie to the rest can settle turned as a whole, every
   reprojection fine (the room's seq-04 stretch: 30-80 deg, from labels 15 deg off).  A frame
   whose correction is more than 3 times the median one (and over 10 deg, or 3 prior deviations)
@@ -39,7 +43,7 @@ from .._pycolmap import import_pycolmap
 from ..geometry.align import align_poses_sim3
 from ..geometry.camera import Intrinsics, pixels_to_normalised
 from ..geometry.rotation_averaging import view_span_deg
-from ..geometry.rotations import rotation_distance
+from ..geometry.rotations import project_to_so3, rotation_distance
 from .database import c2w_from_cam_from_world, cam_from_world_from_c2w
 
 pycolmap = import_pycolmap()
@@ -48,22 +52,39 @@ pycolmap = import_pycolmap()
 @dataclass
 class AdjustOptions:
     # triangulation threshold of the first round: this many times the median reprojection error
-    # of the labels' own triangulation, within [final_px, max_px]; each later round divides it by
-    # `shrink`, down to final_px, which the last two rounds use
+    # of the labels' own triangulation, at least final_px and at most the pixels that max_start_deg
+    # of the view span at the camera's focal length (a label's turn moves its points by an angle,
+    # so a long lens needs as many more pixels: 10 deg is 50 px at 7-Scenes' 320-px focal, 290 px
+    # at the dino ring's); each later round divides it by `shrink`, down to final_px (pixels: the
+    # matches' own noise), which the last two rounds use
     start_factor: float = 3.0
-    max_px: float = 50.0
+    max_start_deg: float = 10.0
     final_px: float = 4.0
     shrink: float = 2.5
     min_angle_deg: float = 1.5  # least triangulation angle of a point
     prior_stride: float = 0.5  # centre prior's standard deviation, in median consecutive-frame distances
     loss_px: float = 1.0  # Cauchy scale of the reprojection error (pixels)
-    min_span_deg: float = 12.0  # a frame's matches must cover this much of its view
+    # a frame's matches must cover this share of its horizontal field of view (0.2: 12 deg of a
+    # 7-Scenes camera's 57; an absolute angle would hold every frame of a long lens, whose whole
+    # view is narrower: the dino ring's is 11 deg)
+    min_span_share: float = 0.2
     min_observations: int = 30  # a frame must keep this many observations to be adjusted
+    # two frames are tied when this many adjusted points are seen by both; frames tied together
+    # form a group whose gauge (a similarity of its cameras and points) the images leave free,
+    # and a frame tied to no other is not placed (its points, a few with each of several frames,
+    # leave it loose: the dino ring at 50 %, 13 + 5 + 4 points, settled 34 deg off)
+    min_link_points: int = 15
+    # a group of two frames is two-view geometry, where a turn trades against a shift unless the
+    # matches cover this much of the view (the rotation averaging's guard, in degrees)
+    min_pair_span_deg: float = 12.0
     max_iterations: int = 300
     # a frame whose correction exceeds this many times the median one (and outlier_turn_deg of
     # turn, or this many prior deviations of shift) is left out as a wrong local optimum
     outlier_factor: float = 3.0
-    outlier_turn_deg: float = 10.0
+    # (15 deg: measured after each group takes its labels' gauge, when a frame's turn is its own
+    # correction; at 10 the phone orbit from 15 deg lost 3 frames whose rotation averaging was
+    # 10-15 deg off, and the room's 30-deg stretch is caught by the gauge instead)
+    outlier_turn_deg: float = 15.0
 
 
 @dataclass
@@ -255,6 +276,51 @@ def _solve(c2w: np.ndarray, K: list[np.ndarray], frames: np.ndarray, xn: np.ndar
     return out
 
 
+def _groups(frames: np.ndarray, tracks: list[np.ndarray], members: np.ndarray, min_points: int) -> list[np.ndarray]:
+    """The groups of ``members`` (F,) bool frames that the tracks tie together: two frames are
+    tied when ``min_points`` tracks observe both.  Returns the groups as arrays of frames."""
+    n = len(members)
+    shared = np.zeros((n, n), np.int64)
+    for t in tracks:
+        f = np.unique(frames[t])
+        f = f[members[f]]
+        shared[np.ix_(f, f)] += 1
+    parent = list(range(n))
+
+    def find(a: int) -> int:
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    for a, b in zip(*np.nonzero(np.triu(shared >= min_points, 1))):
+        parent[find(int(a))] = find(int(b))
+    roots = np.array([find(a) for a in range(n)])
+    return [np.flatnonzero(members & (roots == r)) for r in np.unique(roots[members])]
+
+
+def _label_gauge(adjusted: np.ndarray, labels: np.ndarray, sigma: float, iterations: int = 5):
+    """The similarity (s, R, t) that best maps a group's adjusted poses (n, 4, 4) onto its labels:
+    the centres weighted by the centre priors' std ``sigma``, the rotations by the labels' own
+    scatter about the fit (at least 1 deg).  A group's gauge is free in its reprojections, and
+    its centres alone can leave it loose: a short arc of a ring fixes no turn about its chord
+    (the dino ring at 50 %: a 4-frame group settled 33 deg turned, its own geometry right to 3
+    deg).  Negative log-likelihood: |y - s R x|^2 / (2 sigma^2) per centre, and per rotation
+    about |R_label - R R_adjusted|_F^2 / (4 sigma_r^2) (the chordal distance, 2 theta^2 for a
+    small angle theta), so R maximises tr(R^T M) with M below (a weighted Procrustes)."""
+    D = labels[:, :3, :3] @ np.transpose(adjusted[:, :3, :3], (0, 2, 1))  # label rotation = D_i adjusted
+    x, y = adjusted[:, :3, 3], labels[:, :3, 3]
+    X, Y = x - x.mean(0), y - y.mean(0)
+    R = project_to_so3(D.sum(0))
+    s = 1.0
+    for _ in range(iterations):
+        s = max(float(np.einsum("ni,ni->", Y, X @ R.T) / max(np.sum(X * X), 1e-300)), 1e-6) if np.sum(X * X) > 0 else 1.0
+        sigma_r = max(float(np.sqrt(np.mean(rotation_distance(D, R[None]) ** 2))), np.radians(1.0))
+        M = (s / sigma ** 2) * Y.T @ X + D.sum(0) / (2.0 * sigma_r ** 2)
+        R = project_to_so3(M)
+    return s, R, y.mean(0) - s * R @ x.mean(0)
+
+
 def _median_stride(c2w: np.ndarray, sequences: list[str], time_indices: list[int]) -> float:
     """Median distance between consecutive frames of a sequence."""
     order = sorted(range(len(c2w)), key=lambda k: (sequences[k], time_indices[k]))
@@ -294,7 +360,8 @@ def adjust_given_poses(c2w: np.ndarray, intrinsics: list[Intrinsics], pairs, fre
         xn[sel] = pixels_to_normalised(pixels[sel], K[f], intrinsics[f].dist)
     # the view-span guard: a frame whose matches cover a narrow view is held at its label
     span = np.array([view_span_deg(xn[frames == f]) for f in range(n)])
-    narrow = free & (span < opt.min_span_deg)
+    fov = np.array([np.degrees(2.0 * np.arctan(k.width / (2.0 * k.fx))) for k in intrinsics])
+    narrow = free & (span < opt.min_span_share * fov)
     held = active & ~free
     if int(held.sum()) == 1:  # one held frame cannot restore the gauge (`_solve`): adjust it too
         free = free | held
@@ -303,7 +370,9 @@ def adjust_given_poses(c2w: np.ndarray, intrinsics: list[Intrinsics], pairs, fre
     trusted = active & ~free  # SfM's frames: held, and they fix the gauge
     info: dict = {"tracks": len(tracks), "held_narrow": int(narrow.sum())}
     _, _, residual = _triangulate(cur, frames, xn, tracks, np.inf, focal, opt.min_angle_deg, residuals=True)
-    max_px = float(np.clip(opt.start_factor * np.median(residual), opt.final_px, opt.max_px)) if len(residual) else opt.final_px
+    limit_px = float(np.median(focal)) * np.tan(np.radians(opt.max_start_deg))
+    max_px = float(np.clip(opt.start_factor * np.median(residual), opt.final_px, max(limit_px, opt.final_px))) \
+        if len(residual) else opt.final_px
     info["start_px"] = max_px
     schedule = []
     while max_px > opt.final_px:
@@ -312,7 +381,7 @@ def adjust_given_poses(c2w: np.ndarray, intrinsics: list[Intrinsics], pairs, fre
     schedule += [opt.final_px, opt.final_px]
     candidates = free & ~narrow
     rejected = np.zeros(n, bool)
-    for again in range(2):
+    while True:
         for max_px in schedule:
             use = candidates | trusted
             sub = [t[use[frames[t]]] for t in tracks]
@@ -325,30 +394,51 @@ def adjust_given_poses(c2w: np.ndarray, intrinsics: list[Intrinsics], pairs, fre
             placed = candidates & (seen >= opt.min_observations)
             if int(placed.sum()) < 2 or not kept:
                 none.info["skipped"] = (f"{int(placed.sum())} given label(s) with {opt.min_observations} observations "
-                                        f"over a {opt.min_span_deg:g} deg view")
+                                        f"over {opt.min_span_share:.0%} of the view")
                 return none
             # the robust loss's scale follows the round's threshold: a 1 px scale would ignore
             # the large residuals that the first rounds must reduce
             cur = _solve(cur, K, frames, xn, kept, points, move, trusted, prior, sigma, max(opt.loss_px, max_px / 4),
                          opt)
             info.update(points=len(kept), observations=int(seen.sum()))
+        # Each group of placed frames that the points tie together (and no held frame fixes) takes
+        # the gauge its labels' centres and rotations agree on best (`_label_gauge`); a group of
+        # two is two-view geometry and must pass the two-view guard; a frame tied to none is
+        # not placed.
+        pairs_held = 0
+        for g in _groups(frames, kept, placed | trusted, opt.min_link_points):
+            if trusted[g].any():
+                continue
+            if len(g) == 1:  # counted with the frames of too few matches
+                placed[g] = False
+                continue
+            if len(g) == 2:
+                if span[g].min() < opt.min_pair_span_deg:
+                    placed[g] = False
+                    pairs_held += 2
+                continue
+            cur[g] = align_poses_sim3(cur[g], *_label_gauge(cur[g], start[g], sigma))
+        if not placed.any():
+            none.info["skipped"] = "no group of frames that the matches tie together"
+            return none
         # A part of the scene that few matches tie to the rest can settle turned as a whole (the
         # room's seq-04 stretch, 80 deg, from labels 15 deg off): a frame that turned or moved
-        # far more than the others is left out, and the last rounds run again without it.
+        # far more than the others is left out, and the last rounds run again without it (once).
         moved = np.linalg.norm(cur[:, :3, 3] - start[:, :3, 3], axis=1)
         turned = rotation_distance(cur[:, :3, :3], start[:, :3, :3], degrees=True)
         far = placed & ((turned > max(opt.outlier_factor * np.median(turned[placed]), opt.outlier_turn_deg))
                         | (moved > max(opt.outlier_factor * np.median(moved[placed]), opt.outlier_factor * sigma)))
-        if again or not far.any():
+        schedule = [opt.final_px, opt.final_px]
+        if not far.any() or rejected.any():
             break
         rejected |= far
         candidates &= ~far
         cur = np.where(rejected[:, None, None], start, cur)
-        schedule = [opt.final_px, opt.final_px]
     cur[~placed] = start[~placed]  # what the last round could not place keeps its label
     moved = np.linalg.norm(cur[:, :3, 3] - start[:, :3, 3], axis=1)[placed]
     turned = rotation_distance(cur[placed, :3, :3], start[placed, :3, :3], degrees=True)
-    info.update(adjusted=int(placed.sum()), held_few=int((free & ~narrow & ~placed & ~rejected).sum()),
+    info.update(adjusted=int(placed.sum()), held_pair=pairs_held,
+                held_few=int((free & ~narrow & ~placed & ~rejected).sum() - pairs_held),
                 rejected=int(rejected.sum()), median_shift=float(np.median(moved)),
                 median_turn_deg=float(np.median(turned)), prior_sigma=sigma)
     return AdjustResult(cur, placed, info)
