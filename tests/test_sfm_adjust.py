@@ -11,7 +11,7 @@ from wscloc.geometry.lie import so3_exp
 from wscloc.geometry.rotations import rotation_distance
 from wscloc.metrics import aligned_pose_errors
 from wscloc.geometry.align import align_poses_sim3
-from wscloc.sfm.adjust import _label_gauge, adjust_given_poses
+from wscloc.sfm.adjust import AdjustOptions, _label_gauge, adjust_given_poses
 
 K = Intrinsics(320, 240, 280.0, 280.0, 159.5, 119.5)
 
@@ -188,3 +188,24 @@ def test_the_label_gauge_recovers_a_similarity_that_collinear_centres_leave_free
     _, R_, _ = _label_gauge(A, Ln, sigma=0.1)
     one = np.median(rotation_distance(Ln[:, :3, :3], L[:, :3, :3], degrees=True))
     assert rotation_distance(R_, Rg, degrees=True) < one
+
+
+def test_the_last_round_at_one_pixel_drops_the_matches_tail():
+    # 8 % of the matches 2.5 px off (a tail of poor matches): kept by the 4-px rounds, they
+    # pull the poses; the 1-px round drops them
+    X, P = walk(8)
+    P0 = noisy(P, 0.1, 3.0, seed=9)
+    rng = np.random.default_rng(10)
+    pairs = []
+    for i, j, u, v in exact_pairs(X, P):
+        v = v.copy()
+        bad = rng.random(len(v)) < 0.08
+        a = rng.uniform(0.0, 2.0 * math.pi, int(bad.sum()))
+        v[bad] += 2.5 * np.stack([np.cos(a), np.sin(a)], -1)
+        pairs.append((i, j, u, v))
+    args = (P0, [K] * 8, pairs, np.ones(8, bool), np.ones(8, bool), ["s"] * 8, list(range(8)))
+    with_last = aligned_pose_errors(adjust_given_poses(*args).c2w, P)
+    without = aligned_pose_errors(adjust_given_poses(*args, options=AdjustOptions(polish_px=0.0)).c2w, P)
+    assert np.median(with_last["rot_err_deg"]) < 0.5 * np.median(without["rot_err_deg"]), (with_last, without)
+    assert np.median(with_last["trans_err"]) < 0.5 * np.median(without["trans_err"])
+    assert np.max(with_last["rot_err_deg"]) < 0.02

@@ -14,7 +14,8 @@ pycolmap), they place the cameras as well as SfM would.  Two things differ from 
   error that the labels' own triangulation leaves (at least 4 px, at most what 10 deg of the
   view spans at the camera's focal length: labels several degrees off leave tens of pixels at
   7-Scenes' focal and hundreds at a long lens's), with a robust loss of a quarter of that scale; each later round
-  triangulates again with the adjusted poses at a threshold 2.5 times smaller, down to 4 px.
+  triangulates again with the adjusted poses at a threshold 2.5 times smaller, down to 4 px,
+  and a last round at 1 px moves the frames placed at 4 px once more.
 
 Every frame moves; a frame counts as placed (and the NeRF's anchor then holds it) when it keeps
 30 observations at 4 px.  Two guards keep a wrong answer out:
@@ -85,6 +86,10 @@ class AdjustOptions:
     # correction; at 10 the phone orbit from 15 deg lost 3 frames whose rotation averaging was
     # 10-15 deg off, and the room's 30-deg stretch is caught by the gauge instead)
     outlier_turn_deg: float = 15.0
+    # one more round at this threshold, moving only the frames placed at final_px (their status
+    # kept): observations 1-4 px off are the matches' tail (6 % of the street's, where the
+    # medians are 0.1-0.3 px) and pulled the street's two walks 6 cm apart; 0 = off
+    polish_px: float = 1.0
 
 
 @dataclass
@@ -434,6 +439,16 @@ def adjust_given_poses(c2w: np.ndarray, intrinsics: list[Intrinsics], pairs, fre
         rejected |= far
         candidates &= ~far
         cur = np.where(rejected[:, None, None], start, cur)
+    if opt.polish_px > 0:  # the last round (AdjustOptions.polish_px)
+        use = placed | trusted
+        sub = [t[use[frames[t]]] for t in tracks]
+        kept2, points2 = _triangulate(cur, frames, xn, [t for t in sub if len(t) >= 2], opt.polish_px, focal,
+                                      opt.min_angle_deg)
+        if kept2:
+            cur = _solve(cur, K, frames, xn, kept2, points2, placed, trusted, prior, sigma, opt.loss_px, opt)
+            for g in _groups(frames, kept, placed | trusted, opt.min_link_points):
+                if not trusted[g].any() and len(g) >= 3:
+                    cur[g] = align_poses_sim3(cur[g], *_label_gauge(cur[g], start[g], sigma))
     cur[~placed] = start[~placed]  # what the last round could not place keeps its label
     moved = np.linalg.norm(cur[:, :3, 3] - start[:, :3, 3], axis=1)[placed]
     turned = rotation_distance(cur[placed, :3, :3], start[placed, :3, :3], degrees=True)
