@@ -13,22 +13,28 @@ pycolmap), they place the cameras as well as SfM would.  Two things differ from 
 * the start.  The first triangulation accepts reprojection errors of three times the median
   error that the labels' own triangulation leaves (at least 4 px, at most what 10 deg of the
   view spans at the camera's focal length: labels several degrees off leave tens of pixels at
-  7-Scenes' focal and hundreds at a long lens's), with a robust loss of a quarter of that scale; each later round
-  triangulates again with the adjusted poses at a threshold 2.5 times smaller, down to 4 px,
-  and a last round at 1 px moves the frames placed at 4 px once more.
+  7-Scenes' focal and hundreds at a long lens's), with a robust loss of a quarter of that
+  scale; each later round triangulates again with the adjusted poses at a threshold 2.5 times
+  smaller, down to 4 px, and a last round at 1 px moves the frames placed at 4 px once more
+  (the matches' 1-4 px tail pulled the street's two walks apart).
 
 Every frame moves; a frame counts as placed (and the NeRF's anchor then holds it) when it keeps
-30 observations at 4 px.  Two guards keep a wrong answer out:
+30 observations at 4 px.  Guards keep a wrong answer out:
 
 * a frame whose matches cover a narrow part of its view (under a fifth of its horizontal field
   of view: 12 deg of 7-Scenes' 57) is held at its label.  The share, not an absolute angle as in
   the two-view rotations of `wscloc.geometry.rotation_averaging`, because a long lens sees all
   of its scene in a few degrees (the dino ring: 11), and its tracks, seen by several cameras,
   still fix its rotations to a degree (docs/BENCHMARKS.md);
-* a part of the scene that few matches tie to the rest can settle turned as a whole, every
-  reprojection fine (the room's seq-04 stretch: 30-80 deg, from labels 15 deg off).  A frame
-  whose correction is more than 3 times the median one (and over 10 deg, or 3 prior deviations)
-  is left out, and the last rounds run again without it.
+* the frames that shared points tie together form groups, and a group's similarity (its gauge)
+  is free in its reprojections; its centre priors fix it only where its centres span it (a
+  short arc of a ring leaves the turn about its chord free: 33 deg on the dino).  Each group no
+  held frame fixes takes the similarity its labels' centres and rotations agree on best; a group
+  of two frames is two-view geometry and keeps its labels unless its matches cover 12 deg; a
+  frame tied to no other is not placed;
+* a part of the scene can still settle wrong as a whole.  A frame whose correction is more than
+  3 times the median one (and over 15 deg, or 3 prior deviations) is left out, and the last
+  rounds run again without it.
 
 Measured on the scene suite before any NeRF (docs/BENCHMARKS.md, "Noisy labels, bundle-adjusted
 first").
