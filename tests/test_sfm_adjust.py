@@ -16,10 +16,11 @@ from wscloc.sfm.adjust import AdjustOptions, _label_gauge, adjust_given_poses
 K = Intrinsics(320, 240, 280.0, 280.0, 159.5, 119.5)
 
 
-def walk(n: int = 8):
-    """n cameras along an arc, looking at a cloud of points 3-6 units ahead."""
-    rng = np.random.default_rng(3)
-    X = rng.uniform([-3, -1.5, 3], [3, 1.5, 6], size=(600, 3))
+def walk(n: int = 8, low=(-3, -1.5, 3), high=(3, 1.5, 6), seed: int = 3):
+    """n cameras along an arc, looking at a cloud of points in the box [low, high] ahead (3-6
+    units by default)."""
+    rng = np.random.default_rng(seed)
+    X = rng.uniform(low, high, size=(600, 3))
     P = np.stack([look_at(np.array([0.4 * i - 1.4, 0.05 * math.sin(i), 0.1 * math.cos(i)]), np.array([0.0, 0.0, 4.5]),
                           np.array([0.0, -1.0, 0.0])) for i in range(n)])
     return X, P
@@ -121,12 +122,8 @@ LONG = Intrinsics(320, 240, 1400.0, 1400.0, 159.5, 119.5)  # a 13-deg view, like
 
 
 def long_lens_walk(n: int = 8):
-    """n cameras 0.4 apart looking at a small cloud 4-5 units ahead, which fills a long lens's view."""
-    rng = np.random.default_rng(5)
-    X = rng.uniform([-0.45, -0.35, 4.0], [0.45, 0.35, 5.0], size=(600, 3))
-    P = np.stack([look_at(np.array([0.4 * i - 1.4, 0.05 * math.sin(i), 0.1 * math.cos(i)]), np.array([0.0, 0.0, 4.5]),
-                          np.array([0.0, -1.0, 0.0])) for i in range(n)])
-    return X, P
+    """The walk's cameras looking at a small cloud 4-5 units ahead, which fills a long lens's view."""
+    return walk(n, (-0.45, -0.35, 4.0), (0.45, 0.35, 5.0), seed=5)
 
 
 def pairs_through(X, P, K_, links):
