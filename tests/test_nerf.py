@@ -686,6 +686,15 @@ def test_given_labels_are_bundle_adjusted_and_the_frames_it_places_are_anchored(
     assert np.median(after["rot_err_deg"]) < 0.5 * np.median(before["rot_err_deg"]), (before, after)
     off = Trainer(data, _fit_cfg(steps=1, bundle_adjustment=False))
     assert not off.bundle_adjusted.any() and not off.anchored.any() and off.poses.gauge == "mean"
+    # a frame with too few matches to be placed keeps its given label, not the rotation
+    # averaging's turn of it (which rests on the same few matches)
+    last = len(data.names) - 1
+    data.match_pairs = [(i, j, a[:20], b[:20]) if last in (i, j) else (i, j, a, b) for i, j, a, b in data.match_pairs]
+    few = Trainer(data, _fit_cfg(steps=1))
+    averaged = Trainer(data, _fit_cfg(steps=1, bundle_adjustment=False)).refined_c2w()
+    assert not few.bundle_adjusted[last] and few.bundle_adjusted.sum() >= 5
+    assert np.allclose(few.refined_c2w()[last], data.init_c2w[last], atol=1e-9)
+    assert not np.allclose(averaged[last], data.init_c2w[last], atol=1e-6)  # the averaging did turn it
 
 
 def test_resume_matches_uninterrupted(tmp_path):

@@ -177,7 +177,10 @@ class Trainer:
     def _bundle_adjusted(self, start: np.ndarray, free: np.ndarray) -> np.ndarray:
         """``start`` (F, 4, 4) with the ``free`` frames (the given labels in training) bundle-adjusted
         on the verified pairs (`wscloc.sfm.adjust`); sets ``self.bundle_adjusted`` to the frames
-        it placed, which the anchor then holds like SfM's."""
+        it placed, which the anchor then holds like SfM's.  The free frames it could not place
+        go back to their given labels: their rotation-averaged start rests on the same few
+        matches that could not place them (on the phone orbit, labels 5 deg off came out of the
+        averaging 20-180 deg off, and the field then took them 0.6-1.9 units away)."""
         d = self.data
         if not free.any() or not d.match_pairs:
             return start
@@ -188,6 +191,8 @@ class Trainer:
             return start
         i = res.info
         self.bundle_adjusted = res.adjusted
+        unplaced = free & ~res.adjusted
+        res.c2w[unplaced] = d.init_c2w[unplaced]
         held = [f"{i[k]} {why}" for k, why in (("held_narrow", "with matches over a narrow view"),
                                                 ("held_few", "with too few matches"),
                                                 ("held_pair", "in two-frame groups over a narrow view"),
