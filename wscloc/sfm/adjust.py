@@ -390,14 +390,16 @@ def adjust_given_poses(c2w: np.ndarray, intrinsics: list[Intrinsics], pairs, fre
         schedule.append(max_px)
         max_px /= opt.shrink
     schedule += [opt.final_px, opt.final_px]
+    def triangulate(among: np.ndarray, max_px: float):
+        # the tracks' observations in the ``among`` frames, triangulated with the current poses
+        sub = [t[among[frames[t]]] for t in tracks]
+        return _triangulate(cur, frames, xn, [t for t in sub if len(t) >= 2], max_px, focal, opt.min_angle_deg)
+
     candidates = free & ~narrow
     rejected = np.zeros(n, bool)
     while True:
         for max_px in schedule:
-            use = candidates | trusted
-            sub = [t[use[frames[t]]] for t in tracks]
-            kept, points = _triangulate(cur, frames, xn, [t for t in sub if len(t) >= 2], max_px, focal,
-                                        opt.min_angle_deg)
+            kept, points = triangulate(candidates | trusted, max_px)
             seen = np.bincount(frames[np.concatenate(kept)] if kept else np.zeros(0, np.int64), minlength=n)
             # every candidate moves (its centre prior holds it where its matches say little);
             # only those with enough observations count as placed
@@ -417,6 +419,7 @@ def adjust_given_poses(c2w: np.ndarray, intrinsics: list[Intrinsics], pairs, fre
         # two is two-view geometry and must pass the two-view guard; a frame tied to none is
         # not placed.
         pairs_held = 0
+        regauged = []  # the groups that took their labels' gauge (the last round keeps them)
         for g in _groups(frames, kept, placed | trusted, opt.min_link_points):
             if trusted[g].any():
                 continue
@@ -429,6 +432,7 @@ def adjust_given_poses(c2w: np.ndarray, intrinsics: list[Intrinsics], pairs, fre
                     pairs_held += 2
                 continue
             cur[g] = align_poses_sim3(cur[g], *_label_gauge(cur[g], start[g], sigma))
+            regauged.append(g)
         if not placed.any():
             none.info["skipped"] = "no group of frames that the matches tie together"
             return none
@@ -446,15 +450,11 @@ def adjust_given_poses(c2w: np.ndarray, intrinsics: list[Intrinsics], pairs, fre
         candidates &= ~far
         cur = np.where(rejected[:, None, None], start, cur)
     if opt.polish_px > 0:  # the last round (AdjustOptions.polish_px)
-        use = placed | trusted
-        sub = [t[use[frames[t]]] for t in tracks]
-        kept2, points2 = _triangulate(cur, frames, xn, [t for t in sub if len(t) >= 2], opt.polish_px, focal,
-                                      opt.min_angle_deg)
-        if kept2:
-            cur = _solve(cur, K, frames, xn, kept2, points2, placed, trusted, prior, sigma, opt.loss_px, opt)
-            for g in _groups(frames, kept, placed | trusted, opt.min_link_points):
-                if not trusted[g].any() and len(g) >= 3:
-                    cur[g] = align_poses_sim3(cur[g], *_label_gauge(cur[g], start[g], sigma))
+        kept, points = triangulate(placed | trusted, opt.polish_px)
+        if kept:
+            cur = _solve(cur, K, frames, xn, kept, points, placed, trusted, prior, sigma, opt.loss_px, opt)
+            for g in regauged:
+                cur[g] = align_poses_sim3(cur[g], *_label_gauge(cur[g], start[g], sigma))
     cur[~placed] = start[~placed]  # what the last round could not place keeps its label
     moved = np.linalg.norm(cur[:, :3, 3] - start[:, :3, 3], axis=1)[placed]
     turned = rotation_distance(cur[placed, :3, :3], start[placed, :3, :3], degrees=True)
