@@ -71,14 +71,17 @@ def pixel_xy(intr: Intrinsics, uv: np.ndarray) -> np.ndarray:
 def render_xy(model: WFTNeRF, cfg, c2w_n: torch.Tensor, xy: torch.Tensor, scale: torch.Tensor, near: float,
               far: float, app: torch.Tensor, trn: torch.Tensor, tim: torch.Tensor, *, with_transient: bool = False,
               coarse_only: bool = False, chunk: int = 4096, perturb: bool = False,
-              generator: torch.Generator | None = None, progress: float | None = None) -> RenderOutput:
+              generator: torch.Generator | None = None, progress: float | None = None,
+              inference: bool = False) -> RenderOutput:
     """Render rays of ONE camera: c2w_n (4, 4) sim(3) normalised, xy (M, 2), scale () sim(3)
     scale, codes app (A,), trn (T,), tim (E,).  Chunked; gradients flow when enabled.
     ``progress``: the training progress whose coarse-to-fine encoding to use (None: a trained
-    field's, every frequency)."""
+    field's, every frequency).  ``inference``: an image render with no gradient, with the
+    occupancy grid's inference sampling (``wscloc.nerf.occupancy.render_rays_occupancy``)."""
     dev = c2w_n.device
     outs = []
     m = xy.shape[0]
+    chunk = -(-m // -(-m // chunk)) if m else chunk  # equal chunks of at most ``chunk``: no small tail
     for s in range(0, m, chunk):
         sub = xy[s:s + chunk].to(dev)
         r = sub.shape[0]
@@ -87,7 +90,8 @@ def render_xy(model: WFTNeRF, cfg, c2w_n: torch.Tensor, xy: torch.Tensor, scale:
                     app.expand(r, -1), trn.expand(r, -1), tim.expand(r, -1))
         outs.append(render_rays_auto(model.field, rays, cfg.n_coarse, cfg.n_fine, progress=progress, perturb=perturb,
                                      generator=generator, with_transient=with_transient and cfg.transient,
-                                     beta_min=cfg.beta_min, coarse_only=coarse_only, need_coarse_rgb=False))
+                                     beta_min=cfg.beta_min, coarse_only=coarse_only, need_coarse_rgb=False,
+                                     inference=inference))
     if len(outs) == 1:
         return outs[0]
     cat = {}
@@ -238,7 +242,7 @@ class NerfRenderer:
                 out = render_xy(self.model, self.cfg, rigid_to_normalised(Pi, self.norm, self.device), xy,
                                 torch.ones((), dtype=torch.float64, device=self.device), self.norm.near, self.norm.far,
                                 app, trn, tim, with_transient=with_transient, coarse_only=coarse_only,
-                                chunk=chunk or self.cfg.render_chunk, progress=self.progress)
+                                chunk=chunk or self.cfg.render_chunk, progress=self.progress, inference=True)
                 rgbs.append(out.rgb.float().clamp(0, 1).reshape(H, W, 3).cpu().numpy())
                 acc = out.opacity.float().reshape(H, W).cpu().numpy()
                 d = out.depth.double().reshape(H, W).cpu().numpy() * self.norm.scale

@@ -311,15 +311,19 @@ class GridEncoding(nn.Module):
 
 
 def _first_layer(lin: ScaledLinear, per_sample: torch.Tensor, conditioning: list[torch.Tensor],
-                 ray_index: torch.Tensor | None) -> torch.Tensor:
+                 ray_index: torch.Tensor | int | None) -> torch.Tensor:
     """``lin`` applied to [per_sample, *conditioning].  Without ``ray_index`` every input is
     per sample (N, .); with it the conditioning is per ray (R, .) and its part of the layer
-    is computed once per ray, then gathered: W [f, c] + b = W_f f + (W_c c + b)."""
+    is computed once per ray, then gathered: W [f, c] + b = W_f f + (W_c c + b).  An int
+    ``ray_index`` S: the samples are S per ray, ray by ray (N = R S), so a broadcast does."""
     if ray_index is None:
         return lin(torch.cat([per_sample] + conditioning, -1))
     g = per_sample.shape[1]
     w = lin.effective_weight
     per_ray = F.linear(torch.cat(conditioning, -1), w[:, g:], lin.effective_bias)  # (R, H)
+    if isinstance(ray_index, int):
+        out = F.linear(per_sample, w[:, :g]).view(per_ray.shape[0], ray_index, -1)
+        return out.add_(per_ray[:, None]).view(per_sample.shape[0], -1)
     return F.linear(per_sample, w[:, :g]) + per_ray.index_select(0, ray_index)
 
 
@@ -398,12 +402,13 @@ class GridField(RadianceField):
         return CoarseOutput(sigma=self.density(x, progress), rgb=None)
 
     def forward(self, x, dirs, appearance, transient, time_code, progress=None, with_transient=True,
-                ray_index: torch.Tensor | None = None):
+                ray_index: torch.Tensor | int | None = None):
         """The interface's forward.  Extension (used by ``wscloc.nerf.occupancy``): with
         ``ray_index`` (N,) long, ``dirs`` / ``appearance`` / ``transient`` / ``time_code`` are
         per *ray* (R, ...) and sample n belongs to ray ``ray_index[n]``; the first layers of the
         colour and transient MLPs then apply their per-ray part once per ray (same result,
-        fewer multiply-adds)."""
+        fewer multiply-adds).  An int ``ray_index`` S: S samples per ray, ray by ray
+        (``wscloc.nerf.proposal``)."""
         sigma, feat = self._geometry(x, progress)
         d = self.pe_dir(dirs, self.c2f_alpha(progress, self.pe_dir.num_freqs))
         with self._autocast(x):

@@ -81,6 +81,11 @@ class OccupancyConfig:
     update_batch: int = 65536  # points per density query during an update
     dilate: int = 1  # grow the occupied set by this many cells (a cell's density is sampled at one
     # point per update, and the poses move during training: a margin keeps thin surfaces in)
+    # Image renders of a frozen field (``inference=True``) read proposals from a baked density
+    # lattice (``wscloc.nerf.proposal``); benchmarks/nerf_speed.py --inference measures the trade.
+    proposal_resolution: int = 128  # lattice vertices per axis (0: render as in training)
+    inference_proposals: int = 64  # equal bins per ray whose lattice densities place the samples
+    inference_samples: int = 20  # field samples per ray
 
     def __post_init__(self) -> None:
         if self.density_threshold < 0:
@@ -93,6 +98,10 @@ class OccupancyConfig:
             raise WsclocError(f"occupancy: decay must be in (0, 1], got {self.decay}")
         if self.update_every < 1:
             raise WsclocError(f"occupancy: update_every must be >= 1, got {self.update_every}")
+        if self.proposal_resolution == 1 or self.proposal_resolution < 0 or self.inference_proposals < 1 \
+                or self.inference_samples < 2:
+            raise WsclocError("occupancy: proposal_resolution must be 0 or >= 2, inference_proposals >= 1 and "
+                              f"inference_samples >= 2 ({self})")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -396,7 +405,7 @@ def render_rays_occupancy(
                                     termination, chunk)
     if stats is not None or occ is not None:
         st = {"rays": len(rays), "samples": int(idx.numel()), "marched": int(m.ray.numel()),
-              "candidates": m.candidates, "proposals": n_proposals}
+              "candidates": m.candidates, "proposals": n_proposals, "lattice_reads": 0}
         if stats is not None:
             stats.update(st)
         if occ is not None:
@@ -505,17 +514,26 @@ class _AddToLoss(torch.autograd.Function):
 def render_rays_auto(
     field, rays: Rays, n_coarse: int, n_fine: int, progress: float | None = None, perturb: bool = False,
     generator: torch.Generator | None = None, with_transient: bool = True, beta_min: float = 0.1,
-    coarse_only: bool = False, need_coarse_rgb: bool = True,
+    coarse_only: bool = False, need_coarse_rgb: bool = True, inference: bool = False,
 ) -> RenderOutput:
     """Drop-in for ``wscloc.nerf.render.render_rays``: occupancy sampling when the field has
     an ``occupancy`` grid (``n_coarse`` / ``n_fine`` are then unused), else the hierarchical
     renderer.  In a training render (``field.training`` and gradients on) the grid's update
-    schedule advances first (``OccupancyGrid.step``)."""
+    schedule advances first (``OccupancyGrid.step``).  ``inference``: an image render with no
+    gradient; with the grid's ``proposal_resolution`` the samples are placed from the field's
+    baked density instead (``wscloc.nerf.proposal``)."""
     occ = getattr(field, "occupancy", None)
     if occ is None:
         out = render_rays(field, rays, n_coarse, n_fine, progress=progress, perturb=perturb, generator=generator,
                           with_transient=with_transient, beta_min=beta_min, coarse_only=coarse_only,
                           need_coarse_rgb=need_coarse_rgb)
+    elif inference and occ.cfg.proposal_resolution and not perturb and not torch.is_grad_enabled() \
+            and getattr(field, "accepts_ray_index", False):
+        from .proposal import baked_density, render_rays_baked
+
+        out = render_rays_baked(field, rays, baked_density(field, progress, occ.cfg.proposal_resolution),
+                                occ.cfg.inference_proposals, occ.cfg.inference_samples, progress,
+                                with_transient=with_transient, beta_min=beta_min, coarse_only=coarse_only)
     else:
         if occ.cfg.auto_update and field.training and torch.is_grad_enabled():
             occ.step(field, progress)
