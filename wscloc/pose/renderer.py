@@ -53,10 +53,14 @@ def load_renderer(run, device: torch.device | str = "cpu") -> Renderer:
         )
     renderer = nerf_api.load_pose_renderer(run, device=device)
     if not getattr(renderer, "identity", ""):
-        # which field rendered a cached view: the latest checkpoint's name, size and time, so
-        # a retrained radiance field never reuses views rendered by the old one
+        # which field rendered a cached view, and how: the latest checkpoint's name, size and
+        # time, so a retrained radiance field never reuses views rendered by the old one, and
+        # the image renders' sampling (``wscloc.nerf.proposal``), so neither does another sampler
         last = latest_checkpoint(nerf_dir)
         if last is not None:
             st = last.stat()
-            renderer.identity = f"{last.name}:{st.st_size}:{st.st_mtime_ns}"
+            occ = getattr(renderer.nerf.model.field, "occupancy", None)
+            sampling = "" if occ is None else \
+                f":{occ.cfg.proposal_resolution}/{occ.cfg.inference_proposals}/{occ.cfg.inference_samples}"
+            renderer.identity = f"{last.name}:{st.st_size}:{st.st_mtime_ns}{sampling}"
     return renderer
