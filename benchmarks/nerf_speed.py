@@ -437,11 +437,15 @@ def _mlp_flops_per_sample(field) -> tuple[int, int]:
 def inference(args) -> dict:
     """Rays and field samples per second of rendering the run's trained field (``NerfRenderer.
     render``, what view synthesis, the report and render-and-match call) at the test views'
-    aligned ground-truth poses, and the test-view PSNR (the nerf stage's measure)."""
+    aligned ground-truth poses, and the test-view PSNR (the nerf stage's measure), for two
+    samplings in alternating rounds: ``as trained`` (the training renderer, proposals queried
+    from the field) and ``inference`` (the grid's inference sampling: proposals from the baked
+    lattice).  ``--occupancy`` options apply to both."""
     import numpy as np
     import torch
 
     import wscloc.nerf.occupancy as occupancy
+    import wscloc.nerf.proposal as proposal
     from wscloc.nerf.api import NerfRenderer
     from wscloc.nerf.data import load_training_data
     from wscloc.nerf.evaluation import read_test_image, test_view_psnr
@@ -450,63 +454,81 @@ def inference(args) -> dict:
     torch.set_num_threads(args.threads)
     run = RunDir(args.run)
     renderer = NerfRenderer.load(run, device="cpu")
-    occ = getattr(renderer.model.field, "occupancy", None)
+    field = renderer.model.field
+    occ = getattr(field, "occupancy", None)
+    if occ is None:
+        raise SystemExit("nerf_speed: --inference needs a field with an occupancy grid (the grid backend)")
     for item in args.occupancy:  # another sampling budget for these renders (KEY=VALUE)
         key, _, value = item.partition("=")
-        if occ is None or not hasattr(occ.cfg, key):
+        if not hasattr(occ.cfg, key):
             raise SystemExit(f"nerf_speed: --occupancy {item}: the field has no occupancy option {key!r}")
         setattr(occ.cfg, key, type(getattr(occ.cfg, key))(value))
+    resolution = occ.cfg.proposal_resolution
     data = load_training_data(run, log=lambda _: None)
-    counts = {"rays": 0, "samples": 0, "proposals": 0}
-    plain = occupancy.render_rays_occupancy
+    counts = {"rays": 0, "samples": 0, "proposals": 0, "lattice_reads": 0}
+    originals = (occupancy.render_rays_occupancy, proposal.render_rays_baked)
 
-    def counted(*a, **kw):
-        stats: dict = {}
-        out = plain(*a, **kw, stats=stats)
-        for k in counts:
-            counts[k] += stats.get(k, 0)
-        return out
+    def counting(fn):
+        def counted(*a, **kw):
+            stats: dict = {}
+            out = fn(*a, **kw, stats=stats)
+            for k in counts:
+                counts[k] += stats.get(k, 0)
+            return out
+        return counted
 
-    occupancy.render_rays_occupancy = counted
+    occupancy.render_rays_occupancy, proposal.render_rays_baked = (counting(f) for f in originals)
     res: dict = {"threads": args.threads, "occupancy": list(args.occupancy),
-                 "reference_gflops": _matmul_gflops(args.threads)}
+                 "reference_gflops": _matmul_gflops(args.threads), "modes": {}}
+    t0 = time.perf_counter()
+    if resolution:
+        proposal.baked_density(field, renderer.progress, resolution)
+    res["bake_seconds"] = time.perf_counter() - t0
+    modes = {"as trained": 0, "inference": resolution}
+    dens, full = _mlp_flops_per_sample(field) if hasattr(field, "geo") else (0, 0)
     try:
-        for width in args.inference_widths:
-            counts.update(rays=0, samples=0, proposals=0)
-            t0, c0 = time.perf_counter(), time.process_time()
-            tv = test_view_psnr(renderer, data, args.inference_views, read=lambda v: read_test_image(run, v),
-                                width=width)
-            seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
-            # rays per CPU second: what a loaded machine cannot spoil as much as the wall clock
-            res[f"width_{width}"] = {"views": len(tv["views"]), "seconds": seconds, "cpu_seconds": cpu, **counts,
-                                     "rays_per_s": counts["rays"] / seconds, "rays_per_cpu_s": counts["rays"] / cpu,
-                                     "samples_per_s": counts["samples"] / seconds, "psnr_mean": tv["psnr_mean"],
-                                     "psnr": tv["psnr"]}
+        for rnd in range(args.inference_rounds):
+            for mode, res_mode in (modes.items() if rnd % 2 == 0 else reversed(modes.items())):
+                occ.cfg.proposal_resolution = res_mode
+                for width in args.inference_widths:
+                    counts.update(rays=0, samples=0, proposals=0, lattice_reads=0)
+                    t0, c0 = time.perf_counter(), time.process_time()
+                    tv = test_view_psnr(renderer, data, args.inference_views,
+                                        read=lambda v: read_test_image(run, v), width=width)
+                    seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
+                    # rays per CPU second: what a loaded machine cannot spoil as much as the wall clock
+                    r = {"views": len(tv["views"]), "seconds": seconds, "cpu_seconds": cpu, **counts,
+                         "rays_per_s": counts["rays"] / seconds, "rays_per_cpu_s": counts["rays"] / cpu,
+                         "samples_per_s": counts["samples"] / seconds, "psnr_mean": tv["psnr_mean"],
+                         "psnr": tv["psnr"]}
+                    r["mlp_gflops"] = (counts["samples"] * full + counts["proposals"] * dens) / seconds / 1e9
+                    r["share_of_reference"] = r["mlp_gflops"] / res["reference_gflops"]
+                    res["modes"].setdefault(mode, {}).setdefault(f"width_{width}", []).append(r)
     finally:
-        occupancy.render_rays_occupancy = plain
-    field = renderer.model.field
-    if hasattr(field, "geo"):
-        dens, full = _mlp_flops_per_sample(field)
-        for key, r in res.items():
-            if key.startswith("width_"):
-                r["mlp_gflops"] = (r["samples"] * full + r["proposals"] * dens) / r["seconds"] / 1e9
-                r["share_of_reference"] = r["mlp_gflops"] / res["reference_gflops"]
+        occupancy.render_rays_occupancy, proposal.render_rays_baked = originals
+        occ.cfg.proposal_resolution = resolution
+    res["reference_gflops_after"] = _matmul_gflops(args.threads)
     res["load_average"] = os.getloadavg()
-    res["psnr_spread"] = float(np.ptp([r["psnr_mean"] for k, r in res.items() if k.startswith("width_")] or [0]))
     return res
 
 
 def inference_summary(res: dict) -> str:
-    lines = [f"inference, {res['threads']} thread(s), occupancy {' '.join(res['occupancy']) or 'as trained'}; "
-             f"reference matmul {res['reference_gflops']:.1f} GFLOP/s"]
-    for key, r in res.items():
-        if key.startswith("width_"):
-            lines.append(f"  {key[6:]:>4s} px wide, {r['views']} test views: {r['rays_per_s']:8.0f} rays/s "
-                         f"({r['rays_per_cpu_s']:.0f} per CPU second), "
-                         f"{r['samples_per_s']:9.0f} samples/s ({r['samples'] / max(r['rays'], 1):.1f} per ray, "
-                         f"{r['proposals'] / max(r['rays'], 1):.1f} proposal density queries), "
-                         f"MLPs {r.get('mlp_gflops', 0):.2f} GFLOP/s = {100 * r.get('share_of_reference', 0):.1f} % "
-                         f"of the reference; PSNR {r['psnr_mean']:.3f} dB")
+    lines = [f"inference, {res['threads']} thread(s), occupancy {' '.join(res['occupancy']) or 'as configured'}; "
+             f"reference matmul {res['reference_gflops']:.1f} / {res['reference_gflops_after']:.1f} GFLOP/s "
+             f"(before / after); lattice bake {res['bake_seconds']:.2f} s"]
+    for mode, widths in res["modes"].items():
+        for key, rounds in widths.items():
+            r = rounds[0]
+            rays = max(r["rays"], 1)
+            per_s = ", ".join("%.0f" % x["rays_per_s"] for x in rounds)
+            per_cpu = ", ".join("%.0f" % x["rays_per_cpu_s"] for x in rounds)
+            lines.append(f"  {mode:10s} {key[6:]:>4s} px, {r['views']} test views: rays/s "
+                         f"{per_s} "
+                         f"(per CPU second {per_cpu}); per ray "
+                         f"{r['samples'] / rays:.1f} samples, {r['proposals'] / rays:.1f} proposal queries, "
+                         f"{r['lattice_reads'] / rays:.1f} lattice reads; MLPs "
+                         f"{100 * max(x['share_of_reference'] for x in rounds):.1f} % of the reference at best; "
+                         f"PSNR {r['psnr_mean']:.3f} dB")
     return "\n".join(lines)
 
 
@@ -578,6 +600,8 @@ def main(argv=None) -> int:
     ap.add_argument("--inference", action="store_true",
                     help="only measure rendering of the trained field of --run (rays/s, samples/s, test-view PSNR)")
     ap.add_argument("--inference-views", type=int, default=8, help="inference: test views rendered per width")
+    ap.add_argument("--inference-rounds", type=int, default=2,
+                    help="inference: rounds of both samplings, in alternating order")
     ap.add_argument("--inference-widths", type=int, nargs="+", default=[160, 80],
                     help="inference: render widths in pixels (default 160, the nerf stage's evaluation width, and "
                          "80, the pose stage's view-synthesis width)")
