@@ -119,10 +119,36 @@ def test_only_gradient_free_inference_renders_read_the_lattice():
     with torch.no_grad():
         assert render(inference=True)["lattice_reads"] == n * field.occupancy.cfg.inference_proposals
         assert render()["lattice_reads"] == 0  # a plain no-grad render samples as in training
+        assert render(inference=True, perturb=True)["lattice_reads"] == 0  # stochastic: as in training
         field.occupancy.cfg.proposal_resolution = 0
         assert render(inference=True)["proposals"] > 0 and render(inference=True)["lattice_reads"] == 0
         field.occupancy.cfg.proposal_resolution = 16
-    assert render(inference=True)["lattice_reads"] == 0  # gradients on: the field may be training
+    assert render(inference=True)["lattice_reads"] == 0  # gradients on and the field trainable
+    for p in field.parameters():
+        p.requires_grad_(False)
+    assert render(inference=True)["lattice_reads"] > 0  # a frozen field: gradients reach the rays only
+
+
+def test_pose_gradient_through_a_frozen_fields_baked_depth():
+    # moving a camera forward along its ray by e brings a solid surface e closer: d depth / d
+    # (origin . direction) = -1, through the field's densities at samples placed without gradient
+    field = OccupiedBlob(sharp=40.0)
+    for p in field.parameters():
+        p.requires_grad_(False)
+    field.occupancy.cfg.proposal_resolution = 64
+    n = 8
+    g = torch.Generator().manual_seed(0)
+    o = (torch.tensor([[0.2, -0.1, -0.9]]) + 0.05 * torch.randn(n, 3, generator=g)).requires_grad_(True)
+    d = torch.nn.functional.normalize(torch.tensor([[0.0, 0.0, 1.0]]) + 0.1 * torch.randn(n, 3, generator=g), dim=-1)
+    e = torch.zeros(n, 0)
+    from wscloc.nerf.render import Rays
+
+    rays = Rays(o, d, torch.ones(n), torch.zeros(n), torch.full((n,), 3.0), e, e, e)
+    out = render_rays_auto(field, rays, 0, 0, inference=True, coarse_only=True)
+    assert field.occupancy.last_stats["lattice_reads"] > 0 and (out.opacity > 0.99).all()
+    out.depth.sum().backward()
+    along = (o.grad * d).sum(-1)
+    assert torch.allclose(along, torch.full_like(along, -1.0), atol=0.08)
 
 
 def test_bad_inference_budgets_are_refused():

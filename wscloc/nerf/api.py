@@ -76,8 +76,8 @@ def render_xy(model: WFTNeRF, cfg, c2w_n: torch.Tensor, xy: torch.Tensor, scale:
     """Render rays of ONE camera: c2w_n (4, 4) sim(3) normalised, xy (M, 2), scale () sim(3)
     scale, codes app (A,), trn (T,), tim (E,).  Chunked; gradients flow when enabled.
     ``progress``: the training progress whose coarse-to-fine encoding to use (None: a trained
-    field's, every frequency).  ``inference``: an image render with no gradient, with the
-    occupancy grid's inference sampling (``wscloc.nerf.occupancy.render_rays_occupancy``)."""
+    field's, every frequency).  ``inference``: a render of a field that does not change under
+    it (``wscloc.nerf.occupancy.render_rays_auto``)."""
     dev = c2w_n.device
     outs = []
     m = xy.shape[0]
@@ -267,7 +267,7 @@ class NerfRenderer:
             app, trn, tim = self._encode(codes_list[i])
             r = render_xy(self.model, self.cfg, Pn[i], xy, torch.ones((), dtype=torch.float64, device=self.device),
                           self.norm.near, self.norm.far, app, trn, tim, coarse_only=coarse_only,
-                          chunk=self.cfg.render_chunk, progress=self.progress)
+                          chunk=self.cfg.render_chunk, progress=self.progress, inference=True)
             d = r.depth * self.norm.scale
             nan = torch.full_like(d, float("nan"))
             out.append(torch.where(r.opacity >= min_opacity, d, nan))

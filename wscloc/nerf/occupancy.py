@@ -519,16 +519,18 @@ def render_rays_auto(
     """Drop-in for ``wscloc.nerf.render.render_rays``: occupancy sampling when the field has
     an ``occupancy`` grid (``n_coarse`` / ``n_fine`` are then unused), else the hierarchical
     renderer.  In a training render (``field.training`` and gradients on) the grid's update
-    schedule advances first (``OccupancyGrid.step``).  ``inference``: an image render with no
-    gradient; with the grid's ``proposal_resolution`` the samples are placed from the field's
-    baked density instead (``wscloc.nerf.proposal``)."""
+    schedule advances first (``OccupancyGrid.step``).  ``inference``: a render of a field that
+    does not change under it, with no gradient, or with gradients to the rays only (the field's
+    parameters frozen: a pose gradient through a frozen field's depth); with the grid's
+    ``proposal_resolution`` the samples are then placed from the field's baked density
+    (``wscloc.nerf.proposal``).  A perturbed (stochastic) render always samples as in training."""
     occ = getattr(field, "occupancy", None)
     if occ is None:
         out = render_rays(field, rays, n_coarse, n_fine, progress=progress, perturb=perturb, generator=generator,
                           with_transient=with_transient, beta_min=beta_min, coarse_only=coarse_only,
                           need_coarse_rgb=need_coarse_rgb)
-    elif inference and occ.cfg.proposal_resolution and not perturb and not torch.is_grad_enabled() \
-            and getattr(field, "accepts_ray_index", False):
+    elif inference and occ.cfg.proposal_resolution and not perturb and getattr(field, "accepts_ray_index", False) \
+            and (not torch.is_grad_enabled() or not any(p.requires_grad for p in field.parameters())):
         from .proposal import baked_density, render_rays_baked
 
         out = render_rays_baked(field, rays, baked_density(field, progress, occ.cfg.proposal_resolution),

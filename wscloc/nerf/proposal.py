@@ -15,6 +15,10 @@ lattice instead:
   interpolating the density smears it into the empty side.  It is computed once per field
   and progress (a fraction of a second at 128^3) and rebuilt when the field's parameters
   change, so a field still in training never reads a stale one.
+Renders that carry a gradient to the camera (the pose stage's inter-frame loss, through
+``NerfRenderer.depth_at``) read the lattice too while the field's parameters are frozen; a
+field in training never does.
+
 * **Proposals.**  Each ray's segment inside the cube and [near, far] is cut into
   ``proposals`` equal bins; the lattice gives each bin centre a density, hence a compositing
   weight.  A lattice read costs a small fraction of a field query, and every ray has the same
@@ -137,7 +141,9 @@ def place_samples(baked: BakedDensity, o: torch.Tensor, d: torch.Tensor, near: t
 def render_rays_baked(field, rays: Rays, baked: BakedDensity, proposals: int, samples: int, progress: float | None,
                       with_transient: bool = True, beta_min: float = 0.1, coarse_only: bool = False,
                       stats: dict | None = None) -> RenderOutput:
-    """Render R rays of a frozen field with no gradient (module doc).  The same outputs as
+    """Render R rays of a frozen field (module doc).  The samples are placed without
+    gradient, at fixed depths along each ray, so gradients to the rays (a camera pose) flow
+    through the field's values at the samples, as in the training renderer.  The same outputs as
     ``render_rays_occupancy``: ``rgb_coarse`` None, the coarse depth and opacity repeat the
     fine ones; ``stats`` as there (``lattice_reads``: proposals read from the lattice)."""
     rays, dnorm, vdir = rays_for_field(field, rays)
@@ -147,7 +153,7 @@ def render_rays_baked(field, rays: Rays, baked: BakedDensity, proposals: int, sa
     x = (o[:, None, :] + z[..., None] * d[:, None, :]).reshape(-1, 3)
     delta = dz * dnorm[:, None]
     occ = field.occupancy
-    empty = ~occ.occupied(x) if occ.active else None
+    empty = ~occ.occupied(x.detach()) if occ.active else None
     occ.last_stats = {"rays": r, "samples": r * samples, "marched": r * samples, "candidates": 0, "proposals": 0,
                       "lattice_reads": r * proposals}
     if stats is not None:
