@@ -15,10 +15,6 @@ lattice instead:
   interpolating the density smears it into the empty side.  It is computed once per field
   and progress (a fraction of a second at 128^3) and rebuilt when the field's parameters
   change, so a field still in training never reads a stale one.
-Renders that carry a gradient to the camera (the pose stage's inter-frame loss, through
-``NerfRenderer.depth_at``) read the lattice too while the field's parameters are frozen; a
-field in training never does.
-
 * **Proposals.**  Each ray's segment inside the cube and [near, far] is cut into
   ``proposals`` equal bins; the lattice gives each bin centre a density, hence a compositing
   weight.  A lattice read costs a small fraction of a field query, and every ray has the same
@@ -33,6 +29,11 @@ field in training never does.
   light, where the density is zero, and a solid surface then lets light through.  The field
   is evaluated at the samples (density zero in empty cells, as in training) and composited as
   NeRF-W does (``wscloc.nerf.render``).
+
+Renders that carry a gradient to the camera (the pose stage's inter-frame loss, through
+``NerfRenderer.depth_at``) read the lattice too while the field's parameters are frozen: the
+samples sit at fixed depths, so the gradient flows through the field's densities there, as in
+the training renderer.  A field in training never reads it with gradients on.
 
 ``benchmarks/nerf_speed.py --inference`` measures the trade against rendering as trained
 (rays per second, test-view PSNR); docs/BENCHMARKS.md has the figures.
