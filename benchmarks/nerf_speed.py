@@ -441,7 +441,6 @@ def inference(args) -> dict:
     samplings in alternating rounds: ``as trained`` (the training renderer, proposals queried
     from the field) and ``inference`` (the grid's inference sampling: proposals from the baked
     lattice).  ``--occupancy`` options apply to both."""
-    import numpy as np
     import torch
 
     import wscloc.nerf.occupancy as occupancy

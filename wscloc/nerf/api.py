@@ -81,7 +81,9 @@ def render_xy(model: WFTNeRF, cfg, c2w_n: torch.Tensor, xy: torch.Tensor, scale:
     dev = c2w_n.device
     outs = []
     m = xy.shape[0]
-    chunk = -(-m // -(-m // chunk)) if m else chunk  # equal chunks of at most ``chunk``: no small tail
+    if m:  # equal chunks of at most ``chunk``: no small tail
+        pieces = math.ceil(m / chunk)
+        chunk = math.ceil(m / pieces)
     for s in range(0, m, chunk):
         sub = xy[s:s + chunk].to(dev)
         r = sub.shape[0]

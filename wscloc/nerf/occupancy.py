@@ -229,6 +229,31 @@ def ray_cube_interval(o: torch.Tensor, d: torch.Tensor) -> tuple[torch.Tensor, t
     return tmin, tmax
 
 
+def ray_segment(o: torch.Tensor, d: torch.Tensor, near: torch.Tensor, far: torch.Tensor):
+    """Start z0 (R,) and length (R,) of the part of the rays o + z d, z in [near, far], inside
+    the cube [-1, 1]^3 (length 0 where they miss it)."""
+    t_in, t_out = ray_cube_interval(o, d)
+    z0 = torch.maximum(near, t_in)
+    return z0, (torch.minimum(far, t_out) - z0).clamp_min(0.0)
+
+
+def spread_weights(w: torch.Tensor) -> torch.Tensor:
+    """Compositing weights (R, K) of proposal bins spread to their neighbours by a 3-tap max (as
+    mip-NeRF does): a surface one proposal sees may begin in the bin before it."""
+    return torch.nn.functional.max_pool1d(w[:, None], 3, stride=1, padding=1)[:, 0]
+
+
+def quantile_bins(cdf: torch.Tensor, pdf: torch.Tensor, u: torch.Tensor, last: torch.Tensor | None = None):
+    """Inverse transform of a piecewise-constant pdf (R, K) with its cdf (R, K + 1): the bin b
+    (R, n) of each quantile u (R, n), at most ``last`` (R, 1) when given, and the fraction (R, n)
+    of that bin below the quantile."""
+    b = (torch.searchsorted(cdf.contiguous(), u.contiguous(), right=True) - 1).clamp(0, pdf.shape[1] - 1)
+    if last is not None:
+        b = torch.minimum(b, last)
+    frac = ((u - torch.gather(cdf, 1, b)) / torch.gather(pdf, 1, b).clamp_min(1e-12)).clamp(0.0, 1.0)
+    return b, frac
+
+
 @dataclass
 class Marched:
     """Samples chosen along R rays.  ``ray`` (M,) ray index, ``col`` (M,) position among the
@@ -254,10 +279,7 @@ def march(occupancy: OccupancyGrid | None, o: torch.Tensor, d: torch.Tensor, nea
     See the module doc for the rule."""
     r = o.shape[0]
     dev, dt = o.device, o.dtype
-    t_in, t_out = ray_cube_interval(o, d)
-    z0 = torch.maximum(near, t_in)
-    z1 = torch.minimum(far, t_out)
-    length = (z1 - z0).clamp_min(0.0)
+    z0, length = ray_segment(o, d, near, far)
     dz = length / candidates  # (R,)
     if perturb:
         u = torch.rand(r, 1, generator=generator, dtype=torch.float32).to(dev, dt)
@@ -315,9 +337,7 @@ def refine_strided(field, m: Marched, o: torch.Tensor, d: torch.Tensor, progress
     alpha, trans = alpha_and_transmittance(_pad(sigma, ray_p, col_p, r, k), delta)
     valid = _pad(torch.ones_like(z_p), ray_p, col_p, r, k)
     w = alpha * trans
-    # a surface seen by one proposal may begin in the bin before it: spread each weight to the
-    # neighbouring bins (3-tap max, as mip-NeRF does); the floor keeps every bin reachable
-    w = torch.nn.functional.max_pool1d(w[:, None], 3, stride=1, padding=1)[:, 0]
+    w = spread_weights(w)  # the floor below keeps every bin reachable
     w = (w + 0.01 * (w.sum(-1, keepdim=True) / valid.sum(-1, keepdim=True).clamp_min(1)) + 1e-8) * valid
     strided_rays = torch.unique(ray_p)
     rs = strided_rays.numel()
@@ -332,9 +352,7 @@ def refine_strided(field, m: Marched, o: torch.Tensor, d: torch.Tensor, progress
     n_bins = valid[strided_rays].sum(-1, keepdim=True).long()  # (Rs, 1)
     zc = _pad(z_p, ray_p, col_p, r, k)[strided_rays]
     dzc = _pad(dz_p, ray_p, col_p, r, k)[strided_rays]
-    b = (torch.searchsorted(cdf.contiguous(), u.contiguous(), right=True) - 1).clamp(0, k - 1)
-    b = torch.minimum(b, n_bins - 1)
-    frac = ((u - torch.gather(cdf, 1, b)) / torch.gather(pdf, 1, b).clamp_min(1e-12)).clamp(0.0, 1.0)
+    b, frac = quantile_bins(cdf, pdf, u, n_bins - 1)
     inner = torch.gather(zc, 1, b) + (frac - 0.5) * torch.gather(dzc, 1, b)
     first = zc[:, :1] - 0.5 * dzc[:, :1]
     last_col = n_bins - 1

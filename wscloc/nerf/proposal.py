@@ -19,12 +19,13 @@ lattice instead:
   ``proposals`` equal bins; the lattice gives each bin centre a density, hence a compositing
   weight.  A lattice read costs a small fraction of a field query, and every ray has the same
   number, so the whole render is regular (R, S) tensors: no per-ray lists, gathers or scatters.
-* **Samples.**  The bins' weights are spread to their neighbours by a 3-tap max (as
-  ``wscloc.nerf.occupancy.refine_strided`` does); the stretch from the first to the last bin
-  holding light (weight above ``VISIBLE``; the whole segment on a ray that holds none) is cut
-  into ``samples`` intervals of equal weight (inverse transform, with a floor of 1 % of the
-  stretch's mean weight so no bin is unreachable), and each interval becomes one sample at its
-  midpoint with the interval as its step.  Ending the stretch where the light ends matters: an
+* **Samples.**  The bins' weights are spread to their neighbours by a 3-tap max and inverted
+  as ``wscloc.nerf.occupancy.refine_strided`` does (``spread_weights``, ``quantile_bins``):
+  the stretch from the first to the last bin holding light (weight above ``VISIBLE``; the
+  whole segment on a ray that holds none) is cut into ``samples`` intervals of equal weight
+  (with a floor of 1 % of the stretch's mean weight so no bin is unreachable), and each
+  interval becomes one sample at its midpoint with the interval as its step.  Ending the
+  stretch where the light ends matters: an
   interval reaching into empty space behind a surface puts its midpoint, and its share of the
   light, where the density is zero, and a solid surface then lets light through.  The field
   is evaluated at the samples (density zero in empty cells, as in training) and composited as
@@ -44,10 +45,11 @@ from __future__ import annotations
 import torch
 
 from .grid_field import dense_lookup
+from .occupancy import quantile_bins, ray_segment, spread_weights
 from .render import RenderOutput, Rays, rays_for_field, static_composite, transient_composite
 
 VISIBLE = 1e-4  # a bin whose compositing weight (share of the ray's light) is below this is empty
-LOG_FLOOR = -9.21  # log(1e-4): far below any density a proposal weight can see at these steps
+DENSITY_FLOOR = 1e-4  # lattice densities below this are stored as it: far below what a weight can see
 
 
 class BakedDensity:
@@ -63,7 +65,7 @@ class BakedDensity:
             sigma = torch.cat([field.density(pts[i:i + batch], progress).float() for i in range(0, pts.shape[0], batch)])
             if occupancy is not None and occupancy.active:
                 sigma = torch.where(occupancy.occupied(pts), sigma, torch.zeros_like(sigma))
-        self.log_sigma = sigma.clamp_min(1e-30).log().clamp_min(LOG_FLOOR).reshape(1, resolution, resolution, resolution)
+        self.log_sigma = sigma.clamp_min(DENSITY_FLOOR).log().reshape(1, resolution, resolution, resolution)
         self.resolution = resolution
         self.atlas = dev.type == "cpu"  # the 2-D lookup is the faster one on CPU (grid_field's module doc)
 
@@ -91,14 +93,6 @@ def baked_density(field, progress: float | None, resolution: int) -> BakedDensit
     return cached[1]
 
 
-def _segments(o: torch.Tensor, d: torch.Tensor, near: torch.Tensor, far: torch.Tensor):
-    from .occupancy import ray_cube_interval
-
-    t_in, t_out = ray_cube_interval(o, d)
-    z0 = torch.maximum(near, t_in)
-    return z0, (torch.minimum(far, t_out) - z0).clamp_min(0.0)
-
-
 @torch.no_grad()
 def place_samples(baked: BakedDensity, o: torch.Tensor, d: torch.Tensor, near: torch.Tensor, far: torch.Tensor,
                   proposals: int, samples: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -106,7 +100,7 @@ def place_samples(baked: BakedDensity, o: torch.Tensor, d: torch.Tensor, near: t
     (module doc).  A ray that misses the cube gets zero steps (it adds nothing)."""
     r = o.shape[0]
     dev, dt = o.device, o.dtype
-    z0, length = _segments(o, d, near, far)
+    z0, length = ray_segment(o, d, near, far)
     bin_len = length / proposals  # (R,)
     zc = z0[:, None] + (torch.arange(proposals, device=dev, dtype=dt) + 0.5) * bin_len[:, None]  # (R, P)
     x = o[:, None, :] + zc[..., None] * d[:, None, :]
@@ -114,7 +108,7 @@ def place_samples(baked: BakedDensity, o: torch.Tensor, d: torch.Tensor, near: t
     tau = sigma * (bin_len * d.norm(dim=-1))[:, None]
     trans = torch.exp(-(tau.cumsum(-1) - tau))
     w = (1.0 - torch.exp(-tau)) * trans
-    w = torch.nn.functional.max_pool1d(w[:, None], 3, stride=1, padding=1)[:, 0]
+    w = spread_weights(w)
     # the samples tile the stretch from the first to the last bin holding light (the whole
     # segment on a ray that holds none): an interval reaching into empty space beyond it would
     # put its midpoint, and with it the interval's share of the light, where nothing is
@@ -126,12 +120,11 @@ def place_samples(baked: BakedDensity, o: torch.Tensor, d: torch.Tensor, near: t
     inside = (bins >= first[:, None]) & (bins <= last[:, None])
     w = torch.where(inside, w, 0.0)
     w = w + torch.where(inside, 0.01 * w.sum(-1, keepdim=True) / (last - first + 1)[:, None], 0.0) + 1e-12 * inside
-    cdf = torch.cat([torch.zeros_like(w[:, :1]), (w / w.sum(-1, keepdim=True)).cumsum(-1)], -1)  # (R, P + 1)
+    pdf = w / w.sum(-1, keepdim=True)
+    cdf = torch.cat([torch.zeros_like(pdf[:, :1]), pdf.cumsum(-1)], -1)  # (R, P + 1)
     # ``samples + 1`` edges: the stretch's ends and samples - 1 inner quantiles
-    u = (torch.arange(1, samples, device=dev, dtype=dt) / samples).expand(r, samples - 1).contiguous()
-    b = (torch.searchsorted(cdf.contiguous(), u, right=True) - 1).clamp(0, proposals - 1)
-    c0 = torch.gather(cdf, 1, b)
-    frac = ((u - c0) / (torch.gather(cdf, 1, b + 1) - c0).clamp_min(1e-12)).clamp(0.0, 1.0)
+    u = (torch.arange(1, samples, device=dev, dtype=dt) / samples).expand(r, samples - 1)
+    b, frac = quantile_bins(cdf, pdf, u)
     inner = z0[:, None] + (b.to(dt) + frac) * bin_len[:, None]
     lo = z0 + first.to(dt) * bin_len
     hi = z0 + (last + 1).to(dt) * bin_len
