@@ -447,7 +447,7 @@ def inference(args) -> dict:
     import wscloc.nerf.proposal as proposal
     from wscloc.nerf.api import NerfRenderer
     from wscloc.nerf.data import load_training_data
-    from wscloc.nerf.evaluation import read_test_image, test_view_psnr
+    from wscloc.nerf.evaluation import read_test_image, test_view_psnr, training_view_psnr
     from wscloc.run_dir import RunDir
 
     torch.set_num_threads(args.threads)
@@ -502,6 +502,9 @@ def inference(args) -> dict:
                          "psnr": tv["psnr"]}
                     r["mlp_gflops"] = (counts["samples"] * full + counts["proposals"] * dens) / seconds / 1e9
                     r["share_of_reference"] = r["mlp_gflops"] / res["reference_gflops"]
+                    if args.inference_training_views > 0 and rnd == 0:  # untimed: PSNR only
+                        tr = training_view_psnr(renderer, data, args.inference_training_views, width=width)
+                        r["training_psnr_mean"] = tr["psnr_mean"]
                     res["modes"].setdefault(mode, {}).setdefault(f"width_{width}", []).append(r)
     finally:
         occupancy.render_rays_occupancy, proposal.render_rays_baked = originals
@@ -527,7 +530,8 @@ def inference_summary(res: dict) -> str:
                          f"{r['samples'] / rays:.1f} samples, {r['proposals'] / rays:.1f} proposal queries, "
                          f"{r['lattice_reads'] / rays:.1f} lattice reads; MLPs "
                          f"{100 * max(x['share_of_reference'] for x in rounds):.1f} % of the reference at best; "
-                         f"PSNR {r['psnr_mean']:.3f} dB")
+                         f"PSNR {r['psnr_mean']:.3f} dB"
+                         + (f", training views {r['training_psnr_mean']:.3f} dB" if "training_psnr_mean" in r else ""))
     return "\n".join(lines)
 
 
@@ -601,6 +605,9 @@ def main(argv=None) -> int:
     ap.add_argument("--inference-views", type=int, default=8, help="inference: test views rendered per width")
     ap.add_argument("--inference-rounds", type=int, default=2,
                     help="inference: rounds of both samplings, in alternating order")
+    ap.add_argument("--inference-training-views", type=int, default=0,
+                    help="inference: also the PSNR of this many training views (rendered with the transient head, "
+                         "as trained; untimed, first round only)")
     ap.add_argument("--inference-widths", type=int, nargs="+", default=[160, 80],
                     help="inference: render widths in pixels (default 160, the nerf stage's evaluation width, and "
                          "80, the pose stage's view-synthesis width)")
